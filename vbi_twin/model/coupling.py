@@ -1,0 +1,520 @@
+"""Vehicle–bridge coupling: the PIM step kernel and the crossing simulation.
+
+Within one step both subsystems are linear and each is integrated exactly (PIM) for contact
+forces varying linearly across the step. The deck response under the wheels at step k+1 is then
+``w = w_free − A_w Q`` and ``w' = w'_free − A_v Q`` (``Q`` the compressive contact loads, ``A_w``,
+``A_v`` the contact flexibility over the step, exact from the propagator; ``w'`` includes the
+convective term ``v ∂w/∂x``), and the vehicle's is ``L d = Lz_free + B_d F``. The contact law
+``F = k (u − L d) + c (u' − L d')``, ``u = w + r``, closes the step. It is solved by Newton
+iteration on the contact forces (``method="newton"``: exact Jacobian, so one update converges and
+the residual check confirms it) or by the classic partitioned fixed-point iteration with
+relaxation (``method="fixed_point"``), until ``|ΔF| ≤ tol·scale`` or ``max_iter``.
+
+The same jitted pieces serve :func:`simulate` (whole crossings, batched over scenarios) and the
+step-wise :class:`BridgeStepper` / :class:`VehicleStepper` used by the ROS nodes.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass, field
+
+import numpy as np
+from numba import njit
+
+from .kinematics import VehiclePath
+from .pim import StepMatrices, linear_load_step, modal_step_matrices
+from .roughness import RoadProfile, smooth_profile
+from .vehicles import VehicleModel, combine
+
+METHODS = {"newton": 0, "fixed_point": 1}
+CHUNK_POINTS = 400_000  # contact-steps per batch member and chunk of mode-shape evaluation
+
+
+# ----------------------------------------------------------------------------- jitted pieces
+@njit(cache=True)
+def bridge_predict(T, g0, xi, xid, p):
+    """Free modal state at k+1 (the known load p_k applied, p_{k+1} = 0)."""
+    m = xi.shape[0]
+    xp = np.empty(m)
+    vp = np.empty(m)
+    for r in range(m):
+        xp[r] = T[r, 0, 0] * xi[r] + T[r, 0, 1] * xid[r] + g0[r, 0] * p[r]
+        vp[r] = T[r, 1, 0] * xi[r] + T[r, 1, 1] * xid[r] + g0[r, 1] * p[r]
+    return xp, vp
+
+
+@njit(cache=True)
+def contact_response(Phi, Phix, speed, g1, dmx2, xp, vp):
+    """Free contact displacement/velocity and contact flexibility (A_w, A_v) at step k+1."""
+    nc, m = Phi.shape
+    w_free = np.zeros(nc)
+    wd_free = np.zeros(nc)
+    Aw = np.zeros((nc, nc))
+    Av = np.zeros((nc, nc))
+    for j in range(nc):
+        for r in range(m):
+            w_free[j] += Phi[j, r] * xp[r]
+            wd_free[j] += Phi[j, r] * vp[r] + speed[j] * Phix[j, r] * xp[r]
+    for j in range(nc):
+        for l in range(nc):
+            sw = 0.0
+            sv = 0.0
+            for r in range(m):
+                q = dmx2[r] * Phi[l, r]
+                sw += Phi[j, r] * g1[r, 0] * q
+                sv += (Phi[j, r] * g1[r, 1] + speed[j] * Phix[j, r] * g1[r, 0]) * q
+            Aw[j, l] = sw
+            Av[j, l] = sv
+    return w_free, wd_free, Aw, Av
+
+
+@njit(cache=True)
+def vehicle_predict(Tv, Pv0, Pv1, L, y, F):
+    """Free vehicle state at k+1 and the sensitivity of L·d, L·d' to the new contact forces."""
+    ns = y.shape[0]
+    nd = ns // 2
+    nc = L.shape[0]
+    yp = Tv @ y + Pv0 @ F if ns > 0 else np.zeros(0)
+    z_free = np.zeros(nc)
+    zd_free = np.zeros(nc)
+    Bd = np.zeros((nc, nc))
+    Bv = np.zeros((nc, nc))
+    for j in range(nc):
+        for i in range(nd):
+            z_free[j] += L[j, i] * yp[i]
+            zd_free[j] += L[j, i] * yp[nd + i]
+            for l in range(nc):
+                Bd[j, l] += L[j, i] * Pv1[i, l]
+                Bv[j, l] += L[j, i] * Pv1[nd + i, l]
+    return yp, z_free, zd_free, Bd, Bv
+
+
+@njit(cache=True)
+def solve_contact(w_free, wd_free, Aw, Av, z_free, zd_free, Bd, Bv, kc, cc, P0, r, rd, F_guess,
+                  method, tol, max_iter, relax):
+    """Dynamic contact forces F (N, upward on the vehicle) closing the step; returns (F, iterations).
+
+    iterations < 0 means not converged within max_iter.
+    """
+    nc = kc.shape[0]
+    A = np.eye(nc)
+    rhs = np.zeros(nc)
+    for j in range(nc):
+        uw = w_free[j] + r[j] - z_free[j]
+        uv = wd_free[j] + rd[j] - zd_free[j]
+        for l in range(nc):
+            uw -= Aw[j, l] * P0[l]
+            uv -= Av[j, l] * P0[l]
+            A[j, l] += kc[j] * (Aw[j, l] + Bd[j, l]) + cc[j] * (Av[j, l] + Bv[j, l])
+        rhs[j] = kc[j] * uw + cc[j] * uv
+    scale = 1e-300
+    for j in range(nc):
+        scale = max(scale, abs(P0[j]), abs(rhs[j]))
+    F = F_guess.copy()
+    for it in range(1, max_iter + 1):
+        R = rhs - A @ F
+        dF = np.linalg.solve(A, R) if method == 0 else relax * R
+        F = F + dF
+        err = 0.0
+        for j in range(nc):
+            err = max(err, abs(dF[j]))
+        if method == 0:
+            res = rhs - A @ F
+            err = 0.0
+            for j in range(nc):
+                err = max(err, abs(res[j]))
+        if err <= tol * scale:
+            return F, it
+    return F, -max_iter
+
+
+@njit(cache=True)
+def bridge_commit(xp, vp, g1, dmx2, Phi, Q):
+    """Modal state at k+1 under the compressive contact loads Q; returns (xi, xid, p)."""
+    nc, m = Phi.shape
+    p = np.zeros(m)
+    for r in range(m):
+        s = 0.0
+        for j in range(nc):
+            s -= Phi[j, r] * Q[j]
+        p[r] = dmx2[r] * s
+    xi = xp + g1[:, 0] * p
+    xid = vp + g1[:, 1] * p
+    return xi, xid, p
+
+
+@njit(cache=True)
+def _run_steps(T, g0, g1, dmx2, Tv, Pv0, Pv1, L, kc, cc, P0, Phi, Phix, speed, r, rd,
+               xi, xid, y, F, p, out_xi, out_xid, out_p, out_y, out_Q, out_w, out_iter,
+               method, tol, max_iter, relax):
+    """Advance B independent scenarios by Phi.shape[1] steps (state arrays updated in place)."""
+    B, n, nc, m = Phi.shape
+    for b in range(B):
+        for i in range(n):
+            xp, vp = bridge_predict(T, g0, xi[b], xid[b], p[b])
+            w_free, wd_free, Aw, Av = contact_response(Phi[b, i], Phix[b, i], speed[b, i], g1, dmx2, xp, vp)
+            yp, z_free, zd_free, Bd, Bv = vehicle_predict(Tv, Pv0, Pv1, L, y[b], F[b])
+            Fn, it = solve_contact(w_free, wd_free, Aw, Av, z_free, zd_free, Bd, Bv, kc, cc, P0,
+                                   r[b, i], rd[b, i], F[b], method, tol, max_iter, relax)
+            Q = P0 + Fn
+            xn, vn, pn = bridge_commit(xp, vp, g1, dmx2, Phi[b, i], Q)
+            xi[b] = xn
+            xid[b] = vn
+            p[b] = pn
+            F[b] = Fn
+            if yp.shape[0] > 0:
+                y[b] = yp + Pv1 @ Fn
+            out_xi[b, i] = xn
+            out_xid[b, i] = vn
+            out_p[b, i] = pn
+            out_y[b, i] = y[b]
+            out_Q[b, i] = Q
+            out_w[b, i] = Phi[b, i] @ xn
+            out_iter[b, i] = it
+
+
+# ----------------------------------------------------------------------------- model objects
+@dataclass(frozen=True)
+class VehicleStepMatrices:
+    """Exact vehicle step for contact forces linear in the step: y1 = T y0 + P0 F0 + P1 F1 (y = [d, d'])."""
+
+    T: np.ndarray
+    P0: np.ndarray
+    P1: np.ndarray
+    Minv: np.ndarray
+
+
+def vehicle_step_matrices(vehicle: VehicleModel, dt: float) -> VehicleStepMatrices:
+    nd, nc = vehicle.n_dof, vehicle.n_contacts
+    if nd == 0:
+        z = np.zeros((0, nc))
+        return VehicleStepMatrices(np.zeros((0, 0)), z, z.copy(), np.zeros((0, 0)))
+    Minv = np.linalg.inv(vehicle.M)
+    H = np.zeros((2 * nd, 2 * nd))
+    H[:nd, nd:] = np.eye(nd)
+    H[nd:, :nd] = -Minv @ vehicle.K
+    H[nd:, nd:] = -Minv @ vehicle.C
+    Bin = np.zeros((2 * nd, nc))
+    Bin[nd:] = Minv @ vehicle.L.T
+    T, G0, G1 = linear_load_step(H, dt)
+    return VehicleStepMatrices(np.ascontiguousarray(T), np.ascontiguousarray(G0 @ Bin),
+                               np.ascontiguousarray(G1 @ Bin), Minv)
+
+
+@dataclass(frozen=True)
+class Traffic:
+    """Vehicles, their paths along the deck and the road they ride."""
+
+    vehicles: tuple[VehicleModel, ...]
+    paths: tuple[VehiclePath, ...]
+    road: RoadProfile = field(default_factory=smooth_profile)
+
+    def __post_init__(self) -> None:
+        if len(self.vehicles) == 0 or len(self.vehicles) != len(self.paths):
+            raise ValueError("traffic: need one path per vehicle and at least one vehicle")
+
+    @property
+    def combined(self) -> VehicleModel:
+        return combine(self.vehicles)
+
+    def contact_kinematics(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Contact positions x (nt, nc), lateral positions y (nc,) and speeds (nt, nc)."""
+        xs, ys, vs = [], [], []
+        for veh, path in zip(self.vehicles, self.paths, strict=True):
+            xref = path.position(t)
+            vref = path.velocity(t)
+            xs.append(xref[:, None] + veh.contact_x[None, :])
+            vs.append(np.repeat(vref[:, None], veh.n_contacts, axis=1))
+            ys.append(path.y + veh.contact_y)
+        return np.hstack(xs), np.concatenate(ys), np.hstack(vs)
+
+
+@dataclass
+class SimulationResult:
+    """Time histories of one crossing (SI units; see docs/ARCHITECTURE.md for signs)."""
+
+    t: np.ndarray              # (nt,) s, t = k·dt
+    xi: np.ndarray             # (nt, m) modal coordinates
+    xi_dot: np.ndarray
+    xi_ddot: np.ndarray
+    vehicle_d: np.ndarray      # (nt, nd) from static equilibrium, z up
+    vehicle_v: np.ndarray
+    vehicle_a: np.ndarray
+    contact_x: np.ndarray      # (nt, nc) m
+    contact_y: np.ndarray      # (nc,) m
+    contact_speed: np.ndarray  # (nt, nc) m/s
+    contact_force: np.ndarray  # (nt, nc) N, compressive (downward on the deck)
+    contact_deck_w: np.ndarray  # (nt, nc) m, deck displacement under each contact
+    on_deck: np.ndarray        # (nt, nc) bool
+    iterations: np.ndarray     # (nt,) coupling iterations per step (< 0: not converged)
+    bridge: object             # ModalBasis
+    traffic: Traffic
+    dt: float
+    method: str = "newton"
+
+    def _shapes(self, x, y) -> np.ndarray:
+        x = np.atleast_1d(np.asarray(x, float))
+        return self.bridge.shapes.values(x, np.broadcast_to(np.asarray(y, float), x.shape))
+
+    def displacement(self, x, y=0.0) -> np.ndarray:
+        """Deck vertical displacement (m, up) at points (x, y): (nt, n)."""
+        return self.xi @ self._shapes(x, y).T
+
+    def velocity(self, x, y=0.0) -> np.ndarray:
+        return self.xi_dot @ self._shapes(x, y).T
+
+    def acceleration(self, x, y=0.0) -> np.ndarray:
+        """Deck vertical acceleration (m/s², up, gravity excluded) at points (x, y): (nt, n)."""
+        return self.xi_ddot @ self._shapes(x, y).T
+
+    @property
+    def converged(self) -> bool:
+        return bool(np.all(self.iterations >= 0))
+
+    def iteration_stats(self) -> dict[str, float]:
+        it = np.abs(self.iterations[1:])
+        return {"mean": float(it.mean()) if it.size else 0.0, "max": int(it.max()) if it.size else 0,
+                "not_converged_steps": int(np.sum(self.iterations[1:] < 0))}
+
+
+def _contiguous_modal_steps(bridge, dt: float) -> StepMatrices:
+    sm = modal_step_matrices(bridge.omega, bridge.zeta, dt)
+    return StepMatrices(np.ascontiguousarray(sm.T), np.ascontiguousarray(sm.g0), np.ascontiguousarray(sm.g1), dt)
+
+
+def _check_dt(dt: float) -> None:
+    if not (np.isfinite(dt) and dt > 0):
+        raise ValueError(f"simulation.dt: must be a positive time step in s, got {dt}")
+
+
+def simulate_batch(bridge, traffics: list[Traffic], dt: float, durations: list[float] | np.ndarray,
+                   method: str = "newton", tol: float = 1e-10, max_iter: int = 20, relax: float = 0.5,
+                   progress: bool = False) -> list[SimulationResult]:
+    """Simulate several crossings with the same bridge and vehicle models at once (batched kernel).
+
+    The traffics may differ in paths (speed, acceleration, entry) and road profiles only.
+    """
+    _check_dt(dt)
+    if method not in METHODS:
+        raise ValueError(f"coupling.method: must be one of {sorted(METHODS)}, got {method!r}")
+    if not (np.isfinite(tol) and tol > 0):
+        raise ValueError(f"coupling.tol: must be > 0, got {tol}")
+    if int(max_iter) < 1:
+        raise ValueError(f"coupling.max_iter: must be >= 1, got {max_iter}")
+    veh = traffics[0].combined
+    for tr in traffics[1:]:
+        other = tr.combined
+        if other.M.shape != veh.M.shape or other.n_contacts != veh.n_contacts or not (
+                np.array_equal(other.M, veh.M) and np.array_equal(other.K, veh.K)
+                and np.array_equal(other.C, veh.C) and np.array_equal(other.L, veh.L)
+                and np.array_equal(other.static_load, veh.static_load)
+                and np.array_equal(other.k_contact, veh.k_contact)
+                and np.array_equal(other.c_contact, veh.c_contact)):
+            raise ValueError("simulate_batch: all traffics must share the same vehicle models")
+    durations = np.broadcast_to(np.asarray(durations, float), (len(traffics),))
+    if np.any(~np.isfinite(durations)) or np.any(durations <= 0):
+        raise ValueError(f"simulation.duration: must be > 0 s, got {durations.tolist()}")
+    nts = np.rint(durations / dt).astype(int) + 1
+    nt = int(nts.max())
+    t = np.arange(nt) * dt
+    B, nc, m = len(traffics), veh.n_contacts, bridge.omega.size
+    sm = _contiguous_modal_steps(bridge, dt)
+    vs = vehicle_step_matrices(veh, dt)
+    dmx2 = np.ascontiguousarray(bridge.dmx**2)
+    L = np.ascontiguousarray(veh.L)
+    kc, cc, P0 = veh.k_contact.copy(), veh.c_contact.copy(), veh.static_load.copy()
+    ns = 2 * veh.n_dof
+
+    kin = [tr.contact_kinematics(t) for tr in traffics]
+    X = np.stack([k[0] for k in kin])          # (B, nt, nc)
+    Y = np.stack([np.broadcast_to(k[1], (nt, nc)) for k in kin])
+    S = np.stack([k[2] for k in kin])
+    R = np.stack([tr.road.elevation(X[b], Y[b]) for b, tr in enumerate(traffics)])
+    RD = np.stack([tr.road.slope(X[b], Y[b]) for b, tr in enumerate(traffics)]) * S
+
+    out_xi = np.zeros((B, nt, m))
+    out_xid = np.zeros((B, nt, m))
+    out_p = np.zeros((B, nt, m))
+    out_y = np.zeros((B, nt, ns))
+    out_Q = np.zeros((B, nt, nc))
+    out_w = np.zeros((B, nt, nc))
+    out_it = np.zeros((B, nt), dtype=np.int64)
+
+    def shapes_at(lo: int, hi: int) -> tuple[np.ndarray, np.ndarray]:
+        xx, yy = X[:, lo:hi].ravel(), Y[:, lo:hi].ravel()
+        shp = (B, hi - lo, nc, m)
+        return (np.ascontiguousarray(bridge.shapes.values(xx, yy).reshape(shp)),
+                np.ascontiguousarray(bridge.shapes.slopes(xx, yy).reshape(shp)))
+
+    # step 0: at rest in static equilibrium on rigid ground; contact springs see the road at t = 0
+    Phi0, _ = shapes_at(0, 1)
+    F = np.ascontiguousarray(kc * R[:, 0] + cc * RD[:, 0])
+    Q0 = P0 + F
+    p = np.ascontiguousarray(-np.einsum("bjr,bj->br", Phi0[:, 0], Q0) * dmx2)
+    xi = np.zeros((B, m))
+    xid = np.zeros((B, m))
+    y = np.zeros((B, ns))
+    out_p[:, 0], out_Q[:, 0] = p, Q0
+
+    chunk = max(1, CHUNK_POINTS // max(1, B * nc))
+    code = METHODS[method]
+    for lo in range(1, nt, chunk):
+        hi = min(nt, lo + chunk)
+        Phi, Phix = shapes_at(lo, hi)
+        sl = slice(lo, hi)
+        _run_steps(sm.T, sm.g0, sm.g1, dmx2, vs.T, vs.P0, vs.P1, L, kc, cc, P0, Phi, Phix,
+                   np.ascontiguousarray(S[:, sl]), np.ascontiguousarray(R[:, sl]),
+                   np.ascontiguousarray(RD[:, sl]), xi, xid, y, F, p,
+                   out_xi[:, sl], out_xid[:, sl], out_p[:, sl], out_y[:, sl], out_Q[:, sl],
+                   out_w[:, sl], out_it[:, sl], code, float(tol), int(max_iter), float(relax))
+        if progress:
+            print(f"\rstep {hi - 1}/{nt - 1}", end="", file=sys.stderr)
+    if progress:
+        print(file=sys.stderr)
+
+    results = []
+    omega2 = bridge.omega**2
+    two_zw = 2 * bridge.zeta * bridge.omega
+    on_deck_all = bridge.shapes.on_deck(X.ravel()).reshape(X.shape)
+    nd = veh.n_dof
+    for b in range(B):
+        n = nts[b]
+        xi_b, xid_b = out_xi[b, :n], out_xid[b, :n]
+        xidd = out_p[b, :n] - two_zw * xid_b - omega2 * xi_b
+        d, v = out_y[b, :n, :nd], out_y[b, :n, nd:]
+        if nd:
+            Fdyn = out_Q[b, :n] - P0
+            a = (Fdyn @ L - v @ veh.C.T - d @ veh.K.T) @ vs.Minv.T
+        else:
+            a = np.zeros((n, 0))
+        results.append(SimulationResult(
+            t=t[:n].copy(), xi=xi_b, xi_dot=xid_b, xi_ddot=xidd, vehicle_d=d, vehicle_v=v, vehicle_a=a,
+            contact_x=X[b, :n], contact_y=Y[b, 0].copy(), contact_speed=S[b, :n], contact_force=out_Q[b, :n],
+            contact_deck_w=out_w[b, :n], on_deck=on_deck_all[b, :n], iterations=out_it[b, :n],
+            bridge=bridge, traffic=traffics[b], dt=float(dt), method=method))
+    return results
+
+
+def simulate(bridge, traffic: Traffic, dt: float, duration: float, method: str = "newton",
+             tol: float = 1e-10, max_iter: int = 20, relax: float = 0.5,
+             progress: bool = False) -> SimulationResult:
+    """Simulate one crossing: modal bridge (PIM) ⇄ vehicles through the contact springs."""
+    return simulate_batch(bridge, [traffic], dt, [duration], method, tol, max_iter, relax, progress)[0]
+
+
+# ----------------------------------------------------------------------------- step-wise API (ROS nodes)
+@dataclass(frozen=True)
+class ContactPrediction:
+    """What the bridge tells the vehicles for step k+1: the free deck response under the contacts and
+    the contact flexibility over the step (m, m/s, m/N, m/(N·s)); compressive loads Q reduce w."""
+
+    step: int
+    w_free: np.ndarray     # (nc,) deck displacement under each contact if Q_{k+1} = 0
+    wd_free: np.ndarray    # (nc,) its total time derivative, convective term included
+    A_w: np.ndarray        # (nc, nc) ∂w/∂Q
+    A_v: np.ndarray        # (nc, nc) ∂w'/∂Q
+
+
+class BridgeStepper:
+    """The bridge half of the co-simulation: modal PIM state advanced one exchange at a time."""
+
+    def __init__(self, bridge, dt: float) -> None:
+        _check_dt(dt)
+        self.bridge = bridge
+        self.dt = float(dt)
+        self._sm = _contiguous_modal_steps(bridge, dt)
+        self._dmx2 = np.ascontiguousarray(bridge.dmx**2)
+        m = bridge.omega.size
+        self.step = 0
+        self.xi = np.zeros(m)
+        self.xi_dot = np.zeros(m)
+        self.p = np.zeros(m)
+        self._pending: tuple | None = None
+
+    def initialize(self, x: np.ndarray, y: np.ndarray, Q: np.ndarray) -> None:
+        """Step 0: deck at rest, loaded by compressive contact loads Q (N) at (x, y)."""
+        Phi = self.bridge.shapes.values(np.asarray(x, float), np.asarray(y, float))
+        self.p = -self._dmx2 * (Phi.T @ np.asarray(Q, float))
+        self.step = 0
+
+    def predict(self, x: np.ndarray, y: np.ndarray, speed: np.ndarray) -> ContactPrediction:
+        """Free response and contact flexibility at step k+1 for contacts at (x, y) moving at ``speed``."""
+        x = np.ascontiguousarray(x, dtype=float)
+        y = np.ascontiguousarray(np.broadcast_to(y, x.shape), dtype=float)
+        Phi = np.ascontiguousarray(self.bridge.shapes.values(x, y))
+        Phix = np.ascontiguousarray(self.bridge.shapes.slopes(x, y))
+        xp, vp = bridge_predict(self._sm.T, self._sm.g0, self.xi, self.xi_dot, self.p)
+        w, wd, Aw, Av = contact_response(Phi, Phix, np.ascontiguousarray(speed, dtype=float), self._sm.g1,
+                                         self._dmx2, xp, vp)
+        self._pending = (xp, vp, Phi)
+        return ContactPrediction(self.step + 1, w, wd, Aw, Av)
+
+    def commit(self, Q: np.ndarray) -> None:
+        """Apply the step's compressive contact loads Q (N) and advance to step k+1."""
+        if self._pending is None:
+            raise RuntimeError("commit() without predict()")
+        xp, vp, Phi = self._pending
+        self.xi, self.xi_dot, self.p = bridge_commit(xp, vp, self._sm.g1, self._dmx2, Phi,
+                                                     np.ascontiguousarray(Q, dtype=float))
+        self._pending = None
+        self.step += 1
+
+    def free_step(self) -> None:
+        """Advance one step with no contact load (free vibration, e.g. when the vehicles are lost)."""
+        self.predict(np.zeros(0), np.zeros(0), np.zeros(0))
+        self.commit(np.zeros(0))
+
+    @property
+    def xi_ddot(self) -> np.ndarray:
+        b = self.bridge
+        return self.p - 2 * b.zeta * b.omega * self.xi_dot - b.omega**2 * self.xi
+
+
+class VehicleStepper:
+    """The vehicle half: solves the coupled step from the bridge's prediction, in one round trip."""
+
+    def __init__(self, vehicle: VehicleModel, dt: float, method: str = "newton", tol: float = 1e-10,
+                 max_iter: int = 20, relax: float = 0.5) -> None:
+        _check_dt(dt)
+        if method not in METHODS:
+            raise ValueError(f"coupling.method: must be one of {sorted(METHODS)}, got {method!r}")
+        self.vehicle = vehicle
+        self._vs = vehicle_step_matrices(vehicle, dt)
+        self._method, self._tol, self._max_iter, self._relax = METHODS[method], float(tol), int(max_iter), relax
+        self.y = np.zeros(2 * vehicle.n_dof)
+        self.F = np.zeros(vehicle.n_contacts)
+        self.step = 0
+        self.last_iterations = 0
+
+    def initialize(self, r: np.ndarray, rd: np.ndarray) -> np.ndarray:
+        """Step 0 in static equilibrium on rigid ground; returns the compressive loads Q0 (N)."""
+        v = self.vehicle
+        self.F = v.k_contact * np.asarray(r, float) + v.c_contact * np.asarray(rd, float)
+        self.step = 0
+        return v.static_load + self.F
+
+    def solve(self, pred: ContactPrediction, r: np.ndarray, rd: np.ndarray) -> np.ndarray:
+        """Contact forces for step k+1 and the vehicle advanced to it; returns compressive Q (N)."""
+        v = self.vehicle
+        yp, z, zd, Bd, Bv = vehicle_predict(self._vs.T, self._vs.P0, self._vs.P1, np.ascontiguousarray(v.L),
+                                            self.y, self.F)
+        F, it = solve_contact(pred.w_free, pred.wd_free, np.ascontiguousarray(pred.A_w),
+                              np.ascontiguousarray(pred.A_v), z, zd, Bd, Bv, v.k_contact, v.c_contact,
+                              v.static_load, np.ascontiguousarray(r, dtype=float),
+                              np.ascontiguousarray(rd, dtype=float), self.F, self._method, self._tol,
+                              self._max_iter, self._relax)
+        if yp.shape[0]:
+            self.y = yp + self._vs.P1 @ F
+        self.F = F
+        self.step = pred.step
+        self.last_iterations = int(it)
+        return v.static_load + F
+
+    @property
+    def acceleration(self) -> np.ndarray:
+        """Vehicle DOF accelerations (m/s², rad/s²) at the current step."""
+        v, nd = self.vehicle, self.vehicle.n_dof
+        if nd == 0:
+            return np.zeros(0)
+        return self._vs.Minv @ (v.L.T @ self.F - v.C @ self.y[nd:] - v.K @ self.y[:nd])

@@ -1,0 +1,74 @@
+"""Prescribed vehicle motion along the deck: constant speed or constant acceleration."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class VehiclePath:
+    """Reference-point motion ``x(t) = x0 + v (t − t0) + a (t − t0)²/2`` for t ≥ t0 (m, s).
+
+    Before ``t_start`` the vehicle waits at ``x0``; with a deceleration it stops (never reverses).
+    ``y`` is the lateral offset of the vehicle centreline (m, + left).
+    """
+
+    x0: float
+    speed: float
+    accel: float = 0.0
+    y: float = 0.0
+    t_start: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not np.isfinite(self.speed) or self.speed < 0:
+            raise ValueError(f"speed: must be >= 0 m/s, got {self.speed}")
+        if self.speed == 0 and self.accel <= 0:
+            raise ValueError("accel: a vehicle starting at rest needs accel > 0 m/s²")
+        for name in ("x0", "accel", "y", "t_start"):
+            if not np.isfinite(getattr(self, name)):
+                raise ValueError(f"{name}: must be finite")
+
+    def _elapsed(self, t: np.ndarray) -> np.ndarray:
+        tau = np.clip(np.asarray(t, float) - self.t_start, 0.0, None)
+        if self.accel < 0:
+            tau = np.minimum(tau, self.speed / -self.accel)
+        return tau
+
+    def position(self, t: np.ndarray) -> np.ndarray:
+        """Reference-point position x(t), m."""
+        tau = self._elapsed(t)
+        return self.x0 + self.speed * tau + 0.5 * self.accel * tau**2
+
+    def velocity(self, t: np.ndarray) -> np.ndarray:
+        """Forward speed x'(t), m/s (0 before the start)."""
+        t = np.asarray(t, float)
+        v = self.speed + self.accel * self._elapsed(t)
+        return np.where(t < self.t_start, 0.0, v)
+
+    def time_at(self, x: float) -> float:
+        """First time the reference point reaches ``x`` (s); inf if it never does."""
+        dx = x - self.x0
+        if dx <= 0:
+            return self.t_start
+        if self.accel == 0:
+            return self.t_start + dx / self.speed
+        disc = self.speed**2 + 2 * self.accel * dx
+        if disc < 0:
+            return float("inf")
+        return self.t_start + (np.sqrt(disc) - self.speed) / self.accel
+
+
+def entering_path(contact_x: np.ndarray, speed: float, accel: float = 0.0, y: float = 0.0,
+                  t_start: float = 0.0) -> VehiclePath:
+    """Path whose front contact is at the left support (x = 0) at ``t_start``."""
+    return VehiclePath(x0=-float(np.max(contact_x)), speed=speed, accel=accel, y=y, t_start=t_start)
+
+
+def crossing_duration(path: VehiclePath, contact_x: np.ndarray, deck_length: float) -> float:
+    """Time (s) at which the rearmost contact leaves the right end of the deck."""
+    t = path.time_at(deck_length - float(np.min(contact_x)))
+    if not np.isfinite(t):
+        raise ValueError("vehicle stops on the bridge: give simulation.duration explicitly")
+    return t

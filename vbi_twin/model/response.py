@@ -1,0 +1,178 @@
+"""Responses derived from a crossing: quasi-static response, peaks, DAF, MPS/MPN, DAC.
+
+Definitions (paper + ERRATA, project choices documented in the README):
+- DAF (Eq. 12) at a point: ``max_t |w_dyn| / max_t |w_sta|``, the quasi-static response being the
+  deck under the vehicles' static axle loads moved along the same paths.
+- MPS/MPN (Eq. 7, 8, ERRATA): ``z_r^i(k) = φ_r(i) ξ_r(k)``, ``RMS_r^i = sqrt(mean_k z²)``;
+  MPS_r = Σ_i RMS_r^i / Σ_r Σ_i RMS_r^i; MPN over a node set is the same ratio on that set, and the
+  per-node field ``MPN_r^i = RMS_r^i / Σ_{i∈set} Σ_r RMS_r^i`` (Eq. 8 numerator per node).
+- DA (Eq. 13): ``DA_i = Σ_v Σ_r MPN_r^i / (M_r |ω_r² − ω_v²|_ζ)`` with the damped receptance modulus
+  ``|ω_r² − ω_v²|_ζ = sqrt((ω_r² − ω_v²)² + (2 ζ_r ω_r ω_v)²)`` (equal to Eq. 13 when ζ = 0, finite at
+  resonance); DAC_i = DA_i / DA_ref (Eq. 14, reference = midspan).
+- Corrected DAF (project choice): ``DAF*_i = 1 + (DAF_i − 1) · DAC_i``: the dynamic increment weighted by
+  the node's relative dynamic amplitude, so spuriously large ratios near supports (tiny static
+  deflection) are damped down while the reference point keeps its DAF.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .coupling import SimulationResult, Traffic
+
+
+# ----------------------------------------------------------------------------- quasi-static
+@dataclass(frozen=True, eq=False)
+class ModalStaticFlexibility:
+    """Static flexibility from modes: ``Σ_r φ_r(load) φ_r(out) DMX_r² / ω_r²`` (m/N, upward)."""
+
+    basis: object
+    x_out: np.ndarray
+    y_out: np.ndarray
+
+    def at(self, x_load: np.ndarray, y_load: np.ndarray | float = 0.0) -> np.ndarray:
+        """(n_load, n_out) static displacement at the outputs per unit upward force at each load."""
+        if np.any(self.basis.omega <= 0):
+            raise ValueError("modal static flexibility needs all ω > 0 (no rigid-body modes)")
+        w = self.basis.dmx**2 / self.basis.omega**2
+        phi_out = self.basis.shapes.values(self.x_out, self.y_out)
+        phi_load = self.basis.shapes.values(np.atleast_1d(x_load), y_load)
+        return (phi_load * w) @ phi_out.T
+
+
+def quasi_static_response(flexibility, traffic: Traffic, t: np.ndarray) -> np.ndarray:
+    """Deck displacement (m, up) at the flexibility's output points under the static axle loads
+    moving along the traffic's paths, at times ``t``: (nt, n_out)."""
+    x, y, _ = traffic.contact_kinematics(np.asarray(t, float))
+    P0 = traffic.combined.static_load
+    nt, nc = x.shape
+    G = flexibility.at(x.ravel(), np.broadcast_to(y, (nt, nc)).ravel())  # (nt*nc, n_out)
+    return -np.einsum("tjo,j->to", G.reshape(nt, nc, -1), P0)
+
+
+# ----------------------------------------------------------------------------- peaks and DAF
+def refined_peak_abs(t: np.ndarray, w: np.ndarray, w_dot: np.ndarray) -> np.ndarray:
+    """Largest |w| over time per column, between samples from the cubic Hermite interpolant of
+    (w, w') — 4th-order accurate, so large time steps do not clip the peak. w: (nt,) or (nt, n)."""
+    t = np.asarray(t, float)
+    w2 = np.asarray(w, float).reshape(t.size, -1)
+    wd2 = np.asarray(w_dot, float).reshape(t.size, -1)
+    best = np.max(np.abs(w2), axis=0)
+    if t.size < 2:
+        return best.reshape(np.shape(w)[1:])
+    h = np.diff(t)[:, None]
+    w0, w1 = w2[:-1], w2[1:]
+    m0, m1 = wd2[:-1] * h, wd2[1:] * h
+    a = 6 * w0 + 3 * m0 - 6 * w1 + 3 * m1   # p'(s) = a s² + b s + c
+    b = -6 * w0 - 4 * m0 + 6 * w1 - 2 * m1
+    c = m0
+    disc = np.clip(b * b - 4 * a * c, 0.0, None)
+    sq = np.sqrt(disc)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        roots = [np.where(np.abs(a) > 1e-300, (-b + sq) / (2 * a), -c / b),
+                 np.where(np.abs(a) > 1e-300, (-b - sq) / (2 * a), -c / b)]
+    for s in roots:
+        s = np.where(np.isfinite(s) & (s > 0) & (s < 1), s, 0.0)
+        p = ((2 * s**3 - 3 * s**2 + 1) * w0 + (s**3 - 2 * s**2 + s) * m0 + (-2 * s**3 + 3 * s**2) * w1
+             + (s**3 - s**2) * m1)
+        best = np.maximum(best, np.max(np.abs(p), axis=0))
+    return best.reshape(np.shape(w)[1:])
+
+
+def daf(dynamic_peak: np.ndarray, static_peak: np.ndarray) -> np.ndarray:
+    """Eq. (12): R_dyn / R_sta (elementwise). Points with no static response give NaN."""
+    dyn = np.asarray(dynamic_peak, float)
+    sta = np.asarray(static_peak, float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(sta > 0, dyn / sta, np.nan)
+
+
+@dataclass(frozen=True)
+class PointResponse:
+    """Dynamic and quasi-static peaks (m) and DAF at output points."""
+
+    x: np.ndarray
+    y: np.ndarray
+    max_dynamic: np.ndarray
+    max_static: np.ndarray
+    daf: np.ndarray
+
+
+def point_response(result: SimulationResult, flexibility, x, y=0.0, static_samples: int = 4001
+                   ) -> PointResponse:
+    """Peaks and DAF at points (x, y) for one crossing: dynamic from the modal solution (Hermite
+    refined between steps), quasi-static from ``flexibility`` on a dense time grid."""
+    x = np.atleast_1d(np.asarray(x, float))
+    y = np.broadcast_to(np.asarray(y, float), x.shape)
+    dyn = refined_peak_abs(result.t, result.displacement(x, y), result.velocity(x, y))
+    t_dense = np.linspace(result.t[0], result.t[-1], max(static_samples, result.t.size))
+    sta = np.max(np.abs(quasi_static_response(flexibility, result.traffic, t_dense)), axis=0)
+    return PointResponse(x=x, y=np.asarray(y), max_dynamic=dyn, max_static=sta, daf=daf(dyn, sta))
+
+
+# ----------------------------------------------------------------------------- participation
+@dataclass(frozen=True)
+class Participation:
+    """Modal participation of one response history (Eq. 7, 8, 11 with the ERRATA reading)."""
+
+    rms: np.ndarray        # (n_nodes, m) RMS_r^i
+    mps: np.ndarray        # (m,) share of each mode in the whole-structure deflection
+    mpn: np.ndarray        # (m,) share over the chosen node set
+    mpn_field: np.ndarray  # (n_nodes, m) RMS_r^i / Σ_{i∈set} Σ_r RMS_r^i
+
+    def cumulative(self, shares: np.ndarray | None = None) -> np.ndarray:
+        """Eq. (11): cumulative share of the first n_e modes (in mode order)."""
+        return np.cumsum(self.mps if shares is None else shares)
+
+
+def modal_participation(xi: np.ndarray, node_values: np.ndarray, node_set=None) -> Participation:
+    """MPS/MPN from modal coordinates xi (nt, m) and unity-scaled ordinates at nodes (n_nodes, m)."""
+    xi = np.asarray(xi, float)
+    phi = np.asarray(node_values, float)
+    rms = np.abs(phi) * np.sqrt(np.mean(xi**2, axis=0))[None, :]
+    total = rms.sum()
+    if not total > 0:
+        raise ValueError("modal participation: the response is identically zero")
+    sel = np.arange(phi.shape[0]) if node_set is None else np.asarray(node_set)
+    part = rms[sel]
+    denom = part.sum()
+    return Participation(rms=rms, mps=rms.sum(axis=0) / total, mpn=part.sum(axis=0) / denom,
+                         mpn_field=rms / denom)
+
+
+def select_modes(shares: np.ndarray, threshold: float = 0.995) -> np.ndarray:
+    """Fewest modes whose summed share reaches ``threshold``; returned in ascending mode order."""
+    shares = np.asarray(shares, float)
+    if not 0 < threshold <= 1:
+        raise ValueError(f"modes.threshold: must be in (0, 1], got {threshold}")
+    order = np.argsort(-shares, kind="stable")
+    n = int(np.searchsorted(np.cumsum(shares[order]), threshold * shares.sum() - 1e-15) + 1)
+    return np.sort(order[:min(n, shares.size)])
+
+
+# ----------------------------------------------------------------------------- DAC
+def displacement_amplitude(mpn_field: np.ndarray, modal_mass: np.ndarray, omega: np.ndarray,
+                           vehicle_omega: np.ndarray, zeta: np.ndarray | None = None) -> np.ndarray:
+    """Eq. (13) per node: Σ_v Σ_r MPN_r^i / (M_r |ω_r² − ω_v²|_ζ), (n_nodes,). ω in rad/s."""
+    omega = np.asarray(omega, float)
+    zeta = np.zeros_like(omega) if zeta is None else np.asarray(zeta, float)
+    wv = np.atleast_1d(np.asarray(vehicle_omega, float))
+    if wv.size == 0:
+        wv = np.zeros(1)  # a moving force: static receptance
+    den = np.sqrt((omega[None, :]**2 - wv[:, None]**2)**2 + (2 * zeta[None, :] * omega[None, :] * wv[:, None])**2)
+    den = np.maximum(den, 1e-12 * omega[None, :]**2)
+    recept = (1.0 / (np.asarray(modal_mass, float)[None, :] * den)).sum(axis=0)  # (m,)
+    return np.asarray(mpn_field, float) @ recept
+
+
+def dac(amplitude: np.ndarray, reference: int) -> np.ndarray:
+    """Eq. (14): DA_i / DA_ref."""
+    amplitude = np.asarray(amplitude, float)
+    return amplitude / amplitude[reference]
+
+
+def corrected_daf(daf_field: np.ndarray, dac_field: np.ndarray) -> np.ndarray:
+    """Project choice: DAF*_i = 1 + (DAF_i − 1)·DAC_i."""
+    return 1.0 + (np.asarray(daf_field, float) - 1.0) * np.asarray(dac_field, float)

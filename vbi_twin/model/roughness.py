@@ -1,0 +1,120 @@
+"""Road roughness profiles: smooth, ISO 8608 classes A–H (seeded random), or from a file.
+
+A profile holds one elevation track per lateral line ``tracks_y``; a contact rides the track nearest
+to its lateral position. Elevation is positive upward (m). Profiles are sampled on a fine grid and
+interpolated with a C² cubic spline, which also gives the slope for the convective rate
+``r' = v · dr/dx``. Outside the sampled range the road is flat (elevation of the end sample).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+
+# ISO 8608:2016, geometric-mean displacement PSD Gd(n0) at n0 = 0.1 cycle/m, waviness w = 2 (m³)
+ISO8608_GD = {c: 16e-6 * 4**i for i, c in enumerate("ABCDEFGH")}
+ISO8608_N0 = 0.1
+
+
+@dataclass(frozen=True)
+class RoadProfile:
+    """Elevation tracks r(x) at lateral positions ``tracks_y``; ``splines`` None means smooth."""
+
+    tracks_y: np.ndarray
+    splines: tuple[CubicSpline, ...] | None
+    x_range: tuple[float, float] = (-np.inf, np.inf)
+    label: str = "smooth"
+
+    @property
+    def is_smooth(self) -> bool:
+        return self.splines is None
+
+    def track_index(self, y: np.ndarray) -> np.ndarray:
+        y = np.asarray(y, float)
+        return np.argmin(np.abs(y[..., None] - self.tracks_y), axis=-1)
+
+    def _eval(self, x: np.ndarray, y: np.ndarray, nu: int) -> np.ndarray:
+        x = np.asarray(x, float)
+        out = np.zeros(np.broadcast_shapes(x.shape, np.shape(y)))
+        if self.splines is None:
+            return out
+        xb, yb = np.broadcast_arrays(x, y)
+        xc = np.clip(xb, *self.x_range)
+        idx = self.track_index(yb)
+        for j, spline in enumerate(self.splines):
+            sel = idx == j
+            if np.any(sel):
+                out[sel] = spline(xc[sel], nu)
+        if nu:
+            out[(xb < self.x_range[0]) | (xb > self.x_range[1])] = 0.0
+        return out
+
+    def elevation(self, x: np.ndarray, y: np.ndarray | float = 0.0) -> np.ndarray:
+        """Road elevation r(x), m, at points (x, y)."""
+        return self._eval(x, y, 0)
+
+    def slope(self, x: np.ndarray, y: np.ndarray | float = 0.0) -> np.ndarray:
+        """dr/dx (m/m) at points (x, y)."""
+        return self._eval(x, y, 1)
+
+
+def smooth_profile() -> RoadProfile:
+    return RoadProfile(tracks_y=np.zeros(1), splines=None)
+
+
+def iso8608_profile(road_class: str, x_start: float, x_end: float, seed: int,
+                    tracks_y: Sequence[float] = (0.0,), n_min: float = 0.011, n_max: float = 2.83,
+                    n_harmonics: int = 2000) -> RoadProfile:
+    """Seeded random profile of an ISO 8608 class by harmonic superposition (one track per ``tracks_y``).
+
+    r(x) = Σ sqrt(2 Gd(n_i) Δn) cos(2π n_i x + φ_i), Gd(n) = Gd(n0) (n/n0)^-2, φ_i uniform; tracks are
+    independent (seeded by ``(seed, track)``). Spatial frequencies n in cycle/m.
+    """
+    road_class = str(road_class).upper()
+    if road_class not in ISO8608_GD:
+        raise ValueError(f"road.class: must be one of A–H, got {road_class!r}")
+    if not x_end > x_start:
+        raise ValueError("road: x_end must exceed x_start")
+    if not 0 < n_min < n_max:
+        raise ValueError(f"road.n_min/n_max: need 0 < n_min < n_max, got {n_min}, {n_max}")
+    n_edges = np.linspace(n_min, n_max, n_harmonics + 1)
+    n = 0.5 * (n_edges[1:] + n_edges[:-1])
+    dn = np.diff(n_edges)
+    amp = np.sqrt(2.0 * ISO8608_GD[road_class] * (n / ISO8608_N0) ** -2 * dn)
+    dx = min(0.05, 1.0 / (20.0 * n_max))
+    x = np.arange(x_start, x_end + dx, dx)
+    splines = []
+    for j in range(len(tracks_y)):
+        phase = np.random.default_rng([int(seed), j]).uniform(0, 2 * np.pi, n.size)
+        r = np.zeros_like(x)
+        for chunk in range(0, n.size, 256):  # bounded memory
+            sl = slice(chunk, chunk + 256)
+            r += (amp[sl] * np.cos(2 * np.pi * n[sl] * x[:, None] + phase[sl])).sum(axis=1)
+        splines.append(CubicSpline(x, r))
+    return RoadProfile(np.asarray(tracks_y, float), tuple(splines), (float(x[0]), float(x[-1])),
+                       f"ISO 8608 class {road_class}, seed {seed}")
+
+
+def profile_from_samples(x: np.ndarray, elevations: np.ndarray, tracks_y: Sequence[float] = (0.0,),
+                         label: str = "samples") -> RoadProfile:
+    """Profile from samples: ``elevations`` (n,) or (n, n_tracks), m, at increasing ``x`` (m)."""
+    x = np.asarray(x, float)
+    r = np.asarray(elevations, float).reshape(x.size, -1)
+    if r.shape[1] != len(tracks_y):
+        raise ValueError(f"road.tracks_y: {len(tracks_y)} tracks given but the profile has {r.shape[1]} columns")
+    if x.size < 4 or np.any(np.diff(x) <= 0):
+        raise ValueError("road.file: x must be strictly increasing with at least 4 samples")
+    if not np.all(np.isfinite(r)):
+        raise ValueError("road.file: elevations contain NaN or inf")
+    return RoadProfile(np.asarray(tracks_y, float), tuple(CubicSpline(x, r[:, j]) for j in range(r.shape[1])),
+                       (float(x[0]), float(x[-1])), label)
+
+
+def profile_from_file(path: str | Path, tracks_y: Sequence[float] = (0.0,)) -> RoadProfile:
+    """CSV with a header line: column 1 x (m), then one elevation column (m) per track."""
+    data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    return profile_from_samples(data[:, 0], data[:, 1:], tracks_y, label=f"file {Path(path).name}")
