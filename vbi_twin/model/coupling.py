@@ -32,30 +32,28 @@ CHUNK_POINTS = 400_000  # contact-steps per batch member and chunk of mode-shape
 
 
 # ----------------------------------------------------------------------------- jitted pieces
+# Each piece writes into caller-owned buffers (no allocation per step); the fused kernel and the
+# step-wise API below call the same pieces.
 @njit(cache=True)
-def bridge_predict(T, g0, xi, xid, p):
-    """Free modal state at k+1 (the known load p_k applied, p_{k+1} = 0)."""
-    m = xi.shape[0]
-    xp = np.empty(m)
-    vp = np.empty(m)
-    for r in range(m):
+def bridge_predict(T, g0, xi, xid, p, xp, vp):
+    """Free modal state at k+1 (the known load p_k applied, p_{k+1} = 0) into xp, vp."""
+    for r in range(xi.shape[0]):
         xp[r] = T[r, 0, 0] * xi[r] + T[r, 0, 1] * xid[r] + g0[r, 0] * p[r]
         vp[r] = T[r, 1, 0] * xi[r] + T[r, 1, 1] * xid[r] + g0[r, 1] * p[r]
-    return xp, vp
 
 
 @njit(cache=True)
-def contact_response(Phi, Phix, speed, g1, dmx2, xp, vp):
+def contact_response(Phi, Phix, speed, g1, dmx2, xp, vp, w_free, wd_free, Aw, Av):
     """Free contact displacement/velocity and contact flexibility (A_w, A_v) at step k+1."""
     nc, m = Phi.shape
-    w_free = np.zeros(nc)
-    wd_free = np.zeros(nc)
-    Aw = np.zeros((nc, nc))
-    Av = np.zeros((nc, nc))
     for j in range(nc):
+        sw = 0.0
+        sv = 0.0
         for r in range(m):
-            w_free[j] += Phi[j, r] * xp[r]
-            wd_free[j] += Phi[j, r] * vp[r] + speed[j] * Phix[j, r] * xp[r]
+            sw += Phi[j, r] * xp[r]
+            sv += Phi[j, r] * vp[r] + speed[j] * Phix[j, r] * xp[r]
+        w_free[j] = sw
+        wd_free[j] = sv
     for j in range(nc):
         for l in range(nc):
             sw = 0.0
@@ -66,111 +64,184 @@ def contact_response(Phi, Phix, speed, g1, dmx2, xp, vp):
                 sv += (Phi[j, r] * g1[r, 1] + speed[j] * Phix[j, r] * g1[r, 0]) * q
             Aw[j, l] = sw
             Av[j, l] = sv
-    return w_free, wd_free, Aw, Av
 
 
 @njit(cache=True)
-def vehicle_predict(Tv, Pv0, Pv1, L, y, F):
+def vehicle_predict(Tv, Pv0, Pv1, L, y, F, yp, z_free, zd_free, Bd, Bv):
     """Free vehicle state at k+1 and the sensitivity of L·d, L·d' to the new contact forces."""
     ns = y.shape[0]
     nd = ns // 2
     nc = L.shape[0]
-    yp = Tv @ y + Pv0 @ F if ns > 0 else np.zeros(0)
-    z_free = np.zeros(nc)
-    zd_free = np.zeros(nc)
-    Bd = np.zeros((nc, nc))
-    Bv = np.zeros((nc, nc))
+    for i in range(ns):
+        s = 0.0
+        for l in range(ns):
+            s += Tv[i, l] * y[l]
+        for l in range(nc):
+            s += Pv0[i, l] * F[l]
+        yp[i] = s
     for j in range(nc):
+        z = 0.0
+        zd = 0.0
         for i in range(nd):
-            z_free[j] += L[j, i] * yp[i]
-            zd_free[j] += L[j, i] * yp[nd + i]
-            for l in range(nc):
-                Bd[j, l] += L[j, i] * Pv1[i, l]
-                Bv[j, l] += L[j, i] * Pv1[nd + i, l]
-    return yp, z_free, zd_free, Bd, Bv
+            z += L[j, i] * yp[i]
+            zd += L[j, i] * yp[nd + i]
+        z_free[j] = z
+        zd_free[j] = zd
+        for l in range(nc):
+            bd = 0.0
+            bv = 0.0
+            for i in range(nd):
+                bd += L[j, i] * Pv1[i, l]
+                bv += L[j, i] * Pv1[nd + i, l]
+            Bd[j, l] = bd
+            Bv[j, l] = bv
 
 
 @njit(cache=True)
-def solve_contact(w_free, wd_free, Aw, Av, z_free, zd_free, Bd, Bv, kc, cc, P0, r, rd, F_guess,
-                  method, tol, max_iter, relax):
-    """Dynamic contact forces F (N, upward on the vehicle) closing the step; returns (F, iterations).
+def _solve_small(A, b, x, work):
+    """x = A⁻¹ b by Gaussian elimination with partial pivoting (work: (n, n+1) scratch)."""
+    n = b.shape[0]
+    for i in range(n):
+        for j in range(n):
+            work[i, j] = A[i, j]
+        work[i, n] = b[i]
+    for c in range(n):
+        piv = c
+        for i in range(c + 1, n):
+            if abs(work[i, c]) > abs(work[piv, c]):
+                piv = i
+        if piv != c:
+            for j in range(n + 1):
+                tmp = work[c, j]
+                work[c, j] = work[piv, j]
+                work[piv, j] = tmp
+        for i in range(c + 1, n):
+            f = work[i, c] / work[c, c]
+            for j in range(c, n + 1):
+                work[i, j] -= f * work[c, j]
+    for i in range(n - 1, -1, -1):
+        s = work[i, n]
+        for j in range(i + 1, n):
+            s -= work[i, j] * x[j]
+        x[i] = s / work[i, i]
 
-    iterations < 0 means not converged within max_iter.
-    """
+
+@njit(cache=True)
+def solve_contact(w_free, wd_free, Aw, Av, z_free, zd_free, Bd, Bv, kc, cc, P0, r, rd, F,
+                  method, tol, max_iter, relax, A, rhs, R, dF, work):
+    """Dynamic contact forces F (N, upward on the vehicle) closing the step, in place (F holds the
+    initial guess on entry). Returns the iterations, negative if not converged within max_iter."""
     nc = kc.shape[0]
-    A = np.eye(nc)
-    rhs = np.zeros(nc)
+    scale = 1e-300
     for j in range(nc):
         uw = w_free[j] + r[j] - z_free[j]
         uv = wd_free[j] + rd[j] - zd_free[j]
         for l in range(nc):
             uw -= Aw[j, l] * P0[l]
             uv -= Av[j, l] * P0[l]
-            A[j, l] += kc[j] * (Aw[j, l] + Bd[j, l]) + cc[j] * (Av[j, l] + Bv[j, l])
+            A[j, l] = kc[j] * (Aw[j, l] + Bd[j, l]) + cc[j] * (Av[j, l] + Bv[j, l])
+        A[j, j] += 1.0
         rhs[j] = kc[j] * uw + cc[j] * uv
-    scale = 1e-300
-    for j in range(nc):
         scale = max(scale, abs(P0[j]), abs(rhs[j]))
-    F = F_guess.copy()
     for it in range(1, max_iter + 1):
-        R = rhs - A @ F
-        dF = np.linalg.solve(A, R) if method == 0 else relax * R
-        F = F + dF
+        for j in range(nc):
+            s = rhs[j]
+            for l in range(nc):
+                s -= A[j, l] * F[l]
+            R[j] = s
+        if method == 0:
+            _solve_small(A, R, dF, work)
+        else:
+            for j in range(nc):
+                dF[j] = relax * R[j]
         err = 0.0
         for j in range(nc):
+            F[j] += dF[j]
             err = max(err, abs(dF[j]))
-        if method == 0:
-            res = rhs - A @ F
+        if method == 0:  # Newton: confirm with the residual of the updated forces
             err = 0.0
             for j in range(nc):
-                err = max(err, abs(res[j]))
+                s = rhs[j]
+                for l in range(nc):
+                    s -= A[j, l] * F[l]
+                err = max(err, abs(s))
         if err <= tol * scale:
-            return F, it
-    return F, -max_iter
+            return it
+    return -max_iter
 
 
 @njit(cache=True)
-def bridge_commit(xp, vp, g1, dmx2, Phi, Q):
-    """Modal state at k+1 under the compressive contact loads Q; returns (xi, xid, p)."""
+def bridge_commit(xp, vp, g1, dmx2, Phi, Q, xi, xid, p):
+    """Modal state at k+1 under the compressive contact loads Q, into xi, xid, p."""
     nc, m = Phi.shape
-    p = np.zeros(m)
     for r in range(m):
         s = 0.0
         for j in range(nc):
             s -= Phi[j, r] * Q[j]
         p[r] = dmx2[r] * s
-    xi = xp + g1[:, 0] * p
-    xid = vp + g1[:, 1] * p
-    return xi, xid, p
+        xi[r] = xp[r] + g1[r, 0] * p[r]
+        xid[r] = vp[r] + g1[r, 1] * p[r]
 
 
 @njit(cache=True)
-def _run_steps(T, g0, g1, dmx2, Tv, Pv0, Pv1, L, kc, cc, P0, Phi, Phix, speed, r, rd,
+def _vehicle_commit(yp, Pv1, F, y):
+    for i in range(y.shape[0]):
+        s = yp[i]
+        for l in range(F.shape[0]):
+            s += Pv1[i, l] * F[l]
+        y[i] = s
+
+
+class StepBuffers:
+    """Scratch arrays for one scenario's step (so the jitted pieces never allocate)."""
+
+    def __init__(self, m: int, nc: int, ns: int) -> None:
+        self.xp, self.vp = np.zeros(m), np.zeros(m)
+        self.w, self.wd = np.zeros(nc), np.zeros(nc)
+        self.Aw, self.Av = np.zeros((nc, nc)), np.zeros((nc, nc))
+        self.yp = np.zeros(ns)
+        self.z, self.zd = np.zeros(nc), np.zeros(nc)
+        self.Bd, self.Bv = np.zeros((nc, nc)), np.zeros((nc, nc))
+        self.A, self.rhs, self.R, self.dF = np.zeros((nc, nc)), np.zeros(nc), np.zeros(nc), np.zeros(nc)
+        self.work = np.zeros((nc, nc + 1))
+
+
+@njit(cache=True)
+def _run_steps(T, g0, g1, dmx2, Tv, Pv0, Pv1, L, kc, cc, P0, Phi, Phix, speed, r, rd, n_active,
                xi, xid, y, F, p, out_xi, out_xid, out_p, out_y, out_Q, out_w, out_iter,
                method, tol, max_iter, relax):
-    """Advance B independent scenarios by Phi.shape[1] steps (state arrays updated in place)."""
+    """Advance B independent scenarios by up to Phi.shape[1] steps (member b stops after n_active[b]);
+    state arrays are updated in place."""
     B, n, nc, m = Phi.shape
+    ns = y.shape[1]
+    xp, vp = np.zeros(m), np.zeros(m)
+    w, wd, z, zd = np.zeros(nc), np.zeros(nc), np.zeros(nc), np.zeros(nc)
+    Aw, Av, Bd, Bv, A = (np.zeros((nc, nc)), np.zeros((nc, nc)), np.zeros((nc, nc)), np.zeros((nc, nc)),
+                         np.zeros((nc, nc)))
+    rhs, R, dF, Q = np.zeros(nc), np.zeros(nc), np.zeros(nc), np.zeros(nc)
+    work = np.zeros((nc, nc + 1))
+    yp = np.zeros(ns)
     for b in range(B):
-        for i in range(n):
-            xp, vp = bridge_predict(T, g0, xi[b], xid[b], p[b])
-            w_free, wd_free, Aw, Av = contact_response(Phi[b, i], Phix[b, i], speed[b, i], g1, dmx2, xp, vp)
-            yp, z_free, zd_free, Bd, Bv = vehicle_predict(Tv, Pv0, Pv1, L, y[b], F[b])
-            Fn, it = solve_contact(w_free, wd_free, Aw, Av, z_free, zd_free, Bd, Bv, kc, cc, P0,
-                                   r[b, i], rd[b, i], F[b], method, tol, max_iter, relax)
-            Q = P0 + Fn
-            xn, vn, pn = bridge_commit(xp, vp, g1, dmx2, Phi[b, i], Q)
-            xi[b] = xn
-            xid[b] = vn
-            p[b] = pn
-            F[b] = Fn
-            if yp.shape[0] > 0:
-                y[b] = yp + Pv1 @ Fn
-            out_xi[b, i] = xn
-            out_xid[b, i] = vn
-            out_p[b, i] = pn
+        for i in range(min(n, n_active[b])):
+            bridge_predict(T, g0, xi[b], xid[b], p[b], xp, vp)
+            contact_response(Phi[b, i], Phix[b, i], speed[b, i], g1, dmx2, xp, vp, w, wd, Aw, Av)
+            vehicle_predict(Tv, Pv0, Pv1, L, y[b], F[b], yp, z, zd, Bd, Bv)
+            it = solve_contact(w, wd, Aw, Av, z, zd, Bd, Bv, kc, cc, P0, r[b, i], rd[b, i], F[b],
+                               method, tol, max_iter, relax, A, rhs, R, dF, work)
+            for j in range(nc):
+                Q[j] = P0[j] + F[b, j]
+            bridge_commit(xp, vp, g1, dmx2, Phi[b, i], Q, xi[b], xid[b], p[b])
+            _vehicle_commit(yp, Pv1, F[b], y[b])
+            out_xi[b, i] = xi[b]
+            out_xid[b, i] = xid[b]
+            out_p[b, i] = p[b]
             out_y[b, i] = y[b]
             out_Q[b, i] = Q
-            out_w[b, i] = Phi[b, i] @ xn
+            for j in range(nc):
+                s = 0.0
+                for rr in range(m):
+                    s += Phi[b, i, j, rr] * xi[b, rr]
+                out_w[b, i, j] = s
             out_iter[b, i] = it
 
 
@@ -341,11 +412,20 @@ def simulate_batch(bridge, traffics: list[Traffic], dt: float, durations: list[f
     out_w = np.zeros((B, nt, nc))
     out_it = np.zeros((B, nt), dtype=np.int64)
 
+    active = np.arange(nt)[None, :] < nts[:, None]          # (B, nt) steps each member really runs
+    on_deck_all = bridge.shapes.on_deck(X.ravel()).reshape(X.shape)
+
     def shapes_at(lo: int, hi: int) -> tuple[np.ndarray, np.ndarray]:
-        xx, yy = X[:, lo:hi].ravel(), Y[:, lo:hi].ravel()
+        """Mode shapes and slopes under the contacts for steps lo..hi-1, evaluated only where needed."""
         shp = (B, hi - lo, nc, m)
-        return (np.ascontiguousarray(bridge.shapes.values(xx, yy).reshape(shp)),
-                np.ascontiguousarray(bridge.shapes.slopes(xx, yy).reshape(shp)))
+        need = (on_deck_all[:, lo:hi] & active[:, lo:hi, None]).ravel()
+        Phi = np.zeros((need.size, m))
+        Phix = np.zeros((need.size, m))
+        if need.any():
+            xx, yy = X[:, lo:hi].ravel()[need], Y[:, lo:hi].ravel()[need]
+            Phi[need] = bridge.shapes.values(xx, yy)
+            Phix[need] = bridge.shapes.slopes(xx, yy)
+        return Phi.reshape(shp), Phix.reshape(shp)
 
     # step 0: at rest in static equilibrium on rigid ground; contact springs see the road at t = 0
     Phi0, _ = shapes_at(0, 1)
@@ -365,7 +445,7 @@ def simulate_batch(bridge, traffics: list[Traffic], dt: float, durations: list[f
         sl = slice(lo, hi)
         _run_steps(sm.T, sm.g0, sm.g1, dmx2, vs.T, vs.P0, vs.P1, L, kc, cc, P0, Phi, Phix,
                    np.ascontiguousarray(S[:, sl]), np.ascontiguousarray(R[:, sl]),
-                   np.ascontiguousarray(RD[:, sl]), xi, xid, y, F, p,
+                   np.ascontiguousarray(RD[:, sl]), np.maximum(nts - lo, 0), xi, xid, y, F, p,
                    out_xi[:, sl], out_xid[:, sl], out_p[:, sl], out_y[:, sl], out_Q[:, sl],
                    out_w[:, sl], out_it[:, sl], code, float(tol), int(max_iter), float(relax))
         if progress:
@@ -376,7 +456,6 @@ def simulate_batch(bridge, traffics: list[Traffic], dt: float, durations: list[f
     results = []
     omega2 = bridge.omega**2
     two_zw = 2 * bridge.zeta * bridge.omega
-    on_deck_all = bridge.shapes.on_deck(X.ravel()).reshape(X.shape)
     nd = veh.n_dof
     for b in range(B):
         n = nts[b]
@@ -442,11 +521,14 @@ class BridgeStepper:
         """Free response and contact flexibility at step k+1 for contacts at (x, y) moving at ``speed``."""
         x = np.ascontiguousarray(x, dtype=float)
         y = np.ascontiguousarray(np.broadcast_to(y, x.shape), dtype=float)
-        Phi = np.ascontiguousarray(self.bridge.shapes.values(x, y))
-        Phix = np.ascontiguousarray(self.bridge.shapes.slopes(x, y))
-        xp, vp = bridge_predict(self._sm.T, self._sm.g0, self.xi, self.xi_dot, self.p)
-        w, wd, Aw, Av = contact_response(Phi, Phix, np.ascontiguousarray(speed, dtype=float), self._sm.g1,
-                                         self._dmx2, xp, vp)
+        nc, m = x.size, self.xi.size
+        Phi = np.ascontiguousarray(self.bridge.shapes.values(x, y)).reshape(nc, m)
+        Phix = np.ascontiguousarray(self.bridge.shapes.slopes(x, y)).reshape(nc, m)
+        xp, vp = np.zeros(m), np.zeros(m)
+        w, wd, Aw, Av = np.zeros(nc), np.zeros(nc), np.zeros((nc, nc)), np.zeros((nc, nc))
+        bridge_predict(self._sm.T, self._sm.g0, self.xi, self.xi_dot, self.p, xp, vp)
+        contact_response(Phi, Phix, np.ascontiguousarray(speed, dtype=float), self._sm.g1, self._dmx2, xp, vp,
+                         w, wd, Aw, Av)
         self._pending = (xp, vp, Phi)
         return ContactPrediction(self.step + 1, w, wd, Aw, Av)
 
@@ -455,8 +537,12 @@ class BridgeStepper:
         if self._pending is None:
             raise RuntimeError("commit() without predict()")
         xp, vp, Phi = self._pending
-        self.xi, self.xi_dot, self.p = bridge_commit(xp, vp, self._sm.g1, self._dmx2, Phi,
-                                                     np.ascontiguousarray(Q, dtype=float))
+        Q = np.ascontiguousarray(Q, dtype=float)
+        if Q.shape != (Phi.shape[0],):
+            raise ValueError(f"commit: expected {Phi.shape[0]} contact loads, got {Q.shape}")
+        xi, xid, p = np.zeros_like(self.xi), np.zeros_like(self.xi), np.zeros_like(self.xi)
+        bridge_commit(xp, vp, self._sm.g1, self._dmx2, Phi, Q, xi, xid, p)
+        self.xi, self.xi_dot, self.p = xi, xid, p
         self._pending = None
         self.step += 1
 
@@ -484,6 +570,8 @@ class VehicleStepper:
         self._method, self._tol, self._max_iter, self._relax = METHODS[method], float(tol), int(max_iter), relax
         self.y = np.zeros(2 * vehicle.n_dof)
         self.F = np.zeros(vehicle.n_contacts)
+        self._L = np.ascontiguousarray(vehicle.L)
+        self._buf = StepBuffers(0, vehicle.n_contacts, 2 * vehicle.n_dof)
         self.step = 0
         self.last_iterations = 0
 
@@ -496,17 +584,18 @@ class VehicleStepper:
 
     def solve(self, pred: ContactPrediction, r: np.ndarray, rd: np.ndarray) -> np.ndarray:
         """Contact forces for step k+1 and the vehicle advanced to it; returns compressive Q (N)."""
-        v = self.vehicle
-        yp, z, zd, Bd, Bv = vehicle_predict(self._vs.T, self._vs.P0, self._vs.P1, np.ascontiguousarray(v.L),
-                                            self.y, self.F)
-        F, it = solve_contact(pred.w_free, pred.wd_free, np.ascontiguousarray(pred.A_w),
-                              np.ascontiguousarray(pred.A_v), z, zd, Bd, Bv, v.k_contact, v.c_contact,
-                              v.static_load, np.ascontiguousarray(r, dtype=float),
-                              np.ascontiguousarray(rd, dtype=float), self.F, self._method, self._tol,
-                              self._max_iter, self._relax)
-        if yp.shape[0]:
-            self.y = yp + self._vs.P1 @ F
-        self.F = F
+        v, b = self.vehicle, self._buf
+        vehicle_predict(self._vs.T, self._vs.P0, self._vs.P1, self._L, self.y, self.F, b.yp, b.z, b.zd, b.Bd, b.Bv)
+        F = self.F.copy()
+        it = solve_contact(np.ascontiguousarray(pred.w_free, dtype=float),
+                           np.ascontiguousarray(pred.wd_free, dtype=float),
+                           np.ascontiguousarray(pred.A_w, dtype=float), np.ascontiguousarray(pred.A_v, dtype=float),
+                           b.z, b.zd, b.Bd, b.Bv, v.k_contact, v.c_contact, v.static_load,
+                           np.ascontiguousarray(r, dtype=float), np.ascontiguousarray(rd, dtype=float), F,
+                           self._method, self._tol, self._max_iter, self._relax, b.A, b.rhs, b.R, b.dF, b.work)
+        y = np.zeros_like(self.y)
+        _vehicle_commit(b.yp, self._vs.P1, F, y)
+        self.y, self.F = y, F
         self.step = pred.step
         self.last_iterations = int(it)
         return v.static_load + F
