@@ -97,10 +97,17 @@ def test_fixed_point_iteration_agrees_with_newton(basis):
 
 
 def test_non_convergence_is_reported(basis):
+    veh = V.sprung_mass(2e3, 1e6)
+    tr = Traffic((veh,), (entering_path(veh.contact_x, 20.0),))
+    res = simulate(basis, tr, 1e-3, 0.5, method="fixed_point", max_iter=2, relax=0.05)
+    assert not res.converged and res.iteration_stats()["not_converged_steps"] > 0
+
+
+def test_divergence_raises_with_the_step(basis):
     veh = V.sprung_mass(1.0, 1e7)  # k Δt²/(6m) > 1: the unrelaxed partitioned iteration diverges
     tr = Traffic((veh,), (entering_path(veh.contact_x, 20.0),))
-    res = simulate(basis, tr, 1e-3, 0.5, method="fixed_point", max_iter=5, relax=1.0)
-    assert not res.converged and res.iteration_stats()["not_converged_steps"] > 0
+    with pytest.raises(FloatingPointError, match="at step"):
+        simulate(basis, tr, 1e-3, 0.5, method="fixed_point", max_iter=5, relax=1.0)
 
 
 def test_rigid_ground_base_excitation_matches_ode(basis):

@@ -343,6 +343,11 @@ class SimulationResult:
     def converged(self) -> bool:
         return bool(np.all(self.iterations >= 0))
 
+    @property
+    def lift_off_steps(self) -> int:
+        """Steps where some contact would pull on the deck (Q < 0): the linear model's wheel lift-off."""
+        return int(np.sum(np.any(self.contact_force[1:] < 0, axis=1)))
+
     def iteration_stats(self) -> dict[str, float]:
         it = np.abs(self.iterations[1:])
         return {"mean": float(it.mean()) if it.size else 0.0, "max": int(it.max()) if it.size else 0,
@@ -453,6 +458,11 @@ def simulate_batch(bridge, traffics: list[Traffic], dt: float, durations: list[f
     if progress:
         print(file=sys.stderr)
 
+    bad = ~np.isfinite(out_xi).all(axis=2) | ~np.isfinite(out_Q).all(axis=2)
+    if bad.any():
+        b, k = np.argwhere(bad)[0]
+        raise FloatingPointError(f"simulation diverged (non-finite state) in scenario {b} at step {k}, "
+                                 f"t = {k * dt:.6g} s: check dt, stiffness and damping inputs")
     results = []
     omega2 = bridge.omega**2
     two_zw = 2 * bridge.zeta * bridge.omega
