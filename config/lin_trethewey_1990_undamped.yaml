@@ -1,0 +1,46 @@
+# Lin & Trethewey (1990) half-vehicle benchmark, as in Shao et al., Tab. 1 and Tab. 3 case 1.
+# Values with the team's ERRATA (/work/shared/ERRATA.md): K1 = 2.164e6, K2 = 1.803e6 N/m (the ×10⁻² in
+# Tab. 1 is a typesetting error); a1 = 0.348 m rear, a2 = 0.371 m front; g = 9.8 m/s².
+# Schema: docs/scenario.md.
+name: lin_trethewey_1990_undamped
+description: >-
+  Simply supported aluminium beam (L = 1.1938 m, 20 elements) crossed by the Lin & Trethewey
+  half vehicle (bounce + pitch on two massless spring contacts), undamped (Tab. 3, case 1).
+bridge:
+  type: beam
+  spans: [1.1938]              # m
+  elements_per_span: 20
+  section:
+    E: 10.48e10                # Pa
+    nu: 0.3                    # only for G (torsion is off)
+    A: 0.51e-2                 # m²
+    I: 0.9448e-5               # m⁴
+    rho: 2960.2                # kg/m³
+    width: 0.1                 # m; not given in the paper, irrelevant for a plane beam
+  supports: [pinned, roller]
+  torsion: false               # the benchmark is a plane (2-D) beam
+modes:
+  count: 10
+  selection: all
+  damping: {type: none}
+vehicles:
+  - type: half_car_massless
+    name: lin_trethewey
+    mass: 4.4025               # Mv, kg
+    pitch_inertia: 0.56825     # Iθ, kg·m²
+    k_rear: 2.164e6            # K1, N/m
+    k_front: 1.803e6           # K2, N/m
+    a_rear: 0.348              # a1, m (rear contact behind the centre of mass)
+    a_front: 0.371             # a2, m
+    c_rear: 0.0
+    c_front: 0.0
+    speed: 103.8               # m/s, first speed of Tab. 3
+    entry_x: 0.0               # the front contact enters at the left support at t = 0
+road: {type: smooth}
+simulation:
+  dt: 1.0e-6                   # s
+  duration: auto               # until the rear contact leaves the right support
+  gravity: 9.8                 # m/s² (paper)
+sensors:
+  - {name: midspan, x: 0.5969}
+daf: {x: 0.5969}               # midspan

@@ -1,0 +1,498 @@
+"""The ``vbi-twin`` command line: simulate, modes, validate, demo (+ groups registered by other modules).
+
+Exit codes: 0 ok, 2 bad input (scenario, parameters, bag), 1 runtime failure. ``--json`` prints exactly
+one JSON object on stdout; logs and progress go to stderr. Bad input prints one line
+``error: <field>: <message>`` and no traceback (``VBI_TWIN_TRACEBACK=1`` shows it).
+
+Other command groups live beside their code: each of ``vbi_twin.sweep.commands``,
+``vbi_twin.bags.commands`` and ``vbi_twin.ros.commands`` defines ``register(subparsers)``, whose parsers
+``set_defaults(func=handler)`` with ``handler(args) -> int``. :func:`add_scenario_arguments` and
+:func:`scenario_from_args` give them the shared SCENARIO / ``--set`` / ``--json`` handling. A group may
+also define ``demo(out_dir: Path) -> dict | None``: ``vbi-twin demo`` calls it after the benchmark and
+adds the returned mapping to its summary (``files``: paths it wrote); an exception fails the demo.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import __version__
+from .scenario import Scenario, ScenarioError, load_scenario
+from .scenario.loader import atomic_write
+
+__all__ = ['PLUGIN_MODULES', 'add_scenario_arguments', 'build_parser', 'log', 'main', 'print_json',
+           'scenario_from_args']
+
+PLUGIN_MODULES = ('vbi_twin.sweep.commands', 'vbi_twin.bags.commands', 'vbi_twin.ros.commands')
+
+
+def _config_dir() -> Path:
+    """The shipped scenarios: ``config/`` of the source tree, else ``share/vbi_twin/config``."""
+    source = Path(__file__).resolve().parent.parent / 'config'
+    if (source / 'lin_trethewey_1990_undamped.yaml').is_file():
+        return source
+    try:  # a colcon / ament install
+        from ament_index_python.packages import get_package_share_directory
+        return Path(get_package_share_directory('vbi_twin')) / 'config'
+    except Exception:  # not installed with ament, or ament_index_python absent
+        return Path(sys.prefix) / 'share' / 'vbi_twin' / 'config'
+
+
+CONFIG_DIR = _config_dir()
+
+# Paper Tab. 3 (reference [29], Lin & Trethewey 1990), the column the project matches (ERRATA).
+TAB3_SPEEDS = (103.8, 334.8, 502.2, 669.6, 837.1, 1004.5)
+TAB3_REFERENCE = {
+    'case 1 (undamped)': (1.246, 1.381, 1.582, 1.665, 1.651, 1.590),
+    'case 2 (damped)': (1.173, 1.342, 1.535, 1.616, 1.601, 1.550),
+}
+TAB3_TOLERANCE = {'case 1 (undamped)': 0.005, 'case 2 (damped)': 0.025}   # relative, issue 2
+TAB3_CONFIGS = {'case 1 (undamped)': 'lin_trethewey_1990_undamped.yaml',
+                'case 2 (damped)': 'lin_trethewey_1990_damped.yaml'}
+
+
+# --------------------------------------------------------------------------------------------------
+# shared helpers (also for the command groups of other modules)
+
+def log(message: str) -> None:
+    """A progress / log line on stderr."""
+    print(message, file=sys.stderr, flush=True)
+
+
+def _json_ready(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {str(k): _json_ready(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_ready(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _json_ready(value.tolist())
+    if isinstance(value, (np.floating, float)):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.bool_):
+        return bool(value)
+    if isinstance(value, Path):
+        return str(value)
+    return value
+
+
+def print_json(obj: dict[str, Any]) -> None:
+    """Exactly one JSON object on stdout (NaN/inf as null)."""
+    sys.stdout.write(json.dumps(_json_ready(obj), allow_nan=False) + '\n')
+    sys.stdout.flush()
+
+
+def add_scenario_arguments(parser: argparse.ArgumentParser, json_flag: bool = True) -> None:
+    """SCENARIO, --set (repeatable) and --json."""
+    parser.add_argument('scenario', metavar='SCENARIO', help='scenario YAML file (see docs/scenario.md)')
+    parser.add_argument('--set', dest='overrides', action='append', default=[], metavar='KEY=VALUE',
+                        help='override a scenario field, e.g. --set vehicles.0.speed=2.5 (repeatable; '
+                             'the value is parsed as YAML)')
+    if json_flag:
+        parser.add_argument('--json', action='store_true', help='print one JSON object on stdout')
+
+
+def scenario_from_args(args: argparse.Namespace) -> Scenario:
+    """The validated scenario named by ``args.scenario`` with ``args.overrides`` applied."""
+    return load_scenario(args.scenario, getattr(args, 'overrides', ()))
+
+
+def _speed(value: float | None) -> float | None:
+    if value is None:
+        return None
+    if not (math.isfinite(value) and value > 0):
+        raise ScenarioError('--speed', f'must be > 0 m/s (got {value:g})')
+    return value
+
+
+# --------------------------------------------------------------------------------------------------
+# simulate
+
+def _histories(outcome) -> dict[str, np.ndarray]:
+    """Named time histories of one crossing (SI units)."""
+    built, res = outcome.built, outcome.result
+    cols: dict[str, np.ndarray] = {'t_s': res.t, 'w_reference_m': outcome.dynamic_history,
+                                   'w_static_reference_m': outcome.static_history}
+    for name, (x, y) in built.sensors.items():
+        cols[f'w_{name}_m'] = res.displacement([x], y)[:, 0]
+        cols[f'a_{name}_m_s2'] = res.acceleration([x], y)[:, 0]
+    names = built.traffic.combined.contact_names
+    for j, name in enumerate(names):
+        cols[f'x_{name}_m'] = res.contact_x[:, j]
+        cols[f'force_{name}_N'] = res.contact_force[:, j]
+    for j, name in enumerate(built.traffic.combined.dof_names):
+        cols[f'd_{name}'] = res.vehicle_d[:, j]
+        cols[f'a_{name}'] = res.vehicle_a[:, j]
+    cols['iterations'] = res.iterations.astype(float)
+    return cols
+
+
+def write_histories(outcome, path: Path) -> Path:
+    """Time histories to CSV (header with units in the names) or NPZ (plus the modal coordinates)."""
+    cols = _histories(outcome)
+    suffix = path.suffix.lower()
+    if suffix == '.csv':
+        names = list(cols)
+        table = np.column_stack([cols[n] for n in names])
+        return atomic_write(path, lambda out: np.savetxt(out, table, delimiter=',', header=','.join(names),
+                                                          comments='', fmt='%.10g'))
+    if suffix == '.npz':
+        extra = {'xi': outcome.result.xi, 'frequencies_hz': outcome.built.bridge.frequencies_hz,
+                 'field_x_m': outcome.field.x, 'field_daf': outcome.field.daf,
+                 'field_corrected_daf': outcome.field.corrected_daf, 'field_dac': outcome.field.dac}
+        safe = {k.replace('.', '_'): v for k, v in {**cols, **extra}.items()}
+        return atomic_write(path, lambda out: np.savez_compressed(out, **safe))
+    raise ScenarioError('--out', f'must end in .csv or .npz (got {path.name})')
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from . import plots
+    from .scenario import build, run
+
+    speed = _speed(args.speed)
+    scenario = scenario_from_args(args)
+    if args.out is not None and Path(args.out).suffix.lower() not in ('.csv', '.npz'):
+        raise ScenarioError('--out', f'must end in .csv or .npz (got {Path(args.out).name})')
+    log(f'building {scenario.name} ...')
+    built = build(scenario, speed=speed)
+    log(f'{built.bridge.n_modes} modes (of {built.all_modes.n_modes}), dt = {built.dt:.4g} s, '
+        f'{built.n_steps} steps, duration {built.duration:.4g} s')
+    outcome = run(built, progress=not args.json and sys.stderr.isatty())
+    summary = outcome.summary()
+    if summary['coupling']['not_converged_steps']:
+        log(f'warning: the contact iteration did not converge in {summary["coupling"]["not_converged_steps"]} '
+            f'step(s) (simulation.tol {scenario.simulation.tol:g}, max_iter {scenario.simulation.max_iter})')
+    if args.out is not None:
+        path = write_histories(outcome, Path(args.out))
+        log(f'time histories -> {path}')
+        summary['out'] = str(path)
+    if args.plot is not None:
+        title = f'{scenario.name}: reference point x = {built.midspan[0]:.4g} m, DAF = {outcome.daf:.4f}'
+        path = plots.save_crossing(args.plot, outcome.result.t, outcome.dynamic_history, outcome.static_history,
+                                   outcome.field.x, outcome.field.daf, outcome.field.corrected_daf,
+                                   outcome.field.dac, built.deck_length, title)
+        log(f'plot -> {path}')
+        summary['plot'] = str(path)
+    if args.json:
+        print_json(summary)
+    else:
+        coupling = summary['coupling']
+        print(f'{scenario.name}: speed {", ".join(f"{v:g}" for v in summary["speed_m_s"])} m/s')
+        print(f'  DAF at x = {built.midspan[0]:.4g} m: {outcome.daf:.4f}')
+        print(f'  max dynamic deflection {1e3 * outcome.max_dynamic_m:.6g} mm, '
+              f'max static {1e3 * outcome.max_static_m:.6g} mm')
+        peak = summary['field']['max_corrected_daf']
+        print(f'  max corrected DAF along the deck: {"n/a" if peak is None else f"{peak:.4f}"}')
+        print(f'  {summary["n_modes"]} modes {summary["modes_selected"]}, dt {built.dt:.4g} s, '
+              f'{summary["n_steps"]} steps; coupling iterations mean {coupling["iterations_mean"]:.2f}, '
+              f'max {coupling["iterations_max"]}, not converged {coupling["not_converged_steps"]}')
+        timing = summary['timing_s']
+        print(f'  time: simulate {timing["simulate"]:.3f} s, modes {timing["modal_analysis"]:.3f} s, '
+              f'selection {timing["mode_selection"]:.3f} s')
+    return 0
+
+
+# --------------------------------------------------------------------------------------------------
+# modes
+
+def _cmd_modes(args: argparse.Namespace) -> int:
+    from .scenario import build
+    from .scenario.builder import mode_participation
+
+    scenario = scenario_from_args(args)
+    built = build(scenario, speed=_speed(args.speed))
+    part = mode_participation(built)
+    basis = built.all_modes
+    selected = set(int(i) for i in built.selected)
+    rows = [{'mode': r + 1, 'frequency_hz': float(basis.frequencies_hz[r]), 'modal_mass_kg': float(basis.modal_mass[r]),
+             'dmx': float(basis.dmx[r]), 'kind': basis.kind[r], 'zeta': float(basis.zeta[r]),
+             'mps': float(part['mps'][r]), 'cumulative_mps': float(part['cumulative_mps'][r]),
+             'mpn_reference': float(part['mpn_reference'][r]), 'selected': r in selected}
+            for r in range(basis.n_modes)]
+    if args.plot is not None:
+        from . import plots
+        path = plots.save_mpn(args.plot, {'MPS (whole deck)': part['mps'],
+                                          f'MPN at x = {built.midspan[0]:.3g} m': part['mpn_reference']},
+                              sorted(selected), basis.frequencies_hz, basis.kind,
+                              title=f'{scenario.name}: modal participation (moving-force pre-run)')
+        log(f'plot -> {path}')
+    summary = {'scenario': scenario.name, 'selection': scenario.modes.selection,
+               'threshold': scenario.modes.threshold if scenario.modes.selection == 'mps' else None,
+               'selected': sorted(r + 1 for r in selected), 'reference_point_m': list(built.midspan),
+               'modes': rows}
+    if args.json:
+        print_json(summary)
+        return 0
+    how = {'mps': f'cumulative MPS >= {scenario.modes.threshold:g}', 'all': 'all modes',
+           'list': 'explicit list'}[scenario.modes.selection]
+    print(f'{scenario.name}: {basis.n_modes} modes, {len(selected)} selected ({how}); '
+          f'MPN at x = {built.midspan[0]:.4g} m; * = selected')
+    print(f'{"":1} {"mode":>4} {"f (Hz)":>11} {"modal mass (kg)":>15} {"DMX":>10} {"kind":>8} {"zeta":>7} '
+          f'{"MPS %":>8} {"cum. %":>7} {"MPN %":>8}')
+    for row in rows:
+        print(f'{"*" if row["selected"] else " "} {row["mode"]:>4} {row["frequency_hz"]:>11.5g} '
+              f'{row["modal_mass_kg"]:>15.5g} {row["dmx"]:>10.4g} {row["kind"]:>8} {row["zeta"]:>7.4f} '
+              f'{100 * row["mps"]:>8.3f} {100 * row["cumulative_mps"]:>7.2f} {100 * row["mpn_reference"]:>8.3f}')
+    return 0
+
+
+# --------------------------------------------------------------------------------------------------
+# validate
+
+def _describe(scenario: Scenario) -> dict[str, Any]:
+    bridge = scenario.bridge
+    if bridge.type == 'beam':
+        text = (f'beam, {len(bridge.spans)} span(s) {list(bridge.spans)} m, '
+                f'{sum(bridge.elements_per_span)} elements, supports {[s.kind for s in bridge.supports]}')
+    else:
+        text = f'imported modes from {bridge.file}'
+    ms = scenario.modes
+    return {
+        'scenario': scenario.name, 'bridge': text,
+        'modes': {'count': ms.count, 'selection': ms.selection, 'damping': ms.damping.type},
+        'vehicles': [{'name': v.name, 'type': v.type, 'speed_m_s': v.speed, 'y_m': v.y} for v in scenario.vehicles],
+        'road': scenario.road.type,
+        'sensors': {s.name: [s.x, s.y] for s in scenario.sensors},
+    }
+
+
+def _cmd_validate(args: argparse.Namespace) -> int:
+    from .scenario import apply_overrides, find_problems, read_mapping
+
+    path = Path(args.scenario)
+    problems = find_problems(apply_overrides(read_mapping(path), args.overrides), path.resolve().parent)
+    if problems:
+        if args.json:
+            print_json({'ok': False, 'problems': [{'field': p.field, 'message': p.message} for p in problems]})
+        for problem in problems:
+            log(f'error: {problem}')
+        return 2
+    scenario = scenario_from_args(args)
+    built_info: dict[str, Any] = {}
+    if not args.no_build:
+        from .scenario import build
+        built = build(scenario)
+        built_info = {'modes_selected': [int(i) + 1 for i in built.selected],
+                      'frequencies_hz': built.bridge.frequencies_hz.round(6).tolist(), 'dt_s': built.dt,
+                      'duration_s': built.duration, 'n_steps': built.n_steps, 'reference_point_m': list(built.midspan)}
+    info = {'ok': True, **_describe(scenario), **built_info}
+    if args.json:
+        print_json(info)
+        return 0
+    print(f'ok: {scenario.name}')
+    print(f'  bridge: {info["bridge"]}')
+    print(f'  modes: {scenario.modes.count or "all"} computed, selection {scenario.modes.selection}, '
+          f'damping {scenario.modes.damping.type}')
+    for v in scenario.vehicles:
+        print(f'  vehicle {v.name}: {v.type} at {v.speed:g} m/s (accel {v.accel:g} m/s², y {v.y:g} m)')
+    sensor_names = ', '.join(s.name for s in scenario.sensors) or 'none'
+    print(f'  road: {scenario.road.type}; sensors: {sensor_names}')
+    if built_info:
+        freqs = ', '.join(f'{f:.4g}' for f in built_info['frequencies_hz'][:6])
+        print(f'  selected modes {built_info["modes_selected"]} ({freqs} Hz ...), dt {built_info["dt_s"]:.4g} s, '
+              f'{built_info["n_steps"]} steps over {built_info["duration_s"]:.4g} s')
+    return 0
+
+
+# --------------------------------------------------------------------------------------------------
+# demo
+
+def run_benchmark(speeds: Sequence[float] = TAB3_SPEEDS, config_dir: Path = CONFIG_DIR) -> dict[str, Any]:
+    """The paper's Tab. 3: DAF at midspan for both cases at ``speeds``, with the crossings."""
+    from .scenario import build, run
+
+    cases: dict[str, Any] = {}
+    for case, file in TAB3_CONFIGS.items():
+        scenario = load_scenario(config_dir / file)
+        outcomes = []
+        for v in speeds:
+            t0 = time.perf_counter()
+            outcome = run(build(scenario, speed=v))
+            log(f'{case}: v = {v:g} m/s  DAF {outcome.daf:.4f}  ({time.perf_counter() - t0:.2f} s)')
+            outcomes.append(outcome)
+        cases[case] = {'scenario': scenario.name, 'outcomes': outcomes, 'daf': [o.daf for o in outcomes]}
+    return cases
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from . import plots
+    from .scenario import build, run
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    cases = run_benchmark(TAB3_SPEEDS)
+    speeds = list(TAB3_SPEEDS)
+    table: dict[str, Any] = {'speeds_m_s': speeds, 'cases': {}}
+    all_ok = True
+    lines = ['Lin & Trethewey half-vehicle benchmark (paper Tab. 3), DAF at midspan',
+             f'{"v (m/s)":>8} | {"case 1":>7} {"ref":>6} {"err %":>6} | {"case 2":>7} {"ref":>6} {"err %":>6}']
+    for case, data in cases.items():
+        ref = TAB3_REFERENCE[case]
+        err = [d / r - 1 for d, r in zip(data['daf'], ref, strict=True)]
+        ok = all(abs(e) <= TAB3_TOLERANCE[case] for e in err)
+        all_ok &= ok
+        table['cases'][case] = {'scenario': data['scenario'], 'daf': data['daf'], 'reference': list(ref),
+                                'relative_error': err, 'tolerance': TAB3_TOLERANCE[case], 'within_tolerance': ok}
+    c1, c2 = (table['cases'][k] for k in TAB3_REFERENCE)
+    for i, v in enumerate(speeds):
+        cells = [f'{c["daf"][i]:>7.4f} {c["reference"][i]:>6.3f} {100 * c["relative_error"][i]:>+6.2f}'
+                 for c in (c1, c2)]
+        lines.append(f'{v:>8.1f} | {cells[0]} | {cells[1]}')
+    lines.append(f'tolerance: case 1 {100 * TAB3_TOLERANCE["case 1 (undamped)"]:g} %, '
+                 f'case 2 {100 * TAB3_TOLERANCE["case 2 (damped)"]:g} % -> {"PASS" if all_ok else "FAIL"}')
+
+    files = [plots.save_daf_vs_speed(out / 'daf_vs_speed.png', speeds, {f'twin, {k}': v['daf'] for k, v in
+                                                                       cases.items()},
+                                     {f'Lin & Trethewey, {k}': v for k, v in TAB3_REFERENCE.items()},
+                                     title='Half-vehicle benchmark: DAF at midspan (paper Tab. 3)')]
+    for case, data in cases.items():
+        tag = 'case1' if case.startswith('case 1') else 'case2'
+        panels = []
+        for v, o in zip(speeds, data['outcomes'], strict=True):
+            length = o.built.deck_length
+            x_front = o.result.contact_x[:, int(np.argmax(o.built.traffic.combined.contact_x))]
+            panels.append({'t': o.result.t, 'dynamic': o.dynamic_history, 'static': o.static_history,
+                           'x_axis': x_front / length, 'x_label': 'front contact position x / L',
+                           'title': f'v = {v:g} m/s, DAF {o.daf:.3f}'})
+        files.append(plots.save_deflection_panels(out / f'deflection_{tag}.png', panels,
+                                                  suptitle=f'Midspan deflection, {case}'))
+        fastest = data['outcomes'][3]
+        files.append(plots.save_daf_field(out / f'daf_field_{tag}.png', fastest.field.x, fastest.field.daf,
+                                          fastest.field.corrected_daf, fastest.field.dac, fastest.built.deck_length,
+                                          title=f'DAF along the span, {case}, v = {speeds[3]:g} m/s'))
+    # the lab case: mode participation and the corrected DAF field (paper Fig. 8, 13)
+    from .scenario.builder import mode_participation
+    lab = build(load_scenario(CONFIG_DIR / 'lab_beam.yaml'))
+    lab_outcome = run(lab)
+    part = mode_participation(lab)
+    eccentric = mode_participation(build(load_scenario(CONFIG_DIR / 'lab_beam.yaml', ['vehicles.0.y=0.05'])))
+    n_show = min(lab.all_modes.n_modes, 15)
+    files.append(plots.save_mpn(out / 'lab_mpn.png', {'MPS, centred': part['mps'][:n_show],
+                                                      'MPN at midspan, centred': part['mpn_reference'][:n_show],
+                                                      'MPS, eccentric (y = 0.05 m)': eccentric['mps'][:n_show]},
+                                [i for i in lab.selected if i < n_show], lab.all_modes.frequencies_hz[:n_show],
+                                lab.all_modes.kind[:n_show],
+                                title='Lab beam: modal participation, moving-force pre-run (cf. paper Fig. 8)'))
+    files.append(plots.save_crossing(out / 'lab_crossing.png', lab_outcome.result.t, lab_outcome.dynamic_history,
+                                     lab_outcome.static_history, lab_outcome.field.x, lab_outcome.field.daf,
+                                     lab_outcome.field.corrected_daf, lab_outcome.field.dac, lab.deck_length,
+                                     title=f'Lab beam, 3-DOF vehicle at 0.5 m/s: midspan DAF {lab_outcome.daf:.4f}'))
+    table['lab_beam'] = lab_outcome.summary()
+    for module in _LOADED_PLUGINS:          # e.g. the ROS twin on the lab beam, when its group provides one
+        hook = getattr(module, 'demo', None)
+        if callable(hook):
+            log(f'demo: {module.__name__} ...')
+            part = hook(out)
+            if part:
+                table.setdefault('plugins', {})[module.__name__] = part
+                files.extend(Path(f) for f in part.get('files', ()))
+    table['wall_time_s'] = time.perf_counter() - t0
+    table['files'] = [str(f) for f in files]
+    summary_path = atomic_write(out / 'demo_summary.json',
+                                 lambda f: f.write(json.dumps(_json_ready(table), indent=1).encode()))
+    if args.json:
+        print_json({**table, 'summary_file': str(summary_path)})
+    else:
+        print('\n'.join(lines))
+        print(f'lab beam: midspan DAF {lab_outcome.daf:.4f}, max corrected DAF '
+              f'{table["lab_beam"]["field"]["max_corrected_daf"]:.4f}')
+        print(f'wrote {len(files)} plots and {summary_path.name} to {out}/ in {table["wall_time_s"]:.1f} s')
+    return 0 if all_ok else 1
+
+
+# --------------------------------------------------------------------------------------------------
+
+_LOADED_PLUGINS: list[Any] = []
+
+
+def _register_plugins(subparsers) -> None:
+    _LOADED_PLUGINS.clear()
+    for name in PLUGIN_MODULES:
+        if name not in sys.modules:
+            try:
+                if importlib.util.find_spec(name) is None:
+                    continue          # not written yet: silently absent
+            except (ModuleNotFoundError, ValueError):
+                continue
+        try:
+            module = importlib.import_module(name)
+            module.register(subparsers)
+            _LOADED_PLUGINS.append(module)
+        except Exception as exc:  # a broken group must not break the other commands
+            log(f'warning: {name} not available: {type(exc).__name__}: {exc}')
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argparse parser with every command."""
+    parser = argparse.ArgumentParser(prog='vbi-twin', description='Vehicle–bridge interaction digital twin '
+                                     '(modal FE bridge + PIM, vehicles, DAF; ROS 2 nodes; IMU bags).')
+    parser.add_argument('--version', action='version', version=f'%(prog)s {__version__}')
+    sub = parser.add_subparsers(dest='command', metavar='COMMAND')
+    sub.required = True
+
+    p = sub.add_parser('simulate', help='simulate one crossing: DAF, peaks, histories')
+    add_scenario_arguments(p)
+    p.add_argument('--speed', type=float, metavar='V', help='speed of every vehicle, m/s (> 0)')
+    p.add_argument('--plot', metavar='PNG', help='write histories and the DAF field to this PNG')
+    p.add_argument('--out', metavar='FILE', help='write time histories to FILE.csv or FILE.npz')
+    p.set_defaults(func=_cmd_simulate)
+
+    p = sub.add_parser('modes', help='frequencies, modal masses, DMX and the MPS/MPN table')
+    add_scenario_arguments(p)
+    p.add_argument('--speed', type=float, metavar='V', help='speed of the pre-run, m/s (> 0)')
+    p.add_argument('--plot', metavar='PNG', help='write the MPN bar chart to this PNG')
+    p.set_defaults(func=_cmd_modes)
+
+    p = sub.add_parser('validate', help='check a scenario file and explain what is wrong (every problem, '
+                                        'one line each)')
+    add_scenario_arguments(p)
+    p.add_argument('--no-build', action='store_true', help='check the file only (no modal analysis)')
+    p.set_defaults(func=_cmd_validate)
+
+    p = sub.add_parser('demo', help='the paper half-vehicle benchmark (Tab. 3) with plots')
+    p.add_argument('--out', default='out/demo', metavar='DIR', help='output folder (default out/demo)')
+    p.add_argument('--json', action='store_true', help='print one JSON object on stdout')
+    p.set_defaults(func=_cmd_demo)
+
+    _register_plugins(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the console script; returns the exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    traceback_wanted = os.environ.get('VBI_TWIN_TRACEBACK', '') not in ('', '0')
+    try:
+        return int(args.func(args) or 0)
+    except ScenarioError as exc:
+        if traceback_wanted:
+            raise
+        log(f'error: {exc}')
+        return 2
+    except KeyboardInterrupt:
+        log('error: interrupted')
+        return 130
+    except Exception as exc:  # runtime failure: one line, exit 1
+        if traceback_wanted:
+            raise
+        log(f'error: {type(exc).__name__}: {exc}')
+        return 1
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,29 @@
+"""Scenario files: YAML schema, validation, ``--set`` overrides, and building model objects.
+
+``load_scenario`` and ``validate`` need only PyYAML; ``build`` and ``run`` (in ``builder``) import the
+numerics on first use, so checking a file stays light.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from .errors import ScenarioError
+from .loader import load_scenario, read_mapping, scenario_from_mapping, write_scenario
+from .overrides import apply_overrides, parse_override
+from .schema import Scenario, find_problems, validate
+
+__all__ = [
+    'BuiltScenario', 'CrossingOutcome', 'Scenario', 'ScenarioError', 'apply_overrides', 'build', 'find_problems',
+    'load_scenario', 'parse_override', 'read_mapping', 'run', 'scenario_from_mapping', 'validate',
+    'write_scenario',
+]
+
+_LAZY = ('BuiltScenario', 'CrossingOutcome', 'build', 'run')
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        from . import builder
+        return getattr(builder, name)
+    raise AttributeError(f'module {__name__!r} has no attribute {name!r}')

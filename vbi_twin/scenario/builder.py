@@ -1,0 +1,476 @@
+"""Building model objects from a validated scenario, and running one crossing.
+
+``build(scenario, speed=None)`` makes the FE beam (or reads imported modes), the modal basis, the mode
+selection (MPS over a moving-force pre-run, an explicit list, or all), the vehicles, their paths, the
+road, the time step and the duration. ``run(built)`` simulates the crossing and derives the
+quasi-static response, the DAF at the reference point and the DAF / DAC / corrected-DAF field along
+the deck (definitions in ``vbi_twin.model.response``). Model-level ``ValueError``s are re-raised as
+:class:`ScenarioError` naming the scenario field.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ..model import response as resp
+from ..model import vehicles as veh
+from ..model.beam import BeamInputError, BeamModel, PointMass, Section, Support, build_beam, static_influence_lines
+from ..model.coupling import SimulationResult, Traffic, simulate
+from ..model.kinematics import VehiclePath, crossing_duration
+from ..model.modes import Damping, ModalBasis, modal_analysis
+from ..model.roughness import RoadProfile, iso8608_profile, profile_from_file, smooth_profile
+from .errors import ScenarioError
+from .schema import BeamSpec, ImportedSpec, Scenario, VehicleSpec
+
+__all__ = ['MAX_STEPS', 'BuiltScenario', 'CrossingOutcome', 'FieldResponse', 'build', 'mode_participation',
+           'moving_force_pre_run', 'run']
+
+MAX_STEPS = 5_000_000          # steps of one crossing; more is a scenario error (memory)
+DEFAULT_STEPS_PER_PERIOD = 20.0
+PRE_RUN_MAX_STEPS = 20_000     # the moving-force pre-run for MPS uses at most this many (PIM is exact per step)
+
+_FACTORIES = {
+    'moving_force': veh.moving_forces,
+    'sprung_mass': veh.sprung_mass,
+    'quarter_car': veh.quarter_car,
+    'half_car_massless': veh.half_car_massless,
+    'half_car': veh.half_car,
+    'full_car_3dof': veh.full_car_3dof,
+    'full_car_7dof': veh.full_car_7dof,
+    'lab_vehicle': veh.lab_vehicle,
+}
+
+
+@dataclass
+class BuiltScenario:
+    """Model objects of one scenario, ready to simulate (see docs/ARCHITECTURE.md)."""
+
+    scenario: Scenario
+    beam: BeamModel | None                  # None for imported modes
+    all_modes: ModalBasis                   # every computed / imported mode
+    bridge: ModalBasis                      # the selected modes
+    selected: np.ndarray                    # 0-based indices of ``bridge`` in ``all_modes``
+    traffic: Traffic
+    static: Any                             # static flexibility: .at(x_load, y_load) -> (n_load, n_out)
+    static_points: np.ndarray               # (n_out, 2) x, y of the flexibility's outputs
+    dt: float
+    duration: float
+    gravity: float
+    sensors: dict[str, tuple[float, float]]
+    midspan: tuple[float, float]
+    deck_length: float
+    half_width: float                       # m, lateral extent of the deck grid (|y| <= half_width)
+    field_x: np.ndarray                     # deck points of the DAF field (nodes + reference point), m
+    participation: resp.Participation | None = None   # MPS pre-run (selection mps) over all modes
+    pre_run: SimulationResult | None = None           # the moving-force pre-run (selection mps)
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def vehicle_omega(self) -> np.ndarray:
+        """Natural circular frequencies of every vehicle on rigid ground, rad/s."""
+        parts = [2 * np.pi * v.frequencies_hz() for v in self.traffic.vehicles]
+        return np.concatenate(parts) if parts else np.zeros(0)
+
+    @property
+    def n_steps(self) -> int:
+        """Number of time steps of the crossing."""
+        return int(round(self.duration / self.dt))
+
+
+@dataclass(frozen=True)
+class FieldResponse:
+    """DAF field along the deck on line y: peaks (m), DAF (Eq. 12; NaN where no static response),
+    DAC (Eq. 13–14, reference = the DAF point) and the corrected DAF (1 + (DAF − 1)·DAC)."""
+
+    x: np.ndarray
+    y: float
+    max_dynamic: np.ndarray
+    max_static: np.ndarray
+    daf: np.ndarray
+    dac: np.ndarray
+    corrected_daf: np.ndarray
+    mpn: np.ndarray                  # (m,) MPN of the selected modes over the field points
+
+
+@dataclass
+class CrossingOutcome:
+    """One simulated crossing and its DAF at the reference point and along the deck."""
+
+    built: BuiltScenario
+    result: SimulationResult
+    daf: float
+    max_dynamic_m: float
+    max_static_m: float
+    field: FieldResponse
+    static_history: np.ndarray       # (nt,) quasi-static displacement at the reference point, m
+    dynamic_history: np.ndarray      # (nt,) dynamic displacement at the reference point, m
+    timings: dict[str, float]
+
+    def sensor_peaks(self) -> dict[str, dict[str, float]]:
+        """Largest |displacement| (m) and |acceleration| (m/s², gravity excluded) at each sensor (sampled)."""
+        res = self.result
+        return {name: {'x_m': x, 'y_m': y,
+                       'max_abs_displacement_m': float(np.max(np.abs(res.displacement([x], y)))),
+                       'max_abs_acceleration_m_s2': float(np.max(np.abs(res.acceleration([x], y))))}
+                for name, (x, y) in self.built.sensors.items()}
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-ready summary (plain floats / lists; NaN as None)."""
+        built, res = self.built, self.result
+        stats = res.iteration_stats()
+        return {
+            'scenario': built.scenario.name,
+            'speed_m_s': [v.speed for v in built.scenario.vehicles],
+            'daf': self.daf,
+            'max_dynamic_m': self.max_dynamic_m,
+            'max_static_m': self.max_static_m,
+            'reference_point_m': list(built.midspan),
+            'n_modes': int(built.bridge.n_modes),
+            'modes_selected': [int(i) + 1 for i in built.selected],
+            'frequencies_hz': _floats(built.bridge.frequencies_hz),
+            'dt_s': built.dt,
+            'duration_s': built.duration,
+            'n_steps': int(res.t.size - 1),
+            'coupling': {'method': res.method, 'iterations_mean': stats['mean'],
+                         'iterations_max': int(stats['max']),
+                         'not_converged_steps': int(stats['not_converged_steps']),
+                         'converged': bool(res.converged)},
+            'sensors': self.sensor_peaks(),
+            'field': {'x_m': _floats(self.field.x), 'daf': _floats(self.field.daf),
+                      'dac': _floats(self.field.dac), 'corrected_daf': _floats(self.field.corrected_daf),
+                      'max_corrected_daf': _nanmax(self.field.corrected_daf)},
+            'timing_s': {k: round(v, 6) for k, v in {**built.timings, **self.timings}.items()},
+        }
+
+
+def _floats(values: np.ndarray) -> list[float | None]:
+    return [None if not math.isfinite(v) else float(v) for v in np.asarray(values, float).ravel()]
+
+
+def _nanmax(values: np.ndarray) -> float | None:
+    finite = np.asarray(values, float)
+    finite = finite[np.isfinite(finite)]
+    return float(finite.max()) if finite.size else None
+
+
+# --------------------------------------------------------------------------------------------------
+# bridge
+
+def _beam_model(spec: BeamSpec) -> BeamModel:
+    sections = [Section(E=s.E, G=s.G, A=s.A, I=s.I, J=s.J, rho=s.rho, width=s.width, I_polar=s.I_polar)
+                for s in spec.sections]
+    ends = np.concatenate([[0.0], np.cumsum(spec.spans)])
+    supports = [Support(x=float(ends[i]), kind=s.kind, k_rot=s.k_rot, k_vert=s.k_vert)
+                for i, s in enumerate(spec.supports)]
+    points = [PointMass(x=p.x, mass=p.mass, y=p.y) for p in spec.point_masses]
+    try:
+        return build_beam(list(spec.spans), list(spec.elements_per_span), sections, supports, points,
+                          added_mass=list(spec.added_mass), e_scale=spec.e_scale, torsion=spec.torsion)
+    except BeamInputError as exc:
+        name = exc.field.replace('sections', 'section')        # the scenario key is bridge.section
+        raise ScenarioError(f'bridge.{name}', str(exc).split(': ', 1)[-1]) from None
+
+
+def _damping(scenario: Scenario) -> Damping:
+    d = scenario.modes.damping
+    if d.type == 'none':
+        return Damping.none()
+    if d.type == 'rayleigh':
+        return Damping.rayleigh(d.ratios[0], d.ratios[1], d.modes, mode_kind=d.mode_kind)
+    if d.type == 'rayleigh_coefficients':
+        return Damping.rayleigh_ab(d.alpha, d.beta)
+    return Damping.modal(d.ratios)
+
+
+def _beam_modes(scenario: Scenario, beam: BeamModel) -> ModalBasis:
+    count = scenario.modes.count
+    assert count is not None
+    if count > beam.n_dof - 1:
+        raise ScenarioError('modes.count', f'must be <= {beam.n_dof - 1} for this beam ({beam.n_dof} free DOFs; '
+                                           f'got {count}); refine bridge.elements_per_span')
+    try:
+        return modal_analysis(beam, count, _damping(scenario))
+    except ValueError as exc:
+        raise ScenarioError('modes.damping', str(exc)) from None
+
+
+def _imported_modes(scenario: Scenario) -> tuple[ModalBasis, float, float, tuple[float, float]]:
+    """(modes, deck length, deck half-width, default reference point) from an imported-modes file.
+
+    The reference point defaults to the middle of the longest span (spans from the file's support_x,
+    else the whole deck) on the centreline line y = 0 (clamped into the file's lateral lines).
+    """
+    from ..model.modes_file import ModesFileError, load_modes  # the bridge-FE developer's reader
+
+    spec = scenario.bridge
+    assert isinstance(spec, ImportedSpec)
+    d = scenario.modes.damping
+    try:
+        basis = load_modes(spec.file, None if d.type == 'file' else _damping(scenario))
+    except ModesFileError as exc:
+        raise ScenarioError('bridge.file', str(exc)) from None
+    except ValueError as exc:
+        raise ScenarioError('modes.damping', str(exc)) from None
+    count = scenario.modes.count
+    if count is not None:
+        if count > basis.n_modes:
+            raise ScenarioError('modes.count', f'must be <= {basis.n_modes}, the modes in {spec.file.name} '
+                                               f'(got {count})')
+        basis = basis.select(range(count))
+    shapes = basis.shapes
+    node_x = np.asarray(shapes.node_x, float)
+    ends = np.asarray(getattr(shapes, 'support_x', (node_x[0], node_x[-1])), float)
+    k = int(np.argmax(np.diff(ends)))
+    line_y = np.asarray(getattr(shapes, 'line_y', (0.0,)), float)
+    half_width = float(np.max(np.abs(line_y)))
+    y_ref = float(np.clip(0.0, line_y.min(), line_y.max()))
+    return basis, float(node_x[-1]), half_width, (float(0.5 * (ends[k] + ends[k + 1])), y_ref)
+
+
+# --------------------------------------------------------------------------------------------------
+# traffic
+
+def _vehicle_model(spec: VehicleSpec, index: int, gravity: float) -> veh.VehicleModel:
+    factory = _FACTORIES[spec.type]
+    kwargs: dict[str, Any] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in spec.params.items()}
+    if spec.type != 'moving_force':
+        kwargs['gravity'] = gravity
+    try:
+        return factory(**kwargs, name=spec.name)
+    except ValueError as exc:
+        text = str(exc)
+        key, _, rest = text.partition(': ')
+        if key in spec.params:
+            raise ScenarioError(f'vehicles[{index}].{key}', rest) from None
+        raise ScenarioError(f'vehicles[{index}]', text) from None
+
+
+def _traffic(scenario: Scenario, deck_length: float, half_width: float
+             ) -> tuple[list[veh.VehicleModel], list[VehiclePath]]:
+    models, paths = [], []
+    for i, spec in enumerate(scenario.vehicles):
+        model = _vehicle_model(spec, i, scenario.simulation.gravity)
+        wheel_y = spec.y + model.contact_y
+        if np.any(np.abs(wheel_y) > half_width + 1e-12):
+            raise ScenarioError(f'vehicles[{i}].y', f'puts a contact at y = {wheel_y[np.argmax(np.abs(wheel_y))]:g} m, '
+                                                   f'off the deck [{-half_width:g}, {half_width:g}] m '
+                                                   f'(got y = {spec.y:g})')
+        if spec.entry_x >= deck_length:
+            raise ScenarioError(f'vehicles[{i}].entry_x', f'must be < {deck_length:g} m, the deck length '
+                                                         f'(got {spec.entry_x:g})')
+        x0 = spec.entry_x - float(np.max(model.contact_x))
+        try:
+            path = VehiclePath(x0=x0, speed=spec.speed, accel=spec.accel, y=spec.y, t_start=spec.entry_time)
+        except ValueError as exc:
+            key, _, rest = str(exc).partition(': ')
+            raise ScenarioError(f'vehicles[{i}].{key}', rest) from None
+        models.append(model)
+        paths.append(path)
+    return models, paths
+
+
+def _duration(scenario: Scenario, models: list[veh.VehicleModel], paths: list[VehiclePath],
+              deck_length: float) -> float:
+    if scenario.simulation.duration is not None:
+        return scenario.simulation.duration
+    ends = []
+    for i, (model, path) in enumerate(zip(models, paths, strict=True)):
+        try:
+            ends.append(crossing_duration(path, model.contact_x, deck_length))
+        except ValueError:
+            raise ScenarioError(f'vehicles[{i}].accel', f'the vehicle stops on the deck (accel {path.accel:g} m/s²); '
+                                                       'give simulation.duration explicitly') from None
+    return float(max(ends))
+
+
+def _road(scenario: Scenario, models: list[veh.VehicleModel], paths: list[VehiclePath], duration: float
+          ) -> RoadProfile:
+    spec = scenario.road
+    if spec.type == 'smooth':
+        return smooth_profile()
+    lines = sorted({round(float(p.y + y), 9) for m, p in zip(models, paths, strict=True) for y in m.contact_y})
+    tracks = list(spec.tracks_y) if spec.tracks_y is not None else (lines if spec.type == 'iso8608' else [0.0])
+    if spec.type == 'file':
+        try:
+            return profile_from_file(spec.file, tracks)
+        except (ValueError, OSError) as exc:
+            raise ScenarioError('road.file', f'{spec.file}: {exc}') from None
+    x_start = min(float(p.position(0.0) + m.contact_x.min()) for m, p in zip(models, paths, strict=True)) - 1.0
+    x_end = max(float(p.position(duration) + m.contact_x.max()) for m, p in zip(models, paths, strict=True)) + 1.0
+    try:
+        return iso8608_profile(spec.road_class, x_start, x_end, spec.seed, tracks, n_min=spec.n_min,
+                               n_max=spec.n_max)
+    except ValueError as exc:
+        raise ScenarioError('road', str(exc)) from None
+
+
+# --------------------------------------------------------------------------------------------------
+# time step and mode selection
+
+def _time_step(scenario: Scenario, basis: ModalBasis, models: list[veh.VehicleModel]) -> float:
+    sim = scenario.simulation
+    if sim.dt is not None:
+        return sim.dt
+    freqs = [basis.frequencies_hz] + [m.frequencies_hz() for m in models]
+    f_max = max((float(np.max(f)) for f in freqs if np.size(f)), default=0.0)
+    if not f_max > 0:
+        raise ScenarioError('simulation.dt', 'cannot be derived (no positive natural frequency); give dt in s')
+    return 1.0 / (f_max * (sim.steps_per_period or DEFAULT_STEPS_PER_PERIOD))
+
+
+def _deck_grid(basis: ModalBasis, half_width: float) -> np.ndarray:
+    """(3·n_nodes, m) unity-scaled ordinates on the centreline and both deck edges (the lines of an
+    imported grid)."""
+    shapes = basis.shapes
+    lines = getattr(shapes, 'line_y', None)
+    ys = list(np.asarray(lines, float)) if lines is not None else [0.0, half_width, -half_width]
+    return np.vstack([shapes.node_values(float(y)) for y in ys])
+
+
+def moving_force_pre_run(scenario: Scenario, basis: ModalBasis, models: Sequence[veh.VehicleModel],
+                         paths: Sequence[VehiclePath], duration: float) -> SimulationResult:
+    """Each vehicle replaced by its static contact loads moving along its own path, over ``basis``.
+
+    The step is the scenario's (dt or steps_per_period on the fastest mode), but at least
+    duration / PRE_RUN_MAX_STEPS: PIM is exact per step for the piecewise-linear load.
+    """
+    forces = [veh.moving_forces(m.static_load, m.contact_x, m.contact_y, name=f'{m.name}_forces') for m in models]
+    pre = Traffic(tuple(forces), tuple(paths), smooth_profile())
+    dt = max(_time_step(scenario, basis, []), duration / PRE_RUN_MAX_STEPS)
+    sim = scenario.simulation
+    return simulate(basis, pre, dt, duration, tol=sim.tol, max_iter=sim.max_iter)
+
+
+def _select(scenario: Scenario, basis: ModalBasis, pre_run: SimulationResult | None, half_width: float
+            ) -> tuple[np.ndarray, resp.Participation | None]:
+    ms = scenario.modes
+    if ms.selection == 'all':
+        return np.arange(basis.n_modes), None
+    if ms.selection == 'list':
+        bad = [k + 1 for k in ms.explicit if k >= basis.n_modes]
+        if bad:
+            raise ScenarioError('modes.list', f'mode numbers must be in [1, {basis.n_modes}] (got {bad})')
+        return np.asarray(sorted(ms.explicit)), None
+    assert pre_run is not None
+    part = resp.modal_participation(pre_run.xi, _deck_grid(basis, half_width))
+    return resp.select_modes(part.mps, ms.threshold), part
+
+
+def mode_participation(built: BuiltScenario) -> dict[str, np.ndarray]:
+    """MPS over the deck grid and MPN at the DAF reference point for every mode of ``built.all_modes``,
+    from the moving-force pre-run (run here when the selection did not need it)."""
+    pre = built.pre_run
+    if pre is None:
+        pre = moving_force_pre_run(built.scenario, built.all_modes, built.traffic.vehicles, built.traffic.paths,
+                                   built.duration)
+    half_width = built.half_width
+    mps = resp.modal_participation(pre.xi, _deck_grid(built.all_modes, half_width)).mps
+    x_ref, y_ref = built.midspan
+    at_ref = built.all_modes.shapes.values(np.array([x_ref]), np.array([y_ref]))
+    mpn = resp.modal_participation(pre.xi, at_ref).mpn
+    return {'mps': mps, 'mpn_reference': mpn, 'cumulative_mps': np.cumsum(mps)}
+
+
+# --------------------------------------------------------------------------------------------------
+
+def build(scenario: Scenario, speed: float | None = None) -> BuiltScenario:
+    """Model objects of ``scenario`` (every vehicle at ``speed`` m/s when given)."""
+    t0 = time.perf_counter()
+    if speed is not None:
+        scenario = scenario.with_speed(speed)
+    beam: BeamModel | None = None
+    if isinstance(scenario.bridge, BeamSpec):
+        beam = _beam_model(scenario.bridge)
+        all_modes = _beam_modes(scenario, beam)
+        deck_length = beam.length
+        half_width = beam.width / 2
+        ends = beam.span_ends
+        k = int(np.argmax(np.diff(ends)))
+        default_ref = (float(0.5 * (ends[k] + ends[k + 1])), 0.0)
+    else:
+        all_modes, deck_length, half_width, default_ref = _imported_modes(scenario)
+    t1 = time.perf_counter()
+
+    for i, s in enumerate(scenario.sensors):
+        if s.x > deck_length:
+            raise ScenarioError(f'sensors[{i}].x', f'must be in [0, {deck_length:g}] m (got {s.x:g})')
+        if abs(s.y) > half_width + 1e-12:
+            raise ScenarioError(f'sensors[{i}].y', f'must be in [{-half_width:g}, {half_width:g}] m (got {s.y:g})')
+    ref = (scenario.daf.x if scenario.daf.x is not None else default_ref[0],
+           scenario.daf.y if scenario.daf.y is not None else default_ref[1])
+    if ref[0] > deck_length:
+        raise ScenarioError('daf.x', f'must be in [0, {deck_length:g}] m (got {ref[0]:g})')
+    if abs(ref[1]) > half_width + 1e-12:
+        raise ScenarioError('daf.y', f'must be in [{-half_width:g}, {half_width:g}] m (got {ref[1]:g})')
+
+    models, paths = _traffic(scenario, deck_length, half_width)
+    duration = _duration(scenario, models, paths, deck_length)
+    pre_run = (moving_force_pre_run(scenario, all_modes, models, paths, duration)
+               if scenario.modes.selection == 'mps' else None)
+    selected, participation = _select(scenario, all_modes, pre_run, half_width)
+    bridge = all_modes.select(selected)
+    t2 = time.perf_counter()
+    dt = _time_step(scenario, bridge, models)
+    n_steps = int(round(duration / dt))
+    if n_steps > MAX_STEPS:
+        raise ScenarioError('simulation.dt', f'gives {n_steps} steps for {duration:g} s; at most {MAX_STEPS} '
+                                             f'(use a larger dt or fewer steps_per_period; got dt = {dt:g} s)')
+    road = _road(scenario, models, paths, duration)
+    traffic = Traffic(tuple(models), tuple(paths), road)
+
+    node_x = np.asarray(bridge.shapes.node_x, float)
+    field_x = np.unique(np.concatenate([node_x, [ref[0]]]))
+    points = np.column_stack([np.concatenate([[ref[0]], field_x]), np.full(field_x.size + 1, ref[1])])
+    if beam is not None:
+        static = static_influence_lines(beam, points[:, 0], points[:, 1])
+    else:
+        static = resp.ModalStaticFlexibility(all_modes, points[:, 0], points[:, 1])
+    t3 = time.perf_counter()
+    return BuiltScenario(
+        scenario=scenario, beam=beam, all_modes=all_modes, bridge=bridge, selected=np.asarray(selected),
+        traffic=traffic, static=static, static_points=points, dt=float(dt), duration=float(duration),
+        gravity=scenario.simulation.gravity, sensors={s.name: (s.x, s.y) for s in scenario.sensors},
+        midspan=(float(ref[0]), float(ref[1])), deck_length=float(deck_length),
+        half_width=float(half_width), field_x=field_x,
+        participation=participation, pre_run=pre_run,
+        timings={'modal_analysis': t1 - t0, 'mode_selection': t2 - t1, 'build_rest': t3 - t2},
+    )
+
+
+def run(built: BuiltScenario, progress: bool = False) -> CrossingOutcome:
+    """Simulate the crossing, then the quasi-static response, DAF at the reference point and the field."""
+    sim = built.scenario.simulation
+    t0 = time.perf_counter()
+    result = simulate(built.bridge, built.traffic, built.dt, built.duration, method=sim.method, tol=sim.tol,
+                      max_iter=sim.max_iter, relax=sim.relax, progress=progress)
+    t1 = time.perf_counter()
+    pts = built.static_points
+    point = resp.point_response(result, built.static, pts[:, 0], pts[:, 1])
+    x_ref, y_ref = built.midspan
+    dynamic_history = result.displacement([x_ref], y_ref)[:, 0]
+    static_history = resp.quasi_static_response(built.static, built.traffic, result.t)[:, 0]
+
+    field_x = built.field_x
+    y_field = float(pts[0, 1])
+    part = resp.modal_participation(result.xi, built.bridge.shapes.values(field_x, np.full(field_x.size, y_field)))
+    amplitude = resp.displacement_amplitude(part.mpn_field, built.bridge.modal_mass, built.bridge.omega,
+                                            built.vehicle_omega, built.bridge.zeta)
+    ref_index = int(np.argmin(np.abs(field_x - x_ref)))
+    dac = resp.dac(amplitude, ref_index)
+    field_daf = point.daf[1:]
+    t2 = time.perf_counter()
+    return CrossingOutcome(
+        built=built, result=result, daf=float(point.daf[0]), max_dynamic_m=float(point.max_dynamic[0]),
+        max_static_m=float(point.max_static[0]),
+        field=FieldResponse(x=field_x, y=y_field, max_dynamic=point.max_dynamic[1:],
+                            max_static=point.max_static[1:], daf=field_daf, dac=dac,
+                            corrected_daf=resp.corrected_daf(field_daf, dac), mpn=part.mpn),
+        static_history=static_history, dynamic_history=dynamic_history,
+        timings={'simulate': t1 - t0, 'post': t2 - t1},
+    )

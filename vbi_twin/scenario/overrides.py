@@ -1,0 +1,89 @@
+"""``--set dotted.key=value`` overrides applied to a scenario mapping before validation."""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import re
+from collections.abc import Iterable
+from typing import Any
+
+import yaml
+
+from .errors import ScenarioError
+
+__all__ = ['apply_overrides', 'parse_override']
+
+_BRACKET = re.compile(r'\[(\d+)\]')
+
+
+def parse_override(text: str) -> tuple[list[str | int], Any]:
+    """``'vehicles.0.speed=2.5'`` (or ``vehicles[0].speed=2.5``) -> (['vehicles', 0, 'speed'], 2.5).
+
+    The value is parsed as YAML (``1e3`` and other float spellings as numbers, ``[1, 2]`` as a list,
+    ``null`` as removal of the key).
+    """
+    if '=' not in text:
+        raise ScenarioError(f'--set {text}', 'must look like dotted.key=value, e.g. vehicles.0.speed=2.5')
+    key, _, raw = text.partition('=')
+    key = _BRACKET.sub(r'.\1', key.strip())
+    parts = key.split('.')
+    if not key or any(not p for p in parts):
+        raise ScenarioError(f'--set {text}', 'the key must be dotted names, e.g. simulation.dt or vehicles.0.speed')
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else None
+    except yaml.YAMLError as exc:
+        problem = getattr(exc, 'problem', None) or 'not valid YAML'
+        raise ScenarioError(f'--set {key}', f'cannot parse value {raw!r}: {problem}') from None
+    if isinstance(value, str):
+        with contextlib.suppress(ValueError):
+            value = float(value)  # YAML 1.1 reads '1e-5' as a string
+    path: list[str | int] = [int(p) if p.isdigit() else p for p in parts]
+    return path, value
+
+
+def _show_path(path: list[str | int]) -> str:
+    out = ''
+    for p in path:
+        out += f'[{p}]' if isinstance(p, int) else (f'.{p}' if out else p)
+    return out
+
+
+def apply_overrides(data: dict[str, Any], overrides: Iterable[str]) -> dict[str, Any]:
+    """A deep copy of ``data`` with each ``dotted.key=value`` set (missing mapping keys are created;
+    list indices must exist; a null value removes the key)."""
+    result = copy.deepcopy(data) if data is not None else {}
+    for text in overrides:
+        path, value = parse_override(text)
+        node: Any = result
+        for depth, part in enumerate(path[:-1]):
+            here = _show_path(path[:depth + 1])
+            if isinstance(node, list):
+                if not isinstance(part, int) or not (0 <= part < len(node)):
+                    raise ScenarioError(here, f'list index must be in [0, {len(node) - 1}] (got {part!r})')
+                node = node[part]
+            elif isinstance(node, dict):
+                key = part if isinstance(part, str) else str(part)
+                if node.get(key) is None:
+                    node[key] = [] if isinstance(path[depth + 1], int) else {}
+                node = node[key]
+            else:
+                raise ScenarioError(here, f'is a value ({node!r}), not a mapping or list; cannot set {text!r}')
+        last = path[-1]
+        target = _show_path(path)
+        if isinstance(node, list):
+            if not isinstance(last, int) or not (0 <= last <= len(node)):
+                raise ScenarioError(target, f'list index must be in [0, {len(node)}] (got {last!r})')
+            if last == len(node):
+                node.append(value)
+            else:
+                node[last] = value
+        elif isinstance(node, dict):
+            key = last if isinstance(last, str) else str(last)
+            if value is None:
+                node.pop(key, None)
+            else:
+                node[key] = value
+        else:
+            raise ScenarioError(target, f'its parent is a value, not a mapping; cannot set {text!r}')
+    return result

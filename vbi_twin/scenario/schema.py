@@ -1,0 +1,688 @@
+"""The scenario schema: typed, validated specifications read from a YAML mapping.
+
+``validate(data, base_dir)`` turns the mapping into a :class:`Scenario` or raises
+:class:`ScenarioError` naming the dotted field and its allowed range. Every field, type, unit, default
+and range is documented in ``docs/scenario.md``; keep the two in step.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from .errors import ScenarioError
+from .fields import Fields, as_integer, as_number, join, show
+
+__all__ = [
+    'BRIDGE_TYPES', 'DAMPING_TYPES', 'ROAD_CLASSES', 'ROAD_TYPES', 'SELECTION_METHODS', 'SUPPORT_KINDS',
+    'VEHICLE_PARAMS', 'VEHICLE_TYPES',
+    'BeamSpec', 'DafSpec', 'DampingSpec', 'ImportedSpec', 'ModesSpec', 'ParamSpec', 'PointMassSpec',
+    'RoadSpec', 'Scenario', 'SectionSpec', 'SensorSpec', 'SimulationSpec', 'SupportSpec', 'VehicleSpec',
+    'find_problems', 'validate',
+]
+
+BRIDGE_TYPES = ('beam', 'imported')
+SUPPORT_KINDS = ('pinned', 'roller', 'clamped', 'rotational_spring', 'vertical_spring')
+SELECTION_METHODS = ('mps', 'all', 'list')
+DAMPING_TYPES = ('none', 'rayleigh', 'rayleigh_coefficients', 'modal', 'file')
+ROAD_TYPES = ('smooth', 'iso8608', 'file')
+COUPLING_METHODS = ('newton', 'fixed_point')
+ROAD_CLASSES = ('A', 'B', 'C', 'D', 'E', 'F', 'G', 'H')
+MODE_KINDS = ('bending', 'torsion')
+SENSOR_NAME = re.compile(r'^[a-z][a-z0-9_]*$')
+_TOP_KEYS = ('name', 'description', 'bridge', 'modes', 'vehicles', 'road', 'simulation', 'sensors', 'daf')
+
+
+# --------------------------------------------------------------------------------------------------
+# specifications (all SI units)
+
+@dataclass(frozen=True)
+class SectionSpec:
+    """One span's cross-section: E, G (Pa), A (m²), I, J, I_polar (m⁴), rho (kg/m³), width (m)."""
+
+    E: float
+    G: float
+    A: float
+    I: float
+    J: float
+    rho: float
+    width: float
+    I_polar: float | None = None
+
+
+@dataclass(frozen=True)
+class SupportSpec:
+    """A support at a span end: kind, k_rot (N·m/rad), k_vert (N/m)."""
+
+    kind: str
+    k_rot: float = 0.0
+    k_vert: float = 0.0
+
+
+@dataclass(frozen=True)
+class PointMassSpec:
+    """A non-structural point mass (kg) at deck position x (m), lateral offset y (m)."""
+
+    x: float
+    mass: float
+    y: float = 0.0
+
+
+@dataclass(frozen=True)
+class BeamSpec:
+    """A built-in FE beam (``bridge.type: beam``)."""
+
+    spans: tuple[float, ...]
+    elements_per_span: tuple[int, ...]
+    sections: tuple[SectionSpec, ...]
+    supports: tuple[SupportSpec, ...]
+    point_masses: tuple[PointMassSpec, ...] = ()
+    added_mass: tuple[float, ...] = ()      # kg/m per span
+    e_scale: float = 1.0
+    torsion: bool = True
+    type: str = 'beam'
+
+    @property
+    def length(self) -> float:
+        """Deck length, m."""
+        return float(sum(self.spans))
+
+    @property
+    def width(self) -> float:
+        """Largest deck width, m."""
+        return max(s.width for s in self.sections)
+
+
+@dataclass(frozen=True)
+class ImportedSpec:
+    """Modes imported from a file (``bridge.type: imported``); ``file`` is absolute."""
+
+    file: Path
+    type: str = 'imported'
+
+
+@dataclass(frozen=True)
+class DampingSpec:
+    """Bridge damping: type none | rayleigh | rayleigh_coefficients | modal | file.
+
+    modes: the two 0-based mode indices of a Rayleigh fit; ratios: their ζ (rayleigh) or one per mode /
+    one for all (modal); mode_kind: count Rayleigh modes among this kind only; alpha (1/s), beta (s).
+    """
+
+    type: str = 'none'
+    modes: tuple[int, int] = (0, 1)
+    ratios: tuple[float, ...] = ()
+    mode_kind: str | None = None
+    alpha: float = 0.0
+    beta: float = 0.0
+
+
+@dataclass(frozen=True)
+class ModesSpec:
+    """How many modes to compute, which to keep (mps | all | list, 0-based) and their damping."""
+
+    count: int | None
+    selection: str
+    threshold: float
+    explicit: tuple[int, ...]
+    damping: DampingSpec
+
+
+@dataclass(frozen=True)
+class VehicleSpec:
+    """One vehicle: its model type and factory parameters, and its path on the deck.
+
+    speed (m/s, > 0) and accel (m/s²) along +x, y the lateral offset of its centreline (m, + left),
+    entry_time (s) the time at which its front contact is at entry_x (m, deck coordinate).
+    """
+
+    type: str
+    name: str
+    params: dict[str, Any]
+    speed: float
+    accel: float = 0.0
+    y: float = 0.0
+    entry_time: float = 0.0
+    entry_x: float = 0.0
+
+
+@dataclass(frozen=True)
+class RoadSpec:
+    """Road profile: smooth | iso8608 (class A–H, seed, spatial-frequency band n_min..n_max in cycle/m)
+    | file (absolute path of a CSV: x, then one elevation column per track); tracks_y (m) the lateral
+    lines of the tracks (None: one per distinct wheel line for iso8608, [0] for a file)."""
+
+    type: str = 'smooth'
+    road_class: str = 'A'
+    seed: int = 0
+    file: Path | None = None
+    n_min: float = 0.011
+    n_max: float = 2.83
+    tracks_y: tuple[float, ...] | None = None
+
+
+@dataclass(frozen=True)
+class SimulationSpec:
+    """Time stepping: dt (s) or steps per shortest retained period (default 20 when dt is not given),
+    duration (s, None = auto: until the last contact leaves the deck), coupling method, tolerance,
+    iteration cap and relaxation (fixed_point only), gravity (m/s²)."""
+
+    dt: float | None = None
+    steps_per_period: float | None = None
+    duration: float | None = None
+    method: str = 'newton'
+    tol: float = 1e-10
+    max_iter: int = 20
+    relax: float = 0.5
+    gravity: float = 9.80665
+
+
+@dataclass(frozen=True)
+class SensorSpec:
+    """A deck sensor (virtual IMU / output point): name, x (m), y (m)."""
+
+    name: str
+    x: float
+    y: float = 0.0
+
+
+@dataclass(frozen=True)
+class DafSpec:
+    """DAF reference point: x (m, None = middle of the longest span), y (m, None = centreline 0)."""
+
+    x: float | None = None
+    y: float | None = None
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario. ``data`` is the mapping it was read from (overrides applied), ``source``
+    the file (None when built from a mapping), ``base_dir`` the folder relative paths start from."""
+
+    name: str
+    description: str
+    bridge: BeamSpec | ImportedSpec
+    modes: ModesSpec
+    vehicles: tuple[VehicleSpec, ...]
+    road: RoadSpec
+    simulation: SimulationSpec
+    sensors: tuple[SensorSpec, ...]
+    daf: DafSpec
+    data: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
+    source: Path | None = None
+    base_dir: Path = Path('.')
+
+    def with_speed(self, speed: float) -> Scenario:
+        """The same scenario with every vehicle at ``speed`` (m/s, > 0)."""
+        value = as_number(speed, 'speed', gt=0, unit='m/s')
+        return replace(self, vehicles=tuple(replace(v, speed=value) for v in self.vehicles))
+
+
+# --------------------------------------------------------------------------------------------------
+# vehicle parameter tables (names and meaning follow vbi_twin.model.vehicles factories)
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One factory parameter: unit, bound (gt/ge), shape (None scalar, N fixed length, -1 any length,
+    (1, N) scalar or N values) and default (required when missing)."""
+
+    unit: str
+    gt: float | None = None
+    ge: float | None = None
+    shape: int | tuple[int, int] | None = None
+    default: Any = ...
+    doc: str = ''
+
+
+def _mass(doc: str = '') -> ParamSpec:
+    return ParamSpec('kg', gt=0, doc=doc)
+
+
+def _inertia(doc: str = '') -> ParamSpec:
+    return ParamSpec('kg·m²', gt=0, doc=doc)
+
+
+def _stiff(shape=None, doc: str = '') -> ParamSpec:
+    return ParamSpec('N/m', gt=0, shape=shape, doc=doc)
+
+
+def _damp(shape=None, default: Any = ..., doc: str = '') -> ParamSpec:
+    return ParamSpec('N·s/m', ge=0, shape=shape, default=default, doc=doc)
+
+
+def _length(doc: str = '') -> ParamSpec:
+    return ParamSpec('m', gt=0, doc=doc)
+
+
+VEHICLE_PARAMS: dict[str, dict[str, ParamSpec]] = {
+    'moving_force': {
+        'loads': ParamSpec('N', gt=0, shape=-1, doc='downward force of each contact'),
+        'x_offsets': ParamSpec('m', shape=-1, default=None, doc='offset of each load ahead of the reference'),
+        'y_offsets': ParamSpec('m', shape=-1, default=None, doc='lateral offset of each load (+ left)'),
+    },
+    'sprung_mass': {'mass': _mass(), 'k': _stiff(), 'c': _damp(default=0.0)},
+    'quarter_car': {
+        'sprung': _mass('body mass'), 'unsprung': _mass('wheel mass'), 'k_suspension': _stiff(),
+        'c_suspension': _damp(default=0.0), 'k_tyre': _stiff(), 'c_tyre': _damp(default=0.0),
+    },
+    'half_car_massless': {
+        'mass': _mass(), 'pitch_inertia': _inertia(), 'k_rear': _stiff(), 'k_front': _stiff(),
+        'a_rear': _length('rear contact behind the centre of mass'),
+        'a_front': _length('front contact ahead of the centre of mass'),
+        'c_rear': _damp(default=0.0), 'c_front': _damp(default=0.0),
+    },
+    'half_car': {
+        'body_mass': _mass(), 'pitch_inertia': _inertia(),
+        'wheel_masses': ParamSpec('kg', gt=0, shape=2, doc='(rear, front)'),
+        'k_suspension': _stiff(2, '(rear, front)'), 'c_suspension': _damp(2, (0.0, 0.0), '(rear, front)'),
+        'k_tyre': _stiff(2, '(rear, front)'), 'c_tyre': _damp(2, (0.0, 0.0), '(rear, front)'),
+        'a_rear': _length(), 'a_front': _length(),
+    },
+    'full_car_3dof': {
+        'mass': _mass(), 'pitch_inertia': _inertia(), 'roll_inertia': _inertia(),
+        'k_wheel': _stiff((1, 4), 'one for all or (rear-left, rear-right, front-left, front-right)'),
+        'c_wheel': _damp((1, 4), 0.0), 'a_rear': _length(), 'a_front': _length(), 'half_track': _length(),
+    },
+    'full_car_7dof': {
+        'body_mass': _mass(), 'pitch_inertia': _inertia(), 'roll_inertia': _inertia(),
+        'wheel_masses': ParamSpec('kg', gt=0, shape=(1, 4)), 'k_suspension': _stiff((1, 4)),
+        'c_suspension': _damp((1, 4), 0.0), 'k_tyre': _stiff((1, 4)), 'c_tyre': _damp((1, 4), 0.0),
+        'a_rear': _length(), 'a_front': _length(), 'half_track': _length(),
+    },
+    'lab_vehicle': {},
+}
+VEHICLE_TYPES = tuple(VEHICLE_PARAMS)
+_VEHICLE_COMMON = ('type', 'name', 'speed', 'accel', 'y', 'entry_time', 'entry_x')
+
+
+def _param_value(spec: ParamSpec, value: Any, name: str) -> Any:
+    """A scalar float or a tuple of floats, checked against ``spec``."""
+    if spec.shape is None:
+        return as_number(value, name, gt=spec.gt, ge=spec.ge, unit=spec.unit)
+    items = value if isinstance(value, list) else [value]
+    if isinstance(spec.shape, int) and spec.shape > 0 and len(items) != spec.shape:
+        raise ScenarioError(name, f'needs {spec.shape} values in {spec.unit} (got {show(value)})')
+    if isinstance(spec.shape, tuple) and len(items) not in spec.shape:
+        lengths = ' or '.join(str(n) for n in spec.shape)
+        raise ScenarioError(name, f'needs {lengths} values in {spec.unit} (got {show(value)})')
+    if not items:
+        raise ScenarioError(name, f'needs at least one value in {spec.unit}')
+    return tuple(as_number(v, join(name, i), gt=spec.gt, ge=spec.ge, unit=spec.unit)
+                 for i, v in enumerate(items))
+
+
+def _vehicle(item: Any, path: str, index: int) -> VehicleSpec:
+    if not isinstance(item, dict):
+        raise ScenarioError(path, f'must be a mapping with a type (got {show(item)})')
+    kind = Fields({'type': item.get('type')}, path, ('type',)).choice('type', VEHICLE_TYPES)
+    table = VEHICLE_PARAMS[kind]
+    f = Fields(item, path, _VEHICLE_COMMON + tuple(table))
+    params: dict[str, Any] = {}
+    for pname, spec in table.items():
+        if f.has(pname):
+            params[pname] = _param_value(spec, f.data[pname], f.field(pname))
+        elif spec.default is ...:
+            raise ScenarioError(f.field(pname), f'is required for type {kind} ({spec.unit}'
+                                                f'{", " + spec.doc if spec.doc else ""})')
+        elif spec.default is not None:
+            params[pname] = spec.default
+    if kind == 'moving_force':
+        n = len(params['loads'])
+        for key in ('x_offsets', 'y_offsets'):
+            if key in params and len(params[key]) != n:
+                raise ScenarioError(f.field(key), f'needs one value per load ({n}), got {len(params[key])}')
+    name = f.string('name', f'{kind}_{index}')
+    if not SENSOR_NAME.match(name):
+        raise ScenarioError(f.field('name'), f'must match [a-z][a-z0-9_]* (got {show(name)})')
+    return VehicleSpec(
+        type=kind, name=name, params=params,
+        speed=f.number('speed', gt=0, unit='m/s'),
+        accel=f.number('accel', 0.0, unit='m/s²'),
+        y=f.number('y', 0.0, unit='m'),
+        entry_time=f.number('entry_time', 0.0, ge=0, unit='s'),
+        entry_x=f.number('entry_x', 0.0, unit='m'),
+    )
+
+
+# --------------------------------------------------------------------------------------------------
+# bridge
+
+_SECTION_KEYS = ('E', 'G', 'nu', 'A', 'I', 'J', 'rho', 'width', 'I_polar')
+
+
+def _section(item: Any, path: str) -> SectionSpec:
+    f = Fields(item, path, _SECTION_KEYS)
+    E = f.number('E', gt=0, unit='Pa')
+    if f.has('G') and f.has('nu'):
+        raise ScenarioError(f.field('nu'), 'give either G or nu, not both')
+    if f.has('G'):
+        G = f.number('G', gt=0, unit='Pa')
+    else:
+        nu = f.number('nu', 0.3, gt=-1, le=0.5)
+        G = E / (2.0 * (1.0 + nu))
+    A = f.number('A', gt=0, unit='m²')
+    width = f.number('width', gt=0, unit='m')
+    depth = A / width
+    thin, wide = min(depth, width), max(depth, width)
+    J_rect = wide * thin**3 / 3.0 * (1.0 - 0.63 * thin / wide)   # solid rectangle A/width × width
+    return SectionSpec(
+        E=E, G=G, A=A, I=f.number('I', gt=0, unit='m⁴'), J=f.number('J', J_rect, gt=0, unit='m⁴'),
+        rho=f.number('rho', gt=0, unit='kg/m³'), width=width,
+        I_polar=f.number('I_polar', None, gt=0, unit='m⁴'),
+    )
+
+
+def _support(item: Any, path: str) -> SupportSpec:
+    if isinstance(item, str):
+        item = {'kind': item}
+    f = Fields(item, path, ('kind', 'k_rot', 'k_vert'))
+    kind = f.choice('kind', SUPPORT_KINDS)
+    if f.has('k_rot') and kind != 'rotational_spring':
+        raise ScenarioError(f.field('k_rot'), f'applies to kind rotational_spring only (kind is {kind})')
+    if f.has('k_vert') and kind != 'vertical_spring':
+        raise ScenarioError(f.field('k_vert'), f'applies to kind vertical_spring only (kind is {kind})')
+    k_rot = f.number('k_rot', ge=0, unit='N·m/rad') if kind == 'rotational_spring' else 0.0
+    k_vert = f.number('k_vert', gt=0, unit='N/m') if kind == 'vertical_spring' else 0.0
+    return SupportSpec(kind=kind, k_rot=k_rot, k_vert=k_vert)
+
+
+def _per_span(f: Fields, key: str, n_spans: int, default: Any = ...) -> list[Any]:
+    """A value given once for all spans or as a list of one per span."""
+    value = f.raw(key) if default is ... else f.raw(key, default)
+    if isinstance(value, list):
+        if len(value) != n_spans:
+            raise ScenarioError(f.field(key), f'needs one entry per span ({n_spans}) or a single value '
+                                              f'(got {len(value)})')
+        return [(v, join(f.field(key), i)) for i, v in enumerate(value)]
+    return [(value, f.field(key))] * n_spans
+
+
+def _beam(f: Fields) -> BeamSpec:
+    spans_raw = f.raw('spans')
+    spans_list = spans_raw if isinstance(spans_raw, list) else [spans_raw]
+    if not spans_list:
+        raise ScenarioError(f.field('spans'), 'needs at least one span length (m)')
+    spans = tuple(as_number(s, join(f.field('spans'), i) if isinstance(spans_raw, list) else f.field('spans'),
+                            gt=0, unit='m') for i, s in enumerate(spans_list))
+    n = len(spans)
+    elements = tuple(as_integer(v, name, ge=1, le=100000) for v, name in _per_span(f, 'elements_per_span', n))
+    sections = tuple(_section(v, name) for v, name in _per_span(f, 'section', n))
+    supports_raw = f.sequence('supports')
+    if len(supports_raw) != n + 1:
+        raise ScenarioError(f.field('supports'), f'needs one support per span end: {n + 1} for {n} span(s) '
+                                                 f'(got {len(supports_raw)})')
+    supports = tuple(_support(s, join(f.field('supports'), i)) for i, s in enumerate(supports_raw))
+    added = tuple(as_number(v, name, ge=0, unit='kg/m') for v, name in _per_span(f, 'added_mass', n, 0.0))
+    length = sum(spans)
+    width = max(s.width for s in sections)
+    points = []
+    for i, item in enumerate(f.sequence('point_masses', [])):
+        p = Fields(item, join(f.field('point_masses'), i), ('x', 'mass', 'y'))
+        points.append(PointMassSpec(x=p.number('x', ge=0, le=length, unit='m'),
+                                    mass=p.number('mass', gt=0, unit='kg'),
+                                    y=p.number('y', 0.0, ge=-width / 2, le=width / 2, unit='m')))
+    torsion = f.boolean('torsion', True)
+    return BeamSpec(spans=spans, elements_per_span=elements, sections=sections, supports=supports,
+                    point_masses=tuple(points), added_mass=added,
+                    e_scale=f.number('e_scale', 1.0, gt=0), torsion=torsion)
+
+
+def _bridge(data: Any, base_dir: Path) -> BeamSpec | ImportedSpec:
+    if data is None:
+        raise ScenarioError('bridge', 'is required: a mapping with type beam or imported')
+    kind = Fields({'type': data.get('type') if isinstance(data, dict) else None}, 'bridge',
+                  ('type',)).choice('type', BRIDGE_TYPES)
+    if kind == 'imported':
+        f = Fields(data, 'bridge', ('type', 'file'))
+        path = (base_dir / f.string('file')).resolve()
+        if not path.is_file():
+            raise ScenarioError('bridge.file', f'no such file: {path} (paths are relative to the scenario file)')
+        return ImportedSpec(file=path)
+    f = Fields(data, 'bridge', ('type', 'spans', 'elements_per_span', 'section', 'supports', 'added_mass',
+                                'point_masses', 'e_scale', 'torsion'))
+    return _beam(f)
+
+
+# --------------------------------------------------------------------------------------------------
+# modes
+
+def _mode_numbers(value: Any, name: str, count: int | None, min_len: int = 1) -> tuple[int, ...]:
+    """1-based mode numbers in YAML -> 0-based indices."""
+    if not isinstance(value, list) or len(value) < min_len:
+        raise ScenarioError(name, f'must be a list of at least {min_len} mode number(s), 1-based '
+                                  f'(got {show(value)})')
+    upper = count if count is not None else None
+    numbers = tuple(as_integer(v, join(name, i), ge=1, le=upper) for i, v in enumerate(value))
+    if len(set(numbers)) != len(numbers):
+        raise ScenarioError(name, f'mode numbers must be distinct (got {list(numbers)})')
+    return tuple(k - 1 for k in numbers)
+
+
+def _damping(data: Any, count: int | None, imported: bool) -> DampingSpec:
+    path = 'modes.damping'
+    default_type = 'file' if imported else 'none'
+    if data is None:
+        return DampingSpec(type=default_type)
+    head = data.get('type') if isinstance(data, dict) else None
+    kind = Fields({'type': head}, path, ('type',)).choice('type', DAMPING_TYPES, default_type)
+    if kind == 'none':
+        Fields(data, path, ('type',))
+        return DampingSpec(type='none')
+    if kind == 'file':
+        Fields(data, path, ('type',))
+        if not imported:
+            raise ScenarioError(f'{path}.type', 'file applies to bridge.type imported only; use none, rayleigh, '
+                                                'rayleigh_coefficients or modal')
+        return DampingSpec(type='file')
+    if kind == 'rayleigh':
+        f = Fields(data, path, ('type', 'modes', 'ratios', 'mode_kind'))
+        modes = _mode_numbers(f.raw('modes', [1, 2]), f.field('modes'), count, 2)
+        if len(modes) != 2:
+            raise ScenarioError(f.field('modes'), f'needs exactly two mode numbers (got {len(modes)})')
+        ratios = f.sequence('ratios', min_len=2)
+        if len(ratios) != 2:
+            raise ScenarioError(f.field('ratios'), f'needs exactly two damping ratios (got {len(ratios)})')
+        zeta = tuple(as_number(r, join(f.field('ratios'), i), ge=0, lt=1) for i, r in enumerate(ratios))
+        mode_kind = f.choice('mode_kind', MODE_KINDS, None)
+        return DampingSpec(type='rayleigh', modes=(modes[0], modes[1]), ratios=zeta, mode_kind=mode_kind)
+    if kind == 'rayleigh_coefficients':
+        f = Fields(data, path, ('type', 'alpha', 'beta'))
+        return DampingSpec(type=kind, alpha=f.number('alpha', 0.0, ge=0, unit='1/s'),
+                           beta=f.number('beta', 0.0, ge=0, unit='s'))
+    f = Fields(data, path, ('type', 'ratios'))
+    raw = f.raw('ratios')
+    items = raw if isinstance(raw, list) else [raw]
+    if count is not None and len(items) not in (1, count):
+        raise ScenarioError(f.field('ratios'), f'needs 1 value (all modes) or {count} (one per mode), '
+                                               f'got {len(items)}')
+    zeta = tuple(as_number(r, join(f.field('ratios'), i) if isinstance(raw, list) else f.field('ratios'),
+                           ge=0, lt=1) for i, r in enumerate(items))
+    return DampingSpec(type='modal', ratios=zeta)
+
+
+def _modes(data: Any, imported: bool) -> ModesSpec:
+    f = Fields(data, 'modes', ('count', 'selection', 'threshold', 'list', 'damping'))
+    count = f.integer('count', None if imported else 10, ge=1, le=100000)
+    selection = f.choice('selection', SELECTION_METHODS, 'mps')
+    if f.has('threshold') and selection != 'mps':
+        raise ScenarioError(f.field('threshold'), f'applies to selection mps only (selection is {selection})')
+    if f.has('list') and selection != 'list':
+        raise ScenarioError(f.field('list'), f'applies to selection list only (selection is {selection})')
+    threshold = f.number('threshold', 0.995, gt=0, le=1)
+    explicit = _mode_numbers(f.raw('list'), f.field('list'), count) if selection == 'list' else ()
+    return ModesSpec(count=count, selection=selection, threshold=threshold, explicit=explicit,
+                     damping=_damping(f.data.get('damping'), count, imported))
+
+
+# --------------------------------------------------------------------------------------------------
+# road, simulation, sensors, DAF point
+
+def _tracks(f: Fields) -> tuple[float, ...] | None:
+    if not f.has('tracks_y'):
+        return None
+    raw = f.sequence('tracks_y', min_len=1)
+    tracks = tuple(as_number(v, join(f.field('tracks_y'), i), unit='m') for i, v in enumerate(raw))
+    if len(set(tracks)) != len(tracks):
+        raise ScenarioError(f.field('tracks_y'), f'track lines must be distinct (got {list(tracks)})')
+    return tracks
+
+
+def _road(data: Any, base_dir: Path) -> RoadSpec:
+    head = data.get('type') if isinstance(data, dict) else None
+    kind = Fields({'type': head}, 'road', ('type',)).choice('type', ROAD_TYPES, 'smooth')
+    if kind == 'smooth':
+        Fields(data, 'road', ('type',))
+        return RoadSpec(type='smooth')
+    if kind == 'file':
+        f = Fields(data, 'road', ('type', 'file', 'tracks_y'))
+        path = (base_dir / f.string('file')).resolve()
+        if not path.is_file():
+            raise ScenarioError('road.file', f'no such file: {path} (relative to the scenario file)')
+        return RoadSpec(type='file', file=path, tracks_y=_tracks(f))
+    f = Fields(data, 'road', ('type', 'class', 'seed', 'n_min', 'n_max', 'tracks_y'))
+    road_class = f.raw('class')
+    if not isinstance(road_class, str) or road_class.upper() not in ROAD_CLASSES:
+        raise ScenarioError(f.field('class'), f'must be one of {", ".join(ROAD_CLASSES)} '
+                                              f'(got {show(road_class)})')
+    n_min = f.number('n_min', 0.011, gt=0, unit='cycle/m')
+    n_max = f.number('n_max', 2.83, gt=n_min, le=1000, unit='cycle/m')
+    return RoadSpec(type='iso8608', road_class=road_class.upper(), seed=f.integer('seed', 0, ge=0),
+                    n_min=n_min, n_max=n_max, tracks_y=_tracks(f))
+
+
+def _simulation(data: Any) -> SimulationSpec:
+    f = Fields(data, 'simulation', ('dt', 'steps_per_period', 'duration', 'method', 'tol', 'max_iter',
+                                    'relax', 'gravity'))
+    if f.has('dt') and f.has('steps_per_period'):
+        raise ScenarioError(f.field('steps_per_period'), 'give either dt or steps_per_period, not both')
+    duration_raw = f.raw('duration', 'auto')
+    duration = (None if duration_raw == 'auto'
+                else as_number(duration_raw, f.field('duration'), gt=0, unit='s (or auto)'))
+    method = f.choice('method', COUPLING_METHODS, 'newton')
+    if f.has('relax') and method != 'fixed_point':
+        raise ScenarioError(f.field('relax'), f'applies to method fixed_point only (method is {method})')
+    return SimulationSpec(
+        dt=f.number('dt', None, gt=0, le=10, unit='s'),
+        steps_per_period=f.number('steps_per_period', None, ge=2, le=1e6),
+        duration=duration, method=method,
+        tol=f.number('tol', 1e-10, gt=0, lt=1),
+        max_iter=f.integer('max_iter', 20, ge=1, le=1000),
+        relax=f.number('relax', 0.5, gt=0, le=1),
+        gravity=f.number('gravity', 9.80665, ge=0, le=100, unit='m/s²'),
+    )
+
+
+def _sensor(item: Any, path: str, bridge: BeamSpec | ImportedSpec) -> SensorSpec:
+    """One sensor; x and y are range-checked against a beam deck (an imported deck is checked at build)."""
+    f = Fields(item, path, ('name', 'x', 'y'))
+    name = f.string('name')
+    if not SENSOR_NAME.match(name):
+        raise ScenarioError(f.field('name'), f'must match [a-z][a-z0-9_]* (a ROS topic name; got {show(name)})')
+    if isinstance(bridge, BeamSpec):
+        half = bridge.width / 2
+        return SensorSpec(name=name, x=f.number('x', ge=0, le=bridge.length, unit='m'),
+                          y=f.number('y', 0.0, ge=-half, le=half, unit='m'))
+    return SensorSpec(name=name, x=f.number('x', ge=0, unit='m'), y=f.number('y', 0.0, unit='m'))
+
+
+def _sensors(data: Any, bridge: BeamSpec | ImportedSpec) -> tuple[SensorSpec, ...]:
+    items = Fields({'sensors': data}, '', ('sensors',)).sequence('sensors', [])
+    sensors: list[SensorSpec] = []
+    for i, item in enumerate(items):
+        sensor = _sensor(item, f'sensors[{i}]', bridge)
+        if any(s.name == sensor.name for s in sensors):
+            raise ScenarioError(f'sensors[{i}].name', f'duplicate sensor name {sensor.name!r}')
+        sensors.append(sensor)
+    return tuple(sensors)
+
+
+def _daf(data: Any, bridge: BeamSpec | ImportedSpec) -> DafSpec:
+    f = Fields(data, 'daf', ('x', 'y'))
+    if isinstance(bridge, BeamSpec):
+        return DafSpec(x=f.number('x', None, ge=0, le=bridge.length, unit='m'),
+                       y=f.number('y', None, ge=-bridge.width / 2, le=bridge.width / 2, unit='m'))
+    return DafSpec(x=f.number('x', None, ge=0, unit='m'), y=f.number('y', None, unit='m'))
+
+
+# --------------------------------------------------------------------------------------------------
+
+def validate(data: Any, base_dir: Path | str = '.', source: Path | None = None) -> Scenario:
+    """Check every field of a scenario mapping and return the typed :class:`Scenario`.
+
+    Raises :class:`ScenarioError` on the first problem, naming the dotted field and its allowed range.
+    """
+    base_dir = Path(base_dir)
+    f = Fields(data, '', _TOP_KEYS)
+    bridge = _bridge(f.data.get('bridge'), base_dir)
+    imported = isinstance(bridge, ImportedSpec)
+    modes = _modes(f.data.get('modes'), imported)
+    vehicles_raw = f.sequence('vehicles', min_len=1)
+    vehicles = tuple(_vehicle(v, f'vehicles[{i}]', i) for i, v in enumerate(vehicles_raw))
+    names = [v.name for v in vehicles]
+    for i, name in enumerate(names):
+        if name in names[:i]:
+            raise ScenarioError(f'vehicles[{i}].name', f'duplicate vehicle name {name!r}')
+    if isinstance(bridge, BeamSpec):
+        for i, v in enumerate(vehicles):
+            if v.entry_x >= bridge.length:
+                raise ScenarioError(f'vehicles[{i}].entry_x', f'must be < {bridge.length:g} m, the deck length '
+                                                             f'(got {v.entry_x:g})')
+            if abs(v.y) > bridge.width / 2:
+                raise ScenarioError(f'vehicles[{i}].y', f'must be in [{-bridge.width / 2:g}, {bridge.width / 2:g}] m '
+                                                       f'(within the deck width; got {v.y:g})')
+    default_name = source.stem if source is not None else 'scenario'
+    return Scenario(
+        name=f.string('name', default_name), description=f.string('description', ''),
+        bridge=bridge, modes=modes, vehicles=vehicles, road=_road(f.data.get('road'), base_dir),
+        simulation=_simulation(f.data.get('simulation')), sensors=_sensors(f.data.get('sensors'), bridge),
+        daf=_daf(f.data.get('daf'), bridge), data=data, source=source, base_dir=base_dir,
+    )
+
+
+def find_problems(data: Any, base_dir: Path | str = '.') -> list[ScenarioError]:
+    """Every problem of a scenario mapping that can be found without stopping at the first.
+
+    Sections are checked independently (within a section the first problem is reported; every vehicle
+    and sensor on its own); the deck-dependent checks of vehicles, sensors and the DAF point run only
+    once the bridge is valid. An empty list means ``validate`` succeeds.
+    """
+    base_dir = Path(base_dir)
+    problems: list[ScenarioError] = []
+
+    def attempt(check, *args):
+        try:
+            return check(*args)
+        except ScenarioError as exc:
+            problems.append(exc)
+            return None
+
+    if not isinstance(data, dict):
+        attempt(Fields, data, '', _TOP_KEYS)
+        return problems
+    for key in data:
+        if key not in _TOP_KEYS:
+            attempt(Fields, {key: None}, '', _TOP_KEYS)
+    known = {k: v for k, v in data.items() if k in _TOP_KEYS}
+    f = Fields(known, '', _TOP_KEYS)
+    attempt(f.string, 'name', '')
+    attempt(f.string, 'description', '')
+    bridge = attempt(_bridge, known.get('bridge'), base_dir)
+    attempt(_modes, known.get('modes'), isinstance(bridge, ImportedSpec))
+    vehicles_raw = attempt(lambda: f.sequence('vehicles', min_len=1))
+    for i, item in enumerate(vehicles_raw or []):
+        attempt(_vehicle, item, f'vehicles[{i}]', i)
+    attempt(_road, known.get('road'), base_dir)
+    attempt(_simulation, known.get('simulation'))
+    if bridge is not None:
+        sensors = known.get('sensors')
+        if isinstance(sensors, list):
+            for i, item in enumerate(sensors):
+                attempt(_sensor, item, f'sensors[{i}]', bridge)
+        else:
+            attempt(_sensors, sensors, bridge)
+        attempt(_daf, known.get('daf'), bridge)
+    if not problems:
+        attempt(validate, data, base_dir)          # cross-field rules (unique names, deck limits)
+    return problems
