@@ -15,7 +15,7 @@ from scipy.integrate import solve_ivp
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from vbi_twin.model import vehicles as V  # noqa: E402
+from vbi_twin.model import vehicles as vm  # noqa: E402
 from vbi_twin.model.beam import Section, build_beam  # noqa: E402
 from vbi_twin.model.coupling import Traffic, simulate, simulate_batch  # noqa: E402
 from vbi_twin.model.kinematics import crossing_duration, entering_path  # noqa: E402
@@ -30,7 +30,7 @@ def setup():
     beam = build_beam([L], 40, Section.from_poisson(10.48e10, 0.3, 0.0051, 0.9448e-5, 2e-5, 2960.2, 0.1),
                       ["pinned", "pinned"], torsion=False)
     basis = modal_analysis(beam, N_MODES)
-    veh = V.half_car_massless(4.4025, 0.56825, 2.164e6, 1.803e6, 0.348, 0.371, gravity=9.8)
+    veh = vm.half_car_massless(4.4025, 0.56825, 2.164e6, 1.803e6, 0.348, 0.371, gravity=9.8)
     return basis, veh
 
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from vbi_twin.model import vehicles as V
+from vbi_twin.model import vehicles as vm
 from vbi_twin.model.beam import Section, build_beam
 from vbi_twin.model.coupling import BridgeStepper, Traffic, VehicleStepper, simulate, simulate_batch
 from vbi_twin.model.kinematics import VehiclePath, crossing_duration, entering_path
@@ -24,7 +24,7 @@ def basis():
 def test_superposition_of_two_moving_forces(basis):
     dt = 2e-3
     pa, pb = VehiclePath(-1.0, 15.0), VehiclePath(-6.0, 22.0, y=1.5)
-    fa, fb = V.moving_forces([1e5], name="a"), V.moving_forces([7e4], name="b")
+    fa, fb = vm.moving_forces([1e5], name="a"), vm.moving_forces([7e4], name="b")
     both = simulate(basis, Traffic((fa, fb), (pa, pb)), dt, 1.5)
     ra = simulate(basis, Traffic((fa,), (pa,)), dt, 1.5)
     rb = simulate(basis, Traffic((fb,), (pb,)), dt, 1.5)
@@ -33,7 +33,7 @@ def test_superposition_of_two_moving_forces(basis):
 
 def test_eccentric_loads_mirror(basis):
     dt = 2e-3
-    f = V.moving_forces([1e5])
+    f = vm.moving_forces([1e5])
     left = simulate(basis, Traffic((f,), (VehiclePath(0.0, 20.0, y=1.2),)), dt, 1.0)
     right = simulate(basis, Traffic((f,), (VehiclePath(0.0, 20.0, y=-1.2),)), dt, 1.0)
     centre = simulate(basis, Traffic((f,), (VehiclePath(0.0, 20.0, y=0.0),)), dt, 1.0)
@@ -48,7 +48,7 @@ def test_eccentric_loads_mirror(basis):
 
 
 def test_batch_equals_individual_runs(basis):
-    veh = V.half_car_massless(2e4, 5e4, 4e5, 4e5, 2.0, 2.0, 1e4, 1e4)
+    veh = vm.half_car_massless(2e4, 5e4, 4e5, 4e5, 2.0, 2.0, 1e4, 1e4)
     road = iso8608_profile("C", -10, 40, seed=4)
     speeds = [10.0, 17.0, 25.0]
     trs = [Traffic((veh,), (entering_path(veh.contact_x, v),), road) for v in speeds]
@@ -61,7 +61,7 @@ def test_batch_equals_individual_runs(basis):
 
 def test_stepwise_api_reproduces_simulate(basis):
     """The BridgeStepper/VehicleStepper exchange (what the ROS nodes do) equals the fused kernel."""
-    veh = V.full_car_7dof(1200.0, 1800.0, 500.0, 35.0, 3e4, 2e3, 2e5, 100.0, 1.1, 1.4, 0.8)
+    veh = vm.full_car_7dof(1200.0, 1800.0, 500.0, 35.0, 3e4, 2e3, 2e5, 100.0, 1.1, 1.4, 0.8)
     road = iso8608_profile("B", -10, 40, seed=1, tracks_y=(-0.8, 0.8))
     path = entering_path(veh.contact_x, 18.0, accel=-1.0, y=0.5)
     tr = Traffic((veh,), (path,), road)
@@ -85,7 +85,7 @@ def test_stepwise_api_reproduces_simulate(basis):
 
 
 def test_fixed_point_iteration_agrees_with_newton(basis):
-    veh = V.half_car_massless(2e4, 5e4, 4e5, 4e5, 2.0, 2.0, 1e4, 1e4)
+    veh = vm.half_car_massless(2e4, 5e4, 4e5, 4e5, 2.0, 2.0, 1e4, 1e4)
     path = entering_path(veh.contact_x, 20.0)
     tr = Traffic((veh,), (path,), iso8608_profile("C", -10, 40, seed=2))
     dur = crossing_duration(path, veh.contact_x, L)
@@ -97,14 +97,14 @@ def test_fixed_point_iteration_agrees_with_newton(basis):
 
 
 def test_non_convergence_is_reported(basis):
-    veh = V.sprung_mass(2e3, 1e6)
+    veh = vm.sprung_mass(2e3, 1e6)
     tr = Traffic((veh,), (entering_path(veh.contact_x, 20.0),))
     res = simulate(basis, tr, 1e-3, 0.5, method="fixed_point", max_iter=2, relax=0.05)
     assert not res.converged and res.iteration_stats()["not_converged_steps"] > 0
 
 
 def test_divergence_raises_with_the_step(basis):
-    veh = V.sprung_mass(1.0, 1e7)  # k Δt²/(6m) > 1: the unrelaxed partitioned iteration diverges
+    veh = vm.sprung_mass(1.0, 1e7)  # k Δt²/(6m) > 1: the unrelaxed partitioned iteration diverges
     tr = Traffic((veh,), (entering_path(veh.contact_x, 20.0),))
     with pytest.raises(FloatingPointError, match="at step"):
         simulate(basis, tr, 1e-3, 0.5, method="fixed_point", max_iter=5, relax=1.0)
@@ -115,7 +115,7 @@ def test_rigid_ground_base_excitation_matches_ode(basis):
     m, k, c, v = 500.0, 2e5, 3e3, 12.0
     xs = np.linspace(-400, -1, 4000)
     road = profile_from_samples(xs, 0.01 * np.sin(2 * np.pi * xs / 7.0))
-    veh = V.sprung_mass(m, k, c)
+    veh = vm.sprung_mass(m, k, c)
     res = simulate(basis, Traffic((veh,), (VehiclePath(-390.0, v),), road), 1e-3, 5.0)
     assert not res.on_deck.any() and np.all(res.xi == 0)
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from vbi_twin.model import vehicles as V
+from vbi_twin.model import vehicles as vm
 from vbi_twin.model.beam import Section, build_beam, static_influence_lines
 from vbi_twin.model.coupling import Traffic, simulate
 from vbi_twin.model.kinematics import crossing_duration, entering_path
@@ -66,7 +66,7 @@ def crossing():
     L = 30.0
     beam = build_beam([L], 30, Section.from_poisson(3e10, 0.2, 3.0, 1.5, 2.0, 2500.0, 8.0), ["pinned", "pinned"])
     basis = modal_analysis(beam, 15)
-    veh = V.moving_forces([2e5])
+    veh = vm.moving_forces([2e5])
     path = entering_path(veh.contact_x, 25.0)
     res = simulate(basis, Traffic((veh,), (path,)), 2e-3, crossing_duration(path, veh.contact_x, L))
     return beam, basis, res, L

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from vbi_twin.model import vehicles as V
+from vbi_twin.model import vehicles as vm
 from vbi_twin.model.beam import Section, build_beam, static_influence_lines
 from vbi_twin.model.coupling import Traffic, simulate
 from vbi_twin.model.kinematics import crossing_duration, entering_path
@@ -44,7 +44,7 @@ def fryba_midspan(P: float, v: float, t: np.ndarray, n_terms: int = 200) -> np.n
 
 def moving_force_peak(basis, alpha: float, dt: float, P: float = 1000.0):
     v = alpha * OMEGA1 * L / np.pi
-    veh = V.moving_forces([P])
+    veh = vm.moving_forces([P])
     path = entering_path(veh.contact_x, v)
     res = simulate(basis, Traffic((veh,), (path,)), dt, crossing_duration(path, veh.contact_x, L))
     peak = refined_peak_abs(res.t, res.displacement(L / 2)[:, 0], res.velocity(L / 2)[:, 0])
@@ -92,7 +92,7 @@ TAB3_CASE2_REF = [1.173, 1.342, 1.535, 1.616, 1.601, 1.550]  # reference [29] co
 def half_vehicle_daf(beam, speed, damped):
     basis = modal_analysis(beam, 10, Damping.rayleigh(0.02, 0.05) if damped else Damping.none())
     c = (88.68, 78.41) if damped else (0.0, 0.0)
-    veh = V.half_car_massless(4.4025, 0.56825, 2.164e6, 1.803e6, 0.348, 0.371, c[0], c[1], gravity=9.8)
+    veh = vm.half_car_massless(4.4025, 0.56825, 2.164e6, 1.803e6, 0.348, 0.371, c[0], c[1], gravity=9.8)
     path = entering_path(veh.contact_x, speed)
     res = simulate(basis, Traffic((veh,), (path,)), 1e-5, crossing_duration(path, veh.contact_x, L))
     return point_response(res, static_influence_lines(beam, [L / 2]), [L / 2]).daf[0]
@@ -116,7 +116,7 @@ def test_sprung_mass_matches_solve_ivp(beam):
     k = m_v * (0.6 * OMEGA1) ** 2
     c = 2 * 0.1 * np.sqrt(k * m_v)
     g = 9.81
-    veh = V.sprung_mass(m_v, k, c, gravity=g)
+    veh = vm.sprung_mass(m_v, k, c, gravity=g)
     v = 0.2 * OMEGA1 * L / np.pi
     path = entering_path(veh.contact_x, v)
     dur = crossing_duration(path, veh.contact_x, L)
