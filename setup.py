@@ -15,9 +15,8 @@ setup(
         ('share/' + package_name, ['package.xml']),
         ('share/' + package_name + '/config', glob('config/*.yaml') + glob('config/*.csv')),
         ('share/' + package_name + '/config/modes', glob('config/modes/*')),
+        ('share/' + package_name + '/data/lab_beam_synthetic_128hz', glob('data/lab_beam_synthetic_128hz/*')),
     ],
-    package_data={package_name: ['data/*', 'data/**/*']},
-    include_package_data=True,
     install_requires=[
         'setuptools',
         'numpy>=1.26',

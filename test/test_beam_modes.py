@@ -474,3 +474,20 @@ def test_values_accept_2d_points_with_broadcast_offsets():
     expect = basis.shapes.values(x.ravel(), np.tile(y, 6))
     np.testing.assert_array_equal(got, expect)
     assert got.shape == (24, 6)
+
+
+def test_compiled_shape_interpolation_matches_sparse_shape_functions():
+    """BeamModeShapes' compiled interpolation uses the same Hermite/linear shape functions as
+    ``shape_function_matrix`` (which the static influence lines use): both must agree to round-off."""
+    from vbi_twin.model.beam import shape_function_matrix
+
+    sec = Section.from_poisson(3e10, 0.2, 2.0, 0.8, 1.1, 2500.0, 6.0)
+    beam = build_beam([12.0, 18.0], [7, 11], sec, ['pinned', 'pinned', 'roller'])
+    shapes = modal_analysis(beam, 8).shapes
+    rng = np.random.default_rng(5)
+    x = rng.uniform(-2.0, 32.0, 500)
+    y = rng.uniform(-3.0, 3.0, 500)
+    flat = shapes.nodal.reshape(-1, shapes.nodal.shape[2])
+    for derivative, fn in ((0, shapes.values), (1, shapes.slopes)):
+        ref = shape_function_matrix(shapes.node_x, x, y, derivative=derivative) @ flat
+        assert np.allclose(fn(x, y), ref, rtol=0, atol=1e-12 * np.abs(ref).max())

@@ -24,14 +24,15 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 import numpy as np
 import scipy.linalg as sla
 import scipy.sparse.linalg as spla
+from numba import njit
 
-from vbi_twin.model.beam import DOFS_PER_NODE, BeamModel, shape_function_matrix
+from vbi_twin.model.beam import DOFS_PER_NODE, BeamModel
 
 __all__ = [
     'BeamModeShapes',
@@ -76,6 +77,36 @@ class ModeShapes(Protocol):
         ...
 
 
+@njit(cache=True)
+def _hermite_interpolate(node_x, nodal, x, y, derivative, out):
+    """out[k] = ordinate (derivative 0) or its ∂/∂x (1) of every mode at (x[k], y[k]): Hermite cubic w
+    from (w, w') and linear θ, w + y·θ; zero off the deck. Same shape functions as
+    ``beam.shape_function_matrix`` (compiled: the ROS bridge node evaluates a few points per step)."""
+    n_el = node_x.size - 1
+    m = nodal.shape[2]
+    for k in range(x.size):
+        xk = x[k]
+        if xk < node_x[0] or xk > node_x[-1]:
+            for r in range(m):
+                out[k, r] = 0.0
+            continue
+        e = min(max(np.searchsorted(node_x, xk, side='right') - 1, 0), n_el - 1)
+        h = node_x[e + 1] - node_x[e]
+        s = (xk - node_x[e]) / h
+        s2 = s * s
+        s3 = s2 * s
+        yk = y[k]
+        if derivative == 0:
+            n0, n1, n2 = 1.0 - 3.0 * s2 + 2.0 * s3, h * (s - 2.0 * s2 + s3), yk * (1.0 - s)
+            n3, n4, n5 = 3.0 * s2 - 2.0 * s3, h * (s3 - s2), yk * s
+        else:
+            n0, n1, n2 = (6.0 * s2 - 6.0 * s) / h, 1.0 - 4.0 * s + 3.0 * s2, -yk / h
+            n3, n4, n5 = (6.0 * s - 6.0 * s2) / h, 3.0 * s2 - 2.0 * s, yk / h
+        for r in range(m):
+            out[k, r] = (n0 * nodal[e, 0, r] + n1 * nodal[e, 1, r] + n2 * nodal[e, 2, r]
+                         + n3 * nodal[e + 1, 0, r] + n4 * nodal[e + 1, 1, r] + n5 * nodal[e + 1, 2, r])
+
+
 @dataclass(frozen=True, eq=False)
 class BeamModeShapes:
     """Hermite-interpolated mode shapes of the FE beam.
@@ -89,13 +120,11 @@ class BeamModeShapes:
     nodal: np.ndarray
     node_width: np.ndarray | None = None
     support_x: np.ndarray | None = None
-    _flat: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        nodal = np.asarray(self.nodal, dtype=float)
+        nodal = np.ascontiguousarray(self.nodal, dtype=float)
         object.__setattr__(self, 'nodal', nodal)
         object.__setattr__(self, 'node_x', np.asarray(self.node_x, dtype=float))
-        object.__setattr__(self, '_flat', np.ascontiguousarray(nodal.reshape(-1, nodal.shape[2])))
 
     @property
     def n_modes(self) -> int:
@@ -108,8 +137,11 @@ class BeamModeShapes:
         return float(self.node_x[-1])
 
     def _interp(self, x: np.ndarray, y: np.ndarray | float, derivative: int) -> np.ndarray:
-        N = shape_function_matrix(self.node_x, x, y, derivative=derivative)
-        return np.asarray(N @ self._flat)
+        x = np.atleast_1d(np.asarray(x, dtype=float))
+        yb = np.ascontiguousarray(np.broadcast_to(np.asarray(y, dtype=float), x.shape).ravel())
+        out = np.empty((x.size, self.nodal.shape[2]))
+        _hermite_interpolate(self.node_x, self.nodal, np.ascontiguousarray(x.ravel()), yb, derivative, out)
+        return out
 
     def values(self, x: np.ndarray, y: np.ndarray | float = 0.0) -> np.ndarray:
         """(n, m) unity-scaled vertical ordinate w + y·θ at points x (m), offsets y (m, broadcastable)."""

@@ -1,0 +1,295 @@
+"""Synthesise lab-beam IMU bags from the twin and compare them back: alignment, filtering, resampling,
+gravity conventions, PSD peaks, storage parity and the command line (real rosbag2 bags throughout)."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vbi_twin.bags import io
+from vbi_twin.bags.compare import CompareOptions, compare_bag
+from vbi_twin.bags.synth import SynthOptions, stamps_ns, synth_bag
+from vbi_twin.bags.twin import load_built, twin_signals
+
+ROOT = Path(__file__).resolve().parent.parent
+LAB = ROOT / 'config' / 'lab_beam.yaml'
+SAMPLE_BAG = ROOT / 'data' / 'lab_beam_synthetic_128hz'
+
+
+@pytest.fixture(scope='module')
+def twin():
+    return twin_signals(LAB)
+
+
+def _metrics(result):
+    return {name: s.to_json() for name, s in result.sensors.items()}
+
+
+def test_twin_against_itself_correlates_with_zero_lag(tmp_path, twin):
+    synth_bag(twin, tmp_path / 'bag', SynthOptions(rate_hz=128.0))
+    result = compare_bag(tmp_path / 'bag', twin)
+    assert result.synthetic
+    assert result.alignment['method'] == 'vehicle_position'
+    assert set(result.sensors) == {'midspan', 'quarter_span'}
+    for s in result.sensors.values():
+        assert s.correlation > 0.99999
+        assert abs(s.lag_s) < 1e-6
+        assert s.nrmse < 1e-3
+        assert s.peak_ratio == pytest.approx(1.0, abs=1e-3)
+        assert s.samples == pytest.approx(twin.duration * 128.0, abs=2)
+    assert result.vehicle is not None and result.vehicle.correlation > 0.99999
+
+
+def test_known_delay_is_recovered_from_position_and_by_cross_correlation(tmp_path, twin):
+    delay = 1.37                                       # s; not a whole number of 128 Hz samples
+    synth_bag(twin, tmp_path / 'pos', SynthOptions(rate_hz=128.0, noise_std=5e-4, seed=3, delay_s=delay))
+    synth_bag(twin, tmp_path / 'xc', SynthOptions(rate_hz=128.0, noise_std=5e-4, seed=3, delay_s=delay,
+                                                  include_vehicle=False))
+    by_position = compare_bag(tmp_path / 'pos', twin)
+    assert by_position.alignment['method'] == 'vehicle_position'
+    injected = delay
+    assert by_position.alignment['lag_s'] == pytest.approx(injected, abs=1e-6)
+    by_xcorr = compare_bag(tmp_path / 'xc', twin)
+    assert by_xcorr.alignment['method'] == 'cross_correlation'
+    for s in by_xcorr.sensors.values():
+        assert s.lag_method == 'cross_correlation'
+        assert s.lag_s == pytest.approx(injected, abs=0.25 / 128)   # a quarter sample
+        assert s.correlation > 0.99
+
+
+def test_noise_rms_error_matches_the_filtered_noise_level(tmp_path, twin):
+    """White noise σ through the 32 Hz low-pass at 128 Hz keeps σ·sqrt(B_noise / 64 Hz), B_noise = 32.8 Hz
+    for a 4th-order Butterworth (noise bandwidth = f_c·(π/2n)/sin(π/2n))."""
+    sigma = 2e-3
+    synth_bag(twin, tmp_path / 'bag', SynthOptions(rate_hz=128.0, noise_std=sigma, seed=11, delay_s=2.0))
+    result = compare_bag(tmp_path / 'bag', twin)
+    n_order = 4
+    bandwidth = 32.0 * (np.pi / (2 * n_order)) / np.sin(np.pi / (2 * n_order))
+    expected = sigma * np.sqrt(bandwidth / 64.0)
+    for s in result.sensors.values():
+        assert s.rms_error == pytest.approx(expected, rel=0.1)      # ≈ 600 samples: ~3 % sampling error
+
+
+@pytest.mark.parametrize('rate', [200.0, 1000.0])
+def test_bag_rate_different_from_twin_rate(tmp_path, twin, rate):
+    assert abs(twin.fs - rate) > 100                  # the twin's own dt is ≈ 1/1549 s
+    synth_bag(twin, tmp_path / 'bag', SynthOptions(rate_hz=rate))
+    result = compare_bag(tmp_path / 'bag', twin)
+    for s in result.sensors.values():
+        assert s.rate_hz == rate
+        assert s.correlation > 0.9999
+
+
+def test_sqlite3_and_mcap_give_identical_comparisons(tmp_path, twin):
+    opts = SynthOptions(rate_hz=128.0, noise_std=1e-3, seed=7, delay_s=0.5)
+    synth_bag(twin, tmp_path / 'a', opts)
+    synth_bag(twin, tmp_path / 'b', SynthOptions(**{**opts.__dict__, 'storage': 'sqlite3'}))
+    ra, rb = compare_bag(tmp_path / 'a', twin), compare_bag(tmp_path / 'b', twin)
+    assert (ra.storage, rb.storage) == ('mcap', 'sqlite3')
+    ja, jb = ra.to_json(), rb.to_json()
+    for key in ('bag', 'storage'):
+        ja.pop(key)
+        jb.pop(key)
+    assert json.dumps(ja, sort_keys=True) == json.dumps(jb, sort_keys=True)
+
+
+def _custom_imu_bag(path, twin, z_of, rate=128.0, delay_s=1.0):
+    """A bag whose bridge IMUs read z_of(a) (a = twin deck acceleration at the bag rate, up)."""
+    from vbi_twin.bags.dsp import resample_uniform
+    with io.BagRecorder(path, 'mcap') as rec:
+        for name, values in twin.sensors.items():
+            a = np.concatenate([np.zeros(int(delay_s * rate)), resample_uniform(values, twin.fs, rate)])
+            acc = np.zeros((a.size, 3))
+            acc[:, 2] = z_of(a)
+            stamps = stamps_ns(a.size, rate)
+            rec.write_many(io.imu_topic(name), io.IMU_TYPE, stamps, io.encode_imu_batch(stamps, acc, name))
+
+
+@pytest.mark.parametrize(('label', 'z_of', 'convention'), [
+    ('rep145', lambda a: a + 9.80665 + 0.03, 'REP 145'),          # +g at rest, with a 0.03 m/s² bias
+    ('z_down', lambda a: -(a + 9.80665), 'z down'),                # IMU mounted upside down
+    ('no_gravity', lambda a: a, 'gravity already removed'),
+])
+def test_gravity_and_sign_conventions(tmp_path, twin, label, z_of, convention):
+    _custom_imu_bag(tmp_path / label, twin, z_of)
+    result = compare_bag(tmp_path / label, twin)
+    for s in result.sensors.values():
+        assert convention in s.gravity_convention
+        assert s.correlation > 0.9999                 # sign right: +1, not -1
+        assert s.lag_s == pytest.approx(1.0, abs=0.25 / 128)
+        assert s.nrmse < 0.02                         # bias and g removed
+    if label == 'rep145':
+        assert result.sensors['midspan'].bias == pytest.approx(0.03, abs=1e-3)
+
+
+def test_gravity_level_that_is_not_g_is_a_clear_error(tmp_path, twin):
+    _custom_imu_bag(tmp_path / 'tilted', twin, lambda a: a + 5.0)
+    with pytest.raises(io.BagError, match='neither \\+g, -g nor 0'):
+        compare_bag(tmp_path / 'tilted', twin)
+    forced = compare_bag(tmp_path / 'tilted', twin, CompareOptions(gravity='none'))
+    assert forced.sensors['midspan'].correlation > 0.9999     # Pearson ignores the offset
+    assert forced.sensors['midspan'].rms_error == pytest.approx(5.0, rel=1e-3)
+
+
+def test_psd_peaks_find_the_beam_fundamental_and_vehicle_frequency(tmp_path, twin):
+    """Paper Fig. 10: the beam fundamental (4.58 Hz unloaded, lower with the vehicle on the deck) and the
+    vehicle frequency (8.65 Hz on rigid ground) appear in the PSDs."""
+    synth_bag(twin, tmp_path / 'bag', SynthOptions(rate_hz=128.0, noise_std=2e-4, seed=2))
+    result = compare_bag(tmp_path / 'bag', twin)
+    built = load_built(LAB)
+    f1 = float(built.all_modes.frequencies_hz[0])
+    mid = result.sensors['midspan']
+    assert mid.dominant_frequencies_hz[0] == pytest.approx(f1, rel=0.06)
+    assert mid.dominant_frequencies_hz[0] == pytest.approx(mid.twin_dominant_frequencies_hz[0], abs=0.02)
+    f_vehicle = float(built.traffic.vehicles[0].frequencies_hz()[0])
+    assert f_vehicle == pytest.approx(8.65, abs=0.1)
+    vehicle_peaks = result.vehicle.dominant_frequencies_hz
+    assert any(abs(f - f_vehicle) < 0.05 * f_vehicle for f in vehicle_peaks)
+    assert any(abs(f - f1) < 0.06 * f1 for f in vehicle_peaks)
+
+
+def test_bag_without_imu_topics_lists_what_it_has(tmp_path, twin):
+    with io.BagRecorder(tmp_path / 'bag', 'sqlite3') as rec:
+        rec.write('vehicle/position', io.POINT_STAMPED_TYPE, 0, io.encode_point_stamped(0, 0.0))
+        rec.write('camera/info', 'std_msgs/msg/String', 0, io.encode_string('x'))
+    with pytest.raises(io.BagError) as err:
+        compare_bag(tmp_path / 'bag', twin)
+    assert '/bridge/imu/midspan' in str(err.value)
+    assert '/camera/info' in str(err.value) and '/vehicle/position' in str(err.value)
+
+
+def test_truncated_bag_is_compared_on_its_readable_part_when_allowed(tmp_path, twin):
+    synth_bag(twin, tmp_path / 'bag', SynthOptions(rate_hz=1000.0, noise_std=1e-4, seed=4))
+    storage_file = tmp_path / 'bag' / 'bag.mcap'
+    os.truncate(storage_file, int(storage_file.stat().st_size * 0.7))
+    with pytest.raises(io.BagCorruptError):
+        compare_bag(tmp_path / 'bag', twin)
+    result = compare_bag(tmp_path / 'bag', twin, CompareOptions(allow_partial=True))
+    assert result.partial and any('truncated' in w or 'cut short' in w for w in result.warnings)
+    for s in result.sensors.values():
+        assert 0 < s.samples < twin.duration * 1000
+        assert s.correlation > 0.999
+
+
+def test_full_window_covers_the_whole_bag(tmp_path, twin):
+    synth_bag(twin, tmp_path / 'bag', SynthOptions(rate_hz=128.0, delay_s=3.0))
+    result = compare_bag(tmp_path / 'bag', twin, CompareOptions(window='full'))
+    n_bag = io.bag_info(tmp_path / 'bag').topics['/bridge/imu/midspan'].count
+    assert result.sensors['midspan'].samples == n_bag
+    assert result.sensors['midspan'].correlation > 0.9999       # the twin is 0 at rest, like the bag
+
+
+def test_shipped_sample_bag(twin):
+    """data/lab_beam_synthetic_128hz: small, labelled SYNTHETIC, 128 Hz IMUs at 1/4 and 1/2 span."""
+    size = sum(p.stat().st_size for p in SAMPLE_BAG.iterdir())
+    assert size < 2 * 2**20
+    info = io.bag_info(SAMPLE_BAG)
+    assert info.synthetic and info.custom_data[io.SYNTHETIC_KEY] == 'true'
+    assert {'/bridge/imu/quarter_span', '/bridge/imu/midspan', '/vehicle/position', '/vehicle/imu',
+            '/synthetic'} <= set(info.topics)
+    (label,) = list(io.iter_raw(SAMPLE_BAG, ['synthetic']))
+    assert io.decode_string(label.data).startswith('SYNTHETIC')
+    first = next(io.iter_raw(SAMPLE_BAG, ['bridge/imu/midspan']))
+    assert io.TYPESTORE.deserialize_cdr(first.data, io.IMU_TYPE).header.frame_id.endswith('_synthetic')
+    block = io.read_imu(SAMPLE_BAG, 'bridge/imu/midspan')
+    assert np.all(np.diff(block.stamp_ns) == 7_812_500)            # 128 Hz, integer ns
+    assert np.median(block.linear_acceleration[:128, 2]) == pytest.approx(9.80665, abs=5e-3)   # REP 145
+    assert twin.sensor_positions['quarter_span'][0] == pytest.approx(2.16 / 4)
+    result = compare_bag(SAMPLE_BAG, twin)
+    assert result.alignment['lag_s'] == pytest.approx(1.0, abs=1e-6)
+    assert all(s.correlation > 0.98 for s in result.sensors.values())
+
+
+# ------------------------------------------------------------------------------------------------
+# command line (the handlers registered into vbi-twin)
+
+def _main(argv):
+    from vbi_twin.cli import main
+    return main(argv)
+
+
+def test_cli_synth_and_compare_json(tmp_path, capsys):
+    out = tmp_path / 'bag'
+    assert _main(['bag', 'synth', str(LAB), '--out', str(out), '--storage', 'sqlite3', '--rate', '128',
+                  '--noise', '0.001', '--seed', '5', '--delay', '0.5', '--json']) == 0
+    synth = json.loads(capsys.readouterr().out)
+    assert synth['synthetic'] and synth['storage'] == 'sqlite3'
+    png = tmp_path / 'cmp.png'
+    assert _main(['bag', 'compare', str(out), '--scenario', str(LAB), '--json', '--plot', str(png)]) == 0
+    captured = capsys.readouterr()
+    data = json.loads(captured.out)                 # exactly one JSON object on stdout
+    assert captured.out.count('\n') == 1
+    for name in ('midspan', 'quarter_span'):
+        entry = data['sensors'][name]
+        for key in ('correlation', 'rms_error', 'nrmse', 'peak_ratio', 'lag_s', 'dominant_frequencies_hz',
+                    'twin_dominant_frequencies_hz'):
+            assert key in entry
+        assert entry['lag_s'] == pytest.approx(0.5, abs=1e-6)
+    assert png.stat().st_size > 10_000
+    assert _main(['bag', 'synth', str(LAB), '--out', str(out)]) == 2          # exists, no --overwrite
+
+
+def test_cli_bad_input_exit_codes(tmp_path, capsys):
+    assert _main(['bag', 'compare', str(tmp_path / 'missing'), '--scenario', str(LAB), '--json']) == 2
+    captured = capsys.readouterr()
+    assert captured.out == '' and 'does not exist' in captured.err
+    assert _main(['bag', 'compare', str(SAMPLE_BAG), '--scenario', str(LAB), '--lowpass', '70']) == 2
+    assert 'lowpass 70 Hz' in capsys.readouterr().err
+    damaged = tmp_path / 'damaged'
+    damaged.mkdir()
+    data = (SAMPLE_BAG / 'lab_beam_synthetic_128hz.mcap').read_bytes()
+    (damaged / 'damaged.mcap').write_bytes(data[:len(data) // 2])
+    assert _main(['bag', 'compare', str(damaged), '--scenario', str(LAB)]) == 2
+    assert '--allow-partial' in capsys.readouterr().err
+    assert _main(['bag', 'compare', str(damaged), '--scenario', str(LAB), '--allow-partial', '--json']) == 0
+    assert json.loads(capsys.readouterr().out)['partial'] is True
+    assert _main(['bag', 'info', str(SAMPLE_BAG), '--json']) == 0
+    assert json.loads(capsys.readouterr().out)['synthetic'] is True
+
+
+def test_header_stamps_on_another_clock_than_log_time(tmp_path, twin):
+    """A recorded bag: log times in epoch ns with 5 ms latency, header stamps from the IMU's own clock,
+    another topic 3 s before the IMUs start. The comparison uses header stamps throughout."""
+    from vbi_twin.bags.dsp import UniformSignal, antialias
+    rate, delay, epoch = 128.0, 0.75, 1_700_000_000 * 10**9
+    n = int((twin.duration + delay) * rate) + 1
+    with io.BagRecorder(tmp_path / 'bag', 'sqlite3') as rec:
+        rec.write('camera/status', 'std_msgs/msg/String', epoch - 3 * 10**9, io.encode_string('on'))
+        for name, values in twin.sensors.items():
+            a = UniformSignal(antialias(values, twin.fs, rate), twin.fs)(np.arange(n) / rate - delay)
+            acc = np.zeros((n, 3))
+            acc[:, 2] = a + twin.gravity
+            header = stamps_ns(n, rate, start_ns=42 * 10**9)          # device clock
+            rec.write_many(io.imu_topic(name), io.IMU_TYPE, header + (epoch - 42 * 10**9) + 5_000_000,
+                           io.encode_imu_batch(header, acc, name))
+    result = compare_bag(tmp_path / 'bag', twin)
+    for s in result.sensors.values():
+        assert s.lag_s == pytest.approx(delay, abs=0.25 / rate)
+        assert s.correlation > 0.9999
+        assert s.samples == pytest.approx(twin.duration * rate, abs=2)
+
+
+def test_shipped_sample_bag_is_reproduced_by_its_documented_command(tmp_path, twin):
+    """If this fails after a change to config/lab_beam.yaml or the engine, regenerate the bag with
+    vbi_twin.bags.commands.SAMPLE_BAG_COMMAND (docs/bags.md)."""
+    from vbi_twin.bags.commands import SAMPLE_BAG_COMMAND
+    assert '--rate 128 --noise 0.001 --seed 1 --delay 1 --storage mcap' in SAMPLE_BAG_COMMAND
+    synth_bag(twin, tmp_path / 'again', SynthOptions(rate_hz=128.0, noise_std=0.001, seed=1, delay_s=1.0))
+    for topic in ('bridge/imu/midspan', 'bridge/imu/quarter_span', 'vehicle/imu'):
+        shipped, again = io.read_imu(SAMPLE_BAG, topic), io.read_imu(tmp_path / 'again', topic)
+        np.testing.assert_array_equal(shipped.stamp_ns, again.stamp_ns)
+        np.testing.assert_allclose(shipped.linear_acceleration, again.linear_acceleration, rtol=0, atol=1e-6,
+                                   err_msg=f'{topic}: stale sample bag; regenerate: {SAMPLE_BAG_COMMAND}')
+
+
+def test_demo_helper_writes_plot_and_json(tmp_path):
+    from vbi_twin.bags.commands import demo, sample_bag_path
+    assert sample_bag_path() == SAMPLE_BAG
+    data = demo(tmp_path, LAB)
+    assert json.loads((tmp_path / 'bag_compare.json').read_text()) == data
+    assert (tmp_path / 'bag_compare.png').stat().st_size > 10_000
+    assert data['sensors']['midspan']['lag_s'] == pytest.approx(1.0, abs=1e-6)

@@ -1,0 +1,350 @@
+"""``vbi-twin bag synth | compare | info`` and ``vbi-twin calibrate`` (registered by vbi_twin.cli).
+
+Exit codes: 0 ok, 2 bad input (scenario, options, bag), 1 runtime failure. ``--json`` prints exactly one
+JSON object on stdout; logs go to stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+from . import io
+
+SAMPLE_BAG_COMMAND = ('vbi-twin bag synth config/lab_beam.yaml --out data/lab_beam_synthetic_128hz '
+                      '--rate 128 --noise 0.001 --seed 1 --delay 1 --storage mcap --overwrite')
+
+
+def sample_bag_path() -> Path:
+    """The shipped synthetic sample bag: ``data/`` of the source tree, else ``share/vbi_twin/data``."""
+    name = 'lab_beam_synthetic_128hz'
+    source = Path(__file__).resolve().parents[2] / 'data' / name
+    if (source / 'metadata.yaml').is_file():
+        return source
+    return Path(sys.prefix) / 'share' / 'vbi_twin' / 'data' / name
+
+
+def demo(out_dir: str | Path, scenario: str | Path) -> dict[str, Any]:
+    """Compare the sample bag with the twin of ``scenario`` (config/lab_beam.yaml); writes
+    ``bag_compare.png`` and ``bag_compare.json`` in ``out_dir``; returns the comparison JSON."""
+    import json
+    import os
+    import tempfile
+
+    from .compare import compare_bag
+    from .plot import plot_comparison
+    from .twin import twin_signals
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    result = compare_bag(sample_bag_path(), twin_signals(scenario))
+    plot_comparison(result, out / 'bag_compare.png')
+    data = result.to_json()
+    fd, tmp = tempfile.mkstemp(prefix='.bag_compare.', suffix='.json', dir=out)
+    with os.fdopen(fd, 'w') as f:
+        json.dump(data, f, indent=1)
+    os.replace(tmp, out / 'bag_compare.json')
+    return data
+
+
+def _log(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+def _print_json(obj: dict[str, Any]) -> None:
+    from vbi_twin.cli import print_json
+    print_json(obj)
+
+
+def _bad_input(exc: BaseException) -> int:
+    _log(f'error: {exc}')
+    return 2
+
+
+def _positive_float(name: str):
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f'{name}: not a number: {text!r}') from None
+        if not (math.isfinite(value) and value > 0):
+            raise argparse.ArgumentTypeError(f'{name}: must be > 0, got {text}')
+        return value
+    return parse
+
+
+def _non_negative_float(name: str):
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f'{name}: not a number: {text!r}') from None
+        if not (math.isfinite(value) and value >= 0):
+            raise argparse.ArgumentTypeError(f'{name}: must be ≥ 0, got {text}')
+        return value
+    return parse
+
+
+def _optional_hz(name: str):
+    def parse(text: str) -> float | None:
+        if text.lower() in ('none', 'off', '0'):
+            return None
+        return _positive_float(name)(text)
+    return parse
+
+
+def _add_common(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument('--set', dest='overrides', action='append', default=[], metavar='KEY=VALUE',
+                        help='override a scenario field (repeatable), e.g. --set vehicles.0.speed=0.4')
+    parser.add_argument('--json', action='store_true', help='print one JSON object on stdout')
+
+
+def register(subparsers: Any) -> None:
+    """Add ``bag`` (synth, compare, info) and ``calibrate`` to the vbi-twin command."""
+    bag = subparsers.add_parser('bag', help='IMU rosbag2 bags: synthesise, compare with the twin, inspect')
+    bag_sub = bag.add_subparsers(dest='bag_command', metavar='BAG_COMMAND')
+    bag_sub.required = True
+
+    p = bag_sub.add_parser('synth', help='write a synthetic (labelled) IMU bag from a scenario crossing',
+                           description='Simulate SCENARIO and write its virtual IMUs (bridge/imu/<sensor>), '
+                                       'vehicle/position and vehicle/imu to a rosbag2, labelled SYNTHETIC. '
+                                       f'The shipped sample bag is made with: {SAMPLE_BAG_COMMAND}')
+    p.add_argument('scenario', metavar='SCENARIO', help='scenario YAML file')
+    p.add_argument('--out', required=True, metavar='DIR', help='bag directory to create')
+    p.add_argument('--speed', type=_positive_float('--speed'), help='vehicle speed, m/s (default: scenario)')
+    p.add_argument('--storage', choices=io.STORAGES, default='mcap', help='rosbag2 storage (default mcap)')
+    p.add_argument('--rate', type=_positive_float('--rate'), default=128.0, metavar='HZ',
+                   help='sample rate of every topic, Hz (default 128, as the paper\'s IMUs)')
+    p.add_argument('--noise', type=_non_negative_float('--noise'), default=0.0, metavar='STD',
+                   help='white noise std on each IMU linear acceleration, m/s² (default 0)')
+    p.add_argument('--seed', type=int, default=0, help='noise seed (default 0)')
+    p.add_argument('--band', type=_positive_float('--band'), default=None, metavar='HZ',
+                   help='sensor band limit: zero-phase low-pass of signal + noise, Hz (< rate/2)')
+    p.add_argument('--delay', type=_non_negative_float('--delay'), default=0.0, metavar='S',
+                   help='rest time before the vehicle enters, s (default 0)')
+    p.add_argument('--tail', type=_non_negative_float('--tail'), default=0.0, metavar='S',
+                   help='simulate S seconds more after the scenario\'s duration (free vibration)')
+    p.add_argument('--no-vehicle', action='store_true', help='omit vehicle/position and vehicle/imu')
+    p.add_argument('--overwrite', action='store_true', help='replace DIR if it exists')
+    _add_common(p)
+    p.set_defaults(func=_synth)
+
+    p = bag_sub.add_parser('compare', help='compare a recorded IMU bag with the twin (streaming)',
+                           description='Align, filter, resample and compare each bridge/imu/<sensor> of BAG '
+                                       'with the twin of SCENARIO; see docs/bags.md.')
+    p.add_argument('bag', metavar='BAG', help='rosbag2 directory (or .mcap / .db3 file)')
+    p.add_argument('--scenario', required=True, metavar='SCENARIO', help='scenario YAML file')
+    p.add_argument('--speed', type=_positive_float('--speed'), help='vehicle speed, m/s (default: scenario)')
+    p.add_argument('--plot', metavar='PNG', help='write time-history and PSD overlays per sensor')
+    p.add_argument('--lowpass', type=_optional_hz('--lowpass'), default=32.0, metavar='HZ',
+                   help='low-pass applied to both signals, Hz (default 32, the paper\'s; "none" disables)')
+    p.add_argument('--highpass', type=_optional_hz('--highpass'), default=None, metavar='HZ',
+                   help='high-pass edge of a band, Hz (default none)')
+    p.add_argument('--gravity', choices=('auto', 'scenario', 'none'), default='auto',
+                   help='gravity/sign handling of the bag z axis (default auto; docs/bags.md)')
+    p.add_argument('--window', choices=('twin', 'full'), default='twin',
+                   help='compare over the twin crossing (default) or the whole bag (twin 0 outside)')
+    p.add_argument('--align', choices=('auto', 'position', 'xcorr', 'none'), default='auto',
+                   help='time alignment: vehicle/position if present else cross-correlation (default auto)')
+    p.add_argument('--sensor', dest='sensors', action='append', default=None, metavar='NAME',
+                   help='compare only this sensor (repeatable)')
+    p.add_argument('--psd-segment', type=_positive_float('--psd-segment'), default=8.0, metavar='S',
+                   help='Welch segment length, s (default 8, or the window if shorter)')
+    p.add_argument('--allow-partial', action='store_true',
+                   help='compare the readable part of a truncated or corrupted bag')
+    _add_common(p)
+    p.set_defaults(func=_compare)
+
+    p = bag_sub.add_parser('info', help='topics, counts, time span and labels of a bag')
+    p.add_argument('bag', metavar='BAG')
+    p.add_argument('--json', action='store_true', help='print one JSON object on stdout')
+    p.set_defaults(func=_info)
+
+    p = subparsers.add_parser('calibrate', help='fit beam parameters to measured natural frequencies',
+                              description='Bounded least squares (log-parametrised k_rot) of support '
+                                          'rotational stiffness, E scale and/or added mass to measured '
+                                          'frequencies, given or identified from a bag; docs/bags.md.')
+    p.add_argument('scenario', metavar='SCENARIO', help='scenario YAML file (bridge type beam)')
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument('--frequencies', metavar='F1,F2,...', help='measured natural frequencies, Hz, ascending')
+    src.add_argument('--bag', metavar='BAG', help='identify the frequencies from a bag\'s IMU PSD peaks')
+    p.add_argument('--params', default='k_rot', metavar='P1,P2',
+                   help='parameters to fit, from k_rot,e_scale,added_mass (default k_rot)')
+    p.add_argument('--match', choices=('mac', 'order'), default='mac',
+                   help='pair measured and model modes by MAC with the initial bending modes, or by order')
+    p.add_argument('--modes', type=int, default=3, metavar='N',
+                   help='with --bag: number of bending modes to identify (default 3)')
+    p.add_argument('--free-vibration', action='store_true',
+                   help='with --bag: use only the record after the vehicle has left the deck (needs '
+                        'vehicle/position), so the PSD holds the unloaded bridge\'s frequencies')
+    p.add_argument('--out', metavar='NEW.yaml', help='write the scenario with the fitted fields (atomic)')
+    _add_common(p)
+    p.set_defaults(func=_calibrate)
+
+
+# ------------------------------------------------------------------------------------------------
+
+def _synth(args: argparse.Namespace) -> int:
+    from vbi_twin.scenario import ScenarioError
+
+    from .synth import SynthOptions, synth_bag
+    from .twin import twin_signals
+    opts = SynthOptions(rate_hz=args.rate, noise_std=args.noise, seed=args.seed, band_hz=args.band,
+                        delay_s=args.delay, include_vehicle=not args.no_vehicle, storage=args.storage,
+                        speed=args.speed)
+    try:
+        opts.validate()
+        out = Path(args.out)
+        if out.exists() and not args.overwrite:
+            raise io.BagError(f'--out {out}: exists; choose another directory or pass --overwrite')
+        _log(f'simulating {args.scenario} ...')
+        signals = twin_signals(args.scenario, args.speed, args.overrides, tail_s=args.tail)
+        report = synth_bag(signals, out, opts, overwrite=args.overwrite)
+    except (ValueError, io.BagError, ScenarioError) as exc:
+        return _bad_input(exc)
+    _log(f'wrote SYNTHETIC bag {report.path} ({report.storage}, {report.rate_hz:g} Hz, '
+         f'{report.duration_s:.3f} s, topics: {", ".join(sorted(report.topics))})')
+    if args.json:
+        _print_json({'bag': report.path, 'storage': report.storage, 'rate_hz': report.rate_hz,
+                     'duration_s': report.duration_s, 'topics': report.topics, 'synthetic': True})
+    return 0
+
+
+def _compare(args: argparse.Namespace) -> int:
+    from vbi_twin.scenario import ScenarioError
+
+    from .compare import CompareOptions, compare_bag
+    from .twin import twin_signals
+    opts = CompareOptions(lowpass_hz=args.lowpass, highpass_hz=args.highpass, gravity=args.gravity,
+                          window=args.window, align=args.align, psd_segment_s=args.psd_segment,
+                          sensors=tuple(args.sensors) if args.sensors else None, allow_partial=args.allow_partial)
+    logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format='warning: %(message)s')
+    try:
+        opts.validate()
+        info = io.bag_info(args.bag)               # a missing / damaged bag fails before simulating
+        if info.warnings and not args.allow_partial:
+            raise io.BagCorruptError(f'bag {args.bag!r} is damaged: {"; ".join(info.warnings)}')
+        _log(f'simulating {args.scenario} ...')
+        signals = twin_signals(args.scenario, args.speed, args.overrides)
+        result = compare_bag(args.bag, signals, opts)
+    except io.BagCorruptError as exc:
+        hint = '' if args.allow_partial else ' (rerun with --allow-partial to compare the readable part)'
+        return _bad_input(f'{exc}{hint}')
+    except (ValueError, io.BagError, ScenarioError) as exc:
+        return _bad_input(exc)
+    for w in result.warnings:
+        _log(f'warning: {w}')
+    rows = list(result.sensors.values()) + ([result.vehicle] if result.vehicle is not None else [])
+    for s in rows:
+        peaks = ', '.join(f'{f:.2f}' for f in s.dominant_frequencies_hz[:3])
+        twin_peaks = ', '.join(f'{f:.2f}' for f in s.twin_dominant_frequencies_hz[:3])
+        _log(f'{s.name:>14}: r = {s.correlation:.4f}  rms = {s.rms_error:.3e} m/s²  nrmse = {s.nrmse:.3f}  '
+             f'peak ratio = {s.peak_ratio:.3f}  lag = {s.lag_s:.4f} s ({s.lag_method})  '
+             f'peaks bag [{peaks}] twin [{twin_peaks}] Hz')
+    if args.plot:
+        from .plot import plot_comparison
+        _log(f'plot: {plot_comparison(result, args.plot)}')
+    if args.json:
+        _print_json(result.to_json())
+    return 0
+
+
+def _info(args: argparse.Namespace) -> int:
+    try:
+        info = io.bag_info(args.bag)
+    except io.BagError as exc:
+        return _bad_input(exc)
+    data = {'bag': str(info.path), 'storage': info.storage, 'synthetic': info.synthetic,
+            'start_ns': info.start_ns, 'end_ns': info.end_ns, 'duration_s': info.duration_s,
+            'message_count': info.message_count,
+            'topics': {t: {'type': i.msgtype, 'count': i.count} for t, i in sorted(info.topics.items())},
+            'custom_data': info.custom_data, 'warnings': list(info.warnings)}
+    for w in info.warnings:
+        _log(f'warning: {w}')
+    if args.json:
+        _print_json(data)
+    else:
+        label = ' SYNTHETIC' if info.synthetic else ''
+        print(f'{info.path} ({info.storage}{label}): {info.message_count} messages, {info.duration_s:.3f} s')
+        for topic, i in sorted(info.topics.items()):
+            print(f'  {topic}  {i.msgtype}  {i.count}')
+    return 0
+
+
+def _parse_frequencies(text: str) -> list[float]:
+    try:
+        return [float(x) for x in text.replace(' ', '').split(',') if x]
+    except ValueError:
+        raise ValueError(f'--frequencies: must be numbers separated by commas (Hz), got {text!r}') from None
+
+
+def _off_deck_position(mapping: dict[str, Any], base_dir: Path) -> float:
+    """Reference position (m) of vehicle 0 when its rearmost contact leaves the deck."""
+    from vbi_twin.scenario import build, scenario_from_mapping
+    built = build(scenario_from_mapping(mapping, base_dir))
+    vehicle = built.traffic.vehicles[0]
+    return float(built.deck_length - min(vehicle.contact_x))
+
+
+def _calibrate(args: argparse.Namespace) -> int:
+    from vbi_twin.scenario import ScenarioError, apply_overrides, read_mapping, write_scenario
+
+    from .calibrate import CalibrationError, apply_params, bag_frequencies, calibrate, model_modes
+    try:
+        path = Path(args.scenario)
+        original = read_mapping(path)
+        mapping = apply_overrides(original, args.overrides)
+        base_dir = path.resolve().parent
+        if args.frequencies is not None:
+            targets = _parse_frequencies(args.frequencies)
+            numbers = None
+            source = 'given'
+        else:
+            if not 1 <= args.modes <= 20:
+                raise CalibrationError('--modes', f'must be in [1, 20], got {args.modes}')
+            modes = model_modes(mapping, base_dir, 3 * args.modes + 8)
+            bending = [f for f, k in zip(modes.frequencies_hz, modes.kinds, strict=True) if k == 'bending']
+            if io.bag_info(args.bag).synthetic:
+                _log(f'warning: {args.bag} is a SYNTHETIC bag: this calibrates the model to a simulation, '
+                     'not to measurements')
+            after = _off_deck_position(mapping, base_dir) if args.free_vibration else None
+            matched, peaks = bag_frequencies(args.bag, bending[:args.modes], after_position_m=after)
+            _log(f'bag PSD peaks: {", ".join(f"{f:.3f}" for f in peaks)} Hz')
+            numbers = [i for i, f in enumerate(matched) if f is not None]
+            targets = [float(matched[i]) for i in numbers]
+            if len(numbers) < len(matched):
+                missing = [i + 1 for i, f in enumerate(matched) if f is None]
+                _log(f'warning: no bag peak within 25 % of model bending mode(s) {missing}; fitting '
+                     f'{len(targets)} frequencies')
+            if not targets:
+                raise CalibrationError('--bag', 'no PSD peak near any model bending frequency')
+            source = f'bag {args.bag}' + (' (free vibration)' if args.free_vibration else '')
+        params = [p for p in args.params.split(',') if p.strip()]
+        result = calibrate(mapping, base_dir, targets, params, match=args.match, mode_numbers=numbers)
+    except (ValueError, io.BagError, ScenarioError, CalibrationError) as exc:
+        return _bad_input(exc)
+    for w in result.warnings:
+        _log(f'warning: {w}')
+    _log(f'targets ({source}): {", ".join(f"{f:.3f}" for f in result.targets_hz)} Hz')
+    _log('fitted: ' + ', '.join(f'{k} = {v:.6g}' for k, v in result.fitted.items())
+         + '  (initial: ' + ', '.join(f'{k} = {v:.6g}' for k, v in result.initial.items()) + ')')
+    for i, t in enumerate(result.targets_hz):
+        _log(f'  bending mode {result.bending_modes[i] + 1}: target {t:8.3f} Hz  before {result.before_hz[i]:8.3f} Hz '
+             f'({result.errors_before_pct[i]:+.2f} %)  after {result.after_hz[i]:8.3f} Hz '
+             f'({result.errors_after_pct[i]:+.2f} %)  MAC {result.mac_after[i]:.4f}')
+    data = result.to_json()
+    data['source'] = source
+    if args.out:
+        try:
+            written = write_scenario(apply_params(original, result.fitted), args.out)
+        except OSError as exc:
+            _log(f'error: --out {args.out}: {exc}')
+            return 1
+        _log(f'wrote {written} (fitted fields only; --set overrides are not written)')
+        data['out'] = str(written)
+    if args.json:
+        _print_json(data)
+    return 0

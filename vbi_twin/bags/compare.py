@@ -1,0 +1,540 @@
+"""Compare a recorded (or synthetic) IMU bag with the twin, streaming, in bounded memory.
+
+Pipeline per sensor ``bridge/imu/<name>`` (docs/bags.md):
+
+1. **Gravity and sign.** A REP-145 IMU reads ``+g`` on z at rest. ``gravity='auto'`` takes the median
+   of z over the bag's first second: near +g → subtract it (removes g and the sensor bias); near -g →
+   the sensor's z points down, the sign is flipped; near 0 → gravity was already removed. ``'scenario'``
+   subtracts exactly the scenario's g; ``'none'`` nothing. The twin's deck acceleration is upward,
+   without gravity.
+2. **Time base and resampling.** Header stamps (log time if a stamp is 0), relative to the first IMU
+   stamp of the bag, are interpolated onto a uniform grid at the sensor's own rate (median stamp
+   spacing); the twin (any dt) is anti-aliased for that rate and evaluated on the same grid by cubic
+   interpolation.
+3. **Alignment.** ``lag_s`` is the bag time of the twin's t = 0: from ``vehicle/position`` when present
+   (median of t_bag − t_twin(x) over the first crossing), otherwise from the peak of the normalised
+   cross-correlation of the filtered signals over the whole bag.
+4. **Filtering.** The paper's 32 Hz low-pass (Butterworth, order 4, causal, state carried across
+   blocks) or a configured band, applied identically to both signals (same delay on both).
+5. **Metrics** over the window where the twin is defined (``window='twin'``) or the whole bag
+   (``'full'``, the twin being 0 outside its crossing): correlation, rms_error, nrmse (= rms_error /
+   rms(twin)), peak_ratio (= max|bag| / max|twin|), and Welch-PSD peaks of both signals.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import io
+from .dsp import (
+    PAPER_LOWPASS_HZ,
+    PairStatistics,
+    StreamFilter,
+    StreamingWelch,
+    StreamingXcorr,
+    UniformSignal,
+    antialias,
+    design_band,
+    dominant_frequencies,
+)
+from .twin import TwinSignals
+
+LOG = logging.getLogger(__name__)
+
+GRAVITY_MODES = ('auto', 'scenario', 'none')
+WINDOW_MODES = ('twin', 'full')
+ALIGN_MODES = ('auto', 'position', 'xcorr', 'none')
+_PLOT_POINTS = 4000
+_VEHICLE = 'vehicle'           # channel key of the vehicle IMU (reported beside the bridge sensors)
+
+
+@dataclass(frozen=True)
+class CompareOptions:
+    """Comparison settings.
+
+    lowpass_hz / highpass_hz: filter band applied to both signals (Hz; None disables that edge);
+    gravity: auto | scenario | none; window: twin | full; align: auto | position | xcorr | none;
+    psd_segment_s: Welch segment length (s); max_peaks: peaks reported per PSD; fmin_hz: lowest
+    peak frequency (Hz); sensors: restrict to these names; allow_partial: compare the readable part of
+    a damaged bag; block_size: messages decoded per block; include_vehicle: also compare vehicle/imu
+    with the twin's body bounce acceleration when both exist.
+    """
+
+    lowpass_hz: float | None = PAPER_LOWPASS_HZ
+    highpass_hz: float | None = None
+    filter_order: int = 4
+    gravity: str = 'auto'
+    window: str = 'twin'
+    align: str = 'auto'
+    psd_segment_s: float = 8.0
+    max_peaks: int = 5
+    fmin_hz: float = 0.5
+    sensors: tuple[str, ...] | None = None
+    allow_partial: bool = False
+    block_size: int = 16384
+    include_vehicle: bool = True
+
+    def validate(self) -> None:
+        """Raise ValueError naming the bad field and its allowed values."""
+        if self.gravity not in GRAVITY_MODES:
+            raise ValueError(f'gravity: must be one of {", ".join(GRAVITY_MODES)}, got {self.gravity!r}')
+        if self.window not in WINDOW_MODES:
+            raise ValueError(f'window: must be one of {", ".join(WINDOW_MODES)}, got {self.window!r}')
+        if self.align not in ALIGN_MODES:
+            raise ValueError(f'align: must be one of {", ".join(ALIGN_MODES)}, got {self.align!r}')
+        for name in ('lowpass_hz', 'highpass_hz'):
+            value = getattr(self, name)
+            if value is not None and not (math.isfinite(value) and value > 0):
+                raise ValueError(f'{name.replace("_hz", "")}: must be > 0 Hz, got {value}')
+        if not 1 <= self.filter_order <= 12:
+            raise ValueError(f'filter_order: must be in [1, 12], got {self.filter_order}')
+        if not (math.isfinite(self.psd_segment_s) and self.psd_segment_s > 0):
+            raise ValueError(f'psd_segment: must be > 0 s, got {self.psd_segment_s}')
+        if not 1 <= self.max_peaks <= 50:
+            raise ValueError(f'max_peaks: must be in [1, 50], got {self.max_peaks}')
+        if self.block_size < 16:
+            raise ValueError(f'block_size: must be ≥ 16, got {self.block_size}')
+
+
+@dataclass
+class SensorComparison:
+    """Comparison of one sensor (accelerations in m/s², times in s, frequencies in Hz)."""
+
+    name: str
+    topic: str
+    rate_hz: float
+    samples: int
+    correlation: float
+    rms_error: float
+    nrmse: float
+    peak_ratio: float
+    lag_s: float
+    lag_method: str
+    dominant_frequencies_hz: list[float]
+    twin_dominant_frequencies_hz: list[float]
+    gravity_convention: str
+    rest_level: float
+    bias: float = 0.0
+    xcorr_peak: float | None = None
+    psd_freqs: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
+    psd_bag: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
+    psd_twin: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
+    plot_t: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
+    plot_bag: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
+    plot_twin: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
+
+    def to_json(self) -> dict[str, Any]:
+        """The JSON entry of this sensor (NaN → null)."""
+        return {
+            'topic': self.topic, 'rate_hz': _num(self.rate_hz), 'samples': self.samples,
+            'correlation': _num(self.correlation), 'rms_error': _num(self.rms_error), 'nrmse': _num(self.nrmse),
+            'peak_ratio': _num(self.peak_ratio), 'lag_s': _num(self.lag_s), 'lag_method': self.lag_method,
+            'dominant_frequencies_hz': [round(f, 4) for f in self.dominant_frequencies_hz],
+            'twin_dominant_frequencies_hz': [round(f, 4) for f in self.twin_dominant_frequencies_hz],
+            'gravity_convention': self.gravity_convention, 'rest_level_m_s2': _num(self.rest_level),
+            'bias_m_s2': _num(self.bias),
+            'xcorr_peak': _num(self.xcorr_peak) if self.xcorr_peak is not None else None,
+        }
+
+
+@dataclass
+class ComparisonResult:
+    """All sensors of one bag against one twin crossing."""
+
+    bag: str
+    scenario: str
+    synthetic: bool
+    storage: str
+    window: str
+    lowpass_hz: float | None
+    highpass_hz: float | None
+    sensors: dict[str, SensorComparison]
+    alignment: dict[str, Any]
+    vehicle: SensorComparison | None = None
+    partial: bool = False
+    warnings: list[str] = field(default_factory=list)
+
+    def to_json(self) -> dict[str, Any]:
+        """The ``bag compare --json`` object."""
+        return {
+            'bag': self.bag, 'scenario': self.scenario, 'synthetic': self.synthetic, 'storage': self.storage,
+            'filter': {'lowpass_hz': self.lowpass_hz, 'highpass_hz': self.highpass_hz},
+            'window': self.window, 'alignment': self.alignment, 'partial': self.partial,
+            'warnings': list(self.warnings),
+            'sensors': {name: s.to_json() for name, s in self.sensors.items()},
+            'vehicle': self.vehicle.to_json() if self.vehicle is not None else None,
+        }
+
+
+def _num(value: float | None) -> float | None:
+    if value is None or not math.isfinite(value):
+        return None
+    return float(value)
+
+
+# ------------------------------------------------------------------------------------------------
+# streaming helpers
+# ------------------------------------------------------------------------------------------------
+
+class GridResampler:
+    """Linear interpolation of a stream of (t, value) onto the uniform grid t_k = k/fs (s)."""
+
+    def __init__(self, fs: float) -> None:
+        self.fs = fs
+        self._last: tuple[float, float] | None = None
+        self._next_k: int | None = None
+
+    def __call__(self, t: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(grid indices k, values) covered by the samples so far."""
+        if t.size == 0:
+            return np.zeros(0, np.int64), np.zeros(0)
+        order = np.argsort(t, kind='stable')
+        t, v = t[order], v[order]
+        if self._last is not None:
+            t = np.concatenate([[self._last[0]], t])
+            v = np.concatenate([[self._last[1]], v])
+        keep = np.concatenate([[True], np.diff(t) > 0])
+        t, v = t[keep], v[keep]
+        if self._next_k is None:
+            self._next_k = int(math.ceil(t[0] * self.fs - 1e-6))
+        k_end = int(math.floor(t[-1] * self.fs + 1e-6))
+        ks = np.arange(self._next_k, k_end + 1, dtype=np.int64)
+        self._last = (float(t[-1]), float(v[-1]))
+        if ks.size == 0:
+            return ks, np.zeros(0)
+        self._next_k = int(ks[-1]) + 1
+        return ks, np.interp(ks / self.fs, t, v)
+
+
+@dataclass
+class _Probe:
+    first_ns: int          # first header stamp
+    rate_hz: float
+    rest_level: float      # median z over the first second, m/s²
+    log_offset_ns: int     # median (log time − header stamp): maps stamp windows to log-time filters
+
+
+_PROBE_SECONDS = 1.0
+
+
+def _stamps(block: io.ImuBlock) -> np.ndarray:
+    """Header stamps, the log time where a stamp is 0 (drivers that do not stamp), ns."""
+    stamps = block.stamp_ns.copy()
+    zero = stamps == 0
+    stamps[zero] = block.log_ns[zero]
+    return stamps
+
+
+def _nice_rate(rate: float) -> float:
+    nearest = round(rate)
+    return float(nearest) if nearest > 0 and abs(rate - nearest) < 1e-4 * rate else float(rate)
+
+_PROBE_MAX_MESSAGES = 20000
+
+
+def _probe(bag: Path, topics: dict[str, str], salvage: bool,
+           damage: list[io.BagCorruptError]) -> dict[str, _Probe]:
+    """First stamp, rate, rest level and log-time offset of each IMU topic (reads only the start)."""
+    wanted = {topic: name for name, topic in topics.items()}
+    datas: dict[str, list[bytes]] = {t: [] for t in wanted}
+    logs: dict[str, list[int]] = {t: [] for t in wanted}
+    done: set[str] = set()
+    for msg in io.iter_raw(bag, wanted, salvage=salvage, damage=damage):
+        if msg.topic in done:
+            continue
+        if io.normalise_msgtype(msg.msgtype) != io.IMU_TYPE:
+            raise io.BagError(f'topic {msg.topic!r} has type {msg.msgtype}, expected {io.IMU_TYPE}')
+        datas[msg.topic].append(msg.data)
+        logs[msg.topic].append(msg.timestamp_ns)
+        n = len(logs[msg.topic])
+        if n >= _PROBE_MAX_MESSAGES or (n > 2 and logs[msg.topic][-1] - logs[msg.topic][0]
+                                        >= _PROBE_SECONDS * 1e9):
+            done.add(msg.topic)
+            if len(done) == len(wanted):
+                break
+    out: dict[str, _Probe] = {}
+    for topic, name in wanted.items():
+        if not datas[topic]:
+            raise io.BagError(f'topic {topic!r} has no readable messages')
+        block = io.decode_imu_batch(datas[topic], logs[topic])
+        stamps = _stamps(block)
+        order = np.argsort(stamps, kind='stable')
+        stamps, z = stamps[order], block.linear_acceleration[order, 2]
+        steps = np.diff(stamps)
+        steps = steps[steps > 0]
+        if steps.size == 0:
+            raise io.BagError(f'topic {topic!r}: need at least two distinct stamps to find its rate')
+        rate = _nice_rate(1e9 / float(np.median(steps)))
+        first_second = z[stamps < stamps[0] + int(_PROBE_SECONDS * 1e9)]
+        offset = int(np.median(block.log_ns - _stamps(block)))
+        out[name] = _Probe(int(stamps[0]), rate, float(np.median(first_second)), offset)
+    return out
+
+
+def _gravity(option: str, level: float, g: float, name: str) -> tuple[float, float, str, bool]:
+    """(offset, sign, convention, remove_bias): dynamic acceleration = sign·(z − offset) − bias."""
+    if option == 'none':
+        return 0.0, 1.0, 'none: raw z compared', False
+    if option == 'scenario':
+        return g, 1.0, f'REP 145: g = {g:g} subtracted', False
+    tol = 0.3 * g
+    if abs(level - g) < tol:
+        return g, 1.0, 'REP 145 (+g at rest): g subtracted, bias removed', True
+    if abs(level + g) < tol:
+        return -g, -1.0, 'z down (-g at rest): sign flipped, g subtracted, bias removed', True
+    if abs(level) < tol:
+        return 0.0, 1.0, 'gravity already removed (0 at rest): bias removed', True
+    raise io.BagError(f'sensor {name!r}: z reads {level:.3g} m/s² at rest, neither +g, -g nor 0 '
+                      f'(g = {g:g}); is the IMU z axis vertical? Use --gravity scenario|none to force')
+
+
+def _twin_on_grid(values: np.ndarray, twin: TwinSignals, fs: float) -> UniformSignal:
+    return UniformSignal(antialias(values, twin.fs, fs), twin.fs)
+
+
+def _position_lag(bag: Path, topic: str, t0_ns: int, twin: TwinSignals, salvage: bool,
+                  damage: list[io.BagCorruptError]) -> float | None:
+    """Median of t_bag − t_twin(x) over the first crossing in the bag (None if none usable)."""
+    lags: list[float] = []
+    x_prev = -math.inf
+    started = False
+    for msg in io.iter_raw(bag, [topic], salvage=salvage, damage=damage):
+        stamp, x, _, _ = io.decode_point_stamped(msg.data)
+        stamp = stamp or msg.timestamp_ns
+        if started and x < x_prev - 1e-9:
+            break                                    # the next crossing starts
+        t_twin = float(twin.time_at_position(np.array([x]))[0])
+        moving = x > x_prev + 1e-12
+        x_prev = x
+        if math.isfinite(t_twin) and moving:
+            started = True
+            lags.append((stamp - t0_ns) * 1e-9 - t_twin)
+    if len(lags) < 2:
+        return None
+    return float(np.median(lags))
+
+
+class _SensorStream:
+    """Per-sensor streaming state: resampling, gravity, filters, metrics, PSD, plot decimation."""
+
+    def __init__(self, name: str, topic: str, probe: _Probe, t0_ns: int, twin_signal: UniformSignal,
+                 sos: np.ndarray | None, offset: float, sign: float, lag: float, window: tuple[float, float],
+                 opts: CompareOptions) -> None:
+        self.name, self.topic, self.probe = name, topic, probe
+        self.fs = probe.rate_hz
+        self.t0_ns = t0_ns
+        self.twin_signal = twin_signal
+        self.offset, self.sign, self.lag = offset, sign, lag
+        self.window = window
+        self.grid = GridResampler(self.fs)
+        self.filter_bag = StreamFilter(sos, steady_start=True)
+        self.filter_twin = StreamFilter(sos)
+        self.stats = PairStatistics()
+        n_window = max(8, int((window[1] - window[0]) * self.fs))
+        nperseg = int(max(8, min(n_window, round(opts.psd_segment_s * self.fs))))
+        nfft = max(4096, 1 << int(math.ceil(math.log2(nperseg))))
+        self.welch_bag = StreamingWelch(self.fs, nperseg, nfft)
+        self.welch_twin = StreamingWelch(self.fs, nperseg, nfft)
+        self.min_separation_hz = 2.0 * self.fs / nperseg     # Hann main-lobe half width
+        self.plot_stride = max(1, n_window // _PLOT_POINTS)
+        self.plot: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+
+    def feed(self, block: io.ImuBlock) -> None:
+        t = (_stamps(block) - self.t0_ns) * 1e-9
+        ks, values = self.grid(t, block.linear_acceleration[:, 2])
+        if ks.size == 0:
+            return
+        t_grid = ks / self.fs
+        bag = self.filter_bag(self.sign * (values - self.offset))
+        twin = self.filter_twin(self.twin_signal(t_grid - self.lag))
+        inside = (t_grid >= self.window[0]) & (t_grid <= self.window[1])
+        if not inside.any():
+            return
+        m, tw, tt = bag[inside], twin[inside], t_grid[inside]
+        self.stats.update(m, tw)
+        self.welch_bag.update(m)
+        self.welch_twin.update(tw)
+        sel = (ks[inside] % self.plot_stride) == 0
+        self.plot.append((tt[sel], m[sel], tw[sel]))
+
+
+def _xcorr_lag(bag: Path, name: str, topic: str, probe: _Probe, t0_ns: int, twin_signal: UniformSignal,
+               sos: np.ndarray | None, offset: float, sign: float, opts: CompareOptions,
+               damage: list[io.BagCorruptError]) -> tuple[float, float]:
+    """(lag s, normalised correlation peak) from a streaming cross-correlation over the whole bag."""
+    fs = probe.rate_hz
+    n_twin = int(twin_signal.duration * fs) + 1
+    template = StreamFilter(sos)(twin_signal(np.arange(n_twin) / fs))
+    xcorr = StreamingXcorr(template)
+    grid = GridResampler(fs)
+    filt = StreamFilter(sos, steady_start=True)
+    first_k: int | None = None
+    for _, block in io.iter_imu_blocks(bag, [topic], opts.block_size, salvage=opts.allow_partial,
+                                       damage=damage):
+        ks, values = grid((_stamps(block) - t0_ns) * 1e-9, block.linear_acceleration[:, 2])
+        if ks.size:
+            if first_k is None:
+                first_k = int(ks[0])
+            xcorr.update(filt(sign * (values - offset)))
+    # holding the record's final level after its end lets a crossing that ends with the bag (or is cut
+    # by it) be found and refined; the level (not zeros) keeps the search blind to a constant offset
+    xcorr.update(np.full(xcorr.L // 2, xcorr.tail_level))
+    if first_k is None or not math.isfinite(xcorr.best):
+        raise io.BagError(f'sensor {name!r}: bag record shorter than the twin crossing '
+                          f'({twin_signal.duration:.3g} s); cannot align by cross-correlation')
+    return (first_k + xcorr.best) / fs, xcorr.best_value
+
+
+# ------------------------------------------------------------------------------------------------
+
+def compare_bag(bag: str | os.PathLike[str], twin: TwinSignals, opts: CompareOptions | None = None
+                ) -> ComparisonResult:
+    """Compare every bag IMU that matches a twin sensor (streaming, bounded memory).
+
+    Raises BagError (missing topics, with the bag's topic list; bad content), BagCorruptError (damaged
+    bag, unless ``opts.allow_partial``) and ValueError (bad options, naming the field).
+    """
+    opts = opts or CompareOptions()
+    opts.validate()
+    path = Path(bag)
+    info = io.bag_info(path)
+    warnings = list(info.warnings)
+    damage: list[io.BagCorruptError] = []
+    if info.warnings and not opts.allow_partial:
+        raise io.BagCorruptError(f'bag {str(path)!r} is damaged: {"; ".join(info.warnings)}')
+    if info.synthetic:
+        warnings.append('bag is SYNTHETIC (labelled by vbi-twin bag synth): this is not a validation '
+                        'against measurements')
+    in_bag = io.bridge_imu_sensors(info.topics)
+    wanted = list(opts.sensors) if opts.sensors else sorted(set(in_bag) & set(twin.sensors))
+    expected = ', '.join(io.imu_topic(s) for s in sorted(twin.sensors))
+    if not wanted:
+        raise io.BagError(f'bag has none of the twin\'s IMU topics ({expected}); the bag has: '
+                          f'{", ".join(sorted(info.topics)) or "(no topics)"}')
+    for name in wanted:
+        if name not in twin.sensors:
+            raise io.BagError(f'sensor {name!r} is not a scenario sensor; scenario sensors: '
+                              f'{", ".join(sorted(twin.sensors))}')
+        if name not in in_bag:
+            io.resolve_topic(io.imu_topic(name), info.topics)   # raises, listing the bag's topics
+    for name in sorted(set(twin.sensors) - set(wanted)):
+        warnings.append(f'scenario sensor {name!r} not compared (no {io.imu_topic(name)} in bag)')
+    topics = {name: in_bag[name] for name in wanted}
+    twin_values = {name: twin.sensors[name] for name in wanted}
+    vehicle_topic = next((t for t in sorted(info.topics) if t.rstrip('/').endswith('/' + io.VEHICLE_IMU_TOPIC)),
+                         None)
+    if opts.include_vehicle and vehicle_topic is not None and twin.vehicle_az is not None:
+        topics[_VEHICLE] = vehicle_topic
+        twin_values[_VEHICLE] = twin.vehicle_az
+    channels = list(topics)
+
+    salvage = opts.allow_partial
+    probes = _probe(path, topics, salvage, damage)
+    t0_ns = min(probes[name].first_ns for name in wanted)
+    bag_end_s = (info.end_ns - t0_ns) * 1e-9
+
+    prepared: dict[str, dict[str, Any]] = {}
+    for name in channels:
+        probe = probes[name]
+        try:
+            sos = design_band(probe.rate_hz, opts.lowpass_hz, opts.highpass_hz, opts.filter_order)
+        except ValueError as err:
+            raise ValueError(f'{err} (sensor {name!r} is sampled at {probe.rate_hz:g} Hz)') from None
+        offset, sign, convention, remove_bias = _gravity(opts.gravity, probe.rest_level, twin.gravity, name)
+        prepared[name] = dict(probe=probe, sos=sos, offset=offset, sign=sign, convention=convention,
+                              remove_bias=remove_bias,
+                              twin=_twin_on_grid(twin_values[name], twin, probe.rate_hz))
+
+    # --- alignment ---------------------------------------------------------------------------------
+    alignment: dict[str, Any] = {'method': 'none', 'lag_s': 0.0}
+    lags: dict[str, tuple[float, str, float | None]] = {name: (0.0, 'none', None) for name in channels}
+    has_position = any(t.rstrip('/').endswith('/' + io.VEHICLE_POSITION_TOPIC) for t in info.topics)
+    method = opts.align
+    if method == 'auto':
+        method = 'position' if has_position else 'xcorr'
+    if method == 'position':
+        topic = io.resolve_topic(io.VEHICLE_POSITION_TOPIC, info.topics)     # raises, listing topics
+        lag = _position_lag(path, topic, t0_ns, twin, salvage, damage)
+        if lag is None:
+            if opts.align == 'position':
+                raise io.BagError(f'{topic}: no vehicle positions inside the twin\'s travel '
+                                  f'[{twin.vehicle_x[0]:.3g}, {twin.vehicle_x[-1]:.3g}] m')
+            warnings.append(f'{topic}: no usable positions; aligning by cross-correlation')
+            method = 'xcorr'
+        else:
+            lags = {name: (lag, 'vehicle_position', None) for name in channels}
+            alignment = {'method': 'vehicle_position', 'lag_s': lag, 'topic': topic}
+    if method == 'xcorr':
+        for name in channels:
+            p = prepared[name]
+            lag, peak = _xcorr_lag(path, name, topics[name], p['probe'], t0_ns, p['twin'], p['sos'],
+                                   p['offset'], p['sign'], opts, damage)
+            lags[name] = (lag, 'cross_correlation', peak)
+        alignment = {'method': 'cross_correlation', 'lag_s': {name: lags[name][0] for name in channels}}
+
+    # --- metrics pass ------------------------------------------------------------------------------
+    streams: dict[str, _SensorStream] = {}
+    starts: list[float] = []
+    ends: list[float] = []
+    for name in channels:
+        p = prepared[name]
+        lag = lags[name][0]
+        window = ((max(0.0, lag), min(bag_end_s, lag + twin.duration)) if opts.window == 'twin'
+                  else (0.0, bag_end_s))
+        if window[1] <= window[0]:
+            raise io.BagError(f'sensor {name!r}: the twin crossing (lag {lag:.3f} s, {twin.duration:.3f} s '
+                              f'long) does not overlap the bag (0 to {bag_end_s:.3f} s)')
+        streams[topics[name]] = _SensorStream(name, topics[name], p['probe'], t0_ns, p['twin'], p['sos'],
+                                              p['offset'], p['sign'], lag, window, opts)
+        starts.append(window[0])
+        ends.append(window[1])
+    warmup_s = 2.0          # filter settling before the window; the log-time filter has 1 s margins
+    offsets = [probes[name].log_offset_ns for name in channels]
+    start_ns = (t0_ns + min(offsets) + int((max(0.0, min(starts) - warmup_s) - 1.0) * 1e9)
+                if opts.window == 'twin' else None)
+    stop_ns = t0_ns + max(offsets) + int((max(ends) + 1.0) * 1e9) if opts.window == 'twin' else None
+    for topic, block in io.iter_imu_blocks(path, topics.values(), opts.block_size, salvage=salvage,
+                                           damage=damage, start_ns=start_ns, stop_ns=stop_ns):
+        streams[topic].feed(block)
+
+    results: dict[str, SensorComparison] = {}
+    for name in channels:
+        s = streams[topics[name]]
+        p = prepared[name]
+        bias = s.stats.bias if p['remove_bias'] else 0.0
+        fmax = opts.lowpass_hz if opts.lowpass_hz is not None else s.fs / 2
+        f, psd_bag = s.welch_bag.result()
+        _, psd_twin = s.welch_twin.result()
+        plot = s.plot
+        lag, lag_method, peak = lags[name]
+
+        def peaks(psd: np.ndarray, freqs: np.ndarray = f, sep: float = s.min_separation_hz,
+                  fmax: float = fmax) -> list[float]:
+            return dominant_frequencies(freqs, psd, opts.fmin_hz, fmax, opts.max_peaks, min_separation_hz=sep)
+
+        results[name] = SensorComparison(
+            name=name, topic=topics[name], rate_hz=s.fs, samples=s.stats.n,
+            correlation=s.stats.correlation, rms_error=s.stats.rms_error_at(bias),
+            nrmse=s.stats.nrmse_at(bias), peak_ratio=s.stats.peak_ratio_at(bias), lag_s=lag, lag_method=lag_method,
+            dominant_frequencies_hz=peaks(psd_bag), twin_dominant_frequencies_hz=peaks(psd_twin),
+            gravity_convention=p['convention'], rest_level=p['probe'].rest_level, bias=bias, xcorr_peak=peak,
+            psd_freqs=f, psd_bag=psd_bag, psd_twin=psd_twin,
+            plot_t=np.concatenate([x[0] for x in plot]) if plot else np.zeros(0),
+            plot_bag=np.concatenate([x[1] for x in plot]) - bias if plot else np.zeros(0),
+            plot_twin=np.concatenate([x[2] for x in plot]) if plot else np.zeros(0))
+        if s.stats.n == 0:
+            warnings.append(f'sensor {name!r}: no samples inside the comparison window')
+    for err in damage:
+        warnings.append(str(err))
+    vehicle = results.pop(_VEHICLE, None)
+    return ComparisonResult(bag=str(path), scenario=twin.scenario_name, synthetic=info.synthetic,
+                            storage=info.storage, window=opts.window, lowpass_hz=opts.lowpass_hz,
+                            highpass_hz=opts.highpass_hz, sensors=results, alignment=alignment,
+                            vehicle=vehicle, partial=bool(damage or info.warnings), warnings=warnings)

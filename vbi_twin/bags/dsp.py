@@ -1,0 +1,353 @@
+"""Signal processing for bag comparison: filters, resampling, streaming Welch PSD, peak picking.
+
+All rates in Hz, times in s. Streaming classes keep O(segment) state, so a one-hour record is processed
+block by block in bounded memory.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from fractions import Fraction
+
+import numpy as np
+from scipy import signal
+from scipy.interpolate import make_interp_spline
+
+PAPER_LOWPASS_HZ = 32.0   # Shao et al., Sec. 3.2: 32 Hz low-pass on the 128 Hz IMU records
+
+
+def design_band(fs: float, lowpass_hz: float | None = PAPER_LOWPASS_HZ, highpass_hz: float | None = None,
+                order: int = 4) -> np.ndarray | None:
+    """Butterworth SOS for a low-pass / high-pass / band-pass (None: no filter).
+
+    Raises ValueError naming the band when it does not fit below the Nyquist frequency fs/2.
+    """
+    nyquist = fs / 2.0
+    if lowpass_hz is not None and not 0.0 < lowpass_hz < nyquist:
+        raise ValueError(f'lowpass {lowpass_hz:g} Hz must lie in (0, {nyquist:g}) Hz (Nyquist of {fs:g} Hz)')
+    if highpass_hz is not None and not 0.0 < highpass_hz < nyquist:
+        raise ValueError(f'highpass {highpass_hz:g} Hz must lie in (0, {nyquist:g}) Hz (Nyquist of {fs:g} Hz)')
+    if lowpass_hz is not None and highpass_hz is not None:
+        if highpass_hz >= lowpass_hz:
+            raise ValueError(f'band: highpass {highpass_hz:g} Hz must be below lowpass {lowpass_hz:g} Hz')
+        return signal.butter(order, [highpass_hz, lowpass_hz], btype='bandpass', fs=fs, output='sos')
+    if lowpass_hz is not None:
+        return signal.butter(order, lowpass_hz, btype='lowpass', fs=fs, output='sos')
+    if highpass_hz is not None:
+        return signal.butter(order, highpass_hz, btype='highpass', fs=fs, output='sos')
+    return None
+
+
+class StreamFilter:
+    """Causal SOS filter whose state carries over between blocks (identical to one sosfilt call)."""
+
+    def __init__(self, sos: np.ndarray | None, steady_start: bool = False) -> None:
+        self.sos = sos
+        self.steady_start = steady_start
+        self._zi: np.ndarray | None = None
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        if self.sos is None or x.size == 0:
+            return np.asarray(x, dtype=float)
+        if self._zi is None:
+            zi = signal.sosfilt_zi(self.sos)
+            self._zi = zi * x[0] if self.steady_start else zi * 0.0
+        y, self._zi = signal.sosfilt(self.sos, x, zi=self._zi)
+        return y
+
+
+def antialias(x: np.ndarray, fs_in: float, fs_out: float, cutoff_hz: float | None = None) -> np.ndarray:
+    """Zero-phase low-pass of ``x`` (rate fs_in) before sampling at fs_out.
+
+    The default cutoff 0.4·fs_out keeps the band up to 80 % of the new Nyquist; a no-op when the signal
+    is not being decimated and no cutoff is asked for.
+    """
+    cutoff = cutoff_hz if cutoff_hz is not None else (0.4 * fs_out if fs_out < fs_in else None)
+    if cutoff is None or cutoff >= 0.5 * fs_in * 0.999:
+        return np.asarray(x, dtype=float)
+    sos = signal.butter(8, cutoff, btype='lowpass', fs=fs_in, output='sos')
+    padlen = min(3 * (2 * len(sos) + 1), max(len(x) - 1, 0))
+    return signal.sosfiltfilt(sos, x, axis=0, padlen=padlen)
+
+
+class UniformSignal:
+    """A signal sampled at t = k/fs (k = 0..n-1), evaluated anywhere by cubic interpolation, 0 outside."""
+
+    def __init__(self, values: np.ndarray, fs: float) -> None:
+        self.values = np.asarray(values, dtype=float)
+        self.fs = float(fs)
+        self.duration = (len(self.values) - 1) / self.fs
+        t = np.arange(len(self.values)) / self.fs
+        self._spline = make_interp_spline(t, self.values, k=3) if len(self.values) >= 4 else None
+
+    def __call__(self, t: np.ndarray) -> np.ndarray:
+        t = np.asarray(t, dtype=float)
+        out = np.zeros_like(t)
+        inside = (t >= 0.0) & (t <= self.duration)
+        if self._spline is not None and inside.any():
+            out[inside] = self._spline(t[inside])
+        return out
+
+
+def resample_uniform(x: np.ndarray, fs_in: float, fs_out: float, cutoff_hz: float | None = None) -> np.ndarray:
+    """Resample a uniformly sampled record (sample k at k/fs_in) to k/fs_out over the same span.
+
+    A rational rate ratio with small terms uses ``scipy.signal.resample_poly`` (polyphase FIR with its
+    own anti-aliasing); otherwise a zero-phase anti-alias low-pass then cubic interpolation. An extra
+    ``cutoff_hz`` (sensor band-limiting) is applied zero-phase first.
+    """
+    x = np.asarray(x, dtype=float)
+    if cutoff_hz is not None:
+        x = antialias(x, fs_in, fs_in, cutoff_hz)
+    n_out = int(np.floor((len(x) - 1) * fs_out / fs_in + 1e-9)) + 1
+    ratio = Fraction(fs_out / fs_in).limit_denominator(2000)
+    if abs(float(ratio) - fs_out / fs_in) < 1e-12 * fs_out / fs_in and max(ratio.numerator,
+                                                                           ratio.denominator) <= 2000:
+        if ratio == 1:
+            return x[:n_out].copy()
+        y = signal.resample_poly(x, ratio.numerator, ratio.denominator, padtype='line')
+        return y[:n_out]
+    smooth = antialias(x, fs_in, fs_out)
+    return UniformSignal(smooth, fs_in)(np.arange(n_out) / fs_out)
+
+
+class StreamingWelch:
+    """Welch PSD (Hann window, 50 % overlap, constant detrend, one-sided density) fed block by block.
+
+    Matches ``scipy.signal.welch(x, fs, window='hann', nperseg, noverlap=nperseg//2, nfft)`` on the
+    concatenated blocks. Units: (input unit)²/Hz.
+    """
+
+    def __init__(self, fs: float, nperseg: int, nfft: int | None = None) -> None:
+        if nperseg < 8:
+            raise ValueError(f'nperseg {nperseg} too short for a PSD (need ≥ 8 samples)')
+        self.fs = float(fs)
+        self.nperseg = int(nperseg)
+        self.step = self.nperseg - self.nperseg // 2
+        self.nfft = max(int(nfft or self.nperseg), self.nperseg)
+        self.window = signal.get_window('hann', self.nperseg)
+        self._scale = 1.0 / (self.fs * np.sum(self.window**2))
+        self._sum = np.zeros(self.nfft // 2 + 1)
+        self._segments = 0
+        self._buffer = np.zeros(0)
+
+    def update(self, x: np.ndarray) -> None:
+        """Add samples."""
+        self._buffer = np.concatenate([self._buffer, np.asarray(x, dtype=float)])
+        while len(self._buffer) >= self.nperseg:
+            self._add(self._buffer[:self.nperseg])
+            self._buffer = self._buffer[self.step:]
+
+    def _add(self, seg: np.ndarray) -> None:
+        spec = np.fft.rfft((seg - seg.mean()) * self.window, n=self.nfft)
+        self._sum += np.abs(spec) ** 2
+        self._segments += 1
+
+    def result(self) -> tuple[np.ndarray, np.ndarray]:
+        """(frequencies Hz, PSD). With fewer samples than one segment, one shorter Hann segment."""
+        freqs = np.fft.rfftfreq(self.nfft, 1.0 / self.fs)
+        if self._segments == 0:
+            if len(self._buffer) < 8:
+                return freqs, np.zeros_like(freqs)
+            short = StreamingWelch(self.fs, len(self._buffer), self.nfft)
+            short.update(self._buffer)
+            return short.result()
+        psd = self._sum / self._segments * self._scale
+        if self.nfft % 2:
+            psd[1:] *= 2.0
+        else:
+            psd[1:-1] *= 2.0
+        return freqs, psd
+
+
+def welch_psd(x: np.ndarray, fs: float, segment_s: float = 8.0, nfft_min: int = 4096
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """Welch PSD of a whole record: segments of ``segment_s`` (or the record), zero-padded to nfft."""
+    nperseg = int(min(len(x), max(8, round(segment_s * fs))))
+    est = StreamingWelch(fs, nperseg, max(nfft_min, nperseg))
+    est.update(x)
+    return est.result()
+
+
+def dominant_frequencies(freqs: np.ndarray, psd: np.ndarray, fmin: float = 0.5, fmax: float | None = None,
+                         max_peaks: int = 5, rel_height: float = 0.01, min_separation_hz: float = 0.0
+                         ) -> list[float]:
+    """Peak frequencies (Hz) of a PSD, strongest first.
+
+    Local maxima in [fmin, fmax] whose height is at least ``rel_height`` of the largest and whose
+    prominence is at least half their height (so the shoulders of a peak are not peaks), at least
+    ``min_separation_hz`` from any stronger peak (window side lobes); each refined by a parabola
+    through log-PSD at the three bins around it.
+    """
+    freqs = np.asarray(freqs)
+    psd = np.asarray(psd)
+    band = (freqs >= fmin) & (freqs <= (fmax if fmax is not None else freqs[-1]))
+    idx = np.flatnonzero(band)
+    if idx.size < 3 or not np.any(psd[idx] > 0):
+        return []
+    sub = psd[idx]
+    top = sub.max()
+    peaks, props = signal.find_peaks(sub, height=rel_height * top, prominence=0.0)
+    keep = props['prominences'] >= 0.5 * props['peak_heights']
+    peaks = peaks[keep]
+    chosen: list[int] = []
+    for p in peaks[np.argsort(sub[peaks])[::-1]]:
+        if all(abs(freqs[idx[p]] - freqs[idx[q]]) >= min_separation_hz for q in chosen):
+            chosen.append(int(p))
+        if len(chosen) == max_peaks:
+            break
+    out: list[float] = []
+    df = freqs[1] - freqs[0]
+    for p in chosen:
+        i = idx[p]
+        if 0 < i < len(psd) - 1 and np.all(psd[i - 1:i + 2] > 0):
+            a, b, c = np.log(psd[i - 1:i + 2])
+            denom = a - 2 * b + c
+            shift = 0.5 * (a - c) / denom if denom < 0 else 0.0
+            out.append(float(freqs[i] + np.clip(shift, -0.5, 0.5) * df))
+        else:
+            out.append(float(freqs[i]))
+    return out
+
+
+@dataclass
+class PairStatistics:
+    """Running sums for comparing a measured signal m with a twin signal t (bounded memory).
+
+    The properties compare m with t as given; the ``*_at(c)`` methods give the metrics of (m − c)
+    without a second pass; ``bias`` is the c that minimises the rms error, mean(m − t).
+    """
+
+    n: int = 0
+    sum_m: float = 0.0
+    sum_t: float = 0.0
+    sum_mm: float = 0.0
+    sum_tt: float = 0.0
+    sum_mt: float = 0.0
+    max_m: float = -np.inf
+    min_m: float = np.inf
+    peak_t: float = 0.0
+
+    def update(self, m: np.ndarray, t: np.ndarray) -> None:
+        """Add paired samples."""
+        if m.size == 0:
+            return
+        self.n += m.size
+        self.sum_m += float(m.sum())
+        self.sum_t += float(t.sum())
+        self.sum_mm += float(m @ m)
+        self.sum_tt += float(t @ t)
+        self.sum_mt += float(m @ t)
+        self.max_m = max(self.max_m, float(m.max()))
+        self.min_m = min(self.min_m, float(m.min()))
+        self.peak_t = max(self.peak_t, float(np.abs(t).max()))
+
+    @property
+    def bias(self) -> float:
+        """mean(m − t), signal units."""
+        return (self.sum_m - self.sum_t) / self.n if self.n else 0.0
+
+    @property
+    def correlation(self) -> float:
+        """Pearson correlation coefficient (nan when a signal is constant); offset-independent."""
+        if self.n < 2:
+            return float('nan')
+        cov = self.sum_mt - self.sum_m * self.sum_t / self.n
+        var_m = self.sum_mm - self.sum_m**2 / self.n
+        var_t = self.sum_tt - self.sum_t**2 / self.n
+        if var_m <= 0 or var_t <= 0:
+            return float('nan')
+        return float(cov / np.sqrt(var_m * var_t))
+
+    def rms_error_at(self, offset: float) -> float:
+        """sqrt(mean((m − c − t)²)), signal units."""
+        if not self.n:
+            return float('nan')
+        sum_d = self.sum_m - self.sum_t
+        sum_dd = self.sum_mm - 2 * self.sum_mt + self.sum_tt
+        value = (sum_dd - 2 * offset * sum_d + self.n * offset**2) / self.n
+        return float(np.sqrt(max(value, 0.0)))
+
+    def nrmse_at(self, offset: float) -> float:
+        """rms_error_at(c) / rms(t): 0 perfect, 1 as large as the twin signal itself."""
+        if not self.n or self.sum_tt <= 0:
+            return float('nan')
+        return float(self.rms_error_at(offset) / np.sqrt(self.sum_tt / self.n))
+
+    def peak_ratio_at(self, offset: float) -> float:
+        """max|m − c| / max|t|."""
+        if not self.n or self.peak_t <= 0:
+            return float('nan')
+        return float(max(abs(self.max_m - offset), abs(self.min_m - offset)) / self.peak_t)
+
+    @property
+    def rms_error(self) -> float:
+        """sqrt(mean((m − t)²)), signal units."""
+        return self.rms_error_at(0.0)
+
+    @property
+    def nrmse(self) -> float:
+        """rms_error / rms(t)."""
+        return self.nrmse_at(0.0)
+
+    @property
+    def peak_ratio(self) -> float:
+        """max|m| / max|t|."""
+        return self.peak_ratio_at(0.0)
+
+
+class StreamingXcorr:
+    """Cross-correlation of a long stream against a short template, block by block.
+
+    ``best`` is the template start index (in stream samples, fractional after parabolic refinement)
+    maximising sum_i x[k+i]·(template[i] − mean): the largest matching energy, insensitive to an offset
+    in the stream. (The normalised correlation is not maximised: it is blind to amplitude and can lock
+    onto a faint, self-similar tail.) ``best_value`` is the normalised correlation at ``best``, in [-1, 1].
+    """
+
+    def __init__(self, template: np.ndarray) -> None:
+        tpl = np.asarray(template, dtype=float)
+        self.template = tpl - tpl.mean()
+        self.norm_t = float(np.linalg.norm(self.template))
+        self.L = len(tpl)
+        self._tail = np.zeros(0)
+        self._offset = 0           # stream index of _tail[0]
+        self.best = float('nan')
+        self.best_value = float('nan')
+        self._best_raw = -np.inf
+        self._best_index = -1
+        self._best_at_edge = False
+
+    def update(self, x: np.ndarray) -> None:
+        """Add stream samples."""
+        buf = np.concatenate([self._tail, np.asarray(x, dtype=float)])
+        if len(buf) >= self.L and self.norm_t > 0:
+            raw = signal.correlate(buf, self.template, mode='valid', method='fft')
+            k = int(np.argmax(raw))
+            index = self._offset + k
+            # a maximum on the last position of a block is refined when the next block brings its neighbour
+            revisit = self._best_at_edge and index == self._best_index
+            if raw[k] > self._best_raw or revisit:
+                self._best_raw = max(self._best_raw, float(raw[k]))
+                self._best_index = index
+                self._best_at_edge = k == len(raw) - 1
+                shift = 0.0
+                if 0 < k < len(raw) - 1:
+                    a, b, c = raw[k - 1:k + 2]
+                    denom = a - 2 * b + c
+                    shift = float(np.clip(0.5 * (a - c) / denom, -0.5, 0.5)) if denom < 0 else 0.0
+                self.best = index + shift
+                seg = buf[k:k + self.L]
+                norm_s = float(np.linalg.norm(seg - seg.mean()))
+                self.best_value = float(raw[k] / (norm_s * self.norm_t)) if norm_s > 0 else float('nan')
+            keep = self.L + 1          # overlap one position more than needed: edge maxima get refined
+            self._offset += len(buf) - keep
+            self._tail = buf[len(buf) - keep:]
+        else:
+            self._tail = buf
+
+    @property
+    def tail_level(self) -> float:
+        """Mean of the most recent template-length of stream samples (0 before any)."""
+        tail = self._tail[-self.L:]
+        return float(tail.mean()) if tail.size else 0.0
