@@ -28,9 +28,9 @@ def sample_bag_path() -> Path:
     return Path(sys.prefix) / 'share' / 'vbi_twin' / 'data' / name
 
 
-def demo(out_dir: str | Path, scenario: str | Path) -> dict[str, Any]:
-    """Compare the sample bag with the twin of ``scenario`` (config/lab_beam.yaml); writes
-    ``bag_compare.png`` and ``bag_compare.json`` in ``out_dir``; returns the comparison JSON."""
+def demo(out_dir: str | Path, scenario: str | Path | None = None) -> dict[str, Any]:
+    """Compare the sample bag with the twin of ``scenario`` (default: the shipped config/lab_beam.yaml);
+    writes ``bag_compare.png`` and ``bag_compare.json`` in ``out_dir``; returns the comparison JSON."""
     import json
     import os
     import tempfile
@@ -38,6 +38,9 @@ def demo(out_dir: str | Path, scenario: str | Path) -> dict[str, Any]:
     from .compare import compare_bag
     from .plot import plot_comparison
     from .twin import twin_signals
+    if scenario is None:
+        from ..cli import CONFIG_DIR
+        scenario = CONFIG_DIR / 'lab_beam.yaml'
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     result = compare_bag(sample_bag_path(), twin_signals(scenario))
@@ -47,7 +50,7 @@ def demo(out_dir: str | Path, scenario: str | Path) -> dict[str, Any]:
     with os.fdopen(fd, 'w') as f:
         json.dump(data, f, indent=1)
     os.replace(tmp, out / 'bag_compare.json')
-    return data
+    return {**data, 'files': [str(out / 'bag_compare.png'), str(out / 'bag_compare.json')]}
 
 
 def _log(message: str) -> None:
