@@ -124,7 +124,10 @@ def test_rigid_ground_base_excitation_matches_ode(basis):
         r, rd = 0.01 * np.sin(2 * np.pi * x / 7), 0.01 * 2 * np.pi / 7 * np.cos(2 * np.pi * x / 7) * v
         return [s[1], (k * (r - s[0]) + c * (rd - s[1])) / m]
 
-    sol = solve_ivp(rhs, (0, res.t[-1]), [0.0, 0.0], rtol=1e-10, atol=1e-13, t_eval=res.t)
+    # starts in quasi-static equilibrium on the road: z = r(x0), z' = r'(x0)
+    x0 = -390.0
+    z0 = [0.01 * np.sin(2 * np.pi * x0 / 7), 0.01 * 2 * np.pi / 7 * np.cos(2 * np.pi * x0 / 7) * v]
+    sol = solve_ivp(rhs, (0, res.t[-1]), z0, rtol=1e-10, atol=1e-13, t_eval=res.t)
     assert np.max(np.abs(res.vehicle_d[:, 0] - sol.y[0])) < 2e-3 * np.max(np.abs(sol.y[0]))
 
 
@@ -137,3 +140,19 @@ def test_constant_acceleration_kinematics():
     assert stopping.position(np.array([10.0]))[0] == pytest.approx(2.0)
     with pytest.raises(ValueError, match="stops on the bridge"):
         crossing_duration(stopping, np.array([0.0]), 10.0)
+
+
+def test_vehicle_starts_in_equilibrium_on_a_rough_road(basis):
+    """ERRATA: the springs start at their static compression — relative to the road under the wheels."""
+    veh = vm.lab_vehicle()
+    road = iso8608_profile("C", -5, 30, seed=11, tracks_y=(-0.04, 0.04))
+    path = entering_path(veh.contact_x, 5.0)
+    res = simulate(basis, Traffic((veh,), (path,), road), 1e-3, 0.2)
+    F0 = res.contact_force[0] - veh.static_load
+    r0 = road.elevation(res.contact_x[0], res.contact_y)
+    assert np.abs(r0).max() > 1e-4                      # the road really is off zero under the wheels
+    assert np.allclose(veh.L.T @ F0, 0.0, atol=1e-12 * veh.weight)  # no net force or moment on the body
+    single = vm.sprung_mass(100.0, 1e5, 500.0)
+    res1 = simulate(basis, Traffic((single,), (entering_path(single.contact_x, 5.0),), road), 1e-3, 0.2)
+    assert res1.contact_force[0, 0] == pytest.approx(single.static_load[0], rel=1e-12)
+    assert res1.vehicle_d[0, 0] == pytest.approx(road.elevation(res1.contact_x[0], res1.contact_y)[0], rel=1e-12)

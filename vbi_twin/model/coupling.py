@@ -256,6 +256,24 @@ class VehicleStepMatrices:
     Minv: np.ndarray
 
 
+def vehicle_initial_state(vehicle: VehicleModel, r0: np.ndarray, rd0: np.ndarray
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """Vehicle state [d, d'] and dynamic contact forces F at t = 0: quasi-static equilibrium on the road
+    under the contacts (the springs at their static compression relative to the road, ERRATA), following
+    it at the road's rate: (K + Lᵀ k L) d = Lᵀ k r, likewise d' with r'. The deck starts undeflected."""
+    r0 = np.asarray(r0, float)
+    rd0 = np.asarray(rd0, float)
+    nd = vehicle.n_dof
+    if nd == 0:
+        return np.zeros(0), np.zeros(vehicle.n_contacts)
+    L, k, c = vehicle.L, vehicle.k_contact, vehicle.c_contact
+    Kt = vehicle.K + L.T @ (k[:, None] * L)
+    d0 = np.linalg.solve(Kt, L.T @ (k * r0))
+    v0 = np.linalg.solve(Kt, L.T @ (k * rd0))
+    F0 = k * (r0 - L @ d0) + c * (rd0 - L @ v0)
+    return np.concatenate([d0, v0]), F0
+
+
 def vehicle_step_matrices(vehicle: VehicleModel, dt: float) -> VehicleStepMatrices:
     nd, nc = vehicle.n_dof, vehicle.n_contacts
     if nd == 0:
@@ -432,15 +450,17 @@ def simulate_batch(bridge, traffics: list[Traffic], dt: float, durations: list[f
             Phix[need] = bridge.shapes.slopes(xx, yy)
         return Phi.reshape(shp), Phix.reshape(shp)
 
-    # step 0: at rest in static equilibrium on rigid ground; contact springs see the road at t = 0
+    # step 0: deck at rest, vehicles in quasi-static equilibrium on the road under their contacts
     Phi0, _ = shapes_at(0, 1)
-    F = np.ascontiguousarray(kc * R[:, 0] + cc * RD[:, 0])
+    y = np.zeros((B, ns))
+    F = np.zeros((B, nc))
+    for b in range(B):
+        y[b], F[b] = vehicle_initial_state(veh, R[b, 0], RD[b, 0])
     Q0 = P0 + F
     p = np.ascontiguousarray(-np.einsum("bjr,bj->br", Phi0[:, 0], Q0) * dmx2)
     xi = np.zeros((B, m))
     xid = np.zeros((B, m))
-    y = np.zeros((B, ns))
-    out_p[:, 0], out_Q[:, 0] = p, Q0
+    out_p[:, 0], out_Q[:, 0], out_y[:, 0] = p, Q0, y
 
     chunk = max(1, CHUNK_POINTS // max(1, B * nc))
     code = METHODS[method]
@@ -586,11 +606,10 @@ class VehicleStepper:
         self.last_iterations = 0
 
     def initialize(self, r: np.ndarray, rd: np.ndarray) -> np.ndarray:
-        """Step 0 in static equilibrium on rigid ground; returns the compressive loads Q0 (N)."""
-        v = self.vehicle
-        self.F = v.k_contact * np.asarray(r, float) + v.c_contact * np.asarray(rd, float)
+        """Step 0 in quasi-static equilibrium on the road (see vehicle_initial_state); returns Q0 (N)."""
+        self.y, self.F = vehicle_initial_state(self.vehicle, r, rd)
         self.step = 0
-        return v.static_load + self.F
+        return self.vehicle.static_load + self.F
 
     def solve(self, pred: ContactPrediction, r: np.ndarray, rd: np.ndarray) -> np.ndarray:
         """Contact forces for step k+1 and the vehicle advanced to it; returns compressive Q (N)."""

@@ -1,0 +1,113 @@
+"""Where sweep chunks run: in-process, local processes (default) or a Dask distributed cluster.
+
+Every backend calls the same picklable top-level function on the same chunk objects, so results do
+not depend on the backend. Results are yielded as chunks finish (any order); the caller persists them.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import os
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+T = TypeVar('T')
+R = TypeVar('R')
+
+log = logging.getLogger(__name__)
+
+_SINGLE_THREAD_ENV = ('OMP_NUM_THREADS', 'OPENBLAS_NUM_THREADS', 'MKL_NUM_THREADS', 'NUMBA_NUM_THREADS')
+
+
+@dataclass(frozen=True)
+class Backend:
+    """``kind``: 'serial' (this process), 'processes' (ProcessPoolExecutor) or 'dask'."""
+
+    kind: str = 'processes'
+    workers: int = 2
+    address: str | None = None   # dask: scheduler address ('tcp://host:8786') or 'local' (LocalCluster)
+
+    def describe(self) -> str:
+        if self.kind == 'dask':
+            return f'dask({self.address}, {self.workers} workers)' if self.address == 'local' \
+                else f'dask({self.address})'
+        return f'{self.kind}({self.workers})' if self.kind == 'processes' else 'serial'
+
+
+def backend_from_options(scheduler: str | None, workers: int) -> Backend:
+    """The backend for ``--scheduler`` / ``--workers`` (workers 1 without scheduler = serial)."""
+    if workers < 1:
+        raise ValueError(f'--workers: must be >= 1, got {workers}')
+    if scheduler:
+        return Backend('dask', workers, scheduler)
+    return Backend('serial', 1) if workers == 1 else Backend('processes', workers)
+
+
+def _one_thread_per_worker() -> None:
+    """Workers share the cores: keep BLAS / numba to one thread each (inherited by child processes)."""
+    for name in _SINGLE_THREAD_ENV:
+        os.environ.setdefault(name, '1')
+
+
+def run_tasks(fn: Callable[[T], R], tasks: Sequence[T], backend: Backend) -> Iterator[tuple[int, R]]:
+    """Yield ``(task_index, fn(task))`` as tasks finish. Stops (cancelling the rest) on the first error."""
+    if not tasks:
+        return
+    if backend.kind == 'serial':
+        for i, task in enumerate(tasks):
+            yield i, fn(task)
+    elif backend.kind == 'processes':
+        yield from _run_processes(fn, tasks, backend.workers)
+    elif backend.kind == 'dask':
+        yield from _run_dask(fn, tasks, backend)
+    else:
+        raise ValueError(f'backend kind {backend.kind!r}: allowed serial, processes, dask')
+
+
+def _run_processes(fn: Callable[[T], R], tasks: Sequence[T], workers: int) -> Iterator[tuple[int, R]]:
+    _one_thread_per_worker()
+    context = multiprocessing.get_context('spawn')  # no fork of a threaded parent (tqdm, numba)
+    pool = ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=context)
+    try:
+        pending = {pool.submit(fn, task): i for i, task in enumerate(tasks)}
+        while pending:
+            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for future in done:
+                index = pending.pop(future)
+                yield index, future.result()
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _run_dask(fn: Callable[[T], R], tasks: Sequence[T], backend: Backend) -> Iterator[tuple[int, R]]:
+    try:
+        from distributed import Client, LocalCluster, as_completed
+    except ImportError as exc:  # pragma: no cover - depends on the install
+        raise RuntimeError('--scheduler needs dask.distributed: pip install "vbi_twin[scale]"') from exc
+    cluster: Any = None
+    client: Any = None
+    quiet = logging.getLogger('distributed')
+    level = quiet.level
+    quiet.setLevel(logging.WARNING)   # the scheduler's INFO chatter would drown the progress bar
+    try:
+        if backend.address == 'local':
+            _one_thread_per_worker()
+            cluster = LocalCluster(n_workers=backend.workers, threads_per_worker=1, processes=True,
+                                   dashboard_address=None, silence_logs=logging.ERROR)
+            client = Client(cluster)
+        else:
+            client = Client(backend.address, timeout='20s')
+        log.info('dask scheduler %s', client.scheduler.address)
+        futures = client.map(fn, list(tasks), pure=False)
+        index_of = {future.key: i for i, future in enumerate(futures)}
+        for future in as_completed(futures):
+            yield index_of[future.key], future.result()
+    finally:
+        if client is not None:
+            client.close()
+        if cluster is not None:
+            cluster.close()
+        quiet.setLevel(level)

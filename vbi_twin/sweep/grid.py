@@ -1,0 +1,177 @@
+"""Sweep grids: speed × road class × seed × vehicle, expanded to rows with deterministic ids and seeds."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import dataclass
+
+ROAD_CLASSES = ('A', 'B', 'C', 'D', 'E', 'F', 'G', 'H')
+MAX_SEEDS = 1_000_000
+
+
+class SweepInputError(ValueError):
+    """Bad sweep input; ``field`` names the offending option (e.g. ``--speeds``)."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(f'{field}: {message}')
+        self.field = field
+        self.message = message
+
+
+@dataclass(frozen=True)
+class SweepGrid:
+    """The axes of a sweep. ``None`` in ``road_classes``/``vehicles`` means "as in the scenario"."""
+
+    speeds: tuple[float, ...]                       # m/s, > 0
+    road_classes: tuple[str | None, ...] = (None,)  # ISO 8608 class letters, or None
+    seeds: tuple[int, ...] = (0,)                   # replicate seeds (roughness realisations)
+    vehicles: tuple[str | None, ...] = (None,)      # vehicle variant names, or None
+
+    @property
+    def n_rows(self) -> int:
+        return len(self.speeds) * len(self.road_classes) * len(self.seeds) * len(self.vehicles)
+
+
+@dataclass(frozen=True)
+class SweepRow:
+    """One crossing of the sweep."""
+
+    index: int            # position in grid order (vehicle, road class, seed, speed; speed fastest)
+    row_id: str           # deterministic key: hash of the scenario fingerprint and the row's axes
+    speed: float          # m/s
+    road_class: str | None
+    seed: int             # replicate seed as given on the command line
+    vehicle: str | None
+    profile_seed: int     # seed handed to the roughness generator (derived, see derive_profile_seed)
+
+    @property
+    def group_key(self) -> tuple[str | None, str | None]:
+        """Rows with the same key share bridge and vehicle and can be stepped in one batch."""
+        return (self.vehicle, self.road_class)
+
+
+def derive_profile_seed(road_class: str | None, seed: int) -> int:
+    """Roughness seed of a row, a pure function of (road class, replicate seed).
+
+    It does not depend on the speed or the vehicle, so one replicate seed is the same road at every
+    speed and for every vehicle (common random numbers), and it does not depend on the backend.
+    """
+    digest = hashlib.sha256(f'vbi_twin.sweep/profile/{road_class}/{int(seed)}'.encode()).digest()
+    return int.from_bytes(digest[:8], 'little') & (2**63 - 1)
+
+
+def make_row_id(fingerprint: str, speed: float, road_class: str | None, seed: int,
+                vehicle: str | None) -> str:
+    """Deterministic row key (16 hex digits). ``repr(speed)`` keeps every bit of the float."""
+    key = json.dumps([fingerprint, repr(float(speed)), road_class, int(seed), vehicle])
+    return hashlib.sha256(key.encode()).hexdigest()[:16]
+
+
+def expand(grid: SweepGrid, fingerprint: str) -> list[SweepRow]:
+    """All rows of ``grid`` in grid order; ``fingerprint`` identifies the scenario (+ overrides)."""
+    rows: list[SweepRow] = []
+    for vehicle in grid.vehicles:
+        for road_class in grid.road_classes:
+            for seed in grid.seeds:
+                for speed in grid.speeds:
+                    rows.append(SweepRow(
+                        index=len(rows),
+                        row_id=make_row_id(fingerprint, speed, road_class, seed, vehicle),
+                        speed=float(speed), road_class=road_class, seed=int(seed), vehicle=vehicle,
+                        profile_seed=derive_profile_seed(road_class, seed)))
+    return rows
+
+
+def _split(text: str) -> list[str]:
+    return [item.strip() for item in text.split(',') if item.strip()]
+
+
+def parse_speeds(text: str) -> tuple[float, ...]:
+    """``"10,20.5,30"`` or a range ``"START:STOP:COUNT"`` (inclusive, like numpy.linspace), m/s."""
+    field = '--speeds'
+    text = text.strip()
+    if not text:
+        raise SweepInputError(field, 'empty; give speeds in m/s, e.g. 10,20,30 or 5:30:26')
+    if ':' in text:
+        parts = text.split(':')
+        if len(parts) != 3:
+            raise SweepInputError(field, f'range {text!r} must be START:STOP:COUNT, e.g. 5:30:26')
+        try:
+            start, stop, count = float(parts[0]), float(parts[1]), int(parts[2])
+        except ValueError:
+            raise SweepInputError(field, f'range {text!r} must be START:STOP:COUNT with a whole COUNT') \
+                from None
+        if count < 1:
+            raise SweepInputError(field, f'COUNT must be >= 1, got {count}')
+        step = (stop - start) / (count - 1) if count > 1 else 0.0
+        speeds = [start + step * i for i in range(count)]
+    else:
+        speeds = []
+        for item in _split(text):
+            try:
+                speeds.append(float(item))
+            except ValueError:
+                raise SweepInputError(field, f'{item!r} is not a number (m/s)') from None
+    for v in speeds:
+        if not math.isfinite(v) or v <= 0.0:
+            raise SweepInputError(field, f'every speed must be finite and > 0 m/s, got {v!r}')
+    if len(set(speeds)) != len(speeds):
+        raise SweepInputError(field, 'speeds must be distinct')
+    return tuple(speeds)
+
+
+def parse_road_classes(text: str | None) -> tuple[str | None, ...]:
+    """``"A,B,C"`` (ISO 8608 A–H), ``"smooth"`` allowed too; None keeps the scenario's road."""
+    if text is None:
+        return (None,)
+    classes: list[str | None] = []
+    for item in _split(text):
+        name = item.lower() if item.lower() == 'smooth' else item.upper()
+        if name != 'smooth' and name not in ROAD_CLASSES:
+            raise SweepInputError('--road-classes',
+                                  f'{item!r} is not an ISO 8608 class; allowed: A-H or smooth')
+        classes.append(name)
+    if not classes:
+        raise SweepInputError('--road-classes', 'empty; give classes A-H, e.g. A,B,C')
+    if len(set(classes)) != len(classes):
+        raise SweepInputError('--road-classes', 'classes must be distinct')
+    return tuple(classes)
+
+
+def parse_seeds(text: str | None) -> tuple[int, ...]:
+    """``"N"`` (a single whole number: seeds 0..N-1) or a list ``"3,7,11"`` (integers >= 0)."""
+    field = '--seeds'
+    if text is None:
+        return (0,)
+    items = _split(text)
+    try:
+        values = [int(item) for item in items]
+    except ValueError:
+        raise SweepInputError(field, f'{text!r} must be a count N or a comma list of integers >= 0') \
+            from None
+    if not values:
+        raise SweepInputError(field, 'empty; give a count N or a list of integers >= 0')
+    if len(values) == 1 and ',' not in text:
+        count = values[0]
+        if not 1 <= count <= MAX_SEEDS:
+            raise SweepInputError(field, f'count must be in 1..{MAX_SEEDS}, got {count}')
+        return tuple(range(count))
+    if any(v < 0 for v in values):
+        raise SweepInputError(field, f'seeds must be integers >= 0, got {values}')
+    if len(set(values)) != len(values):
+        raise SweepInputError(field, 'seeds must be distinct')
+    return tuple(values)
+
+
+def parse_vehicles(text: str | None) -> tuple[str | None, ...]:
+    """Comma list of vehicle variant names; None keeps the scenario's vehicles."""
+    if text is None:
+        return (None,)
+    names = _split(text)
+    if not names:
+        raise SweepInputError('--vehicles', 'empty; give variant names, e.g. half_car,quarter_car')
+    if len(set(names)) != len(names):
+        raise SweepInputError('--vehicles', 'vehicle names must be distinct')
+    return tuple(names)

@@ -1,0 +1,153 @@
+"""Sweep runner: plan chunks of rows, run them on a backend, persist each finished chunk, resume.
+
+Chunks are a pure function of the grid (rows in grid order, grouped by (vehicle, road class), cut
+every ``chunk_size`` rows), never of the backend or of what is already done, so every row is always
+computed inside the same batch and results are bit-identical between backends and across resumes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .backends import Backend, run_tasks
+from .grid import SweepGrid, SweepInputError, SweepRow, expand
+from .store import TableStore
+
+log = logging.getLogger(__name__)
+
+DEFAULT_CHUNK_SIZE = 16   # rows per batch: enough to amortise a batch, small enough to balance 2 workers
+
+
+@dataclass(frozen=True)
+class ChunkTask:
+    """What a worker needs to compute one chunk (picklable; the worker reloads the scenario)."""
+
+    index: int
+    scenario_path: str
+    overrides: tuple[str, ...]
+    rows: tuple[SweepRow, ...]
+    vehicle_files: tuple[tuple[str, str], ...] = ()   # (variant name, absolute YAML path)
+    reference_speed: float = 0.0   # m/s: the bridge (mode selection) is built once at this speed
+    fingerprint: str = ''          # the sweep's fingerprint (keys the worker-side caches)
+
+
+@dataclass
+class ChunkResult:
+    """Rows of one chunk (table dicts, grid order) and the worker's cost."""
+
+    index: int
+    rows: list[dict[str, Any]]
+    compute_s: float          # wall time inside the worker, s
+    mode_steps: int           # Σ over crossings of n_modes × n_steps actually stepped
+    error: tuple[str, str] | None = None   # (field, message) of a bad-input error met by the worker
+
+
+@dataclass
+class SweepOutcome:
+    rows: list[dict[str, Any]]          # every row of the grid, grid order
+    computed: int                       # rows computed in this run
+    resumed: int                        # rows found already done
+    compute_s: float                    # Σ worker compute time of this run, s
+    wall_s: float                       # wall time of this run, s
+    mode_steps: int
+    chunks: int
+    backend: str
+    extras: dict[str, Any] = field(default_factory=dict)
+
+
+def sweep_fingerprint(scenario_path: str | Path, overrides: Sequence[str],
+                      vehicle_files: Sequence[tuple[str, str]] = ()) -> str:
+    """sha256 of the scenario file, the overrides and any vehicle variant files (16 hex digits)."""
+    digest = hashlib.sha256()
+    digest.update(Path(scenario_path).read_bytes())
+    digest.update(json.dumps(list(overrides)).encode())
+    for name, path in vehicle_files:
+        digest.update(name.encode())
+        digest.update(Path(path).read_bytes())
+    return digest.hexdigest()[:16]
+
+
+def plan_chunks(rows: Sequence[SweepRow], chunk_size: int = DEFAULT_CHUNK_SIZE) -> list[tuple[SweepRow, ...]]:
+    """Rows grouped by (vehicle, road class) in grid order, each group cut every ``chunk_size`` rows."""
+    if chunk_size < 1:
+        raise ValueError(f'--chunk-size: must be >= 1, got {chunk_size}')
+    groups: dict[tuple, list[SweepRow]] = {}
+    for row in rows:
+        groups.setdefault(row.group_key, []).append(row)
+    chunks = []
+    for members in groups.values():
+        for start in range(0, len(members), chunk_size):
+            chunks.append(tuple(members[start:start + chunk_size]))
+    return chunks
+
+
+def run_sweep(scenario_path: str | Path, grid: SweepGrid, *, overrides: Sequence[str] = (),
+              vehicle_files: Sequence[tuple[str, str]] = (), backend: Backend | None = None,
+              out: Path | None = None, fresh: bool = False, chunk_size: int = DEFAULT_CHUNK_SIZE,
+              evaluator: Callable[[ChunkTask], ChunkResult] | None = None,
+              progress: bool = True) -> SweepOutcome:
+    """Run (or resume) a sweep. With ``out`` every finished chunk is persisted before the next is
+    awaited, so an interruption loses at most the chunks in flight; rerunning resumes."""
+    if evaluator is None:
+        from .crossing import evaluate_chunk as evaluator
+    backend = backend or Backend()
+    scenario_path = str(Path(scenario_path).resolve())
+    fingerprint = sweep_fingerprint(scenario_path, overrides, vehicle_files)
+    rows = expand(grid, fingerprint)
+    store = TableStore(Path(out), fingerprint) if out is not None else None
+    done: dict[str, dict[str, Any]] = {}
+    if store is not None:
+        if fresh:
+            store.discard()
+        done = store.load()
+        store.start()
+    chunks = plan_chunks(rows, chunk_size)
+    tasks = [ChunkTask(i, scenario_path, tuple(overrides), chunk, tuple(vehicle_files), grid.speeds[0], fingerprint)
+             for i, chunk in enumerate(chunks) if not all(r.row_id in done for r in chunk)]
+    resumed = sum(1 for r in rows if r.row_id in done)
+    if resumed:
+        log.info('resuming: %d of %d rows already done', resumed, len(rows))
+
+    bar = _progress_bar(len(rows), resumed, progress)
+    t0 = time.perf_counter()
+    compute_s, mode_steps, computed = 0.0, 0, 0
+    try:
+        for _, result in run_tasks(evaluator, tasks, backend):
+            if result.error is not None:   # returned, not raised: exceptions with fields do not pickle
+                raise SweepInputError(*result.error)
+            new_rows = [r for r in result.rows if r['row_id'] not in done]
+            if store is not None:
+                store.append(result.index, result.rows)
+            for r in new_rows:
+                done[r['row_id']] = r
+            computed += len(new_rows)
+            compute_s += result.compute_s
+            mode_steps += result.mode_steps
+            if bar is not None:
+                bar.update(len(new_rows))
+    finally:
+        if bar is not None:
+            bar.close()
+    wall_s = time.perf_counter() - t0
+    ordered = [done[r.row_id] for r in rows]
+    if store is not None:
+        store.finalize(ordered)
+    return SweepOutcome(rows=ordered, computed=computed, resumed=resumed, compute_s=compute_s,
+                        wall_s=wall_s, mode_steps=mode_steps, chunks=len(tasks),
+                        backend=backend.describe())
+
+
+def _progress_bar(total: int, initial: int, enabled: bool):
+    """A tqdm bar on stderr for sweeps of more than one row (None when disabled)."""
+    if not enabled or total <= 1:
+        return None
+    from tqdm import tqdm
+    return tqdm(total=total, initial=initial, unit='crossing', desc='sweep', dynamic_ncols=True,
+                mininterval=0.5)
