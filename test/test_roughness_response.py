@@ -102,3 +102,21 @@ def test_dac_and_corrected_daf_at_reference(crossing):
     cd = corrected_daf(pr.daf, d[1:-1])
     assert cd[mid - 1] == pytest.approx(pr.daf[mid - 1])
     assert np.all(np.abs(cd - 1) <= np.abs(pr.daf - 1) * np.max(d) + 1e-12)
+
+
+def test_truncation_correction_matches_the_full_basis(crossing):
+    """With a single retained mode the plain modal peak misses the static share of the omitted modes
+    (1 − 96/π⁴ ≈ 1.45 % at midspan of an SS beam); the mode-acceleration correction restores it, so the
+    1-mode DAF agrees with the 15-mode DAF at a slow crossing (α ≈ 0.02)."""
+    beam, basis, _, L = crossing
+    veh = vm.moving_forces([2e5])
+    v = 0.02 * basis.omega[0] * L / np.pi
+    path = entering_path(veh.contact_x, v)
+    dur = crossing_duration(path, veh.contact_x, L)
+    flex = static_influence_lines(beam, [L / 2])
+    full = point_response(simulate(basis, Traffic((veh,), (path,)), 5e-3, dur), flex, [L / 2]).daf[0]
+    res1 = simulate(basis.select([0]), Traffic((veh,), (path,)), 5e-3, dur)
+    plain = point_response(res1, flex, [L / 2], static_correction=False).daf[0]
+    corrected = point_response(res1, flex, [L / 2]).daf[0]
+    assert abs(plain / full - 1) > 0.01
+    assert abs(corrected / full - 1) < 2e-3

@@ -2,7 +2,9 @@
 
 Definitions (paper + ERRATA, project choices documented in the README):
 - DAF (Eq. 12) at a point: ``max_t |w_dyn| / max_t |w_sta|``, the quasi-static response being the
-  deck under the vehicles' static axle loads moved along the same paths.
+  deck under the vehicles' static axle loads moved along the same paths. ``w_dyn`` is the modal
+  solution plus the static contribution of the omitted modes (mode-acceleration correction), so the
+  ratio compares responses of the same structural model however few modes are retained.
 - MPS/MPN (Eq. 7, 8, ERRATA): ``z_r^i(k) = φ_r(i) ξ_r(k)``, ``RMS_r^i = sqrt(mean_k z²)``;
   MPS_r = Σ_i RMS_r^i / Σ_r Σ_i RMS_r^i; MPN over a node set is the same ratio on that set, and the
   per-node field ``MPN_r^i = RMS_r^i / Σ_{i∈set} Σ_r RMS_r^i`` (Eq. 8 numerator per node).
@@ -100,13 +102,37 @@ class PointResponse:
     daf: np.ndarray
 
 
-def point_response(result: SimulationResult, flexibility, x, y=0.0, static_samples: int = 4001
-                   ) -> PointResponse:
-    """Peaks and DAF at points (x, y) for one crossing: dynamic from the modal solution (Hermite
-    refined between steps), quasi-static from ``flexibility`` on a dense time grid."""
+def truncation_correction(result: SimulationResult, flexibility, x, y=0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Static contribution of the modes left out of ``result.bridge`` (mode-acceleration correction).
+
+    ``(flexibility − modal flexibility of the retained modes)`` under the actual contact loads Q(t):
+    (nt, n) displacement (m, up) and its time derivative, at the flexibility's output points (x, y).
+    Zero when ``flexibility`` is the modal flexibility of the same modes.
+    """
+    retained = ModalStaticFlexibility(result.bridge, np.atleast_1d(np.asarray(x, float)),
+                                      np.broadcast_to(np.asarray(y, float), np.shape(np.atleast_1d(x))))
+    nt, nc = result.contact_x.shape
+    xl = result.contact_x.ravel()
+    yl = np.broadcast_to(result.contact_y, (nt, nc)).ravel()
+    residual = (flexibility.at(xl, yl) - retained.at(xl, yl)).reshape(nt, nc, -1)
+    w = -np.einsum("tjo,tj->to", residual, result.contact_force)
+    w_dot = np.gradient(w, result.t, axis=0) if nt > 1 else np.zeros_like(w)
+    return w, w_dot
+
+
+def point_response(result: SimulationResult, flexibility, x, y=0.0, static_samples: int = 4001,
+                   static_correction: bool = True) -> PointResponse:
+    """Peaks and DAF at points (x, y) for one crossing: dynamic from the modal solution (Hermite refined
+    between steps) plus, with ``static_correction``, the static contribution of the omitted modes (so the
+    dynamic and the quasi-static responses come from the same structural model), quasi-static from
+    ``flexibility`` on a dense time grid. ``flexibility``'s output points must be (x, y)."""
     x = np.atleast_1d(np.asarray(x, float))
     y = np.broadcast_to(np.asarray(y, float), x.shape)
-    dyn = refined_peak_abs(result.t, result.displacement(x, y), result.velocity(x, y))
+    w, w_dot = result.displacement(x, y), result.velocity(x, y)
+    if static_correction:
+        dw, dw_dot = truncation_correction(result, flexibility, x, y)
+        w, w_dot = w + dw, w_dot + dw_dot
+    dyn = refined_peak_abs(result.t, w, w_dot)
     t_dense = np.linspace(result.t[0], result.t[-1], max(static_samples, result.t.size))
     sta = np.max(np.abs(quasi_static_response(flexibility, result.traffic, t_dense)), axis=0)
     return PointResponse(x=x, y=np.asarray(y), max_dynamic=dyn, max_static=sta, daf=daf(dyn, sta))

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -72,9 +73,16 @@ def iso8608_profile(road_class: str, x_start: float, x_end: float, seed: int,
     """Seeded random profile of an ISO 8608 class by harmonic superposition (one track per ``tracks_y``).
 
     r(x) = Σ sqrt(2 Gd(n_i) Δn) cos(2π n_i x + φ_i), Gd(n) = Gd(n0) (n/n0)^-2, φ_i uniform; tracks are
-    independent (seeded by ``(seed, track)``). Spatial frequencies n in cycle/m.
+    independent (seeded by ``(seed, track)``). Spatial frequencies n in cycle/m. Profiles are immutable and
+    cached by their arguments (a sweep reuses one seed's road at every speed).
     """
-    road_class = str(road_class).upper()
+    return _iso8608_cached(str(road_class).upper(), float(x_start), float(x_end), int(seed),
+                           tuple(float(y) for y in tracks_y), float(n_min), float(n_max), int(n_harmonics))
+
+
+@lru_cache(maxsize=128)
+def _iso8608_cached(road_class: str, x_start: float, x_end: float, seed: int, tracks_y: tuple[float, ...],
+                    n_min: float, n_max: float, n_harmonics: int) -> RoadProfile:
     if road_class not in ISO8608_GD:
         raise ValueError(f"road.class: must be one of A–H, got {road_class!r}")
     if not x_end > x_start:
