@@ -334,6 +334,10 @@ def _as_damping(damping) -> Damping:
 def deck_grid_dmx(nodal: np.ndarray, node_width: np.ndarray | float) -> np.ndarray:
     """(m,) largest |vertical ordinate| over the deck grid: w and w ± (b/2)·θ at every node.
 
+    Nodes only, as an FE package reports DMX (ANSYS: the largest nodal displacement of the mode): the same
+    definition for built-in and imported modes, so an exported model round-trips exactly. A crest between
+    nodes is not sampled, so modal masses 1/DMX² of high modes on coarse meshes exceed the continuum value.
+
     nodal: (n_nodes, 3, m) [w, w', θ]; node_width: (n_nodes,) or scalar deck width b (m)."""
     w = nodal[:, 0, :]
     th = nodal[:, 2, :]
