@@ -23,6 +23,7 @@
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
@@ -47,6 +48,7 @@ __all__ = [
     'rayleigh_coefficients',
 ]
 
+ROUNDOFF_WARN = 1e-5  # relative frequency error above which modal_analysis warns
 DENSE_LIMIT = 600  # DOFs; above it the sparse shift-invert Lanczos solver is used
 
 
@@ -410,7 +412,16 @@ def modal_analysis(beam: BeamModel, n_modes: int, damping: Damping | float | Seq
 
     solver: 'auto' (dense below DENSE_LIMIT DOFs), 'dense' (scipy.linalg.eigh) or 'sparse' (eigsh,
     shift-invert about σ slightly below 0).
+
+    Round-off: the stiffness of a 4th-order operator spans (elements per span)⁴ in scale, so the relative
+    error of the low frequencies grows like ~0.1·ε·n_el⁴ (measured: 2e-5 at 1200, 2e-3 at 3300 elements
+    per span). A warning is logged above ROUNDOFF_WARN; reach 10⁴+ DOFs with more spans, not finer ones.
     """
+    n_el = np.diff(np.searchsorted(beam.node_x, beam.span_ends)).max()
+    if 0.1 * np.finfo(float).eps * float(n_el) ** 4 > ROUNDOFF_WARN:
+        warnings.warn(f'{n_el} elements per span: expect a round-off error of about '
+                      f"{0.1 * np.finfo(float).eps * float(n_el) ** 4:.0e} in the lowest frequencies "
+                      '(fewer elements per span, or more spans, for 10⁴+ DOFs)', RuntimeWarning, stacklevel=2)
     n = beam.n_dof
     if isinstance(n_modes, bool) or int(n_modes) != n_modes or not (1 <= n_modes <= n - 1):
         raise ValueError(f'n_modes must be an integer in [1, {n - 1}] for this beam, got {n_modes!r}')
