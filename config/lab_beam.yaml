@@ -31,7 +31,11 @@ vehicles:
   - type: lab_vehicle
     name: lab_vehicle
     speed: 0.5                 # m/s
-road: {type: smooth}
+# Lab-scale roughness: the ISO 8608 class A spectrum extended to 0.5–40 cycle/m (surface imperfections of
+# the strip and the small wheels; wavelengths down to 2.5 cm, which excite the 8.6 Hz vehicle mode at
+# 0.5 m/s as in the paper's Fig. 10). Seeds 1–4 give a midspan DAF of 1.083 / 1.088 / 1.075 / 1.099
+# against the paper's 1.089 / 1.0038 = 1.085 (Tab. 7); a smooth road gives 1.008.
+road: {type: iso8608, class: A, seed: 1, n_min: 0.5, n_max: 40.0}
 simulation:
   steps_per_period: 20         # dt = shortest retained period / 20
   duration: auto

@@ -217,7 +217,7 @@ def test_parse_override_values_are_yaml():
 
 def test_apply_overrides_list_index_new_keys_and_removal():
     data = read_mapping(LAB)
-    out = apply_overrides(data, ['vehicles.0.speed=2', 'road.type=iso8608', 'road.class=c',
+    out = apply_overrides(data, ['vehicles.0.speed=2', 'road=null', 'road.type=iso8608', 'road.class=c',
                                  'sensors.2={name: three_quarter, x: 1.62}', 'daf=null'])
     assert out['vehicles'][0]['speed'] == 2
     assert out['road'] == {'type': 'iso8608', 'class': 'c'}
@@ -281,7 +281,8 @@ def test_docs_minimal_example_runs(tmp_path):
 def test_find_problems_reports_every_section(tmp_path):
     from vbi_twin.scenario import find_problems
     data = apply_overrides(read_mapping(LAB), [
-        'colour=red', 'bridge.section.E=-1', 'vehicles.0.speed=0', 'road.type=iso8608', 'simulation.tol=2'])
+        'colour=red', 'bridge.section.E=-1', 'vehicles.0.speed=0', 'road=null', 'road.type=iso8608',
+        'simulation.tol=2'])
     fields = [p.field for p in find_problems(data, CONFIG)]
     assert fields == ['colour', 'bridge.section.E', 'vehicles[0].speed', 'road.class', 'simulation.tol']
     # with a valid bridge the sensors are checked one by one, and cross-field rules last

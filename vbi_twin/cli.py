@@ -128,6 +128,7 @@ def _histories(outcome) -> dict[str, np.ndarray]:
                                    'w_static_reference_m': outcome.static_history}
     for name, (x, y) in built.sensors.items():
         cols[f'w_{name}_m'] = res.displacement([x], y)[:, 0]
+        cols[f'v_{name}_m_s'] = res.velocity([x], y)[:, 0]
         cols[f'a_{name}_m_s2'] = res.acceleration([x], y)[:, 0]
     names = built.traffic.combined.contact_names
     for j, name in enumerate(names):
@@ -135,6 +136,7 @@ def _histories(outcome) -> dict[str, np.ndarray]:
         cols[f'force_{name}_N'] = res.contact_force[:, j]
     for j, name in enumerate(built.traffic.combined.dof_names):
         cols[f'd_{name}'] = res.vehicle_d[:, j]
+        cols[f'v_{name}'] = res.vehicle_v[:, j]
         cols[f'a_{name}'] = res.vehicle_a[:, j]
     cols['iterations'] = res.iterations.astype(float)
     return cols
@@ -150,7 +152,10 @@ def write_histories(outcome, path: Path) -> Path:
         return atomic_write(path, lambda out: np.savetxt(out, table, delimiter=',', header=','.join(names),
                                                           comments='', fmt='%.10g'))
     if suffix == '.npz':
-        extra = {'xi': outcome.result.xi, 'frequencies_hz': outcome.built.bridge.frequencies_hz,
+        shapes = outcome.built.bridge.shapes
+        extra = {'xi': outcome.result.xi, 'xi_dot': outcome.result.xi_dot, 'xi_ddot': outcome.result.xi_ddot,
+                 'frequencies_hz': outcome.built.bridge.frequencies_hz,
+                 'node_x_m': shapes.node_x, 'mode_shapes_at_nodes': shapes.node_values(),
                  'field_x_m': outcome.field.x, 'field_daf': outcome.field.daf,
                  'field_corrected_daf': outcome.field.corrected_daf, 'field_dac': outcome.field.dac}
         safe = {k.replace('.', '_'): v for k, v in {**cols, **extra}.items()}
@@ -172,6 +177,10 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         f'{built.n_steps} steps, duration {built.duration:.4g} s')
     outcome = run(built, progress=not args.json and sys.stderr.isatty())
     summary = outcome.summary()
+    if summary['coupling']['lift_off_steps']:
+        log(f'warning: a wheel would pull on the deck (contact force < 0, lift-off) in '
+            f'{summary["coupling"]["lift_off_steps"]} step(s); the linear model does not separate wheels, '
+            'so results there are not physical (rougher road or higher speed than the model supports)')
     if summary['coupling']['not_converged_steps']:
         log(f'warning: the contact iteration did not converge in {summary["coupling"]["not_converged_steps"]} '
             f'step(s) (simulation.tol {scenario.simulation.tol:g}, max_iter {scenario.simulation.max_iter})')

@@ -100,6 +100,7 @@ class PointResponse:
     max_dynamic: np.ndarray
     max_static: np.ndarray
     daf: np.ndarray
+    history: np.ndarray | None = None  # (nt, n) dynamic displacement used for the peaks (m, up)
 
 
 def truncation_correction(result: SimulationResult, flexibility, x, y=0.0) -> tuple[np.ndarray, np.ndarray]:
@@ -135,7 +136,7 @@ def point_response(result: SimulationResult, flexibility, x, y=0.0, static_sampl
     dyn = refined_peak_abs(result.t, w, w_dot)
     t_dense = np.linspace(result.t[0], result.t[-1], max(static_samples, result.t.size))
     sta = np.max(np.abs(quasi_static_response(flexibility, result.traffic, t_dense)), axis=0)
-    return PointResponse(x=x, y=np.asarray(y), max_dynamic=dyn, max_static=sta, daf=daf(dyn, sta))
+    return PointResponse(x=x, y=np.asarray(y), max_dynamic=dyn, max_static=sta, daf=daf(dyn, sta), history=w)
 
 
 # ----------------------------------------------------------------------------- participation

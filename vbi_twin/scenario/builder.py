@@ -140,6 +140,7 @@ class CrossingOutcome:
             'coupling': {'method': res.method, 'iterations_mean': stats['mean'],
                          'iterations_max': int(stats['max']),
                          'not_converged_steps': int(stats['not_converged_steps']),
+                         'lift_off_steps': res.lift_off_steps,
                          'converged': bool(res.converged)},
             'sensors': self.sensor_peaks(),
             'field': {'x_m': _floats(self.field.x), 'daf': _floats(self.field.daf),
@@ -453,7 +454,7 @@ def run(built: BuiltScenario, progress: bool = False) -> CrossingOutcome:
     pts = built.static_points
     point = resp.point_response(result, built.static, pts[:, 0], pts[:, 1])
     x_ref, y_ref = built.midspan
-    dynamic_history = result.displacement([x_ref], y_ref)[:, 0]
+    dynamic_history = point.history[:, 0]  # modal + static share of the omitted modes, as the DAF uses
     static_history = resp.quasi_static_response(built.static, built.traffic, result.t)[:, 0]
 
     field_x = built.field_x
