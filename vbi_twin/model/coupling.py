@@ -372,9 +372,21 @@ class SimulationResult:
                 "not_converged_steps": int(np.sum(self.iterations[1:] < 0))}
 
 
+_STEP_CACHE: dict[tuple, StepMatrices] = {}
+
+
 def _contiguous_modal_steps(bridge, dt: float) -> StepMatrices:
-    sm = modal_step_matrices(bridge.omega, bridge.zeta, dt)
-    return StepMatrices(np.ascontiguousarray(sm.T), np.ascontiguousarray(sm.g0), np.ascontiguousarray(sm.g1), dt)
+    """PIM step matrices of a basis, cached by (ω, ζ, Δt): sweeps and repeated crossings reuse them."""
+    key = (bridge.omega.tobytes(), np.asarray(bridge.zeta, float).tobytes(), float(dt))
+    sm = _STEP_CACHE.get(key)
+    if sm is None:
+        raw = modal_step_matrices(bridge.omega, bridge.zeta, dt)
+        sm = StepMatrices(np.ascontiguousarray(raw.T), np.ascontiguousarray(raw.g0), np.ascontiguousarray(raw.g1),
+                          dt)
+        if len(_STEP_CACHE) > 256:
+            _STEP_CACHE.clear()
+        _STEP_CACHE[key] = sm
+    return sm
 
 
 def _check_dt(dt: float) -> None:
