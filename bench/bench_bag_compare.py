@@ -3,7 +3,8 @@
 The bag (mcap, zstd chunks) is generated in a temporary directory: an hour of white noise (σ = 1 mm/s²)
 at 1 kHz on four deck IMUs of the lab beam, with one twin crossing injected at t = 1234.567 s, and no
 vehicle/position topic, so ``bag compare`` aligns by streaming cross-correlation over the whole hour and
-then streams it again for the metrics (``window='full'``). Generation and comparison run in separate
+then streams it again for the metrics (``window='full'``); before that, every mcap record is checked once
+(``bag_info(verify=True)``, timed apart as ``verify_seconds``). Generation and comparison run in separate
 child processes; each reports its own peak RSS (``resource.getrusage(RUSAGE_SELF).ru_maxrss``). The same
 comparison of a one-minute bag gives the baseline: bounded memory means the two peaks are about equal.
 Wall-clock on a shared 2-core machine: noisy. Run:
@@ -79,17 +80,21 @@ def generate(out: Path, minutes: float) -> dict:
 
 def compare(bag: Path) -> dict:
     """Stream-compare the bag with the twin: cross-correlation pass + full-window metrics pass."""
+    from vbi_twin.bags import io
     from vbi_twin.bags.compare import CompareOptions, compare_bag
     twin = _twin()
     rss_twin = _peak_rss_mb()
     t0 = time.perf_counter()
+    info = io.bag_info(bag, verify=True)     # compare_bag's own record check, timed apart (then cached)
+    verify_seconds = time.perf_counter() - t0
+    assert info.verified, info.warnings
     result = compare_bag(bag, twin, CompareOptions(window='full', align='xcorr'))
     seconds = time.perf_counter() - t0
     sensors = {name: {'lag_s': s.lag_s, 'samples': s.samples, 'correlation': s.correlation,
                       'xcorr_peak': s.xcorr_peak, 'rms_error': s.rms_error,
                       'dominant_frequencies_hz': s.dominant_frequencies_hz[:3]}
                for name, s in result.sensors.items()}
-    return {'phase': 'compare', 'seconds': seconds, 'peak_rss_mb': _peak_rss_mb(),
+    return {'phase': 'compare', 'seconds': seconds, 'verify_seconds': verify_seconds, 'peak_rss_mb': _peak_rss_mb(),
             'peak_rss_after_twin_mb': rss_twin, 'sensors': sensors}
 
 
@@ -122,7 +127,8 @@ def main() -> int:
             lag_errors = [abs(s['lag_s'] - gen['injected_lag_s']) for s in cmp_['sensors'].values()]
             print(f'{label}: {minutes:g} min, {gen["messages"]} IMU messages, {gen["bag_mb"]:.0f} MiB bag '
                   f'(written in {gen["seconds"]:.0f} s, peak RSS {gen["peak_rss_mb"]:.0f} MiB); compare '
-                  f'{cmp_["seconds"]:.0f} s, peak RSS {cmp_["peak_rss_mb"]:.0f} MiB '
+                  f'{cmp_["seconds"]:.0f} s (of which {cmp_["verify_seconds"]:.1f} s checking every record), '
+                  f'peak RSS {cmp_["peak_rss_mb"]:.0f} MiB '
                   f'(of which {cmp_["peak_rss_after_twin_mb"]:.0f} MiB after the twin simulation); '
                   f'injected crossing at {gen["injected_lag_s"]:.3f} s found within '
                   f'{max(lag_errors) * 1e3:.2f} ms', flush=True)

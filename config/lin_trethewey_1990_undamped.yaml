@@ -38,7 +38,7 @@ vehicles:
     entry_x: 0.0               # the front contact enters at the left support at t = 0
 road: {type: smooth}
 simulation:
-  dt: 1.0e-6                   # s
+  dt: 1.0e-5                   # s (PIM: the result is the same to 1e-4 at 2e-5 s; test_validation)
   duration: auto               # until the rear contact leaves the right support
   gravity: 9.8                 # m/s² (paper)
 sensors:

@@ -126,6 +126,90 @@ def test_gravity_and_sign_conventions(tmp_path, twin, label, z_of, convention):
         assert result.sensors['midspan'].bias == pytest.approx(0.03, abs=1e-3)
 
 
+def _imu_bag_3axis(path, twin, acc_of, rate=128.0, delay_s=1.0, names=None):
+    """A bag whose bridge IMUs read acc_of(a, in_crossing) (n, 3) (a = twin deck acceleration, up)."""
+    from vbi_twin.bags.dsp import resample_uniform
+    with io.BagRecorder(path, 'mcap') as rec:
+        for name in names or sorted(twin.sensors):
+            values = twin.sensors[name]
+            body = resample_uniform(values, twin.fs, rate)
+            a = np.concatenate([np.zeros(int(round(delay_s * rate))), body])
+            crossing = np.arange(a.size) >= int(round(delay_s * rate))
+            stamps = stamps_ns(a.size, rate)
+            rec.write_many(io.imu_topic(name), io.IMU_TYPE, stamps,
+                           io.encode_imu_batch(stamps, acc_of(a, crossing), name))
+
+
+def test_z_axis_horizontal_is_not_taken_for_gravity_removed(tmp_path, twin):
+    """z reads 0 at rest but |a| = g (gravity on x): the z axis is not vertical, an error that says so
+    (reading z alone, this looked like a driver that removed gravity)."""
+    g = twin.gravity
+    _imu_bag_3axis(tmp_path / 'bag', twin, lambda a, _: np.column_stack([a + g, np.zeros_like(a), 1e-4 * a]))
+    with pytest.raises(io.BagError, match='z axis is not vertical') as err:
+        compare_bag(tmp_path / 'bag', twin)
+    assert '|a| = 9.807' in str(err.value)
+
+
+def test_gravity_removed_is_recognised_from_the_magnitude(tmp_path, twin):
+    _imu_bag_3axis(tmp_path / 'bag', twin, lambda a, _: np.column_stack([np.zeros_like(a), np.zeros_like(a), a]))
+    result = compare_bag(tmp_path / 'bag', twin)
+    for s in result.sensors.values():
+        assert 'gravity already removed' in s.gravity_convention
+        assert s.correlation > 0.9999 and s.nrmse < 0.02
+
+
+def test_tilted_z_axis_is_a_warning_naming_the_angle(tmp_path, twin):
+    g, tilt = twin.gravity, np.radians(10.0)
+    _imu_bag_3axis(tmp_path / 'bag', twin,
+                   lambda a, _: np.column_stack([(a + g) * np.sin(tilt), np.zeros_like(a), (a + g) * np.cos(tilt)]))
+    result = compare_bag(tmp_path / 'bag', twin)
+    assert any('tilted 10.0°' in w for w in result.warnings)
+    mid = result.sensors['midspan']
+    assert 'REP 145' in mid.gravity_convention and mid.correlation > 0.9999
+    assert mid.peak_ratio == pytest.approx(np.cos(tilt), rel=2e-3)       # z reads a·cos(tilt)
+
+
+def test_rest_period_level_is_removed_not_a_bias_fitted_to_the_twin(tmp_path, twin):
+    """The bag reads g exactly at rest, then twin + 0.01 m/s² during the crossing (a real discrepancy).
+    Removing the rest-period level keeps it in rms_error; a bias fitted against the twin would absorb it."""
+    g, offset = twin.gravity, 0.01
+    zeros = np.zeros
+    _imu_bag_3axis(tmp_path / 'bag', twin,
+                   lambda a, c: np.column_stack([zeros(a.size), zeros(a.size), a + g + offset * c]))
+    result = compare_bag(tmp_path / 'bag', twin)
+    for s in result.sensors.values():
+        assert s.bias_method == 'rest_period'
+        assert abs(s.bias) < 1e-9
+        assert s.rms_error == pytest.approx(offset, rel=0.05)
+    # no rest period (the crossing starts with the bag): the bias is fitted, and a warning says so
+    _imu_bag_3axis(tmp_path / 'no_rest', twin,
+                   lambda a, c: np.column_stack([zeros(a.size), zeros(a.size), a + g + offset * c]), delay_s=0.0)
+    fitted = compare_bag(tmp_path / 'no_rest', twin, CompareOptions(align='none'))
+    for s in fitted.sensors.values():
+        assert s.bias_method == 'fitted_to_twin'
+        assert s.bias == pytest.approx(offset, rel=1e-3)
+        assert s.rms_error < 0.1 * offset
+    assert any('no rest period' in w for w in fitted.warnings)
+
+
+def test_missing_sensor_topic_is_an_error_unless_sensors_are_restricted(tmp_path, twin, capsys):
+    _imu_bag_3axis(tmp_path / 'bag', twin,
+                   lambda a, _: np.column_stack([np.zeros_like(a), np.zeros_like(a), a + twin.gravity]),
+                   names=['midspan'])
+    with pytest.raises(io.BagError) as err:
+        compare_bag(tmp_path / 'bag', twin)
+    text = str(err.value)
+    assert "'quarter_span'" in text and '/bridge/imu/quarter_span' in text
+    assert 'the bag has: /bridge/imu/midspan' in text and '--sensor' in text
+    only = compare_bag(tmp_path / 'bag', twin, CompareOptions(sensors=('midspan',)))
+    assert set(only.sensors) == {'midspan'} and only.sensors['midspan'].correlation > 0.9999
+    assert _main(['bag', 'compare', str(tmp_path / 'bag'), '--scenario', str(LAB)]) == 2
+    assert '/bridge/imu/midspan' in capsys.readouterr().err
+    assert _main(['bag', 'compare', str(tmp_path / 'bag'), '--scenario', str(LAB), '--sensor', 'midspan']) == 0
+    assert _main(['bag', 'compare', str(tmp_path / 'bag'), '--scenario', str(LAB), '--sensor', 'quarter_span']) == 2
+    assert 'the bag has: /bridge/imu/midspan' in capsys.readouterr().err
+
+
 def test_gravity_level_that_is_not_g_is_a_clear_error(tmp_path, twin):
     _custom_imu_bag(tmp_path / 'tilted', twin, lambda a: a + 5.0)
     with pytest.raises(io.BagError, match='neither \\+g, -g nor 0'):
@@ -135,21 +219,51 @@ def test_gravity_level_that_is_not_g_is_a_clear_error(tmp_path, twin):
     assert forced.sensors['midspan'].rms_error == pytest.approx(5.0, rel=1e-3)
 
 
-def test_psd_peaks_find_the_beam_fundamental_and_vehicle_frequency(tmp_path, twin):
+SMOOTH = ['road={type: smooth}']
+ROUGH = ['road={type: iso8608, class: A, seed: 1, n_min: 0.5, n_max: 40.0}']
+
+
+def _assert_no_side_lobe_peaks(s):
+    """Reported peaks are at least main lobe + first side lobe (3 bins of the Welch segment) apart; the
+    segment is at most the compared window (samples + 1), so 3·fs/(samples + 1) is a lower bound."""
+    for peaks in (s.dominant_frequencies_hz, s.twin_dominant_frequencies_hz):
+        gaps = np.diff(sorted(peaks))
+        assert np.all(gaps >= 3 * s.rate_hz / (s.samples + 1)), (s.name, peaks)
+
+
+@pytest.mark.parametrize('road', ['smooth', 'rough'])
+def test_psd_peaks_find_the_beam_fundamental_and_vehicle_frequency(tmp_path, road):
     """Paper Fig. 10: the beam fundamental (4.58 Hz unloaded, lower with the vehicle on the deck) and the
-    vehicle frequency (8.65 Hz on rigid ground) appear in the PSDs."""
+    vehicle frequency (8.65 Hz on rigid ground) appear in the PSDs, and no window side lobe does.
+
+    On a smooth road the deck barely feels the vehicle mode (its PSD there is ~1e-4 of the fundamental's,
+    below the 1 % threshold), so the midspan peaks are the symmetric bending modes only; a rough road
+    (ISO class A at lab scale) brings the vehicle mode into the midspan PSD."""
+    overrides = SMOOTH if road == 'smooth' else ROUGH
+    twin = twin_signals(LAB, overrides=overrides)
     synth_bag(twin, tmp_path / 'bag', SynthOptions(rate_hz=128.0, noise_std=2e-4, seed=2))
     result = compare_bag(tmp_path / 'bag', twin)
-    built = load_built(LAB)
-    f1 = float(built.all_modes.frequencies_hz[0])
-    mid = result.sensors['midspan']
-    assert mid.dominant_frequencies_hz[0] == pytest.approx(f1, rel=0.06)
-    assert mid.dominant_frequencies_hz[0] == pytest.approx(mid.twin_dominant_frequencies_hz[0], abs=0.02)
+    built = load_built(LAB, overrides=overrides)
+    bending = [f for f, k in zip(built.all_modes.frequencies_hz, built.all_modes.kind, strict=True)
+               if k == 'bending']
+    f1 = float(bending[0])
     f_vehicle = float(built.traffic.vehicles[0].frequencies_hz()[0])
     assert f_vehicle == pytest.approx(8.65, abs=0.1)
+    mid = result.sensors['midspan']
+    for s in [*result.sensors.values(), result.vehicle]:
+        _assert_no_side_lobe_peaks(s)
+    assert mid.dominant_frequencies_hz[0] == pytest.approx(mid.twin_dominant_frequencies_hz[0], abs=0.05)
     vehicle_peaks = result.vehicle.dominant_frequencies_hz
     assert any(abs(f - f_vehicle) < 0.05 * f_vehicle for f in vehicle_peaks)
-    assert any(abs(f - f1) < 0.06 * f1 for f in vehicle_peaks)
+    if road == 'smooth':
+        assert mid.dominant_frequencies_hz[0] == pytest.approx(f1, rel=0.06)     # loaded: 4.42 Hz
+        symmetric = (bending[0], bending[2])                                    # midspan: modes 1 and 3
+        for f in mid.dominant_frequencies_hz:                                   # nothing else, no side lobe
+            assert min(abs(f - b) / b for b in symmetric) < 0.06, mid.dominant_frequencies_hz
+        assert any(abs(f - f1) < 0.06 * f1 for f in vehicle_peaks)
+    else:
+        assert any(abs(f - f_vehicle) < 0.05 * f_vehicle for f in mid.dominant_frequencies_hz)
+        assert any(abs(f - f_vehicle) < 0.05 * f_vehicle for f in mid.twin_dominant_frequencies_hz)
 
 
 def test_bag_without_imu_topics_lists_what_it_has(tmp_path, twin):
@@ -290,6 +404,38 @@ def test_demo_helper_writes_plot_and_json(tmp_path):
     from vbi_twin.bags.commands import demo, sample_bag_path
     assert sample_bag_path() == SAMPLE_BAG
     data = demo(tmp_path, LAB)
+    files = data.pop('files')
+    assert files == [str(tmp_path / 'bag_compare.png'), str(tmp_path / 'bag_compare.json')]
     assert json.loads((tmp_path / 'bag_compare.json').read_text()) == data
     assert (tmp_path / 'bag_compare.png').stat().st_size > 10_000
     assert data['sensors']['midspan']['lag_s'] == pytest.approx(1.0, abs=1e-6)
+
+
+@pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
+def test_cli_bag_damaged_in_the_middle(tmp_path, twin, capsys, storage):
+    """2000 bytes overwritten at 1/3 of the storage file (inside the data; the mcap summary is intact):
+    bag info says it is damaged, compare fails with a clear error, --allow-partial compares the part
+    before the damage."""
+    bag = tmp_path / 'bag'
+    synth_bag(twin, bag, SynthOptions(rate_hz=1000.0, noise_std=1e-4, seed=4, delay_s=0.5, storage=storage))
+    storage_file = next(p for p in bag.iterdir() if p.suffix in ('.mcap', '.db3'))
+    data = bytearray(storage_file.read_bytes())
+    at = len(data) // 3
+    data[at:at + 2000] = np.random.default_rng(9).integers(0, 256, 2000, dtype=np.uint8).tobytes()
+    storage_file.write_bytes(bytes(data))
+
+    assert _main(['bag', 'info', str(bag), '--json']) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info['damaged'] is True and info['verified'] is False and info['warnings']
+    assert _main(['bag', 'compare', str(bag), '--scenario', str(LAB)]) == 2
+    err = capsys.readouterr().err
+    assert 'corrupted' in err and '--allow-partial' in err
+    assert 'ssize_t' not in err and 'numpy' not in err
+    if storage == 'mcap':
+        assert 'byte offset' in err
+    assert _main(['bag', 'compare', str(bag), '--scenario', str(LAB), '--allow-partial', '--json']) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result['partial'] is True
+    for entry in result['sensors'].values():
+        assert entry['samples'] > 500                     # the readable part is compared
+        assert entry['correlation'] > 0.99

@@ -123,3 +123,27 @@ def test_grid_resampler_is_exact_for_linear_signals_and_jittered_stamps():
     k = np.concatenate(ks)
     np.testing.assert_array_equal(np.diff(k), 1)        # every grid point exactly once
     np.testing.assert_allclose(np.concatenate(vals), 3.0 * k / fs - 1.0, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize('seed', [0, 1, 2, 3])
+def test_psd_peaks_of_two_tones_in_noise_have_no_side_lobe_peaks(seed):
+    """A crossing-like record: a 'fundamental' whose frequency dips from 4.58 to 4.28 Hz while the load is
+    on the deck (as the loaded beam's does) plus a steady 8.84 Hz tone and white noise, one 6 s Hann
+    segment. Exactly the two tones come back; the window side lobes next to the first (about 2.2 bins
+    away and well above 1 % here) are not reported."""
+    fs, duration = 128.0, 6.0
+    t = np.arange(int(duration * fs)) / fs
+    f1 = 4.58 - 0.3 * np.sin(np.pi * t / t[-1])
+    mean_f1 = float(np.mean(f1))
+    x = (np.sin(2 * np.pi * np.cumsum(f1) / fs) + 0.25 * np.sin(2 * np.pi * 8.84 * t + 1.0)
+         + np.random.default_rng(seed).normal(0.0, 0.02, t.size))
+    f, p = dsp.welch_psd(x, fs, segment_s=8.0)           # the record is shorter: one segment
+    nperseg = t.size
+    peaks = dsp.dominant_frequencies(f, p, fmin=0.5, fmax=32.0,
+                                     min_separation_hz=dsp.side_lobe_separation_hz(fs, nperseg))
+    assert len(peaks) == 2
+    assert abs(peaks[0] - mean_f1) < 2 * fs / nperseg    # within the main lobe of the swept tone
+    assert abs(peaks[1] - 8.84) < 0.02
+    # the signal does have side peaks that a main-lobe-only separation (2 bins) would report
+    main_lobe_only = dsp.dominant_frequencies(f, p, fmin=0.5, fmax=32.0, min_separation_hz=2 * fs / nperseg)
+    assert len(main_lobe_only) > 2

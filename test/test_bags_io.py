@@ -225,3 +225,66 @@ def test_recorder_write_message_with_rclpy_messages(tmp_path):
     assert io.bag_info(out).topics['/vehicle/position'].msgtype == io.POINT_STAMPED_TYPE
     with pytest.raises(io.BagError, match='closed'):
         rec.write_message('vehicle/position', pos)
+
+
+def _damage_middle(storage_file, seed, nbytes=2000, at=1 / 3):
+    """Overwrite ``nbytes`` at ``at`` of the file with seeded random bytes (mid-chunk for mcap)."""
+    data = bytearray(storage_file.read_bytes())
+    offset = int(len(data) * at)
+    data[offset:offset + nbytes] = np.random.default_rng(seed).integers(0, 256, nbytes, dtype=np.uint8).tobytes()
+    storage_file.write_bytes(bytes(data))
+    return offset
+
+
+@pytest.mark.parametrize(('storage', 'compress', 'seed'), [
+    ('mcap', False, 0), ('mcap', False, 1), ('mcap', True, 2), ('sqlite3', False, 0), ('sqlite3', False, 1)])
+def test_damage_in_the_middle_of_the_data_clear_error_and_prefix(tmp_path, storage, compress, seed):
+    """2000 bytes overwritten at 1/3 of the storage file, inside a chunk (mcap) or a page (sqlite3): a clear
+    error naming the damage, no internal exception text; salvage gives exactly the messages before it;
+    bag_info(verify=True) does not report the bag as healthy."""
+    n = 6000
+    path = tmp_path / 'bag'
+    rng = np.random.default_rng(seed)
+    stamps = np.rint(np.arange(n) * (1e9 / RATE_HZ)).astype(np.int64)
+    acc = {name: rng.normal(0.0, 0.01, (n, 3)) + [0.0, 0.0, 9.80665] for name in ('midspan', 'quarter_span')}
+    payload = {name: io.encode_imu_batch(stamps, a, f'{name}_imu') for name, a in acc.items()}
+    with io.BagRecorder(path, storage, compress=compress) as rec:
+        for k in range(n):
+            for name in sorted(payload):
+                rec.write(io.imu_topic(name), io.IMU_TYPE, int(stamps[k]), payload[name][k])
+    assert io.bag_info(path, verify=True).verified                 # healthy before the damage
+    storage_file = next(p for p in path.iterdir() if p.suffix in ('.mcap', '.db3'))
+    _damage_middle(storage_file, seed)
+
+    with pytest.raises(io.BagCorruptError) as err:
+        io.read_imu(path, 'bridge/imu/midspan')
+    text = str(err.value)
+    assert 'corrupted' in text
+    for internal in ('ssize_t', 'numpy', 'ctypes', 'Traceback', 'struct.error'):
+        assert internal not in text
+    if storage == 'mcap':
+        assert 'byte offset' in text
+
+    damage: list[io.BagCorruptError] = []
+    got = {name: io.read_imu(path, f'bridge/imu/{name}', salvage=True) for name in acc}
+    for name, block in got.items():
+        k = len(block.stamp_ns)
+        assert 0.15 * n < k < 0.5 * n                                # the part before the damage, not more
+        np.testing.assert_array_equal(block.stamp_ns, stamps[:k])    # exactly the first k, unaltered
+        np.testing.assert_array_equal(block.linear_acceleration, acc[name][:k])
+    list(io.iter_raw(path, salvage=True, damage=damage))
+    assert len(damage) == 1 and 'corrupted' in str(damage[0])
+
+    info = io.bag_info(path, verify=True)
+    assert info.warnings and not info.verified and info.counts_from == 'scan'
+    assert info.message_count < 2 * n
+
+
+def test_verify_reports_the_first_damaged_record_offset(tmp_path):
+    _write_bag(tmp_path / 'bag', 'mcap', n=3000)
+    f = tmp_path / 'bag' / 'bag.mcap'
+    offset = _damage_middle(f, 5, nbytes=500, at=0.5)
+    problem = io.verify_storage(f)
+    assert problem is not None and 'byte offset' in problem
+    first = int(problem.split('byte offset ')[1].split()[0])
+    assert offset <= first < offset + 500                     # the first record header inside the damage

@@ -120,8 +120,16 @@ def test_cli_writes_a_scenario_with_only_the_fitted_fields(tmp_path, capsys):
     fitted = data['fitted']['k_rot']
     new, old = read_mapping(out), read_mapping(LAB)
     assert [s['k_rot'] for s in new['bridge']['supports']] == [fitted, fitted]
+    assert new['name'] == old['name'] + '_calibrated'
     new['bridge']['supports'] = old['bridge']['supports']
+    new['name'] = old['name']
     assert new == old                                          # nothing else changed
+    header = out.read_text().splitlines()[:4]
+    assert all(line.startswith('#') for line in header)
+    assert f'k_rot = {fitted:.6g} N·m/rad (was 1656)' in header[1]
+    assert '4.580 / 13.990 / 31.860 Hz' in header[2]
+    assert data['bending_modes'] == [1, 2, 3]                  # 1-based, like every other output
+    assert min(data['matched_modes_after']) >= 1
     spec = load_scenario(out)                                  # and it is a valid scenario
     assert spec.bridge.supports[0].k_rot == pytest.approx(fitted)
     assert main(['calibrate', str(LAB), '--frequencies', '4.58,x']) == 2
@@ -142,15 +150,46 @@ def test_targets_for_chosen_bending_modes(lab):
 def test_recovers_k_rot_from_the_free_vibration_in_a_synthetic_bag(tmp_path, capsys):
     """A bag of the lab beam with k_rot = 700 N·m/rad and 10 s of free vibration after the crossing:
     calibrating the shipped scenario (k_rot = 1656) to the bag's PSD peaks after the vehicle has left
-    recovers 700 N·m/rad; the whole record (vehicle on the deck, mass added) gives a lower value."""
+    recovers 700 N·m/rad. Without a flag, calibrate sees the free vibration in vehicle/position and uses
+    it on its own (saying so); --whole-record (vehicle on the deck, mass added) gives a lower value."""
     from vbi_twin.cli import main
     bag = tmp_path / 'bag'
-    truth = ['--set', 'bridge.supports.0.k_rot=700', '--set', 'bridge.supports.1.k_rot=700']
+    truth = ['--set', 'bridge.supports.0.k_rot=700', '--set', 'bridge.supports.1.k_rot=700',
+             '--set', 'road={type: smooth}']          # explicit road: independent of the shipped one
     assert main(['bag', 'synth', str(LAB), *truth, '--out', str(bag), '--noise', '0.001', '--seed', '3',
                  '--tail', '10']) == 0
+    capsys.readouterr()
     assert main(['calibrate', str(LAB), '--bag', str(bag), '--free-vibration', '--json']) == 0
     free = json.loads(capsys.readouterr().out)
     assert free['fitted']['k_rot'] == pytest.approx(700.0, rel=0.02)
     assert main(['calibrate', str(LAB), '--bag', str(bag), '--json']) == 0
+    captured = capsys.readouterr()
+    auto = json.loads(captured.out)
+    assert 'using the free vibration only' in captured.err
+    assert 'loaded by the vehicle' not in captured.err
+    assert auto['fitted'] == free['fitted'] and auto['source'].endswith('(free vibration)')
+    assert main(['calibrate', str(LAB), '--bag', str(bag), '--whole-record', '--json']) == 0
     loaded = json.loads(capsys.readouterr().out)
     assert loaded['fitted']['k_rot'] < free['fitted']['k_rot']
+
+
+def test_crossing_bag_without_free_vibration_warns_about_the_loaded_bridge(tmp_path, capsys):
+    """A bag that ends as the vehicle leaves the deck (no --tail): calibrate uses the whole record and
+    warns that its PSD holds the loaded bridge's frequencies; without vehicle/position it warns that it
+    cannot tell."""
+    from vbi_twin.cli import main
+    bag = tmp_path / 'bag'
+    assert main(['bag', 'synth', str(LAB), '--out', str(bag), '--noise', '0.001', '--seed', '3']) == 0
+    capsys.readouterr()
+    assert main(['calibrate', str(LAB), '--bag', str(bag), '--json']) == 0
+    captured = capsys.readouterr()
+    assert 'the PSD holds the frequencies of the bridge loaded by the vehicle' in captured.err
+    assert 'using the free vibration' not in captured.err
+    assert json.loads(captured.out)['source'].endswith('(whole record, vehicle on the deck)')
+    assert main(['calibrate', str(LAB), '--bag', str(bag), '--free-vibration']) == 2   # asked, not there
+    assert 'never reaches' in capsys.readouterr().err
+    no_position = tmp_path / 'no_position'
+    assert main(['bag', 'synth', str(LAB), '--out', str(no_position), '--no-vehicle']) == 0
+    capsys.readouterr()
+    assert main(['calibrate', str(LAB), '--bag', str(no_position), '--json']) == 0
+    assert 'no vehicle/position topic' in capsys.readouterr().err

@@ -18,7 +18,7 @@ from vbi_twin.model.response import (
     refined_peak_abs,
     select_modes,
 )
-from vbi_twin.model.roughness import ISO8608_GD, iso8608_profile
+from vbi_twin.model.roughness import ISO8608_GD, iso8608_harmonics, iso8608_profile
 
 
 def test_iso_classes_scale_by_factor_four_in_psd():
@@ -27,6 +27,22 @@ def test_iso_classes_scale_by_factor_four_in_psd():
     c = iso8608_profile("C", 0, 200, seed=7)
     x = np.linspace(0, 200, 5001)
     assert np.allclose(c.elevation(x), 4 * a.elevation(x), rtol=1e-12, atol=1e-15)
+
+
+def test_fft_synthesis_equals_the_harmonic_sum():
+    """The profile is the ISO harmonic sum Σ A cos(2π n x + φ): exactly (round-off) at the grid knots of the
+    FFT synthesis, and within the cubic-spline error between them (20 knots per shortest wavelength:
+    ≤ (2π/20)⁴/384 ≈ 2.5e-5 of the amplitude)."""
+    prof = iso8608_profile("B", -3.0, 40.0, seed=9, tracks_y=(-1.0, 1.0), n_min=0.05, n_max=5.0, n_harmonics=400)
+    n, amp, phases = iso8608_harmonics("B", 9, 2, 0.05, 5.0, 400)
+    knots = prof.splines[0].x[::7]
+    x = np.random.default_rng(0).uniform(-3.0, 40.0, 300)
+    for phase, y in zip(phases, (-1.0, 1.0), strict=True):
+        def direct(pts, phase=phase):
+            return (amp * np.cos(2 * np.pi * n * pts[:, None] + phase)).sum(axis=1)
+        sigma = np.std(direct(x))
+        assert np.allclose(prof.elevation(knots, y), direct(knots), rtol=0, atol=1e-12 * sigma * n.size)
+        assert np.allclose(prof.elevation(x, y), direct(x), rtol=0, atol=2.5e-5 * amp.sum())
 
 
 def test_iso_profile_variance_matches_psd_integral():

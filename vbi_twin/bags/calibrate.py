@@ -89,8 +89,10 @@ class CalibrationResult:
             'targets_hz': self.targets_hz, 'before_hz': self.before_hz, 'after_hz': self.after_hz,
             'errors_before_pct': self.errors_before_pct, 'errors_after_pct': self.errors_after_pct,
             'rms_error_after_pct': self.rms_error_after_pct,
-            'matched_modes_before': self.matched_modes_before, 'matched_modes_after': self.matched_modes_after,
-            'mac_after': self.mac_after, 'bending_modes': self.bending_modes, 'success': self.success,
+            # mode numbers are 1-based in the JSON, like every other output (the attributes are 0-based)
+            'matched_modes_before': [i + 1 for i in self.matched_modes_before],
+            'matched_modes_after': [i + 1 for i in self.matched_modes_after],
+            'mac_after': self.mac_after, 'bending_modes': [i + 1 for i in self.bending_modes], 'success': self.success,
             'message': self.message, 'nfev': self.nfev,
             'warnings': self.warnings,
         }
@@ -339,7 +341,7 @@ def bag_frequencies(bag: str | Path, model_hz: Sequence[float], tolerance: float
     Returns (matched frequencies, every peak found), Hz.
     """
     from . import io
-    from .dsp import StreamingWelch, dominant_frequencies
+    from .dsp import StreamingWelch, dominant_frequencies, side_lobe_separation_hz
     info = io.bag_info(bag)
     sensors = io.bridge_imu_sensors(info.topics)
     if not sensors:
@@ -378,7 +380,7 @@ def bag_frequencies(bag: str | Path, model_hz: Sequence[float], tolerance: float
         f, psd = est.result()
         fmax = lowpass_hz or fs_of[topic] / 2
         found = dominant_frequencies(f, psd, 0.5, fmax, max_peaks=12, rel_height=1e-3,
-                                     min_separation_hz=2 * fs_of[topic] / est.nperseg)
+                                     min_separation_hz=side_lobe_separation_hz(fs_of[topic], est.nperseg))
         top = float(psd.max()) or 1.0
         for fr in found:
             peaks.append((fr, float(np.interp(fr, f, psd)) / top))

@@ -13,7 +13,11 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from . import io
+
+MIN_FREE_VIBRATION_S = 4.0    # shortest free-vibration record calibrate --bag uses on its own, s
 
 SAMPLE_BAG_COMMAND = ('vbi-twin bag synth config/lab_beam.yaml --out data/lab_beam_synthetic_128hz '
                       '--rate 128 --noise 0.001 --seed 1 --delay 1 --storage mcap --overwrite')
@@ -161,8 +165,10 @@ def register(subparsers: Any) -> None:
     _add_common(p)
     p.set_defaults(func=_compare)
 
-    p = bag_sub.add_parser('info', help='topics, counts, time span and labels of a bag')
+    p = bag_sub.add_parser('info', help='topics, counts, time span and labels of a bag; checks every record')
     p.add_argument('bag', metavar='BAG')
+    p.add_argument('--no-verify', dest='verify', action='store_false',
+                   help='read only the summary/index (fast; a bag damaged inside its data looks healthy)')
     p.add_argument('--json', action='store_true', help='print one JSON object on stdout')
     p.set_defaults(func=_info)
 
@@ -180,9 +186,15 @@ def register(subparsers: Any) -> None:
                    help='pair measured and model modes by MAC with the initial bending modes, or by order')
     p.add_argument('--modes', type=int, default=3, metavar='N',
                    help='with --bag: number of bending modes to identify (default 3)')
-    p.add_argument('--free-vibration', action='store_true',
-                   help='with --bag: use only the record after the vehicle has left the deck (needs '
-                        'vehicle/position), so the PSD holds the unloaded bridge\'s frequencies')
+    record = p.add_mutually_exclusive_group()
+    record.add_argument('--free-vibration', action='store_true',
+                        help='with --bag: use only the record after the vehicle has left the deck (needs '
+                             'vehicle/position), so the PSD holds the unloaded bridge\'s frequencies; this is '
+                             f'the default when vehicle/position shows it and at least {MIN_FREE_VIBRATION_S:g} s '
+                             'follow')
+    record.add_argument('--whole-record', action='store_true',
+                        help='with --bag: use the whole record even if a free vibration is available (with a '
+                             'vehicle on the deck the PSD holds the loaded bridge\'s frequencies)')
     p.add_argument('--out', metavar='NEW.yaml', help='write the scenario with the fitted fields (atomic)')
     _add_common(p)
     p.set_defaults(func=_calibrate)
@@ -227,9 +239,9 @@ def _compare(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format='warning: %(message)s')
     try:
         opts.validate()
-        info = io.bag_info(args.bag)               # a missing / damaged bag fails before simulating
+        info = io.bag_info(args.bag, verify=True)  # a missing / damaged bag fails before simulating
         if info.warnings and not args.allow_partial:
-            raise io.BagCorruptError(f'bag {args.bag!r} is damaged: {"; ".join(info.warnings)}')
+            raise io.BagCorruptError(f'bag {args.bag!r} is truncated or corrupted: {"; ".join(info.warnings)}')
         _log(f'simulating {args.scenario} ...')
         signals = twin_signals(args.scenario, args.speed, args.overrides)
         result = compare_bag(args.bag, signals, opts)
@@ -257,10 +269,12 @@ def _compare(args: argparse.Namespace) -> int:
 
 def _info(args: argparse.Namespace) -> int:
     try:
-        info = io.bag_info(args.bag)
+        info = io.bag_info(args.bag, verify=args.verify)
     except io.BagError as exc:
         return _bad_input(exc)
     data = {'bag': str(info.path), 'storage': info.storage, 'synthetic': info.synthetic,
+            'verified': info.verified, 'damaged': bool(info.warnings) and info.counts_from == 'scan',
+            'counts_from': info.counts_from,
             'start_ns': info.start_ns, 'end_ns': info.end_ns, 'duration_s': info.duration_s,
             'message_count': info.message_count,
             'topics': {t: {'type': i.msgtype, 'count': i.count} for t, i in sorted(info.topics.items())},
@@ -271,7 +285,14 @@ def _info(args: argparse.Namespace) -> int:
         _print_json(data)
     else:
         label = ' SYNTHETIC' if info.synthetic else ''
-        print(f'{info.path} ({info.storage}{label}): {info.message_count} messages, {info.duration_s:.3f} s')
+        if info.counts_from == 'scan':
+            state = 'DAMAGED: counts of the readable part'
+        elif info.verified:
+            state = 'every record checked'
+        else:
+            state = 'counts from the summary, records not checked'
+        print(f'{info.path} ({info.storage}{label}): {info.message_count} messages, {info.duration_s:.3f} s '
+              f'({state})')
         for topic, i in sorted(info.topics.items()):
             print(f'  {topic}  {i.msgtype}  {i.count}')
     return 0
@@ -292,8 +313,76 @@ def _off_deck_position(mapping: dict[str, Any], base_dir: Path) -> float:
     return float(built.deck_length - min(vehicle.contact_x))
 
 
+def _free_vibration_s(bag: str, info: io.BagInfo, x_off: float) -> tuple[float | None, str]:
+    """(seconds of record after vehicle/position first reaches x_off, or None; the position topic)."""
+    topic = io.resolve_topic(io.VEHICLE_POSITION_TOPIC, info.topics)
+    stamps, xs = io.read_positions(bag, topic)
+    beyond = np.flatnonzero(xs >= x_off)
+    if beyond.size == 0:
+        return None, topic
+    return max(0.0, (info.end_ns - int(stamps[beyond[0]])) * 1e-9), topic
+
+
+def _choose_record(args: argparse.Namespace, info: io.BagInfo, mapping: dict[str, Any],
+                   base_dir: Path) -> tuple[float | None, str]:
+    """(after_position_m for bag_frequencies, description): the free vibration after the vehicle has left
+    the deck when asked, or by default when vehicle/position shows it and enough record follows; else the
+    whole record, with a warning when it may hold the loaded bridge's frequencies."""
+    if args.whole_record:
+        _log('warning: --whole-record: with a vehicle on the deck the PSD holds the frequencies of the loaded '
+             'bridge (lower than the empty bridge\'s), which biases the fit')
+        return None, 'whole record'
+    x_off = _off_deck_position(mapping, base_dir)
+    if args.free_vibration:
+        return x_off, 'free vibration'
+    has_position = any(t.rstrip('/').endswith('/' + io.VEHICLE_POSITION_TOPIC) for t in info.topics)
+    if not has_position:
+        _log('warning: the bag has no vehicle/position topic, so the record cannot be limited to the free '
+             'vibration: if a vehicle is on the deck during the record, the PSD holds the loaded bridge\'s '
+             'frequencies and the fit is biased (give --frequencies of a free vibration instead)')
+        return None, 'whole record, no vehicle/position'
+    free_s, topic = _free_vibration_s(args.bag, info, x_off)
+    if free_s is not None and free_s >= MIN_FREE_VIBRATION_S:
+        _log(f'using the free vibration only: {free_s:.2f} s of record after {topic} shows the vehicle has left '
+             f'the deck (x ≥ {x_off:.4g} m); --whole-record uses everything')
+        return x_off, 'free vibration'
+    if free_s is None:
+        why = f'{topic} never shows the vehicle leaving the deck (x ≥ {x_off:.4g} m)'
+    else:
+        why = (f'only {free_s:.2f} s of record follow the vehicle leaving the deck (x ≥ {x_off:.4g} m; '
+               f'at least {MIN_FREE_VIBRATION_S:g} s are needed)')
+    _log(f'warning: {why}: the PSD holds the frequencies of the bridge loaded by the vehicle (lower than the '
+         'empty bridge\'s), so the fitted parameters are biased; record the free vibration after the '
+         'crossing, or give --frequencies')
+    return None, 'whole record, vehicle on the deck'
+
+
+def _calibrated_name(mapping: dict[str, Any], source: Path) -> str:
+    name = str(mapping.get('name') or source.stem)
+    return name if name.endswith('_calibrated') else f'{name}_calibrated'
+
+
+def _calibrated_yaml(mapping: dict[str, Any], source: Path, result: Any, origin: str) -> str:
+    """The calibrated scenario as YAML: name suffixed ``_calibrated``, a header saying what was fitted."""
+    import datetime
+
+    import yaml
+    data = {'name': _calibrated_name(mapping, source), **{k: v for k, v in mapping.items() if k != 'name'}}
+    units = {'k_rot': ' N·m/rad', 'e_scale': '', 'added_mass': ' kg/m'}
+    fitted = ', '.join(f'{k} = {v:.6g}{units[k]} (was {result.initial[k]:.6g})' for k, v in result.fitted.items())
+    hz = ' / '.join(f'{f:.3f}' for f in result.targets_hz)
+    after = ' / '.join(f'{e:+.2f}' for e in result.errors_after_pct)
+    modes = ', '.join(str(n + 1) for n in result.bending_modes)
+    stamp = datetime.datetime.now(datetime.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')
+    header = (f'# Calibrated by `vbi-twin calibrate` from {source} ({stamp}).\n'
+              f'# Fitted by bounded least squares: {fitted}.\n'
+              f'# Targets ({origin}): {hz} Hz, bending modes {modes}; errors after the fit: {after} %.\n'
+              '# Only the fitted fields and the name differ from the source; its comments are not kept.\n')
+    return header + yaml.safe_dump(data, sort_keys=False, default_flow_style=None, allow_unicode=True)
+
+
 def _calibrate(args: argparse.Namespace) -> int:
-    from vbi_twin.scenario import ScenarioError, apply_overrides, read_mapping, write_scenario
+    from vbi_twin.scenario import ScenarioError, apply_overrides, read_mapping
 
     from .calibrate import CalibrationError, apply_params, bag_frequencies, calibrate, model_modes
     try:
@@ -310,10 +399,11 @@ def _calibrate(args: argparse.Namespace) -> int:
                 raise CalibrationError('--modes', f'must be in [1, 20], got {args.modes}')
             modes = model_modes(mapping, base_dir, 3 * args.modes + 8)
             bending = [f for f, k in zip(modes.frequencies_hz, modes.kinds, strict=True) if k == 'bending']
-            if io.bag_info(args.bag).synthetic:
+            info = io.bag_info(args.bag)
+            if info.synthetic:
                 _log(f'warning: {args.bag} is a SYNTHETIC bag: this calibrates the model to a simulation, '
                      'not to measurements')
-            after = _off_deck_position(mapping, base_dir) if args.free_vibration else None
+            after, record = _choose_record(args, info, mapping, base_dir)
             matched, peaks = bag_frequencies(args.bag, bending[:args.modes], after_position_m=after)
             _log(f'bag PSD peaks: {", ".join(f"{f:.3f}" for f in peaks)} Hz')
             numbers = [i for i, f in enumerate(matched) if f is not None]
@@ -324,7 +414,7 @@ def _calibrate(args: argparse.Namespace) -> int:
                      f'{len(targets)} frequencies')
             if not targets:
                 raise CalibrationError('--bag', 'no PSD peak near any model bending frequency')
-            source = f'bag {args.bag}' + (' (free vibration)' if args.free_vibration else '')
+            source = f'bag {args.bag} ({record})'
         params = [p for p in args.params.split(',') if p.strip()]
         result = calibrate(mapping, base_dir, targets, params, match=args.match, mode_numbers=numbers)
     except (ValueError, io.BagError, ScenarioError, CalibrationError) as exc:
@@ -342,11 +432,14 @@ def _calibrate(args: argparse.Namespace) -> int:
     data['source'] = source
     if args.out:
         try:
-            written = write_scenario(apply_params(original, result.fitted), args.out)
+            from vbi_twin.scenario.loader import atomic_write
+            text = _calibrated_yaml(apply_params(original, result.fitted), path, result, source)
+            written = atomic_write(args.out, lambda out: out.write(text.encode('utf-8')))
         except OSError as exc:
             _log(f'error: --out {args.out}: {exc}')
             return 1
-        _log(f'wrote {written} (fitted fields only; --set overrides are not written)')
+        _log(f'wrote {written} (name {_calibrated_name(original, path)}; fitted fields only; --set overrides are '
+             'not written)')
         data['out'] = str(written)
     if args.json:
         _print_json(data)

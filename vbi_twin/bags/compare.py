@@ -2,11 +2,13 @@
 
 Pipeline per sensor ``bridge/imu/<name>`` (docs/bags.md):
 
-1. **Gravity and sign.** A REP-145 IMU reads ``+g`` on z at rest. ``gravity='auto'`` takes the median
-   of z over the bag's first second: near +g → subtract it (removes g and the sensor bias); near -g →
-   the sensor's z points down, the sign is flipped; near 0 → gravity was already removed. ``'scenario'``
-   subtracts exactly the scenario's g; ``'none'`` nothing. The twin's deck acceleration is upward,
-   without gravity.
+1. **Gravity and sign.** A REP-145 IMU reads ``+g`` on z at rest. ``gravity='auto'`` takes the medians
+   of z and of |a| over the bag's first second: |a| ≈ g and z ≈ +g → REP 145; z ≈ -g → the sensor's z
+   points down, the sign is flipped; |a| ≈ 0 → gravity was already removed; |a| ≈ g but z not ±g → the
+   z axis is not vertical (an error beyond 25°, a warning beyond 5°). The constant level is then the
+   median z over the rest period before the crossing (≥ 0.25 s), else a bias fitted against the twin
+   (with a warning). ``'scenario'`` subtracts exactly the scenario's g; ``'none'`` nothing. The twin's
+   deck acceleration is upward, without gravity.
 2. **Time base and resampling.** Header stamps (log time if a stamp is 0), relative to the first IMU
    stamp of the bag, are interpolated onto a uniform grid at the sensor's own rate (median stamp
    spacing); the twin (any dt) is anti-aliased for that rate and evaluated on the same grid by cubic
@@ -43,6 +45,7 @@ from .dsp import (
     antialias,
     design_band,
     dominant_frequencies,
+    side_lobe_separation_hz,
 )
 from .twin import TwinSignals
 
@@ -62,7 +65,8 @@ class CompareOptions:
     lowpass_hz / highpass_hz: filter band applied to both signals (Hz; None disables that edge);
     gravity: auto | scenario | none; window: twin | full; align: auto | position | xcorr | none;
     psd_segment_s: Welch segment length (s); max_peaks: peaks reported per PSD; fmin_hz: lowest
-    peak frequency (Hz); sensors: restrict to these names; allow_partial: compare the readable part of
+    peak frequency (Hz); sensors: restrict to these names (else every scenario sensor must have its
+    bridge/imu topic in the bag); allow_partial: compare the readable part of
     a damaged bag; block_size: messages decoded per block; include_vehicle: also compare vehicle/imu
     with the twin's body bounce acceleration when both exist.
     """
@@ -122,6 +126,7 @@ class SensorComparison:
     gravity_convention: str
     rest_level: float
     bias: float = 0.0
+    bias_method: str = 'none'        # rest_period | fitted_to_twin | none
     xcorr_peak: float | None = None
     psd_freqs: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
     psd_bag: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
@@ -139,7 +144,7 @@ class SensorComparison:
             'dominant_frequencies_hz': [round(f, 4) for f in self.dominant_frequencies_hz],
             'twin_dominant_frequencies_hz': [round(f, 4) for f in self.twin_dominant_frequencies_hz],
             'gravity_convention': self.gravity_convention, 'rest_level_m_s2': _num(self.rest_level),
-            'bias_m_s2': _num(self.bias),
+            'bias_m_s2': _num(self.bias), 'bias_method': self.bias_method,
             'xcorr_peak': _num(self.xcorr_peak) if self.xcorr_peak is not None else None,
         }
 
@@ -219,6 +224,9 @@ class _Probe:
     rate_hz: float
     rest_level: float      # median z over the first second, m/s²
     log_offset_ns: int     # median (log time − header stamp): maps stamp windows to log-time filters
+    rest_norm: float = 0.0                     # median |a| (all three axes) over the first second, m/s²
+    head_stamps: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64), repr=False)
+    head_z: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)   # z over the first second
 
 
 _PROBE_SECONDS = 1.0
@@ -266,33 +274,68 @@ def _probe(bag: Path, topics: dict[str, str], salvage: bool,
         block = io.decode_imu_batch(datas[topic], logs[topic])
         stamps = _stamps(block)
         order = np.argsort(stamps, kind='stable')
-        stamps, z = stamps[order], block.linear_acceleration[order, 2]
+        stamps, acc = stamps[order], block.linear_acceleration[order]
+        z = acc[:, 2]
         steps = np.diff(stamps)
         steps = steps[steps > 0]
         if steps.size == 0:
             raise io.BagError(f'topic {topic!r}: need at least two distinct stamps to find its rate')
         rate = _nice_rate(1e9 / float(np.median(steps)))
-        first_second = z[stamps < stamps[0] + int(_PROBE_SECONDS * 1e9)]
+        head = stamps < stamps[0] + int(_PROBE_SECONDS * 1e9)
         offset = int(np.median(block.log_ns - _stamps(block)))
-        out[name] = _Probe(int(stamps[0]), rate, float(np.median(first_second)), offset)
+        out[name] = _Probe(int(stamps[0]), rate, float(np.median(z[head])), offset,
+                           rest_norm=float(np.median(np.linalg.norm(acc[head], axis=1))),
+                           head_stamps=stamps[head].copy(), head_z=z[head].copy())
     return out
 
 
-def _gravity(option: str, level: float, g: float, name: str) -> tuple[float, float, str, bool]:
-    """(offset, sign, convention, remove_bias): dynamic acceleration = sign·(z − offset) − bias."""
+_MAX_TILT_DEG = 25.0     # z this far from vertical (|a| ≈ g at rest) is an error; beyond 5° a warning
+_WARN_TILT_DEG = 5.0
+_MIN_REST_S = 0.25       # shortest rest period (before the twin's t = 0) whose level is removed
+
+
+def _gravity(option: str, level: float, norm: float, g: float, name: str
+             ) -> tuple[float, float, str, bool, list[str]]:
+    """(offset, sign, convention, auto, warnings): dynamic acceleration = sign·(z − offset).
+
+    ``level`` is the median z and ``norm`` the median |a| over the bag's first second. |a| tells
+    "gravity removed" (|a| ≈ 0) from "z not vertical" (|a| ≈ g but z is not ±g). ``auto`` says the
+    constant level is to be removed afterwards (from the rest period, else fitted against the twin).
+    """
     if option == 'none':
-        return 0.0, 1.0, 'none: raw z compared', False
+        return 0.0, 1.0, 'none: raw z compared', False, []
     if option == 'scenario':
-        return g, 1.0, f'REP 145: g = {g:g} subtracted', False
+        return g, 1.0, f'REP 145: g = {g:g} subtracted', False, []
     tol = 0.3 * g
-    if abs(level - g) < tol:
-        return g, 1.0, 'REP 145 (+g at rest): g subtracted, bias removed', True
-    if abs(level + g) < tol:
-        return -g, -1.0, 'z down (-g at rest): sign flipped, g subtracted, bias removed', True
-    if abs(level) < tol:
-        return 0.0, 1.0, 'gravity already removed (0 at rest): bias removed', True
-    raise io.BagError(f'sensor {name!r}: z reads {level:.3g} m/s² at rest, neither +g, -g nor 0 '
-                      f'(g = {g:g}); is the IMU z axis vertical? Use --gravity scenario|none to force')
+    if norm < tol and abs(level) < tol:
+        return 0.0, 1.0, 'gravity already removed (|a| ≈ 0 at rest)', True, []
+    if abs(norm - g) < tol:
+        cos = min(1.0, abs(level) / norm) if norm > 0 else 0.0
+        tilt = math.degrees(math.acos(cos))
+        if tilt > _MAX_TILT_DEG:
+            raise io.BagError(
+                f'sensor {name!r}: the z axis is not vertical: at rest |a| = {norm:.4g} m/s² ≈ g (gravity is '
+                f'present) but z reads {level:.4g} m/s², {tilt:.0f}° from vertical; mount or rotate the IMU so '
+                f'z is vertical, or force with --gravity scenario|none')
+        warnings = []
+        if tilt > _WARN_TILT_DEG:
+            warnings.append(f'sensor {name!r}: z axis tilted {tilt:.1f}° from vertical (at rest |a| = '
+                            f'{norm:.4g}, z = {level:.4g} m/s²): vertical accelerations are read ×{cos:.3f}')
+        if level > 0:
+            return g, 1.0, 'REP 145 (+g at rest): g subtracted', True, warnings
+        return -g, -1.0, 'z down (-g at rest): sign flipped, g subtracted', True, warnings
+    raise io.BagError(f'sensor {name!r}: z reads {level:.3g} m/s² and |a| = {norm:.3g} m/s² at rest, neither +g, '
+                      f'-g nor 0 (g = {g:g}); is the IMU calibrated and z vertical? Use --gravity '
+                      f'scenario|none to force')
+
+
+def _rest_level(probe: _Probe, t0_ns: int, lag_s: float) -> float | None:
+    """Median z over the rest period: the bag's first second before the twin's t = 0 (None if shorter
+    than _MIN_REST_S)."""
+    rest = probe.head_z[(probe.head_stamps - t0_ns) * 1e-9 < lag_s]
+    if rest.size < max(8, _MIN_REST_S * probe.rate_hz):
+        return None
+    return float(np.median(rest))
 
 
 def _twin_on_grid(values: np.ndarray, twin: TwinSignals, fs: float) -> UniformSignal:
@@ -342,7 +385,7 @@ class _SensorStream:
         nfft = max(4096, 1 << int(math.ceil(math.log2(nperseg))))
         self.welch_bag = StreamingWelch(self.fs, nperseg, nfft)
         self.welch_twin = StreamingWelch(self.fs, nperseg, nfft)
-        self.min_separation_hz = 2.0 * self.fs / nperseg     # Hann main-lobe half width
+        self.min_separation_hz = side_lobe_separation_hz(self.fs, nperseg)   # Hann main + first side lobe
         self.plot_stride = max(1, n_window // _PLOT_POINTS)
         self.plot: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
 
@@ -404,20 +447,27 @@ def compare_bag(bag: str | os.PathLike[str], twin: TwinSignals, opts: CompareOpt
     opts = opts or CompareOptions()
     opts.validate()
     path = Path(bag)
-    info = io.bag_info(path)
+    info = io.bag_info(path, verify=True)      # every record checked once (cached for the passes below)
     warnings = list(info.warnings)
     damage: list[io.BagCorruptError] = []
     if info.warnings and not opts.allow_partial:
-        raise io.BagCorruptError(f'bag {str(path)!r} is damaged: {"; ".join(info.warnings)}')
+        raise io.BagCorruptError(f'bag {str(path)!r} is truncated or corrupted: {"; ".join(info.warnings)}')
     if info.synthetic:
         warnings.append('bag is SYNTHETIC (labelled by vbi-twin bag synth): this is not a validation '
                         'against measurements')
     in_bag = io.bridge_imu_sensors(info.topics)
-    wanted = list(opts.sensors) if opts.sensors else sorted(set(in_bag) & set(twin.sensors))
-    expected = ', '.join(io.imu_topic(s) for s in sorted(twin.sensors))
-    if not wanted:
-        raise io.BagError(f'bag has none of the twin\'s IMU topics ({expected}); the bag has: '
-                          f'{", ".join(sorted(info.topics)) or "(no topics)"}')
+    bag_topics = ', '.join(sorted(info.topics)) or '(no topics)'
+    if opts.sensors:
+        wanted = list(dict.fromkeys(opts.sensors))
+    else:
+        wanted = sorted(twin.sensors)
+        missing = [s for s in wanted if s not in in_bag]
+        if missing:
+            what = 'none of the twin\'s IMU topics' if len(missing) == len(wanted) else 'no IMU topic for ' + (
+                'scenario sensor' if len(missing) == 1 else 'scenario sensors') + ' ' + ', '.join(
+                repr(m) for m in missing)
+            raise io.BagError(f'bag has {what} ({", ".join(io.imu_topic(m) for m in missing)}); the bag has: '
+                              f'{bag_topics}. Compare only some sensors with --sensor NAME (repeatable)')
     for name in wanted:
         if name not in twin.sensors:
             raise io.BagError(f'sensor {name!r} is not a scenario sensor; scenario sensors: '
@@ -425,7 +475,7 @@ def compare_bag(bag: str | os.PathLike[str], twin: TwinSignals, opts: CompareOpt
         if name not in in_bag:
             io.resolve_topic(io.imu_topic(name), info.topics)   # raises, listing the bag's topics
     for name in sorted(set(twin.sensors) - set(wanted)):
-        warnings.append(f'scenario sensor {name!r} not compared (no {io.imu_topic(name)} in bag)')
+        warnings.append(f'scenario sensor {name!r} not compared (restricted by --sensor)')
     topics = {name: in_bag[name] for name in wanted}
     twin_values = {name: twin.sensors[name] for name in wanted}
     vehicle_topic = next((t for t in sorted(info.topics) if t.rstrip('/').endswith('/' + io.VEHICLE_IMU_TOPIC)),
@@ -447,9 +497,11 @@ def compare_bag(bag: str | os.PathLike[str], twin: TwinSignals, opts: CompareOpt
             sos = design_band(probe.rate_hz, opts.lowpass_hz, opts.highpass_hz, opts.filter_order)
         except ValueError as err:
             raise ValueError(f'{err} (sensor {name!r} is sampled at {probe.rate_hz:g} Hz)') from None
-        offset, sign, convention, remove_bias = _gravity(opts.gravity, probe.rest_level, twin.gravity, name)
+        offset, sign, convention, auto, notes = _gravity(opts.gravity, probe.rest_level, probe.rest_norm,
+                                                          twin.gravity, name)
+        warnings.extend(notes)
         prepared[name] = dict(probe=probe, sos=sos, offset=offset, sign=sign, convention=convention,
-                              remove_bias=remove_bias,
+                              auto=auto, remove_bias=False, bias=0.0, bias_method='none',
                               twin=_twin_on_grid(twin_values[name], twin, probe.rate_hz))
 
     # --- alignment ---------------------------------------------------------------------------------
@@ -478,6 +530,25 @@ def compare_bag(bag: str | os.PathLike[str], twin: TwinSignals, opts: CompareOpt
                                    p['offset'], p['sign'], opts, damage)
             lags[name] = (lag, 'cross_correlation', peak)
         alignment = {'method': 'cross_correlation', 'lag_s': {name: lags[name][0] for name in channels}}
+
+    # --- constant level: from the rest period before the crossing, else fitted against the twin ----
+    for name in channels:
+        p = prepared[name]
+        if not p['auto']:
+            continue
+        level = _rest_level(p['probe'], t0_ns, lags[name][0])
+        if level is not None:                  # sign·(z − level) is 0 at rest: g and sensor bias removed
+            p['bias'] = p['sign'] * (level - p['offset'])
+            p['offset'] = level
+            p['bias_method'] = 'rest_period'
+            p['convention'] += ', rest-period level removed'
+        else:
+            p['remove_bias'] = True
+            p['bias_method'] = 'fitted_to_twin'
+            p['convention'] += ', bias fitted against the twin (no rest period)'
+            warnings.append(f'sensor {name!r}: no rest period before the crossing (lag {lags[name][0]:.3f} s < '
+                            f'{_MIN_REST_S:g} s): its constant bias is fitted against the twin, mean(bag − twin), '
+                            'which also absorbs a real offset and lowers rms_error')
 
     # --- metrics pass ------------------------------------------------------------------------------
     streams: dict[str, _SensorStream] = {}
@@ -508,7 +579,8 @@ def compare_bag(bag: str | os.PathLike[str], twin: TwinSignals, opts: CompareOpt
     for name in channels:
         s = streams[topics[name]]
         p = prepared[name]
-        bias = s.stats.bias if p['remove_bias'] else 0.0
+        fitted = s.stats.bias if p['remove_bias'] else 0.0      # applied after filtering (a constant)
+        bias = fitted if p['remove_bias'] else p['bias']
         fmax = opts.lowpass_hz if opts.lowpass_hz is not None else s.fs / 2
         f, psd_bag = s.welch_bag.result()
         _, psd_twin = s.welch_twin.result()
@@ -521,18 +593,19 @@ def compare_bag(bag: str | os.PathLike[str], twin: TwinSignals, opts: CompareOpt
 
         results[name] = SensorComparison(
             name=name, topic=topics[name], rate_hz=s.fs, samples=s.stats.n,
-            correlation=s.stats.correlation, rms_error=s.stats.rms_error_at(bias),
-            nrmse=s.stats.nrmse_at(bias), peak_ratio=s.stats.peak_ratio_at(bias), lag_s=lag, lag_method=lag_method,
+            correlation=s.stats.correlation, rms_error=s.stats.rms_error_at(fitted),
+            nrmse=s.stats.nrmse_at(fitted), peak_ratio=s.stats.peak_ratio_at(fitted), lag_s=lag,
+            lag_method=lag_method, bias_method=p['bias_method'],
             dominant_frequencies_hz=peaks(psd_bag), twin_dominant_frequencies_hz=peaks(psd_twin),
             gravity_convention=p['convention'], rest_level=p['probe'].rest_level, bias=bias, xcorr_peak=peak,
             psd_freqs=f, psd_bag=psd_bag, psd_twin=psd_twin,
             plot_t=np.concatenate([x[0] for x in plot]) if plot else np.zeros(0),
-            plot_bag=np.concatenate([x[1] for x in plot]) - bias if plot else np.zeros(0),
+            plot_bag=np.concatenate([x[1] for x in plot]) - fitted if plot else np.zeros(0),
             plot_twin=np.concatenate([x[2] for x in plot]) if plot else np.zeros(0))
         if s.stats.n == 0:
             warnings.append(f'sensor {name!r}: no samples inside the comparison window')
-    for err in damage:
-        warnings.append(str(err))
+    if not info.warnings:                   # else info.warnings already describes the damage
+        warnings.extend(dict.fromkeys(str(err) for err in damage))
     vehicle = results.pop(_VEHICLE, None)
     return ComparisonResult(bag=str(path), scenario=twin.scenario_name, synthetic=info.synthetic,
                             storage=info.storage, window=opts.window, lowpass_hz=opts.lowpass_hz,

@@ -169,6 +169,17 @@ def welch_psd(x: np.ndarray, fs: float, segment_s: float = 8.0, nfft_min: int = 
     return est.result()
 
 
+SIDE_LOBE_BINS = 3.0
+"""Peaks closer than this many ``fs/nperseg`` bins to a stronger one are window lobes of it: the Hann
+main lobe reaches 2 bins, its first side lobe lies at about 2.5 bins and ends at the null at 3 bins."""
+
+
+def side_lobe_separation_hz(fs: float, nperseg: int) -> float:
+    """Minimum distance (Hz) of a reported PSD peak from a stronger one: main lobe + first side lobe of
+    the Hann window of ``nperseg`` samples at ``fs`` Hz (``SIDE_LOBE_BINS`` · fs / nperseg)."""
+    return SIDE_LOBE_BINS * float(fs) / int(nperseg)
+
+
 def dominant_frequencies(freqs: np.ndarray, psd: np.ndarray, fmin: float = 0.5, fmax: float | None = None,
                          max_peaks: int = 5, rel_height: float = 0.01, min_separation_hz: float = 0.0
                          ) -> list[float]:
@@ -176,8 +187,10 @@ def dominant_frequencies(freqs: np.ndarray, psd: np.ndarray, fmin: float = 0.5, 
 
     Local maxima in [fmin, fmax] whose height is at least ``rel_height`` of the largest and whose
     prominence is at least half their height (so the shoulders of a peak are not peaks), at least
-    ``min_separation_hz`` from any stronger peak (window side lobes); each refined by a parabola
-    through log-PSD at the three bins around it.
+    ``min_separation_hz`` from any stronger peak (window lobes: pass
+    :func:`side_lobe_separation_hz`, since a transient record, e.g. a crossing whose loaded frequency
+    varies, has side lobes far above the stationary Hann level); each refined by a parabola through
+    log-PSD at the three bins around it.
     """
     freqs = np.asarray(freqs)
     psd = np.asarray(psd)

@@ -17,17 +17,18 @@ yielding every message that could be read (or, with ``salvage=True``, ends the s
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import math
 import os
 import shutil
 import struct
 import tempfile
+from binascii import crc32
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
-from io import BytesIO
 from pathlib import Path
-from typing import Any, BinaryIO, NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 from rosbags.rosbag2 import Reader, ReaderError, StoragePlugin, Writer, WriterError
@@ -96,6 +97,8 @@ class BagInfo:
     custom_data: dict[str, str] = field(default_factory=dict)
     synthetic: bool = False
     warnings: tuple[str, ...] = ()
+    verified: bool = False          # every record was checked (bag_info(verify=True)) and none is damaged
+    counts_from: str = 'summary'    # 'summary' (mcap summary / sqlite3 index) or 'scan' (damaged storage)
 
     @property
     def duration_s(self) -> float:
@@ -185,13 +188,17 @@ def _storage_file(path: Path) -> Path | None:
     return files[0] if len(files) == 1 else None
 
 
-def bag_info(path: str | os.PathLike[str]) -> BagInfo:
-    """Topics, counts, time span and labels of a bag (reads only indexes and metadata).
+def bag_info(path: str | os.PathLike[str], verify: bool = False) -> BagInfo:
+    """Topics, counts, time span and labels of a bag.
 
-    A damaged mcap file is scanned sequentially instead (its warnings say so).
+    Without ``verify`` only the summary / index and metadata are read: the counts come from there, and a
+    bag damaged inside its data section looks healthy. ``verify=True`` also checks every record
+    (:func:`verify_storage`); damage found is reported in ``warnings`` and the counts then come from a
+    scan of the readable part. A storage whose summary is unreadable is always scanned.
     """
     path = Path(path)
     target, warnings = _reader_target(path)
+    storage_file = _storage_file(path)
     try:
         with Reader(target) as reader:
             topics = {c.topic: TopicInfo(c.msgtype, int(c.msgcount)) for c in reader.connections}
@@ -202,15 +209,25 @@ def bag_info(path: str | os.PathLike[str]) -> BagInfo:
                            int(reader.end_time) if reader.message_count else 0, int(reader.message_count),
                            {str(k): str(v) for k, v in custom.items()}, False, tuple(warnings))
     except (ReaderError, OSError, ValueError, KeyError) as err:
-        storage_file = _storage_file(path)
         if storage_file is None:
             raise BagError(f'cannot open bag {str(path)!r}: {err}') from err
         warnings.append(f'{storage_file.name}: {err}; scanning the readable part')
         info = _salvage_info(path, storage_file, warnings)
+        info = dataclasses.replace(info, counts_from='scan')
+    else:
+        if verify and storage_file is not None:
+            problem = verify_storage(storage_file)
+            if problem is None:
+                info = dataclasses.replace(info, verified=True)
+            else:
+                warnings.append(f'{storage_file.name}: damaged: {problem}; the summary counts '
+                                f'({info.message_count} messages) include unreadable messages')
+                scanned = _salvage_info(path, storage_file, [])
+                info = dataclasses.replace(scanned, custom_data=info.custom_data, warnings=tuple(warnings),
+                                           counts_from='scan')
     synthetic = info.custom_data.get(SYNTHETIC_KEY, '').lower() == 'true' or any(
         t.rstrip('/').endswith('/' + SYNTHETIC_TOPIC) for t in info.topics)
-    return BagInfo(info.path, info.storage, info.topics, info.start_ns, info.end_ns, info.message_count,
-                   info.custom_data, synthetic, info.warnings)
+    return dataclasses.replace(info, synthetic=synthetic)
 
 
 def _is_mcap(target: Path) -> bool:
@@ -226,24 +243,34 @@ def iter_raw(path: str | os.PathLike[str], topics: Iterable[str] | None = None, 
 
     ``topics`` (relative or absolute names) filters; unknown names raise BagError listing the bag's
     topics. ``data`` is ``bytes``, so ``rclpy`` ``Publisher.publish(data)`` re-publishes it raw.
-    A damaged storage raises BagCorruptError after the readable messages (``salvage=True``: warn,
-    append the error to ``damage`` if given, and stop instead).
+    A damaged storage raises BagCorruptError after the readable messages, naming the byte offset of the
+    first damaged record (``salvage=True``: warn, append the error to ``damage`` if given, and stop
+    instead). An mcap file is checked record by record first (:func:`verify_storage`, once per file), so
+    nothing from or after a damaged record is delivered.
     """
     path = Path(path)
     target, warnings = _reader_target(path)
     for w in warnings:
         LOG.warning(w)
-    delivered = 0
+    delivered: dict[str, int] = {}
     last: int | None = None
+    storage_file = _storage_file(path)
+    if storage_file is not None and storage_file.suffix == '.mcap':
+        # rosbags reads a chunk whose payload bytes were overwritten without noticing (it stores no chunk
+        # CRC): check every record first (once per file; cached), then read only up to the damage
+        problem = verify_storage(storage_file)
+        if problem is not None:
+            yield from _salvage_messages(path, storage_file, topics, start_ns, stop_ns, salvage, problem, damage)
+            return
     try:
         reader = Reader(target)
         reader.open()
     except (ReaderError, OSError, ValueError, KeyError) as err:
-        storage_file = _storage_file(path)
         if storage_file is None:
             raise BagError(f'cannot open bag {str(path)!r}: {err}') from err
         yield from _salvage_messages(path, storage_file, topics, start_ns, stop_ns, salvage, str(err), damage)
         return
+    failure: BaseException | None = None
     try:
         available = {c.topic for c in reader.connections}
         if topics is None:
@@ -255,14 +282,23 @@ def iter_raw(path: str | os.PathLike[str], topics: Iterable[str] | None = None, 
             return
         try:
             for conn, stamp, data in reader.messages(conns, start=start_ns, stop=stop_ns):
-                delivered += 1
+                delivered[conn.topic] = delivered.get(conn.topic, 0) + 1
                 last = int(stamp)
                 yield RawMessage(conn.topic, conn.msgtype, last, bytes(data))
         except Exception as err:  # noqa: BLE001 - any storage failure mid-stream means damage
-            _corrupt(path, err, delivered, last, salvage, damage)
+            failure = err
     finally:
         with contextlib.suppress(Exception):  # closing a damaged storage must not hide the real error
             reader.close()
+    if failure is None:
+        return
+    if storage_file is None:
+        _corrupt(path, f'the storage reader failed ({type(failure).__name__}: {failure})',
+                 sum(delivered.values()), last, salvage, damage)
+        return
+    # locate the damage: scan the file record by record, skip what was delivered, deliver the rest up to it
+    yield from _salvage_messages(path, storage_file, topics, start_ns, stop_ns, salvage,
+                                 f'the storage reader failed ({type(failure).__name__})', damage, skip=delivered)
 
 
 def iter_replay(path: str | os.PathLike[str], topics: Iterable[str] | None = None, rate_factor: float = 1.0,
@@ -282,14 +318,16 @@ def iter_replay(path: str | os.PathLike[str], topics: Iterable[str] | None = Non
         yield (msg.timestamp_ns - first) * 1e-9 / rate_factor, msg
 
 
-def _corrupt(path: Path, err: BaseException, delivered: int, last: int | None, salvage: bool,
+def _corrupt(path: Path, err: BaseException | str, delivered: int, last: int | None, salvage: bool,
              damage: list[BagCorruptError] | None) -> None:
     where = f'after {delivered} messages' + (f' (last stamp {last} ns)' if last is not None else '')
     error = BagCorruptError(f'bag {str(path)!r} is truncated or corrupted {where}: {err}', delivered, last)
     if salvage:
-        LOG.warning('%s; using the readable part', error)
-        if damage is not None:
+        if damage is not None:           # the caller reports it
+            LOG.info('%s; using the readable part', error)
             damage.append(error)
+        else:
+            LOG.warning('%s; using the readable part', error)
         return
     raise error
 
@@ -299,107 +337,194 @@ def _corrupt(path: Path, err: BaseException, delivered: int, last: int | None, s
 # ----------------------------------------------------------------------------------------------
 
 _MCAP_MAGIC = b'\x89MCAP0\r\n'
+_MCAP_OPCODES = range(0x01, 0x10)     # Header … DataEnd; private opcodes (≥ 0x80) are not written by rosbags
+_CHUNK_OPCODES = (0x03, 0x04, 0x05)   # a chunk holds only schemas, channels and messages
+_MAX_RECORD = 1 << 40
 
 
-class _TruncatedError(Exception):
-    pass
+class _InvalidRecordError(Exception):
+    """A record that cannot be what it claims (opcode, length, channel, time or payload)."""
 
 
 def _str_at(buf: bytes, pos: int) -> tuple[str, int]:
     (n,) = struct.unpack_from('<I', buf, pos)
+    if pos + 4 + n > len(buf):
+        raise _InvalidRecordError(f'string of {n} bytes runs past the record')
     return buf[pos + 4:pos + 4 + n].decode(), pos + 4 + n
 
 
-def _decompress(data: bytes, compression: str, size: int) -> bytes:
+def _decompress(data: bytes, compression: str, size: int) -> tuple[bytes, str | None]:
+    """(decompressed bytes, error or None); on an error, the part that could be decompressed."""
     if compression == '':
-        return data
+        return data, None
     if compression == 'zstd':
         from rosbags.rosbag2.storage_mcap import zstd  # the zstd module rosbags itself uses
-        return bytes(zstd.decompress(data))
+        try:
+            return bytes(zstd.decompress(data)), None
+        except Exception as err:  # noqa: BLE001 - any zstd failure: damaged compressed data
+            try:
+                return bytes(zstd.ZstdDecompressor().decompressobj().decompress(data)), f'zstd data corrupted ({err})'
+            except Exception:  # noqa: BLE001 - nothing recoverable
+                return b'', f'zstd data corrupted ({err})'
     if compression == 'lz4':
         import lz4.frame
-        return bytes(lz4.frame.decompress(data))
-    raise _TruncatedError(f'unsupported chunk compression {compression!r}')
+        try:
+            return bytes(lz4.frame.decompress(data)), None
+        except Exception as err:  # noqa: BLE001
+            return b'', f'lz4 data corrupted ({err})'
+    return b'', f'unsupported chunk compression {compression!r}'
 
 
-def _partial_body(rec: bytes) -> bytes:
-    """The decompressible start of a chunk record cut short (uncompressed or zstd chunks)."""
-    try:
-        comp, pos = _str_at(rec, 28)
-        data = rec[pos + 8:]
-        if comp == '':
-            return data
-        if comp == 'zstd':
-            from rosbags.rosbag2.storage_mcap import zstd
-            return bytes(zstd.ZstdDecompressor().decompress(data))
-    except Exception:  # noqa: BLE001 - nothing recoverable from this chunk
-        return b''
-    return b''
+@dataclass
+class _ChunkScan:
+    messages: list[tuple[int, int, bytes, int]] = field(default_factory=list)   # (channel, log ns, data, offset)
+    error: str | None = None
 
 
-def _records(stream: BinaryIO) -> Iterator[tuple[int, bytes, bool]]:
-    """(opcode, content, complete) of each MCAP record; the last may be incomplete."""
-    while True:
-        op = stream.read(1)
-        if not op:
-            return
-        head = stream.read(8)
-        if len(head) < 8:
-            yield op[0], b'', False
-            return
-        (length,) = struct.unpack('<Q', head)
-        rec = stream.read(length)
-        yield op[0], rec, len(rec) == length
-        if len(rec) != length:
-            return
+def _scan_chunk_records(body: bytes, base: int, start_ns: int, end_ns: int, channels: dict[int, tuple[str, str]],
+                        schemas: dict[int, str], cut_short: bool, out: list[tuple[str, Any]]) -> _ChunkScan:
+    """Parse the records of one chunk one by one; stop at the first invalid one.
+
+    ``base`` maps a position in ``body`` to a file offset (exact for uncompressed chunks). Channel and
+    schema records are appended to ``out`` as they are found. A message record right before an invalid
+    record is dropped too: a contiguous damage that reaches a record header starts inside the record
+    before it (or exactly at the header), so that record's payload cannot be trusted.
+    """
+    scan = _ChunkScan()
+    pos = 0
+    n = len(body)
+    while pos < n:
+        at = base + pos
+        try:
+            if n - pos < 9:
+                raise _InvalidRecordError('record header cut short')
+            op = body[pos]
+            (length,) = struct.unpack_from('<Q', body, pos + 1)
+            if op not in _CHUNK_OPCODES:
+                raise _InvalidRecordError(f'opcode 0x{op:02x} cannot appear inside a chunk')
+            if pos + 9 + length > n:
+                if cut_short:
+                    scan.error = f'record at byte offset {at} cut short at the end of the file'
+                    return scan
+                raise _InvalidRecordError(f'length {length} runs past the end of its chunk')
+            rec = body[pos + 9:pos + 9 + length]
+            if op == 0x03:
+                (sid,) = struct.unpack_from('<H', rec, 0)
+                schemas[sid] = _str_at(rec, 2)[0]
+            elif op == 0x04:
+                cid, sid = struct.unpack_from('<HH', rec, 0)
+                topic, _ = _str_at(rec, 4)
+                channels[cid] = (topic, schemas.get(sid, ''))
+                out.append(('channel', (cid, topic, schemas.get(sid, ''))))
+            else:
+                if length < 22:
+                    raise _InvalidRecordError(f'message record of {length} bytes (at least 22)')
+                cid, _, log_time, _ = struct.unpack_from('<HIQQ', rec, 0)
+                if cid not in channels:
+                    raise _InvalidRecordError(f'message on unknown channel {cid}')
+                if not start_ns <= log_time <= end_ns:
+                    raise _InvalidRecordError(f'message log time {log_time} ns outside its chunk '
+                                              f'[{start_ns}, {end_ns}] ns')
+                data = rec[22:]
+                if len(data) >= 4 and not (data[0] == 0 and data[1] in (0, 1) and data[2] == data[3] == 0):
+                    raise _InvalidRecordError('message payload does not start with a CDR encapsulation header')
+                scan.messages.append((cid, log_time, data, at))
+        except (_InvalidRecordError, struct.error, UnicodeDecodeError) as err:
+            reason = str(err) if isinstance(err, _InvalidRecordError) else f'unreadable fields ({err})'
+            dropped = ''
+            if scan.messages:
+                prev = scan.messages.pop()
+                dropped = f'; the message record before it (byte offset {prev[3]}) is dropped too'
+            scan.error = f'record at byte offset {at} is invalid (corrupted): {reason}{dropped}'
+            return scan
+        pos += 9 + length
+    return scan
 
 
 def _scan_mcap(mcap: Path) -> Iterator[tuple[str, Any]]:
-    """Yield ('channel', (id, topic, msgtype)) and ('message', (channel_id, log_time, data)) records.
+    """Yield ('channel', (id, topic, msgtype)) and ('message', (channel_id, log_time, data)) records in
+    file order, checking each record (and each chunk's CRC when the writer stored one).
 
-    Ends with ('error', message) at the first damaged record; the complete records inside a chunk cut
-    short are still delivered.
+    Ends with ('error', message) at the first damaged record, naming its byte offset; the valid records
+    before it (also those of a chunk cut short, uncompressed or zstd) are delivered.
     """
     schemas: dict[int, str] = {}
+    channels: dict[int, tuple[str, str]] = {}
     with mcap.open('rb') as bio:
         if bio.read(8) != _MCAP_MAGIC:
-            yield 'error', 'not an MCAP file (bad magic)'
+            yield 'error', 'not an MCAP file (bad magic at byte offset 0)'
             return
-        try:
-            for op, rec, complete in _records(bio):
-                if op == 0x02 and complete:       # footer
-                    return
-                inner: list[tuple[int, bytes, bool]]
-                if op == 0x06:
-                    if complete:
-                        _, _, usize, _ = struct.unpack_from('<QQQI', rec, 0)
-                        comp, pos = _str_at(rec, 28)
-                        (csize,) = struct.unpack_from('<Q', rec, pos)
-                        body = _decompress(rec[pos + 8:pos + 8 + csize], comp, usize)
+        size = mcap.stat().st_size
+        while True:
+            at = bio.tell()
+            head = bio.read(9)
+            if not head:
+                yield 'error', f'file ends at byte offset {at} without an MCAP footer'
+                return
+            if len(head) < 9:
+                yield 'error', f'record at byte offset {at} cut short at the end of the file'
+                return
+            op = head[0]
+            (length,) = struct.unpack_from('<Q', head, 1)
+            if op not in _MCAP_OPCODES or length > _MAX_RECORD:
+                yield 'error', (f'record at byte offset {at} is invalid (corrupted): opcode 0x{op:02x}, '
+                                f'length {length}')
+                return
+            rec = bio.read(min(length, max(0, size - at - 9)))
+            complete = len(rec) == length
+            if op == 0x02 and complete:       # footer
+                return
+            if op == 0x06:
+                out: list[tuple[str, Any]] = []
+                try:
+                    if len(rec) < 32:
+                        raise _InvalidRecordError('chunk header too short' if complete else 'chunk header cut short')
+                    start_ns, end_ns, usize, crc = struct.unpack_from('<QQQI', rec, 0)
+                    comp, pos = _str_at(rec, 28)
+                    (csize,) = struct.unpack_from('<Q', rec, pos)
+                    if start_ns > end_ns or (complete and pos + 8 + csize != length):
+                        raise _InvalidRecordError(f'inconsistent chunk header (times {start_ns}..{end_ns}, '
+                                       f'{csize} bytes of records in a {length}-byte record)')
+                except (_InvalidRecordError, struct.error, UnicodeDecodeError) as err:
+                    if not complete:
+                        yield 'error', f'chunk at byte offset {at} cut short at the end of the file'
                     else:
-                        body = _partial_body(rec)
-                    inner = list(_records(BytesIO(body)))
-                else:
-                    inner = [(op, rec, complete)]
-                for iop, irec, icomplete in inner:
-                    if not icomplete:
-                        break
-                    if iop == 0x03:
-                        (sid,) = struct.unpack_from('<H', irec, 0)
-                        schemas[sid] = _str_at(irec, 2)[0]
-                    elif iop == 0x04:
-                        cid, sid = struct.unpack_from('<HH', irec, 0)
-                        topic, _ = _str_at(irec, 4)
-                        yield 'channel', (cid, topic, schemas.get(sid, ''))
-                    elif iop == 0x05:
-                        cid, _, log_time, _ = struct.unpack_from('<HIQQ', irec, 0)
-                        yield 'message', (cid, log_time, irec[22:])
-                if not complete:
-                    yield 'error', f'record (opcode 0x{op:02x}) cut short at the end of the file'
+                        yield 'error', f'chunk record at byte offset {at} is invalid (corrupted): {err}'
                     return
-            yield 'error', 'file ends without an MCAP footer'
-        except Exception as err:  # noqa: BLE001 - struct.error, bad UTF-8, bad compression
-            yield 'error', str(err)
+                body, problem = _decompress(rec[pos + 8:pos + 8 + csize], comp, usize)
+                base = at + 9 + pos + 8 if comp == '' else 0
+                scan = _scan_chunk_records(body, base, start_ns, end_ns, channels, schemas,
+                                           not complete or problem is not None, out)
+                where = '' if comp == '' else f' (in the {comp}-compressed chunk at byte offset {at})'
+                crc_bad = complete and problem is None and crc != 0 and crc32(body) != crc
+                yield from out
+                if crc_bad and scan.error is None:
+                    yield 'error', (f'chunk at byte offset {at} fails its CRC check: corrupted; damage not '
+                                    'localised, none of its messages is used')
+                    return
+                for cid, log_time, data, _ in scan.messages:
+                    yield 'message', (cid, log_time, data)
+                if scan.error is not None:
+                    yield 'error', scan.error.replace(' is invalid', f'{where} is invalid') + (
+                        f'; {problem}' if problem else '')
+                    return
+                if problem is not None or not complete:
+                    yield 'error', (f'chunk at byte offset {at} cut short at the end of the file' if not complete
+                                    else f'chunk at byte offset {at}: {problem}')
+                    return
+                continue
+            if not complete:
+                yield 'error', f'record (opcode 0x{op:02x}) at byte offset {at} cut short at the end of the file'
+                return
+            out = []
+            scan = _scan_chunk_records(bytes(head) + rec, at, 0, 2**64 - 1, channels, schemas, False, out) \
+                if op in _CHUNK_OPCODES else _ChunkScan()
+            yield from out
+            for cid, log_time, data, _ in scan.messages:
+                yield 'message', (cid, log_time, data)
+            if scan.error is not None:
+                yield 'error', scan.error
+                return
 
 
 def _scan(storage_file: Path) -> Iterator[tuple[str, Any]]:
@@ -465,9 +590,14 @@ def _salvage_info(path: Path, storage_file: Path, warnings: list[str]) -> BagInf
 
 
 def _salvage_messages(path: Path, storage_file: Path, topics: Iterable[str] | None, start_ns: int | None,
-                           stop_ns: int | None, salvage: bool, reason: str,
-                           damage: list[BagCorruptError] | None) -> Iterator[RawMessage]:
-    LOG.warning('%s: %s; scanning the file sequentially', storage_file, reason)
+                      stop_ns: int | None, salvage: bool, reason: str, damage: list[BagCorruptError] | None,
+                      skip: dict[str, int] | None = None) -> Iterator[RawMessage]:
+    """Messages of a damaged storage file from a sequential scan, up to the first damaged record.
+
+    ``skip``: per topic, how many (matching) messages were already delivered by the normal reader; the
+    messages of each topic are taken to be stored in log-time order, as recorders write them.
+    """
+    LOG.info('%s: %s; scanning the file sequentially', storage_file, reason)
     info = _salvage_info(path, storage_file, [])
     try:
         wanted = None if topics is None else {resolve_topic(t, info.topics) for t in topics}
@@ -475,7 +605,8 @@ def _salvage_messages(path: Path, storage_file: Path, topics: Iterable[str] | No
         raise BagCorruptError(f'bag {str(path)!r} is truncated or corrupted ({reason}) and its readable '
                               f'part lacks a topic: {err}') from None
     channels: dict[int, tuple[str, str]] = {}
-    delivered, last = 0, None
+    to_skip = dict(skip or {})
+    delivered, last = sum(to_skip.values()), None
     for kind, value in _scan(storage_file):
         if kind == 'channel':
             channels[value[0]] = (value[1], value[2])
@@ -484,14 +615,57 @@ def _salvage_messages(path: Path, storage_file: Path, topics: Iterable[str] | No
             stamp = int(value[1])
             if (wanted is None or topic in wanted) and (start_ns is None or stamp >= start_ns) and (
                     stop_ns is None or stamp < stop_ns):
+                if to_skip.get(topic, 0) > 0:
+                    to_skip[topic] -= 1
+                    last = stamp
+                    continue
                 delivered += 1
                 last = stamp
                 yield RawMessage(topic, msgtype, stamp, bytes(value[2]))
         elif kind == 'error':
-            _corrupt(path, RuntimeError(f'{reason}; {value}'), delivered, last, salvage, damage)
+            _corrupt(path, value, delivered, last, salvage, damage)
             return
     # the scan ended cleanly, yet the normal reader had refused the file: still a damaged bag
-    _corrupt(path, RuntimeError(reason), delivered, last, salvage, damage)
+    _corrupt(path, reason, delivered, last, salvage, damage)
+
+
+_VERIFIED: dict[tuple[str, int, int], str | None] = {}
+
+
+def verify_storage(storage_file: Path) -> str | None:
+    """None if every record of a storage file is valid, else the first problem (with its byte offset).
+
+    mcap: every record is parsed (inside chunks too) and checked: opcode, length, channel, log time
+    within its chunk, CDR header of the payload, and the chunk CRC when the writer stored one (rosbags
+    stores 0, "not computed"). A damage confined to message payloads of a chunk without CRC cannot be
+    seen. sqlite3: ``PRAGMA quick_check``. Results are cached per (path, size, mtime).
+    """
+    st = storage_file.stat()
+    key = (str(storage_file.resolve()), st.st_size, st.st_mtime_ns)
+    if key in _VERIFIED:
+        return _VERIFIED[key]
+    problem: str | None = None
+    if storage_file.suffix == '.mcap':
+        for kind, value in _scan_mcap(storage_file):
+            if kind == 'error':
+                problem = str(value)
+                break
+    else:
+        import sqlite3
+        try:
+            conn = sqlite3.connect(f'file:{storage_file}?mode=ro', uri=True)
+            try:
+                rows = [r[0] for r in conn.execute('PRAGMA quick_check')]
+            finally:
+                conn.close()
+            if rows != ['ok']:
+                problem = f'sqlite3 quick_check: {"; ".join(str(r) for r in rows[:3])}'
+        except sqlite3.Error as err:
+            problem = f'sqlite3 database corrupted: {err}'
+    if len(_VERIFIED) > 64:
+        _VERIFIED.clear()
+    _VERIFIED[key] = problem
+    return problem
 
 
 # ----------------------------------------------------------------------------------------------

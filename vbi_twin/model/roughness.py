@@ -89,22 +89,32 @@ def _iso8608_cached(road_class: str, x_start: float, x_end: float, seed: int, tr
         raise ValueError("road: x_end must exceed x_start")
     if not 0 < n_min < n_max:
         raise ValueError(f"road.n_min/n_max: need 0 < n_min < n_max, got {n_min}, {n_max}")
-    n_edges = np.linspace(n_min, n_max, n_harmonics + 1)
-    n = 0.5 * (n_edges[1:] + n_edges[:-1])
-    dn = np.diff(n_edges)
-    amp = np.sqrt(2.0 * ISO8608_GD[road_class] * (n / ISO8608_N0) ** -2 * dn)
-    dx = min(0.05, 1.0 / (20.0 * n_max))
-    x = np.arange(x_start, x_end + dx, dx)
+    n, amp, phases = iso8608_harmonics(road_class, seed, len(tracks_y), n_min, n_max, n_harmonics)
+    # Evaluate the harmonic sum on a uniform grid by one inverse FFT per track: with n_i = n_0 + iΔn and
+    # dx = 1/(NΔn), Σ_i A_i cos(2π n_i x_j + φ_i) = Re[e^{2πi n_0 j dx} · N·ifft(A e^{i(φ + 2π n x_start)})_j mod N].
+    dn = n[1] - n[0] if n.size > 1 else n_max - n_min
+    n_fft = max(n.size, int(np.ceil(1.0 / (dn * min(0.05, 1.0 / (20.0 * n_max))))))
+    dx = 1.0 / (n_fft * dn)
+    j = np.arange(int(np.ceil((x_end - x_start) / dx)) + 1)
+    x = x_start + j * dx
+    carrier = np.exp(2j * np.pi * n[0] * j * dx)
     splines = []
-    for j in range(len(tracks_y)):
-        phase = np.random.default_rng([int(seed), j]).uniform(0, 2 * np.pi, n.size)
-        r = np.zeros_like(x)
-        for chunk in range(0, n.size, 256):  # bounded memory
-            sl = slice(chunk, chunk + 256)
-            r += (amp[sl] * np.cos(2 * np.pi * n[sl] * x[:, None] + phase[sl])).sum(axis=1)
-        splines.append(CubicSpline(x, r))
+    for phase in phases:
+        coeff = amp * np.exp(1j * (phase + 2 * np.pi * n * x_start))
+        periodic = np.fft.ifft(coeff, n_fft) * n_fft
+        splines.append(CubicSpline(x, np.real(carrier * periodic[j % n_fft])))
     return RoadProfile(np.asarray(tracks_y, float), tuple(splines), (float(x[0]), float(x[-1])),
                        f"ISO 8608 class {road_class}, seed {seed}")
+
+
+def iso8608_harmonics(road_class: str, seed: int, n_tracks: int, n_min: float = 0.011, n_max: float = 2.83,
+                      n_harmonics: int = 2000) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+    """Spatial frequencies n (cycle/m), amplitudes sqrt(2 Gd(n) Δn) (m) and one phase set per track."""
+    n_edges = np.linspace(n_min, n_max, n_harmonics + 1)
+    n = 0.5 * (n_edges[1:] + n_edges[:-1])
+    amp = np.sqrt(2.0 * ISO8608_GD[road_class] * (n / ISO8608_N0) ** -2 * np.diff(n_edges))
+    phases = [np.random.default_rng([int(seed), j]).uniform(0, 2 * np.pi, n.size) for j in range(n_tracks)]
+    return n, amp, phases
 
 
 def profile_from_samples(x: np.ndarray, elevations: np.ndarray, tracks_y: Sequence[float] = (0.0,),
