@@ -1,0 +1,53 @@
+# ROS 2 parameters of the vbi_twin nodes (docs/ros.md lists every parameter with its range).
+#   bridge_node  --ros-args --params-file config/twin.params.yaml
+#   vehicle_node --ros-args --params-file config/twin.params.yaml
+#   monitor_node --ros-args --params-file config/twin.params.yaml
+# `vbi-twin twin SCENARIO --params-file config/twin.params.yaml` validates this file first and sets
+# scenario / speed / exchange / outputs from its command line on top of it.
+/**:
+  ros__parameters:
+    scenario: config/lab_beam.yaml   # scenario YAML (path; relative to the working directory)
+    speed: 0.0                       # m/s; 0 = the scenario's speed
+    exchange: flexibility            # flexibility (one round trip per step) | iterate (over DDS)
+    peer_timeout: 15.0               # s wall: wait for the other nodes at start-up
+    step_timeout: 2.0                # s wall: a peer silent this long within a step is lost
+    exit_when_done: true             # leave after the crossing (co-simulation)
+
+bridge_node:
+  ros__parameters:
+    realtime: false                  # pace to the wall clock (live twin)
+    realtime_factor: 1.0             # simulated s per wall s when realtime
+    wait_for_monitor: true           # hold step 0 until monitor_node subscribes
+    batch_steps: 100                 # steps per bridge/state_batch message
+    clock_decimation: 10             # /clock every N steps
+    state_decimation: 10             # bridge/contact_state, bridge/modal_state every N steps
+    field_decimation: 50             # bridge/deck_field every N steps
+    imu_decimation: 10               # bridge/imu/<sensor> every N steps
+    diagnostics_period: 0.5          # s wall
+
+vehicle_node:
+  ros__parameters:
+    use_sim_time: true
+    position_horizon: 100            # steps of contact points per vehicle/wheel_positions message
+    output_decimation: 10            # vehicle/position, vehicle/imu every N steps
+    iterate_tol: 1.0e-10             # iterate exchange: |ΔQ| <= tol · max static load
+    iterate_max: 50
+    iterate_relax: 0.5               # initial Aitken relaxation
+    diagnostics_period: 0.5
+
+monitor_node:
+  ros__parameters:
+    use_sim_time: true
+    daf_warn: 1.3                    # running DAF levels on /diagnostics
+    daf_error: 1.6
+    stale_warn: 0.25                 # s: input lag (simulation time) or silence (wall time)
+    stale_error: 1.0
+    mismatch_warn: 0.3               # NRMSE external IMU vs virtual IMU
+    mismatch_error: 0.6
+    external_gravity: 9.80665        # m/s², +g on z in the external IMUs (REP 145)
+    external_time_offset: 0.0        # s subtracted from external stamps
+    summary_path: ''                 # end-of-crossing JSON (empty: none)
+    plot_path: ''                    # end-of-crossing PNG (empty: none)
+    history_path: ''                 # end-of-crossing NPZ (empty: none)
+    record_bag: ''                   # rosbag2 directory to record to (empty: none)
+    diagnostics_period: 0.5

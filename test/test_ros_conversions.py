@@ -1,0 +1,137 @@
+"""Message ⇄ numpy conversions, validation and parameter checks of the ROS twin (no DDS needed)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+pytest.importorskip('rclpy')
+
+from vbi_twin.model.coupling import ContactPrediction  # noqa: E402
+from vbi_twin.ros import conversions as cv  # noqa: E402
+from vbi_twin.ros.params import BRIDGE, TwinParameterError, check_params_file, param_args  # noqa: E402
+
+pytestmark = pytest.mark.timeout(30)
+
+
+def test_step_clock_stamps_are_k_dt_in_integer_nanoseconds():
+    clock = cv.StepClock(0.001)
+    assert cv.ns_from_time(clock.stamp(1234)) == 1_234_000_000
+    odd = cv.StepClock(0.0006457338512221412)         # the lab beam's dt: not a whole number of ns
+    for k in (0, 1, 999, 6938, 10**6):
+        stamp = odd.stamp(k)
+        assert cv.ns_from_time(stamp) == round(k * odd.dt * 1e9)
+        assert odd.step_of(stamp) == k
+    with pytest.raises(cv.RejectedMessageError) as err:
+        odd.step_of(cv.time_from_ns(odd.ns(10) + 1))
+    assert err.value.reason == 'bad_stamp'
+    with pytest.raises(cv.RejectedMessageError) as err:
+        clock.expect_step(clock.stamp(4), 5)
+    assert err.value.reason == 'stale_stamp'
+    with pytest.raises(cv.RejectedMessageError) as err:
+        clock.expect_step(clock.stamp(6), 5)
+    assert err.value.reason == 'future_stamp'
+
+
+def test_joint_state_round_trip_and_rejections():
+    names = ['car/rear', 'car/front']
+    tpl = cv.JointStateTemplate(names, 'deck')
+    msg = tpl.fill(5_000_000, np.array([1.0, 2.0]), np.array([0.5, 0.5]), np.array([10.0, 12.0]))
+    x, q = cv.read_joint_state(msg, names, ('position', 'effort'))
+    assert x.tolist() == [1.0, 2.0] and q.tolist() == [10.0, 12.0]
+    assert msg.header.stamp.nanosec == 5_000_000 and msg.header.frame_id == 'deck'
+    bad = cv.joint_state(cv.time_from_ns(0), names, effort=np.array([1.0, math.nan]))
+    with pytest.raises(cv.RejectedMessageError) as err:
+        cv.read_joint_state(bad, names, ('effort',))
+    assert err.value.reason == 'non_finite'
+    short = cv.joint_state(cv.time_from_ns(0), names[:1], effort=np.array([1.0]))
+    with pytest.raises(cv.RejectedMessageError) as err:
+        cv.read_joint_state(short, names, ('effort',))
+    assert err.value.reason == 'wheel_count'
+    inf = cv.joint_state(cv.time_from_ns(0), names, effort=np.array([1.0, math.inf]))
+    with pytest.raises(cv.RejectedMessageError):
+        cv.read_joint_state(inf, names, ('effort',))
+
+
+def test_prediction_message_carries_free_response_and_flexibility_exactly():
+    wheels = ['a', 'b', 'c']
+    rng = np.random.default_rng(1)
+    pred = ContactPrediction(7, rng.normal(size=3), rng.normal(size=3), rng.normal(size=(3, 3)),
+                             rng.normal(size=(3, 3)))
+    names = cv.flexibility_names(wheels)
+    assert names[:3] == wheels and names[3] == 'a|a' and names[5] == 'a|c' and len(names) == 12
+    msg = cv.prediction_msg(cv.JointStateTemplate(names), 7_000, pred)
+    back = cv.read_prediction(msg, names, 3, 7)
+    for field in ('w_free', 'wd_free', 'A_w', 'A_v'):
+        assert np.array_equal(getattr(back, field), getattr(pred, field)), field
+
+
+def test_point_cloud_round_trip_and_layout_check():
+    fields = cv.cloud_fields(('step', 'x', 'y', 'vx'))
+    data = np.array([[3.0, 0.1, -0.05, 0.5], [3.0, 0.2, 0.05, 0.5]])
+    msg = cv.cloud_msg(cv.time_from_ns(0), 'deck', fields, data)
+    assert np.array_equal(cv.read_cloud(msg, ('step', 'x', 'y', 'vx'), 2), data)
+    with pytest.raises(cv.RejectedMessageError) as err:
+        cv.read_cloud(msg, ('x', 'y', 'vx'))
+    assert err.value.reason == 'layout'
+    data[1, 1] = math.nan
+    with pytest.raises(cv.RejectedMessageError) as err:
+        cv.read_cloud(cv.cloud_msg(cv.time_from_ns(0), 'deck', fields, data), ('step', 'x', 'y', 'vx'))
+    assert err.value.reason == 'non_finite'
+
+
+def test_virtual_imu_follows_rep_145():
+    msg = cv.imu_msg(cv.time_from_ns(0), 'imu_midspan', -0.25, 9.80665)
+    assert msg.linear_acceleration.z == pytest.approx(9.80665 - 0.25)
+    assert msg.orientation_covariance[0] == -1.0 and msg.angular_velocity_covariance[0] == -1.0
+    assert cv.imu_vertical_acceleration(msg, 9.80665) == pytest.approx(-0.25)
+
+
+def test_params_file_errors_name_the_field(tmp_path):
+    good = tmp_path / 'good.yaml'
+    good.write_text('bridge_node:\n  ros__parameters:\n    step_timeout: 0.5\n    realtime: true\n')
+    assert check_params_file(good)['bridge_node'] == {'step_timeout': 0.5, 'realtime': True}
+    cases = {
+        'bridge_node:\n  ros__parameters:\n    step_timeout: -1.0\n': 'bridge_node.step_timeout: must be in',
+        'bridge_node:\n  ros__parameters:\n    step_timout: 1.0\n': 'bridge_node.step_timout: unknown parameter',
+        'bridge_node:\n  ros__parameters:\n    exchange: magic\n': "bridge_node.exchange: must be one of",
+        'brige_node:\n  ros__parameters: {}\n': 'brige_node: unknown node',
+        'bridge_node:\n  ros__parameters:\n    realtime: [1, \n': 'params_file:',
+        'monitor_node:\n  ros__parameters:\n    daf_warn: yes please\n': 'monitor_node.daf_warn: must be a number',
+    }
+    for i, (text, expected) in enumerate(cases.items()):
+        path = tmp_path / f'bad{i}.yaml'
+        path.write_text(text)
+        with pytest.raises(TwinParameterError) as err:
+            check_params_file(path)
+        assert str(err.value).startswith(expected), str(err.value)
+        assert '\n' not in str(err.value)
+
+
+def test_param_args_quote_strings_and_arrays():
+    args = param_args({'scenario': 'a b.yaml', 'speed': 0.5, 'realtime': True, 'overrides': ['x=1,2']})
+    assert args == ['-p', "scenario:='a b.yaml'", '-p', 'speed:=0.5', '-p', 'realtime:=true',
+                    '-p', "overrides:=['x=1,2']"]
+    assert BRIDGE['step_timeout'].descriptor().floating_point_range[0].from_value == 0.01
+
+
+def test_fixed_layout_codec_is_plain_cdr_of_the_same_joint_state():
+    """The lock-step fast path writes exactly what rclpy deserialises, and reads what rclpy serialises."""
+    from rclpy.serialization import deserialize_message, serialize_message
+    from sensor_msgs.msg import JointState
+
+    names = cv.flexibility_names(['car/rear_left', 'car/rear_right', 'car/front'])
+    n = len(names)
+    codec = cv.JointStateCodec(names, 'deck', (n, n, 0))
+    pos, vel = np.linspace(-1, 1, n), np.linspace(2, 3, n)
+    msg = deserialize_message(codec.encode(6_000_000_123, pos, vel, np.zeros(0)), JointState)
+    assert list(msg.name) == names and msg.header.frame_id == 'deck'
+    assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (6, 123)
+    assert np.array_equal(np.array(msg.position), pos) and np.array_equal(np.array(msg.velocity), vel)
+    assert len(msg.effort) == 0
+    stamp, (p2, v2, e2) = codec.decode(serialize_message(msg))
+    assert stamp == 6_000_000_123 and np.array_equal(p2, pos) and np.array_equal(v2, vel) and e2.size == 0
+    other = cv.JointStateTemplate(names[:-1] + ['x'], 'deck').fill(1, pos, vel)
+    assert codec.decode(serialize_message(other)) is None          # other names: the slow, validated path

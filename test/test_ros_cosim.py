@@ -1,0 +1,126 @@
+"""The ROS 2 twin over real DDS reproduces the in-process crossing (`vbi-twin simulate`).
+
+Real rclpy nodes (bridge, vehicle, monitor) exchanging contact loads over topics, all in one process on
+one executor, and each in its own process. Acceptance (issue 3): peak within 0.5 % and time-history
+relative RMS difference ≤ 1e-3; with the one-round-trip flexibility exchange the two are the same
+computation, so the test also checks agreement to round-off. Each test file isolates itself on a
+ROS_DOMAIN_ID derived from the pid.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip('rclpy')
+
+from vbi_twin.ros.node_support import domain_id_from_pid  # noqa: E402
+
+os.environ['ROS_DOMAIN_ID'] = str(domain_id_from_pid())
+
+from vbi_twin.ros.launcher import TwinOptions, run_twin  # noqa: E402
+from vbi_twin.scenario import build, load_scenario, run  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+LAB = str(ROOT / 'config' / 'lab_beam.yaml')
+pytestmark = [pytest.mark.ros]
+
+
+@pytest.fixture(scope='module')
+def reference():
+    """The in-process crossing of the lab beam (what `vbi-twin simulate` computes)."""
+    built = build(load_scenario(LAB))
+    return built, run(built)
+
+
+def _compare(history_path: Path, built, ref) -> tuple[float, float]:
+    """(relative peak difference, relative RMS difference) of the midspan displacement history."""
+    h = np.load(history_path)
+    w = h['point_displacement'][:, list(h['point_names']).index('midspan')]   # what the DAF uses
+    w_ref = ref.dynamic_history
+    assert w.shape == w_ref.shape
+    peak = abs(np.max(np.abs(w)) - np.max(np.abs(w_ref))) / np.max(np.abs(w_ref))
+    rms = np.sqrt(np.mean((w - w_ref) ** 2)) / np.sqrt(np.mean(w_ref**2))
+    return float(peak), float(rms)
+
+
+def _check_outcome(outcome, built, ref) -> None:
+    assert outcome.exit_code == 0, outcome.message
+    s = outcome.summary
+    assert s['complete'] and s['missing_steps'] == 0 and s['steps_received'] == built.n_steps + 1
+    assert s['vehicle_lost'] is False and s['rejected']['rejected_total'] == 0
+    assert s['daf'] == pytest.approx(ref.daf, rel=5e-3)
+    assert s['max_dynamic_m'] == pytest.approx(ref.max_dynamic_m, rel=5e-3)
+    assert s['max_static_m'] == pytest.approx(ref.max_static_m, rel=1e-9)
+    peak, rms = _compare(Path(outcome.out_dir) / 'history.npz', built, ref)
+    assert peak <= 5e-3 and rms <= 1e-3
+    # one round trip per step with the exact contact flexibility: the same computation as in-process
+    assert peak <= 1e-9 and rms <= 1e-9
+    h = np.load(Path(outcome.out_dir) / 'history.npz')
+    assert np.array_equal(h['xi'], ref.result.xi)                       # the modal history, bit for bit
+    assert np.allclose(h['contact_force'], ref.result.contact_force, rtol=1e-9, atol=1e-9)
+    assert (Path(outcome.out_dir) / 'summary.json').is_file() and (Path(outcome.out_dir) / 'summary.png').is_file()
+
+
+@pytest.mark.timeout(120)
+def test_one_process_cosimulation_matches_in_process_run(reference, tmp_path):
+    built, ref = reference
+    outcome = run_twin(TwinOptions(scenario=LAB, out_dir=str(tmp_path / 'one')))
+    _check_outcome(outcome, built, ref)
+    assert outcome.node_exit_codes == {'monitor_node': 0, 'bridge_node': 0, 'vehicle_node': 0}
+
+
+@pytest.mark.timeout(180)
+@pytest.mark.slow
+def test_one_process_per_node_matches_in_process_run(reference, tmp_path):
+    built, ref = reference
+    outcome = run_twin(TwinOptions(scenario=LAB, processes=True, out_dir=str(tmp_path / 'procs')))
+    _check_outcome(outcome, built, ref)
+    assert outcome.node_exit_codes == {'bridge_node': 0, 'vehicle_node': 0, 'monitor_node': 0}
+
+
+@pytest.mark.timeout(120)
+def test_cli_twin_json_matches_simulate_json(tmp_path):
+    """`vbi-twin twin SCENARIO --json` prints one JSON object whose DAF equals `vbi-twin simulate --json`."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    cmd = [sys.executable, '-m', 'vbi_twin.cli']
+    sim = subprocess.run(cmd + ['simulate', LAB, '--speed', '0.6', '--json'], capture_output=True, text=True,
+                         env=env, timeout=100)
+    assert sim.returncode == 0, sim.stderr
+    twin = subprocess.run(cmd + ['twin', LAB, '--speed', '0.6', '--json', '--out', str(tmp_path)],
+                          capture_output=True, text=True, env=env, timeout=100)
+    assert twin.returncode == 0, twin.stderr
+    a, b = json.loads(sim.stdout), json.loads(twin.stdout)      # exactly one JSON object each
+    assert b['daf'] == pytest.approx(a['daf'], rel=1e-9)
+    assert b['max_dynamic_m'] == pytest.approx(a['max_dynamic_m'], rel=1e-9)
+    assert b['twin']['exit_code'] == 0 and b['speed_m_s'] == [0.6]
+
+
+@pytest.mark.timeout(120)
+def test_iterated_exchange_over_dds_converges_to_the_same_crossing(reference, tmp_path):
+    """The partitioned baseline (fixed-point iteration over DDS) reaches the same answer, more slowly."""
+    built, ref = reference
+    outcome = run_twin(TwinOptions(scenario=LAB, exchange='iterate', out_dir=str(tmp_path / 'it'),
+                                   overrides=['simulation.duration=1.5']))
+    assert outcome.exit_code == 0, outcome.message
+    short = build(load_scenario(LAB, ['simulation.duration=1.5']))
+    peak, rms = _compare(Path(outcome.out_dir) / 'history.npz', short, run(short))
+    assert peak <= 5e-3 and rms <= 1e-3
+
+
+@pytest.mark.timeout(120)
+def test_demo_hook_runs_the_twin_on_the_lab_beam(tmp_path):
+    """What `make demo` calls (vbi_twin.ros.commands.demo): summary JSON and plot of the lab-beam twin."""
+    from vbi_twin.ros.commands import demo
+
+    part = demo(tmp_path)
+    assert part['daf'] == pytest.approx(run(build(load_scenario(LAB))).daf, rel=1e-12)
+    for path in part['files']:
+        assert Path(path).is_file() and Path(path).stat().st_size > 0
+    assert json.loads((tmp_path / 'twin' / 'summary.json').read_text())['complete'] is True

@@ -1,0 +1,264 @@
+"""Faults and bad input with real nodes over real DDS (issue 3, "Faults and bad input").
+
+- a vehicle node killed mid-crossing: the bridge continues in free vibration after its step timeout,
+  the monitor reports the stale input at ERROR, the launcher exits non-zero naming the node;
+- NaN/inf, a wrong number of wheels, a stamp from the past: rejected, counted in /diagnostics, and the
+  crossing is still exactly the reference one (state not corrupted);
+- a late-starting node: the others wait for it; a peer that never comes: a clear message and exit 1;
+- a bad params file or scenario: one line naming the field, exit code 2.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip('rclpy')
+
+from vbi_twin.ros.node_support import domain_id_from_pid, level_int  # noqa: E402
+
+os.environ['ROS_DOMAIN_ID'] = str(domain_id_from_pid())
+
+import rclpy  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from rclpy.context import Context  # noqa: E402
+from rclpy.experimental.events_executor import EventsExecutor  # noqa: E402
+from rclpy.node import Node  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+from rosgraph_msgs.msg import Clock  # noqa: E402
+from sensor_msgs.msg import JointState, PointCloud2  # noqa: E402
+
+from vbi_twin.ros import topics  # noqa: E402
+from vbi_twin.ros.bridge_node import BridgeNode  # noqa: E402
+from vbi_twin.ros.conversions import JointStateTemplate, cloud_fields, cloud_msg, ns_from_time  # noqa: E402
+from vbi_twin.ros.launcher import start_node, stop_process  # noqa: E402
+from vbi_twin.ros.monitor_node import MonitorNode  # noqa: E402
+from vbi_twin.ros.twin_model import wheel_names  # noqa: E402
+from vbi_twin.ros.vehicle_node import VehicleNode  # noqa: E402
+from vbi_twin.scenario import build, load_scenario, run  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+LAB = str(ROOT / 'config' / 'lab_beam.yaml')
+ENV = dict(os.environ, PYTHONPATH=str(ROOT))
+CLI = [sys.executable, '-m', 'vbi_twin.cli']
+pytestmark = [pytest.mark.ros]
+
+
+def _children(pid: int) -> dict[int, str]:
+    """Direct child processes of ``pid``: {pid: command line}."""
+    out = {}
+    for entry in Path('/proc').iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / 'stat').read_text()
+            ppid = int(stat.rsplit(')', 1)[1].split()[1])
+            if ppid == pid:
+                out[int(entry.name)] = (entry / 'cmdline').read_bytes().replace(b'\0', b' ').decode()
+        except (OSError, ValueError, IndexError):
+            continue
+    return out
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.slow
+def test_vehicle_killed_mid_crossing_bridge_goes_free_and_launcher_fails(tmp_path):
+    params = tmp_path / 'fault.params.yaml'
+    params.write_text('/**:\n  ros__parameters:\n    step_timeout: 0.5\n'
+                      'monitor_node:\n  ros__parameters:\n    stale_warn: 0.1\n    stale_error: 0.4\n'
+                      '    diagnostics_period: 0.1\n')
+    launcher = subprocess.Popen(CLI + ['twin', LAB, '--processes', '--realtime', '--realtime-factor', '2',
+                                       '--params-file', str(params), '--json', '--out', str(tmp_path / 'out')],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
+    context = Context()
+    rclpy.init(context=context)
+    watcher = Node('fault_watcher', context=context)
+    sim_time = [0.0]
+    levels: dict[str, int] = {}
+
+    def on_diag(msg: DiagnosticArray) -> None:
+        for st in msg.status:
+            levels[st.name] = max(levels.get(st.name, 0), level_int(st.level))
+
+    watcher.create_subscription(Clock, topics.CLOCK, lambda m: sim_time.__setitem__(0, ns_from_time(m.clock) * 1e-9),
+                                topics.CLOCK_QOS)
+    watcher.create_subscription(DiagnosticArray, topics.DIAGNOSTICS, on_diag, topics.DIAGNOSTICS_QOS)
+    executor = EventsExecutor(context=context)
+    executor.add_node(watcher)
+    killed_at = None
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and launcher.poll() is None:
+            executor.spin_once(timeout_sec=0.05)
+            if killed_at is None and sim_time[0] >= 1.0:        # mid-crossing (4.48 s crossing)
+                vehicles = [p for p, cmd in _children(launcher.pid).items() if 'vbi_twin.ros.vehicle_node' in cmd]
+                assert vehicles, 'vehicle_node process not found'
+                os.kill(vehicles[0], signal.SIGKILL)
+                killed_at = sim_time[0]
+        out, err = launcher.communicate(timeout=30)
+    finally:
+        if launcher.poll() is None:
+            stop_process(launcher)
+        executor.shutdown()
+        watcher.destroy_node()
+        rclpy.try_shutdown(context=context)
+    assert killed_at is not None
+    assert launcher.returncode == 1, err
+    assert 'vehicle_node' in err and 'killed by signal 9' in err and 'free vibration' in err
+    summary = json.loads(out)
+    assert summary['twin']['exit_code'] == 1
+    assert summary['vehicle_lost'] is True and summary['complete'] is True   # the bridge ran to the end
+    assert summary['diagnostics']['levels']['vbi_twin/monitor: vehicle input'] == 'ERROR'
+    assert levels.get('vbi_twin/monitor: vehicle input', 0) >= 1          # seen live on /diagnostics
+    assert levels.get('vbi_twin/bridge_node', 0) == 2                      # bridge: ERROR, free vibration
+
+
+class _Injector(Node):
+    """Publishes malformed messages into the running lock-step, once each, at the bridge's next step."""
+
+    def __init__(self, bridge: BridgeNode, context) -> None:
+        super().__init__('injector', context=context)
+        self.bridge = bridge
+        self.wheels = list(bridge.wheels)
+        self.pub_loads = self.create_publisher(JointState, topics.WHEEL_LOADS, topics.EXCHANGE_QOS)
+        self.pub_positions = self.create_publisher(PointCloud2, topics.WHEEL_POSITIONS, topics.EXCHANGE_QOS)
+        self.sent: list[str] = []
+        self.diag: list[DiagnosticArray] = []
+        self.create_subscription(DiagnosticArray, topics.DIAGNOSTICS, self.diag.append, topics.DIAGNOSTICS_QOS)
+        self.create_timer(0.02, self._tick)
+
+    def _tick(self) -> None:
+        k = self.bridge.step
+        if k < 100 or len(self.sent) >= 4:
+            return
+        clock = self.bridge.clock
+        nc = len(self.wheels)
+        if 'nan' not in self.sent:
+            q = np.full(nc, 1.0)
+            q[1] = math.nan
+            self.pub_loads.publish(JointStateTemplate(self.wheels).fill(clock.ns(k + 1), np.zeros(nc), np.zeros(nc), q))
+            self.sent.append('nan')
+        elif 'count' not in self.sent:
+            self.pub_loads.publish(JointStateTemplate(self.wheels[:3]).fill(clock.ns(k + 1), np.zeros(3), np.zeros(3),
+                                                                          np.ones(3)))
+            self.sent.append('count')
+        elif 'past' not in self.sent:
+            self.pub_loads.publish(JointStateTemplate(self.wheels).fill(clock.ns(k - 50), np.zeros(nc), np.zeros(nc),
+                                                                      np.ones(nc)))
+            self.sent.append('past')
+        else:
+            rows = np.column_stack([np.full(nc, float(k + 1)), np.full(nc, math.inf), np.zeros(nc), np.zeros(nc)])
+            self.pub_positions.publish(cloud_msg(clock.stamp(k + 1), 'deck', cloud_fields(('step', 'x', 'y', 'vx')),
+                                                 rows))
+            self.sent.append('inf_positions')
+
+
+@pytest.mark.timeout(120)
+def test_bad_messages_rejected_counted_and_state_not_corrupted(tmp_path):
+    built = build(load_scenario(LAB))
+    ref = run(built)
+    context = Context()
+    rclpy.init(context=context)
+    common = [Parameter('scenario', value=LAB), Parameter('diagnostics_period', value=0.1)]
+    nodes = []
+    try:
+        monitor = MonitorNode(built, parameter_overrides=common + [
+            Parameter('history_path', value=str(tmp_path / 'h.npz')), Parameter('use_sim_time', value=True)],
+            context=context)
+        bridge = BridgeNode(built, parameter_overrides=common, context=context)
+        vehicle = VehicleNode(built, parameter_overrides=common + [Parameter('use_sim_time', value=True)],
+                              context=context)
+        injector = _Injector(bridge, context)
+        nodes = [monitor, bridge, vehicle, injector]
+        executor = EventsExecutor(context=context)
+        for n in nodes:
+            executor.add_node(n)
+        executor.spin_until_future_complete(monitor.done, timeout_sec=90)
+        executor.spin_until_future_complete(vehicle.done, timeout_sec=5)
+        t_end = time.monotonic() + 0.5
+        while time.monotonic() < t_end:                    # let the last /diagnostics arrive
+            executor.spin_once(timeout_sec=0.05)
+        executor.shutdown()
+        assert injector.sent == ['nan', 'count', 'past', 'inf_positions']
+        counts = bridge.rejected.as_dict()
+        assert counts['rejected_non_finite'] == 2 and counts['rejected_wheel_count'] == 1
+        assert counts['rejected_stale_stamp'] == 1 and counts['rejected_total'] == 4
+        bridge_status = [st for msg in injector.diag for st in msg.status if st.name == 'vbi_twin/bridge_node']
+        final = {kv.key: kv.value for kv in bridge_status[-1].values}
+        assert final['rejected_total'] == '4' and final['rejected[vehicle/wheel_loads:non_finite]'] == '1'
+        assert level_int(bridge_status[-1].level) == 1                  # WARN: inputs were rejected
+        assert bridge.fault is None and monitor.summary['complete']
+        h = np.load(tmp_path / 'h.npz')
+        assert np.array_equal(h['xi'], ref.result.xi)                   # the crossing is untouched
+        assert monitor.summary['daf'] == pytest.approx(ref.daf, rel=1e-12)
+        assert wheel_names(built.traffic) == tuple(bridge.wheels)
+    finally:
+        for n in nodes:
+            n.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
+def _node_values(tmp_path: Path, **extra) -> dict:
+    return {'scenario': LAB, 'peer_timeout': 30.0, **extra}
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.slow
+def test_late_vehicle_node_is_waited_for(tmp_path):
+    summary = tmp_path / 'summary.json'
+    bridge = start_node('bridge_node', _node_values(tmp_path), None)
+    monitor = start_node('monitor_node', _node_values(tmp_path, use_sim_time=True, summary_path=str(summary)), None)
+    vehicle = None
+    try:
+        time.sleep(4.0)                           # the vehicle starts late
+        assert bridge.poll() is None and monitor.poll() is None
+        vehicle = start_node('vehicle_node', _node_values(tmp_path, use_sim_time=True), None)
+        assert bridge.wait(timeout=90) == 0
+        assert monitor.wait(timeout=30) == 0
+        assert vehicle.wait(timeout=30) == 0
+    finally:
+        for p in (bridge, monitor, vehicle):
+            if p is not None and p.poll() is None:
+                stop_process(p)
+    s = json.loads(summary.read_text())
+    assert s['complete'] and not s['vehicle_lost']
+    assert s['daf'] == pytest.approx(run(build(load_scenario(LAB))).daf, rel=1e-12)
+
+
+@pytest.mark.timeout(60)
+def test_missing_peer_times_out_with_a_clear_message():
+    proc = subprocess.run([sys.executable, '-m', 'vbi_twin.ros.bridge_node', '--ros-args', '-p', f'scenario:={LAB}',
+                           '-p', 'peer_timeout:=1.0'], capture_output=True, text=True, env=ENV, timeout=50)
+    assert proc.returncode == 1
+    last = proc.stderr.strip().splitlines()[-1]
+    assert last.startswith('error: bridge_node: waited 1 s for the co-simulation peers')
+    assert 'vehicle_node' in last and 'peer_timeout' in last
+
+
+@pytest.mark.timeout(60)
+def test_bad_params_file_and_scenario_exit_2_with_one_line(tmp_path):
+    bad = tmp_path / 'bad.params.yaml'
+    bad.write_text('bridge_node:\n  ros__parameters:\n    step_timeout: -2.0\n')
+    proc = subprocess.run(CLI + ['twin', LAB, '--params-file', str(bad)], capture_output=True, text=True, env=ENV,
+                          timeout=50)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines()[-1] == \
+        'error: bridge_node.step_timeout: must be in [0.01, 600], got -2.0'
+    proc = subprocess.run(CLI + ['twin', LAB, '--set', 'vehicles.0.speed=-3', '--json'], capture_output=True,
+                          text=True, env=ENV, timeout=50)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines()[-1].startswith('error: vehicles')
+    assert 'error' in json.loads(proc.stdout)
+    proc = subprocess.run([sys.executable, '-m', 'vbi_twin.ros.monitor_node', '--ros-args', '-p', f'scenario:={LAB}',
+                           '-p', 'daf_warn:=-1.0'], capture_output=True, text=True, env=ENV, timeout=50)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines()[-1] == 'error: monitor_node.daf_warn: must be in [0, 100], got -1.0'

@@ -1,0 +1,157 @@
+"""``vbi-twin twin``: run the ROS 2 twin (bridge, vehicle and monitor nodes) on a scenario.
+
+Registered into the ``vbi-twin`` command line by ``vbi_twin.cli`` (``register(subparsers)``); also
+provides the ``demo(out_dir)`` hook that ``vbi-twin demo`` / ``make demo`` call.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+from .node_support import EXIT_BAD_INPUT, EXIT_OK, domain_id_from_pid
+
+
+def _log(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+def register(subparsers) -> None:
+    """Add the ``twin`` command."""
+    from vbi_twin.cli import add_scenario_arguments
+
+    p = subparsers.add_parser(
+        'twin', help='run the ROS 2 twin: bridge, vehicle and monitor nodes over DDS (co-simulation or live)',
+        description='Runs one crossing with the three ROS 2 nodes exchanging contact loads over topics, in one '
+                    'process (default) or one process per node, and prints / writes the monitor summary.')
+    add_scenario_arguments(p)
+    p.add_argument('--speed', type=float, metavar='V', help='speed of every vehicle, m/s (> 0)')
+    p.add_argument('--processes', action='store_true', help='one OS process per node (default: one process, '
+                                                            'one executor)')
+    p.add_argument('--realtime', action='store_true', help='pace simulation time to the wall clock (live twin)')
+    p.add_argument('--realtime-factor', type=float, default=1.0, metavar='F',
+                   help='simulated seconds per wall second with --realtime (default 1)')
+    p.add_argument('--exchange', choices=('flexibility', 'iterate'), default='flexibility',
+                   help='contact exchange: one round trip per step with the contact flexibility (default) or '
+                        'fixed-point iteration over DDS (the baseline)')
+    p.add_argument('--params-file', metavar='YAML', help='ROS 2 params file (see config/twin.params.yaml)')
+    p.add_argument('--out', default='out/twin', metavar='DIR',
+                   help='folder for summary.json, summary.png and history.npz (default out/twin)')
+    p.add_argument('--external-imu', action='append', default=[], metavar='TOPIC=SENSOR',
+                   help='compare an external sensor_msgs/Imu topic with the virtual IMU at SENSOR (repeatable)')
+    p.add_argument('--replay', metavar='BAG', help='replay a rosbag2 beside the twin and compare its IMUs')
+    p.add_argument('--rate-factor', type=float, default=1.0, metavar='F',
+                   help='replay speed: bag seconds per wall second (default 1)')
+    p.add_argument('--bag-clock', action='store_true', help='with --replay: /clock follows bag time')
+    p.add_argument('--record', metavar='BAG', help='record the twin outputs and sensor topics to a rosbag2')
+    p.add_argument('--executor', choices=('events', 'single'), default='events',
+                   help='executor of the one-process run (default: the rclpy EventsExecutor)')
+    p.add_argument('--timeout', type=float, default=600.0, metavar='S', help='wall-time limit of the run, s')
+    p.add_argument('--domain-id', type=int, metavar='N',
+                   help='ROS_DOMAIN_ID for this run (default: the environment; 0 = derive an isolated one from '
+                        'the process id)')
+    p.set_defaults(func=handle_twin)
+
+
+def _bad(message: str, as_json: bool) -> int:
+    _log(f'error: {message}')
+    if as_json:
+        from vbi_twin.cli import print_json
+        print_json({'error': message, 'exit_code': EXIT_BAD_INPUT})
+    return EXIT_BAD_INPUT
+
+
+def options_from_args(args: argparse.Namespace):
+    """TwinOptions from the parsed command line; ValueError naming the option on bad input."""
+    from .launcher import TwinOptions
+
+    if args.speed is not None and not (math.isfinite(args.speed) and args.speed > 0):
+        raise ValueError(f'--speed: must be > 0 m/s (got {args.speed:g})')
+    for name in ('realtime_factor', 'rate_factor', 'timeout'):
+        value = getattr(args, name)
+        if not (math.isfinite(value) and value > 0):
+            raise ValueError(f'--{name.replace("_", "-")}: must be > 0 (got {value:g})')
+    monitor: dict[str, Any] = {}
+    topics, sensors = [], []
+    for item in args.external_imu:
+        topic, sep, sensor = item.partition('=')
+        if not sep or not topic or not sensor:
+            raise ValueError(f'--external-imu: expected TOPIC=SENSOR, got {item!r}')
+        topics.append(topic)
+        sensors.append(sensor)
+    if topics:
+        monitor.update(external_imu_topics=topics, external_imu_sensors=sensors)
+    if args.record:
+        monitor['record_bag'] = str(args.record)
+    return TwinOptions(scenario=args.scenario, speed=float(args.speed or 0.0), overrides=list(args.overrides),
+                       processes=bool(args.processes), realtime=bool(args.realtime or args.replay),
+                       realtime_factor=float(args.rate_factor if args.replay else args.realtime_factor),
+                       exchange=args.exchange, params_file=args.params_file, out_dir=args.out,
+                       executor=args.executor, timeout_s=float(args.timeout),
+                       node_params={'monitor_node': monitor} if monitor else {},
+                       replay=args.replay, bag_clock=bool(args.bag_clock))
+
+
+def handle_twin(args: argparse.Namespace) -> int:
+    """Run the twin; exit 0 after a clean shutdown, 1 on a node failure, 2 on bad input."""
+    import os
+
+    from vbi_twin.cli import print_json
+
+    from .launcher import run_twin
+
+    if args.domain_id is not None:
+        if not 0 <= args.domain_id <= 232:
+            return _bad(f'--domain-id: must be in [0, 232] (0 = derive one from the process id), got '
+                        f'{args.domain_id}', args.json)
+        os.environ['ROS_DOMAIN_ID'] = str(args.domain_id or domain_id_from_pid())
+    try:
+        options = options_from_args(args)
+    except ValueError as exc:
+        return _bad(str(exc), args.json)
+    outcome = run_twin(options)
+    _log(outcome.message)
+    if outcome.exit_code == EXIT_BAD_INPUT:
+        if args.json:
+            print_json({'error': outcome.message.removeprefix('error: '), 'exit_code': EXIT_BAD_INPUT})
+        return EXIT_BAD_INPUT
+    if args.json:
+        summary = dict(outcome.summary or {})
+        summary['twin'] = {'exit_code': outcome.exit_code, 'message': outcome.message,
+                           'mode': 'processes' if options.processes else 'one_process',
+                           'realtime': options.realtime, 'exchange': options.exchange,
+                           'wall_time_s': outcome.wall_time_s, 'out_dir': outcome.out_dir,
+                           'node_exit_codes': outcome.node_exit_codes}
+        print_json(summary)
+    elif outcome.exit_code == EXIT_OK and outcome.summary:
+        s = outcome.summary
+        print(f'twin: DAF {s["daf"]:.4f} at midspan (max dynamic {s["max_dynamic_m"] * 1e3:.4f} mm, static '
+              f'{s["max_static_m"] * 1e3:.4f} mm), {s["n_steps"]} steps, RTF {s["real_time_factor"]:.2f}; '
+              f'wrote {outcome.out_dir}/summary.json and summary.png')
+    return outcome.exit_code
+
+
+def demo(out_dir: Path) -> dict[str, Any] | None:
+    """``make demo``: the twin on config/lab_beam.yaml in one process; summary and plot in ``out_dir``.
+
+    Returns ``{'daf', 'in_process_daf', 'files', ...}`` for the demo summary; raises RuntimeError if the
+    twin fails.
+    """
+    import os
+
+    from vbi_twin.cli import CONFIG_DIR
+
+    from .launcher import TwinOptions, run_twin
+
+    os.environ.setdefault('ROS_DOMAIN_ID', str(domain_id_from_pid()))
+    target = Path(out_dir) / 'twin'
+    outcome = run_twin(TwinOptions(scenario=str(CONFIG_DIR / 'lab_beam.yaml'), out_dir=str(target)))
+    if outcome.exit_code != EXIT_OK or not outcome.summary:
+        raise RuntimeError(f'ROS twin demo failed: {outcome.message}')
+    s = outcome.summary
+    return {'daf': s['daf'], 'max_dynamic_m': s['max_dynamic_m'], 'max_static_m': s['max_static_m'],
+            'steps': s['n_steps'], 'real_time_factor': s['real_time_factor'],
+            'files': [str(target / 'summary.json'), str(target / 'summary.png')]}

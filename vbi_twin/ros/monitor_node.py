@@ -1,0 +1,542 @@
+"""monitor_node: running DAF, diagnostics and the end-of-crossing summary of the twin.
+
+Inputs: ``bridge/modal_state`` (every step), ``vehicle/wheel_loads`` (every step) and, live, external
+IMU topics named by parameters. The running DAF at each configured point is ``max|w_dyn|`` so far
+(Hermite-refined between steps, ``response.refined_peak_abs``) over ``max|w_sta|`` so far, the
+quasi-static deck response to the static axle loads at the received wheel positions. The summary at
+the end of the crossing uses the library's definitions exactly as ``vbi-twin simulate``
+(``response.refined_peak_abs`` over the received history, ``response.quasi_static_response`` on the
+same dense time grid), so the two are comparable number for number.
+
+``/diagnostics`` levels: DAF limit (``daf_warn``/``daf_error``), stale inputs (``stale_warn``/
+``stale_error``: simulation-time lag of an input behind the bridge, or wall time without messages),
+model–measurement mismatch (NRMSE of an external IMU against the virtual IMU at the same sensor).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PointStamped
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import Imu, JointState, PointCloud2
+
+from vbi_twin.bags.dsp import PairStatistics
+from vbi_twin.model import response
+from vbi_twin.model.coupling import SimulationResult
+from vbi_twin.scenario import BuiltScenario
+
+from . import topics
+from .conversions import (
+    RejectedMessageError,
+    StepClock,
+    imu_vertical_acceleration,
+    joint_state,
+    ns_from_time,
+    read_cloud,
+)
+from .node_support import (
+    ERROR,
+    LEVEL_NAMES,
+    OK,
+    WARN,
+    RejectionCounter,
+    TwinNodeMixin,
+    diagnostic_array,
+    run_node_main,
+    status,
+    wall_timer,
+)
+from .params import MONITOR, TwinParameterError, declare, string_list
+from .twin_model import load_built, static_flexibility, wheel_names
+
+DAF_LEVEL_MIN_STATIC = 0.2    # DAF levels apply once the static peak so far is 20 % of the crossing's
+
+
+class MonitorNode(TwinNodeMixin, Node):
+    """Running DAF, /diagnostics and the end-of-crossing summary (JSON + plot, written atomically)."""
+
+    def __init__(self, built: BuiltScenario | None = None, *, parameter_overrides: Sequence[Parameter] = (),
+                 cli_args: Sequence[str] | None = None, context=None) -> None:
+        super().__init__('monitor_node', parameter_overrides=list(parameter_overrides),
+                         cli_args=list(cli_args) if cli_args else None, context=context)
+        self._init_twin()
+        self.values = declare(self, MONITOR)
+        v = self.values
+        self.exit_when_done = bool(v['exit_when_done'])
+        for lo, hi in (('daf_warn', 'daf_error'), ('stale_warn', 'stale_error'), ('mismatch_warn', 'mismatch_error')):
+            if v[lo] > v[hi]:
+                raise TwinParameterError(f'monitor_node.{lo}', f'must be <= {hi} ({v[hi]:g}), got {v[lo]:g}')
+        self.built = built or load_built(str(v['scenario']), float(v['speed']), list(v['overrides']))
+        b = self.built
+        self.clock = StepClock(b.dt)
+        self.last_step = b.n_steps
+        nt = self.last_step + 1
+
+        # DAF points: the reference point (midspan) and the sensors
+        available = {'midspan': b.midspan, **b.sensors}
+        names = string_list(v['daf_points']) or list(available)
+        unknown = [n for n in names if n not in available]
+        if unknown:
+            raise TwinParameterError('monitor_node.daf_points', f'unknown point(s) {unknown}; '
+                                                                f'allowed: {sorted(available)}')
+        self.point_names = names
+        self.points = np.array([available[n] for n in names], float)
+        self.point_phi = b.bridge.shapes.values(self.points[:, 0], self.points[:, 1])       # (n_pts, m)
+        self.flex = static_flexibility(b, self.points)
+        self.static_load = b.traffic.combined.static_load
+        self.wheels = wheel_names(b.traffic)
+        _, self.wheel_y, _ = b.traffic.contact_kinematics(np.zeros(1))
+        self.n_modes = b.bridge.n_modes
+        self.batch_columns = (['step', 'vehicle_loads'] + [f'xi_{i}' for i in range(1, self.n_modes + 1)]
+                              + [f'xi_dot_{i}' for i in range(1, self.n_modes + 1)]
+                              + [f'xi_ddot_{i}' for i in range(1, self.n_modes + 1)]
+                              + [f'x|{w}' for w in self.wheels] + [f'load|{w}' for w in self.wheels])
+        # expected quasi-static peak of the crossing, for gating the DAF level early in the crossing
+        t_dense = np.linspace(0.0, self.clock.seconds(self.last_step), max(4001, nt))
+        self.expected_static_peak = np.max(np.abs(response.quasi_static_response(self.flex, b.traffic, t_dense)),
+                                           axis=0)
+
+        # histories (every step of the crossing)
+        m = b.bridge.n_modes
+        self.xi = np.zeros((nt, m))
+        self.xi_dot = np.zeros((nt, m))
+        self.xi_ddot = np.zeros((nt, m))
+        self.have_modal = np.zeros(nt, bool)
+        self.contact_x = np.zeros((nt, len(self.wheels)))
+        self.contact_q = np.zeros((nt, len(self.wheels)))
+        self.have_loads = np.zeros(nt, bool)
+        self.dyn_peak = np.zeros(len(names))
+        self.sta_peak = np.zeros(len(names))
+        self.running_daf = np.full(len(names), np.nan)
+        self.last_modal_step = -1
+        self.last_loads_step = -1
+        self.last_vehicle_step = -1
+        self.last_modal_wall: float | None = None
+        self.last_loads_wall: float | None = None
+        self.worst_levels: dict[str, int] = {}
+        self.rejected = RejectionCounter()
+        self.start_wall = time.monotonic()
+        self.first_wall: float | None = None     # wall time the first batch arrived ...
+        self.first_batch_step = 0                # ... and the last step it held (rates are measured from there)
+        self.summary: dict[str, Any] | None = None
+        self.point_history: np.ndarray | None = None
+
+        # external IMUs
+        ext_topics = string_list(v['external_imu_topics'])
+        ext_sensors = string_list(v['external_imu_sensors'])
+        if len(ext_topics) != len(ext_sensors):
+            raise TwinParameterError('monitor_node.external_imu_sensors',
+                                     f'needs one sensor per external topic ({len(ext_topics)}), got {len(ext_sensors)}')
+        bad = [s for s in ext_sensors if s not in b.sensors]
+        if bad:
+            raise TwinParameterError('monitor_node.external_imu_sensors',
+                                     f'unknown sensor(s) {bad}; scenario sensors: {sorted(b.sensors)}')
+        self.external: dict[str, dict[str, Any]] = {}
+        for topic, sensor in zip(ext_topics, ext_sensors, strict=True):
+            x, y = b.sensors[sensor]
+            self.external[topic] = {'sensor': sensor, 'phi': b.bridge.shapes.values(np.array([x]), np.array([y]))[0],
+                                    'stats': PairStatistics(), 'pending': [], 'last_wall': None, 'count': 0}
+            self.create_subscription(Imu, topic, lambda msg, t=topic: self._on_external(t, msg), topics.SENSOR_QOS)
+
+        self.pub_daf = self.create_publisher(JointState, topics.DAF, topics.STATE_QOS)
+        self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS)
+        self.create_subscription(PointCloud2, topics.STATE_BATCH, self._on_batch, topics.STATE_QOS)
+        self.create_subscription(PointStamped, topics.VEHICLE_POSITION, self._on_vehicle_position, topics.STATE_QOS)
+        wall_timer(self, float(v['diagnostics_period']), self._publish_diagnostics)
+        wall_timer(self, 0.1, self._watchdog)
+        self.recorder = self._make_recorder()
+        self.get_logger().info(f'monitor: DAF at {names}, external IMUs {ext_sensors or "none"}')
+
+    # ------------------------------------------------------------------ inputs
+    def _reject(self, topic: str, exc: RejectedMessageError) -> None:
+        self.rejected.add(topic, exc.reason)
+        self.get_logger().warning(f'rejected {topic}: {exc}', throttle_duration_sec=1.0)
+
+    def _on_batch(self, msg: PointCloud2) -> None:
+        """A block of consecutive steps from the bridge: modal state, wheel positions and applied loads."""
+        if self.summary is not None:
+            return
+        try:
+            rows = read_cloud(msg, self.batch_columns)
+            steps = rows[:, 0].astype(np.int64)
+            if rows.shape[0] == 0 or np.any(np.diff(steps) != 1) or self.clock.step_of(msg.header.stamp) != steps[0]:
+                raise RejectedMessageError('bad_stamp', 'rows must be consecutive steps starting at the stamp')
+            if steps[0] != self.last_modal_step + 1:
+                reason = 'stale_stamp' if steps[0] <= self.last_modal_step else 'future_stamp'
+                raise RejectedMessageError(reason, f'batch starts at step {steps[0]}, expected '
+                                                   f'{self.last_modal_step + 1}')
+            if steps[-1] > self.last_step:
+                raise RejectedMessageError('future_stamp', f'step {steps[-1]} beyond the crossing ({self.last_step})')
+        except RejectedMessageError as exc:
+            self._reject(topics.STATE_BATCH, exc)
+            return
+        now = time.monotonic()
+        if self.first_wall is None:
+            self.first_wall, self.first_batch_step = now, int(steps[-1])
+        self.last_modal_wall = now
+        m, nc = self.n_modes, len(self.wheels)
+        sl = slice(int(steps[0]), int(steps[-1]) + 1)
+        self.xi[sl] = rows[:, 2:2 + m]
+        self.xi_dot[sl] = rows[:, 2 + m:2 + 2 * m]
+        self.xi_ddot[sl] = rows[:, 2 + 2 * m:2 + 3 * m]
+        self.contact_x[sl] = rows[:, 2 + 3 * m:2 + 3 * m + nc]
+        self.contact_q[sl] = rows[:, 2 + 3 * m + nc:]
+        loaded = rows[:, 1] > 0
+        self.have_modal[sl] = True
+        self.have_loads[sl] = loaded
+        if np.any(loaded):
+            self.last_loads_step = max(self.last_loads_step, int(steps[loaded][-1]))
+        prev = self.last_modal_step
+        self.last_modal_step = int(steps[-1])
+        self._update_daf(prev, self.last_modal_step)
+        self._drain_external()
+        if self.recorder is not None:
+            self._record(topics.STATE_BATCH, 'sensor_msgs/msg/PointCloud2', msg)
+        self.pub_daf.publish(joint_state(self.clock.stamp(self.last_modal_step), self.point_names, self.running_daf))
+        if self.last_modal_step >= self.last_step:
+            self._finish_crossing()
+
+    def _on_vehicle_position(self, msg: PointStamped) -> None:
+        """Liveness of the vehicle node (its position topic), in simulation and wall time."""
+        try:
+            step = self.clock.step_of(msg.header.stamp)
+        except RejectedMessageError as exc:
+            self._reject(topics.VEHICLE_POSITION, exc)
+            return
+        self.last_vehicle_step = max(self.last_vehicle_step, step)
+        self.last_loads_wall = time.monotonic()
+        if self.recorder is not None:
+            self._record(topics.VEHICLE_POSITION, 'geometry_msgs/msg/PointStamped', msg)
+
+    def _update_daf(self, prev: int, last: int) -> None:
+        """Running peaks at the DAF points over the new steps prev+1..last (prev = -1 at the start)."""
+        lo = max(prev, 0)
+        sl = slice(lo, last + 1)
+        t = np.arange(lo, last + 1) * self.clock.dt
+        w = self.xi[sl] @ self.point_phi.T
+        wd = self.xi_dot[sl] @ self.point_phi.T
+        self.dyn_peak = np.maximum(self.dyn_peak, response.refined_peak_abs(t, w, wd))
+        new = np.arange(prev + 1, last + 1)
+        new = new[self.have_loads[new]]
+        if new.size:
+            G = self.flex.at(self.contact_x[new].ravel(), np.broadcast_to(self.wheel_y, (new.size, self.wheel_y.size))
+                             .ravel())                                  # (n·nc, n_pts) per unit upward force
+            sta = np.einsum('snp,n->sp', G.reshape(new.size, self.wheel_y.size, -1), self.static_load)
+            self.sta_peak = np.maximum(self.sta_peak, np.max(np.abs(sta), axis=0))
+        self.running_daf = response.daf(self.dyn_peak, self.sta_peak)
+
+    # ------------------------------------------------------------------ external sensors (live twin)
+    def _on_external(self, topic: str, msg: Imu) -> None:
+        ext = self.external[topic]
+        try:
+            a = imu_vertical_acceleration(msg, float(self.values['external_gravity']))
+        except RejectedMessageError as exc:
+            self._reject(topic, exc)
+            return
+        ext['last_wall'] = time.monotonic()
+        ext['count'] += 1
+        t = ns_from_time(msg.header.stamp) * 1e-9 - float(self.values['external_time_offset'])
+        ext['pending'].append((t, a))
+        if self.recorder is not None:
+            self._record(topic, 'sensor_msgs/msg/Imu', msg)
+        self._drain_external()
+
+    def _drain_external(self) -> None:
+        """Pair external samples with the virtual IMU (linear in time between steps) once the twin has them."""
+        if self.last_modal_step < 1:
+            return
+        t_twin = self.clock.seconds(self.last_modal_step)
+        for ext in self.external.values():
+            ready = [(t, a) for t, a in ext['pending'] if t <= t_twin]
+            if not ready:
+                continue
+            ext['pending'] = [(t, a) for t, a in ext['pending'] if t > t_twin]
+            ts = np.array([t for t, _ in ready])
+            meas = np.array([a for _, a in ready])
+            ok = ts >= 0
+            k = np.clip(np.floor(ts[ok] / self.clock.dt).astype(int), 0, self.last_modal_step - 1)
+            frac = ts[ok] / self.clock.dt - k
+            a0 = self.xi_ddot[k] @ ext['phi']
+            a1 = self.xi_ddot[k + 1] @ ext['phi']
+            ext['stats'].update(meas[ok], a0 + frac * (a1 - a0))
+
+    # ------------------------------------------------------------------ diagnostics
+    def _levels(self) -> list[tuple[str, int, str, dict[str, object]]]:
+        """(status name, level, message, values) for the DAF, each input and each external IMU."""
+        v = self.values
+        now = time.monotonic()
+        out = []
+        # DAF limit
+        gate = self.sta_peak >= DAF_LEVEL_MIN_STATIC * self.expected_static_peak
+        daf_now = np.where(gate, self.running_daf, np.nan)
+        worst = float(np.nanmax(daf_now)) if np.any(np.isfinite(daf_now)) else float('nan')
+        level = OK
+        if math.isfinite(worst):
+            level = ERROR if worst >= v['daf_error'] else WARN if worst >= v['daf_warn'] else OK
+        text = f'max running DAF {worst:.4f}' if math.isfinite(worst) else 'no DAF yet'
+        values = {n: f'{d:.6f}' for n, d in zip(self.point_names, self.running_daf, strict=True)}
+        out.append(('vbi_twin/monitor: DAF', level, text, values))
+        # stale inputs: simulation-time lag behind the bridge, or wall time without any message
+        done = self.summary is not None
+        vehicle_step = max(self.last_vehicle_step, self.last_loads_step)
+        for name, last_step, last_wall in (('bridge', self.last_modal_step, self.last_modal_wall),
+                                           ('vehicle', vehicle_step, self.last_loads_wall)):
+            lag_sim = max(0, self.last_modal_step - last_step) * self.clock.dt
+            gap = 0.0 if (last_wall is None or done) else now - last_wall
+            if name == 'vehicle' and vehicle_step >= self.last_step:
+                gap = 0.0
+            lag = max(lag_sim, gap)
+            level = ERROR if lag >= v['stale_error'] else WARN if lag >= v['stale_warn'] else OK
+            if last_wall is None:
+                level, msg = OK, 'waiting for the first message'
+            else:
+                msg = f'{name} input {LEVEL_NAMES[level].lower() if level else "fresh"}: lag {lag:.3f} s'
+            out.append((f'vbi_twin/monitor: {name} input', level, msg,
+                        {'last_step': last_step, 'lag_sim_s': f'{lag_sim:.6f}', 'wall_gap_s': f'{gap:.3f}'}))
+        # external IMUs: staleness and model–measurement mismatch
+        for topic, ext in self.external.items():
+            stats: PairStatistics = ext['stats']
+            nrmse = _metric(stats, 'nrmse')     # accelerometer offset (gravity, bias) removed
+            level = OK
+            if math.isfinite(nrmse):
+                level = ERROR if nrmse >= v['mismatch_error'] else WARN if nrmse >= v['mismatch_warn'] else OK
+            gap = 0.0 if ext['last_wall'] is None or done else now - ext['last_wall']
+            if gap >= v['stale_error']:
+                level = max(level, ERROR)
+            elif gap >= v['stale_warn']:
+                level = max(level, WARN)
+            out.append((f'vbi_twin/monitor: {ext["sensor"]} measured vs twin', level,
+                        f'NRMSE {nrmse:.3f}, {stats.n} pairs' if stats.n else 'no pairs yet',
+                        {'topic': topic, 'pairs': stats.n, 'nrmse': f'{nrmse:.6f}',
+                         'correlation': f'{stats.correlation:.6f}', 'bias_m_s2': f'{stats.bias:.6f}',
+                         'peak_ratio': f'{_metric(stats, "peak_ratio"):.6f}',
+                         'wall_gap_s': f'{gap:.3f}', 'messages': ext['count']}))
+        return out
+
+    def _publish_diagnostics(self) -> None:
+        if self.first_wall is None and not self.external:
+            return
+        statuses = []
+        for name, level, message, values in self._levels():
+            self.worst_levels[name] = max(self.worst_levels.get(name, OK), level)
+            statuses.append(status(name, level, message, values, hardware_id=self.built.scenario.name))
+        rej = self.rejected.as_dict()
+        statuses.append(status('vbi_twin/monitor: input validation', WARN if self.rejected.total else OK,
+                               f'{self.rejected.total} messages rejected', rej, self.built.scenario.name))
+        self.pub_diag.publish(diagnostic_array(self.clock.stamp(max(self.last_modal_step, 0)), statuses))
+
+    def _watchdog(self) -> None:
+        """Give up (summary of what arrived, fault) when the bridge never starts or stops mid-crossing."""
+        if self.summary is not None or not self.exit_when_done:
+            return
+        now = time.monotonic()
+        timeout = float(self.values['peer_timeout'])
+        if self.last_modal_wall is None and now - self.start_wall > timeout + float(self.values['step_timeout']):
+            self._finish_crossing(f'no modal state from bridge_node within {timeout:g} s')
+        elif self.last_modal_wall is not None and now - self.last_modal_wall > timeout:
+            self._finish_crossing(f'bridge_node lost: no modal state for {timeout:g} s after step '
+                                  f'{self.last_modal_step}')
+
+    # ------------------------------------------------------------------ end of crossing
+    def _finish_crossing(self, fault: str | None = None) -> None:
+        if fault:
+            self.get_logger().error(fault)
+            self.fault = fault
+        self._publish_diagnostics()
+        self.summary = self.compute_summary()
+        v = self.values
+        if v['summary_path']:
+            write_json_atomic(Path(str(v['summary_path'])), self.summary)
+        if v['history_path']:
+            self.write_history(Path(str(v['history_path'])))
+        if v['plot_path']:
+            try:
+                write_summary_plot(Path(str(v['plot_path'])), self)
+            except Exception as exc:  # noqa: BLE001 - a plot failure must not lose the summary
+                self.get_logger().error(f'plot failed: {exc}')
+        if self.recorder is not None:
+            self.recorder.close()
+            self.recorder = None
+        self.get_logger().info(f'crossing summary: DAF {self.summary["daf"]} at midspan '
+                               f'({self.summary["steps_received"]}/{self.last_step + 1} steps)')
+        self.finish(None if self.summary['complete'] else 'incomplete crossing: '
+                    f'{self.summary["missing_steps"]} modal states missing')
+
+    @property
+    def finished_crossing(self) -> bool:
+        return self.summary is not None
+
+    def compute_summary(self) -> dict[str, Any]:  # noqa: C901 - one flat JSON-building function
+        """The end-of-crossing summary (JSON-ready), DAF computed as ``vbi-twin simulate`` does."""
+        b = self.built
+        point = response.point_response(self.received_result(), self.flex, self.points[:, 0], self.points[:, 1])
+        self.point_history = point.history
+        dyn, sta, dafs = point.max_dynamic, point.max_static, point.daf
+        ref = self.point_names.index('midspan') if 'midspan' in self.point_names else 0
+        wall = time.monotonic() - (self.first_wall or self.start_wall)
+        timed_steps = self.last_modal_step - self.first_batch_step
+        levels = {name: LEVEL_NAMES[level] for name, level in self.worst_levels.items()}
+        worst = max(self.worst_levels.values(), default=OK)
+        missing = int(self.last_step + 1 - int(self.have_modal.sum()))
+        return {
+            'scenario': b.scenario.name,
+            'speed_m_s': [float(p.speed) for p in b.traffic.paths],
+            'daf': _num(dafs[ref]),
+            'max_dynamic_m': _num(dyn[ref]),
+            'max_static_m': _num(sta[ref]),
+            'reference_point_m': [float(x) for x in b.midspan],
+            'points': {name: {'x_m': float(self.points[i, 0]), 'y_m': float(self.points[i, 1]),
+                              'daf': _num(dafs[i]), 'max_dynamic_m': _num(dyn[i]), 'max_static_m': _num(sta[i])}
+                       for i, name in enumerate(self.point_names)},
+            'dt_s': b.dt,
+            'n_steps': int(self.last_step),
+            'steps_received': int(self.have_modal.sum()),
+            'missing_steps': missing,
+            'loads_received': int(self.have_loads.sum()),
+            'complete': missing == 0,
+            'vehicle_lost': bool(self.last_loads_step < self.last_step),
+            'fault': self.fault,
+            'diagnostics': {'worst_level': LEVEL_NAMES[worst], 'levels': levels},
+            'rejected': self.rejected.as_dict(),
+            'external': {ext['sensor']: _pair_summary(topic, ext['stats']) for topic, ext in self.external.items()},
+            'wall_time_s': wall,
+            'steps_per_s': float(timed_steps / wall) if wall > 0 and timed_steps > 0 else None,
+            'real_time_factor': float(timed_steps * self.clock.dt / wall) if wall > 0 and timed_steps > 0 else None,
+        }
+
+    def received_result(self) -> SimulationResult:
+        """The received histories (steps 0..last received) as the engine's SimulationResult, so the summary
+        uses ``response.point_response`` exactly as ``vbi-twin simulate`` does."""
+        b = self.built
+        n = max(self.last_modal_step + 1, 1)
+        nc = len(self.wheels)
+        t = np.arange(n) * self.clock.dt
+        x = self.contact_x[:n]
+        empty = np.zeros((n, 0))
+        return SimulationResult(
+            t=t, xi=self.xi[:n], xi_dot=self.xi_dot[:n], xi_ddot=self.xi_ddot[:n], vehicle_d=empty,
+            vehicle_v=empty, vehicle_a=empty, contact_x=x, contact_y=np.asarray(self.wheel_y, float),
+            contact_speed=np.zeros((n, nc)), contact_force=self.contact_q[:n], contact_deck_w=np.zeros((n, nc)),
+            on_deck=b.bridge.shapes.on_deck(x.ravel()).reshape(n, nc), iterations=np.zeros(n, dtype=np.int64),
+            bridge=b.bridge, traffic=b.traffic, dt=b.dt)
+
+    def write_history(self, path: Path) -> None:
+        """Received time histories as NPZ, atomically: t, xi, xi_dot, xi_ddot, contact_x, contact_force and
+        point_displacement (nt, n_points: the dynamic displacement the DAF uses, omitted-mode correction
+        included) with point_names."""
+        n = self.last_step + 1
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix='.tmp.npz')
+        os.close(fd)
+        np.savez(tmp, t=np.arange(n) * self.clock.dt, xi=self.xi, xi_dot=self.xi_dot, xi_ddot=self.xi_ddot,
+                 contact_x=self.contact_x, contact_force=self.contact_q, have_modal=self.have_modal,
+                 have_loads=self.have_loads, point_names=np.array(self.point_names),
+                 point_displacement=self.point_history if self.point_history is not None else np.zeros((0, 0)))
+        os.replace(tmp, path)
+
+    def _make_recorder(self):
+        """The bags module's BagRecorder on ``record_bag`` (mcap), or None."""
+        path = str(self.values['record_bag'])
+        if not path:
+            return None
+        from vbi_twin.bags.io import BagError, BagRecorder
+
+        try:
+            return BagRecorder(path, custom_data={'vbi_twin.recorded_by': 'monitor_node',
+                                                  'vbi_twin.scenario': self.built.scenario.name}).open()
+        except BagError as exc:
+            raise TwinParameterError('monitor_node.record_bag', str(exc)) from None
+
+    def destroy_node(self) -> None:
+        """Close the recording (what arrived is kept) before the node goes."""
+        if self.recorder is not None:
+            self.recorder.close()
+            self.recorder = None
+        super().destroy_node()
+
+    def _record(self, topic: str, msgtype: str, msg) -> None:
+        """Append one received message to the bag, logged at its header stamp (ns)."""
+        self.recorder.write(topic, msgtype, ns_from_time(msg.header.stamp), msg)
+
+
+def _pair_summary(topic: str, stats: PairStatistics) -> dict[str, Any]:
+    """Measured-vs-twin metrics of one external IMU (offset removed: ``bias`` = mean(measured − twin))."""
+    return {'topic': topic, 'pairs': stats.n, 'nrmse': _num(_metric(stats, 'nrmse')),
+            'rms_error_m_s2': _num(_metric(stats, 'rms_error')), 'correlation': _num(stats.correlation),
+            'peak_ratio': _num(_metric(stats, 'peak_ratio')), 'bias_m_s2': _num(stats.bias)}
+
+
+def _metric(stats: PairStatistics, name: str) -> float:
+    """A PairStatistics metric with the mean offset (``bias``) removed (``<name>_at(offset)`` in bags.dsp)."""
+    at = getattr(stats, f'{name}_at', None)
+    if callable(at):
+        return float(at(stats.bias))
+    value = getattr(stats, name)
+    return float(value(stats.bias) if callable(value) else value)
+
+
+def _num(value: float) -> float | None:
+    value = float(value)
+    return value if math.isfinite(value) else None
+
+
+def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
+    """Write JSON to ``path`` via a temporary file in the same directory and ``os.replace``."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix='.tmp')
+    with os.fdopen(fd, 'w') as fh:
+        json.dump(data, fh, indent=2)
+        fh.write('\n')
+    os.replace(tmp, path)
+
+
+def write_summary_plot(path: Path, monitor: MonitorNode) -> None:
+    """Midspan dynamic vs quasi-static displacement and the running DAF, PNG written atomically."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    b = monitor.built
+    n = monitor.last_modal_step + 1
+    t = np.arange(n) * monitor.clock.dt
+    have = monitor.have_modal[:n]
+    w = monitor.point_history if monitor.point_history is not None else monitor.xi[:n] @ monitor.point_phi.T
+    sta = response.quasi_static_response(monitor.flex, b.traffic, t)
+    fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    for i, name in enumerate(monitor.point_names):
+        axes[0].plot(t[have], 1e3 * w[have, i], label=f'{name} dynamic')
+        axes[0].plot(t, 1e3 * sta[:, i], '--', label=f'{name} quasi-static')
+    axes[0].set_ylabel('deck displacement (mm, up)')
+    axes[0].legend(fontsize=8)
+    s = monitor.summary or {}
+    axes[0].set_title(f'{b.scenario.name}: twin over ROS 2 topics, DAF {s.get("daf", float("nan")):.4f} at midspan')
+    axes[1].plot(t[have], monitor.xi_ddot[:n][have] @ monitor.point_phi.T)
+    axes[1].set_ylabel('deck acceleration (m/s²)')
+    axes[1].set_xlabel('simulation time (s)')
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix='.tmp.png')
+    os.close(fd)
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def main(args: Sequence[str] | None = None) -> int:
+    """Console script ``monitor_node``."""
+    return run_node_main(MonitorNode, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

@@ -1,0 +1,144 @@
+"""replay_node: publish a rosbag2's messages raw (CDR bytes, never deserialised) with their recorded timing.
+
+Every bag topic ``/a/b`` is re-published on ``<prefix>/a/b`` (default prefix ``replay``) so a replayed
+``bridge/imu/midspan`` never collides with the twin's own virtual IMU of the same name; the monitor
+compares ``replay/bridge/imu/<sensor>`` with the twin. With ``publish_clock`` the node also publishes
+``/clock`` = bag time (then the bridge must not). Reading and timing come from ``vbi_twin.bags.io``
+(``iter_replay``).
+"""
+
+from __future__ import annotations
+
+import importlib
+import time
+from collections.abc import Iterator, Sequence
+
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rosgraph_msgs.msg import Clock
+
+from . import topics
+from .conversions import clock_msg, time_from_ns
+from .node_support import TwinNodeMixin, run_node_main, wall_timer
+from .params import ParamSpec, TwinParameterError, declare, string_list
+
+REPLAY = {s.name: s for s in (
+    ParamSpec('bag', '', 'rosbag2 directory or file to replay'),
+    ParamSpec('rate_factor', 1.0, 'bag seconds per wall second', 0.001, 1000.0),
+    ParamSpec('prefix', 'replay', 'namespace prefix of the re-published topics'),
+    ParamSpec('publish_clock', False, 'publish /clock = bag time'),
+    ParamSpec('start_delay', 0.0, 'wall time to wait before the first message, s', 0.0, 600.0),
+    ParamSpec('skip', 0.0, 'bag seconds to skip from the start (e.g. to the crossing start)', 0.0, 1e9),
+    ParamSpec('wait_for_subscribers', True, 'start when the wait_topics have subscribers (the monitor)'),
+    ParamSpec('wait_topics', [], 'bag topics that must have a subscriber first (empty: any bridge/imu topic)'),
+    ParamSpec('peer_timeout', 30.0, 'wall time to wait for those subscribers, s', 0.0, 600.0),
+    ParamSpec('exit_when_done', True, 'leave spin after the last message'),
+)}
+
+
+def message_class(msgtype: str):
+    """The rclpy message class of a rosbag2 type name (``sensor_msgs/msg/Imu``)."""
+    parts = msgtype.replace('/msg/', '/').split('/')
+    if len(parts) != 2:
+        raise ValueError(f'unsupported message type {msgtype!r}')
+    return getattr(importlib.import_module(f'{parts[0]}.msg'), parts[1])
+
+
+class BagReplayNode(TwinNodeMixin, Node):
+    """Replays a bag raw, paced by the wall clock × rate_factor."""
+
+    def __init__(self, *, parameter_overrides: Sequence[Parameter] = (), cli_args: Sequence[str] | None = None,
+                 context=None) -> None:
+        super().__init__('replay_node', parameter_overrides=list(parameter_overrides),
+                         cli_args=list(cli_args) if cli_args else None, context=context)
+        self._init_twin()
+        from vbi_twin.bags import io as bag_io
+
+        self.values = v = declare(self, REPLAY)
+        self.exit_when_done = bool(v['exit_when_done'])
+        if not v['bag']:
+            raise TwinParameterError('replay_node.bag', 'required: a rosbag2 path')
+        try:
+            self.info = bag_io.bag_info(str(v['bag']))
+        except (bag_io.BagError, OSError) as exc:
+            raise TwinParameterError('replay_node.bag', str(exc)) from None
+        self._stream: Iterator = bag_io.iter_replay(str(v['bag']), rate_factor=float(v['rate_factor']))
+        self._next = None
+        self._raw_publishers: dict[str, object] = {}
+        self.prefix = str(v['prefix']).strip('/')
+        self.pub_clock = self.create_publisher(Clock, topics.CLOCK, topics.CLOCK_QOS) if v['publish_clock'] else None
+        self.published = 0
+        for topic, meta in self.info.topics.items():            # every publisher up front: peers can match
+            self._publisher(topic, meta.msgtype)
+        self.created_wall = time.monotonic()
+        self.start_wall: float | None = None
+        wall_timer(self, 0.002, self._tick)
+        self.get_logger().info(f'replaying {v["bag"]} ({self.info.message_count} messages, '
+                               f'{self.info.duration_s:.2f} s) at x{v["rate_factor"]:g} under /{self.prefix}')
+
+    def topic_for(self, bag_topic: str) -> str:
+        """Re-published name of a bag topic (relative, under the prefix)."""
+        return f'{self.prefix}/{bag_topic.lstrip("/")}' if self.prefix else bag_topic.lstrip('/')
+
+    def _publisher(self, topic: str, msgtype: str):
+        pub = self._raw_publishers.get(topic)
+        if pub is None:
+            qos = topics.SENSOR_QOS if msgtype.endswith('/Imu') else topics.STATE_QOS
+            pub = self.create_publisher(message_class(msgtype), self.topic_for(topic), qos)
+            self._raw_publishers[topic] = pub
+        return pub
+
+    def _ready(self) -> bool:
+        """Start once the IMU topics have subscribers (or the peer timeout passed)."""
+        v = self.values
+        now = time.monotonic()
+        wanted = ['/' + t.lstrip('/') for t in string_list(v['wait_topics'])]
+        if wanted:
+            waiting = any(t in self._raw_publishers and self._raw_publishers[t].get_subscription_count() == 0
+                          for t in wanted)
+        else:
+            imus = [p for t, p in self._raw_publishers.items() if '/bridge/imu/' in t]
+            waiting = bool(imus) and all(p.get_subscription_count() == 0 for p in imus)
+        waiting = waiting and bool(v['wait_for_subscribers'])
+        if waiting and now - self.created_wall < float(v['peer_timeout']):
+            return False
+        if waiting:
+            self.get_logger().warning(f'no subscriber after {v["peer_timeout"]:g} s; replaying anyway')
+        self.start_wall = now + float(v['start_delay'])
+        return True
+
+    def _tick(self) -> None:
+        if self.start_wall is None and not self._ready():
+            return
+        elapsed = time.monotonic() - self.start_wall
+        if elapsed < 0 or self.done.done():
+            return
+        while True:
+            if self._next is None:
+                self._next = next(self._stream, None)
+                if self._next is None:
+                    self.get_logger().info(f'replay done: {self.published} messages')
+                    self.finish()
+                    return
+            offset, msg = self._next
+            rate = float(self.values['rate_factor'])
+            skip = float(self.values['skip'])
+            if offset * rate < skip and not msg.topic.endswith('/synthetic'):
+                self._next = None                     # before the replay window: not published
+                continue
+            if offset - skip / rate > elapsed:
+                return
+            self._publisher(msg.topic, msg.msgtype).publish(msg.data)     # raw CDR bytes
+            if self.pub_clock is not None:
+                self.pub_clock.publish(clock_msg(time_from_ns(msg.timestamp_ns)))
+            self.published += 1
+            self._next = None
+
+
+def main(args: Sequence[str] | None = None) -> int:
+    """``python -m vbi_twin.ros.replay_node --ros-args -p bag:=DIR``."""
+    return run_node_main(BagReplayNode, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

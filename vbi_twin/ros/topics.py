@@ -1,0 +1,70 @@
+"""Topic names and QoS profiles of the twin: the wire contract between the three nodes.
+
+All names are relative (so ``--ros-args -r __ns:=/lab`` moves the whole twin) except ``/clock`` and
+``/diagnostics``, which ROS tools expect at the root. The lock-step exchange (prediction, loads, wheel
+positions) is RELIABLE with a deep history so no step is ever overwritten; streamed outputs use a deep
+RELIABLE history in co-simulation (the monitor must see every step) and ``qos_profile_sensor_data``
+for external sensors.
+"""
+
+from __future__ import annotations
+
+from rclpy.qos import (
+    DurabilityPolicy,
+    HistoryPolicy,
+    QoSProfile,
+    ReliabilityPolicy,
+    qos_profile_sensor_data,
+)
+
+# --- lock-step exchange (one round trip per step) -------------------------------------------------
+WHEEL_POSITIONS = 'vehicle/wheel_positions'        # PointCloud2 (step, x, y, vx) for a horizon of steps
+CONTACT_PREDICTION = 'bridge/contact_prediction'   # JointState free response + flexibility, t_{k+1}
+WHEEL_LOADS = 'vehicle/wheel_loads'                # JointState x, ẋ, P (N down), stamp t_k
+# --- iterated exchange (the baseline the one-round-trip exchange is measured against) ------------
+TRIAL_LOADS = 'vehicle/trial_loads'                # JointState trial P_{k+1}, stamp t_{k+1}
+TRIAL_CONTACT_STATE = 'bridge/trial_contact_state'  # JointState w, ẇ under the trial loads, t_{k+1}
+# --- bridge outputs --------------------------------------------------------------------------------
+CONTACT_STATE = 'bridge/contact_state'             # JointState w, ẇ (convective term incl.), P
+MODAL_STATE = 'bridge/modal_state'                 # JointState mode_1..: ξ, ξ̇, ξ̈
+STATE_BATCH = 'bridge/state_batch'                 # PointCloud2, one row per step: modal state, loads
+DECK_FIELD = 'bridge/deck_field'                   # PointCloud2 at the FE nodes (x, y, z=w, vz, az)
+IMU_PREFIX = 'bridge/imu/'                         # sensor_msgs/Imu per scenario sensor
+CLOCK = '/clock'                                   # rosgraph_msgs/Clock, owned by the bridge
+# --- vehicle outputs -------------------------------------------------------------------------------
+VEHICLE_POSITION = 'vehicle/position'              # PointStamped, reference point of vehicle 0
+VEHICLE_IMU = 'vehicle/imu'                        # Imu at the body centre of mass of vehicle 0
+# --- monitor outputs -------------------------------------------------------------------------------
+DAF = 'monitor/daf'                                # JointState: name = point, position = running DAF
+DIAGNOSTICS = '/diagnostics'                       # diagnostic_msgs/DiagnosticArray
+
+DECK_FRAME = 'deck'                                # x along the deck from its left end, z up
+
+
+def imu_topic(sensor_name: str) -> str:
+    """Topic of the virtual IMU at one scenario sensor."""
+    return IMU_PREFIX + sensor_name
+
+
+def vehicle_topic(base: str, vehicle_index: int, vehicle_name: str) -> str:
+    """Per-vehicle topic: vehicle 0 keeps the documented name, vehicle i > 0 gets ``vehicle/<name>_<i>/``."""
+    if vehicle_index == 0:
+        return base
+    leaf = base.split('/', 1)[1]
+    return f'vehicle/{vehicle_name}_{vehicle_index}/{leaf}'
+
+
+#: Lock-step exchange: nothing may be dropped or overwritten (depth ≫ the one message in flight).
+EXCHANGE_QOS = QoSProfile(depth=100, history=HistoryPolicy.KEEP_LAST,
+                          reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+#: Twin outputs (state, IMUs, DAF): reliable and deep so the monitor sees every step of a fast run.
+STATE_QOS = QoSProfile(depth=2000, history=HistoryPolicy.KEEP_LAST,
+                       reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+#: /clock: ROS's own default for the clock topic subscription is compatible with this.
+CLOCK_QOS = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST,
+                       reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+#: /diagnostics as diagnostic_updater publishes it.
+DIAGNOSTICS_QOS = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST,
+                             reliability=ReliabilityPolicy.RELIABLE)
+#: External (measured or replayed) IMU streams: best effort sensor data.
+SENSOR_QOS = qos_profile_sensor_data

@@ -1,0 +1,150 @@
+"""What the nodes take from a scenario: the built model objects, wheel names, kinematics per step.
+
+Thin glue over ``vbi_twin.scenario`` and ``vbi_twin.model``: no physics is computed here.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from vbi_twin.model.coupling import Traffic
+from vbi_twin.scenario import BuiltScenario, ScenarioError, build, load_scenario
+
+
+class TwinConfigError(ValueError):
+    """Bad scenario or node configuration: one line naming the field (exit code 2)."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(f'{field}: {message}')
+        self.field = field
+
+
+def load_built(scenario: str, speed: float = 0.0, overrides: Sequence[str] = ()) -> BuiltScenario:
+    """Load and build a scenario file; ``speed`` 0 keeps the scenario's speeds (m/s)."""
+    if not scenario:
+        raise TwinConfigError('scenario', 'required: the path of a scenario YAML file')
+    if not Path(scenario).is_file():
+        raise TwinConfigError('scenario', f'no such file: {scenario}')
+    try:
+        return build(load_scenario(scenario, list(overrides)), speed=speed if speed > 0 else None)
+    except ScenarioError as exc:
+        raise TwinConfigError(exc.field, exc.message) from None
+
+
+def wheel_names(traffic: Traffic) -> tuple[str, ...]:
+    """One JointState name per contact of every vehicle, ``'<vehicle>/<contact>'`` (unique)."""
+    names: list[str] = []
+    vehicle_names = [v.name for v in traffic.vehicles]
+    for i, vehicle in enumerate(traffic.vehicles):
+        label = vehicle.name if vehicle_names.count(vehicle.name) == 1 else f'{vehicle.name}_{i}'
+        names += [f'{label}/{c}' for c in vehicle.contact_names]
+    return tuple(names)
+
+
+@dataclass(frozen=True)
+class ContactPoints:
+    """Contact positions at one step: x (nc,) m along the deck, y (nc,) m lateral, speed (nc,) m/s."""
+
+    x: np.ndarray
+    y: np.ndarray
+    speed: np.ndarray
+    r: np.ndarray | None = None        # road elevation under each contact, m (vehicle side only)
+    rd: np.ndarray | None = None       # its rate, m/s
+
+    def columns(self) -> np.ndarray:
+        """(nc, 3) array [x, y, vx] as carried by ``vehicle/wheel_positions``."""
+        return np.column_stack([self.x, self.y, self.speed])
+
+    @classmethod
+    def from_columns(cls, data: np.ndarray) -> ContactPoints:
+        return cls(x=data[:, 0].copy(), y=data[:, 1].copy(), speed=data[:, 2].copy())
+
+
+def contact_points(traffic: Traffic, t: float) -> ContactPoints:
+    """Where every contact is at time ``t`` (s), from the prescribed vehicle paths."""
+    x, y, v = traffic.contact_kinematics(np.array([float(t)]))
+    return ContactPoints(x=x[0].copy(), y=np.asarray(y, float).copy(), speed=v[0].copy())
+
+
+def road_input(traffic: Traffic, points: ContactPoints) -> tuple[np.ndarray, np.ndarray]:
+    """Road elevation r (m) under each contact and its rate r' = slope·speed (m/s), as the engine uses."""
+    r = traffic.road.elevation(points.x, points.y)
+    rd = traffic.road.slope(points.x, points.y) * points.speed
+    return np.asarray(r, float), np.asarray(rd, float)
+
+
+def static_flexibility(built: BuiltScenario, points: np.ndarray):
+    """Static flexibility (``.at(x_load, y_load) -> (n_load, n_out)``) at output points (n, 2), m.
+
+    The same kind the scenario builder uses: FE influence lines for a built-in beam, modal otherwise.
+    """
+    from vbi_twin.model import response
+    from vbi_twin.model.beam import static_influence_lines
+
+    if built.beam is not None:
+        return static_influence_lines(built.beam, points[:, 0], points[:, 1])
+    return response.ModalStaticFlexibility(built.all_modes, points[:, 0], points[:, 1])
+
+
+def vehicle_dof_offsets(traffic: Traffic) -> list[int]:
+    """Index of each vehicle's first DOF in the combined vehicle (DOFs concatenated in order)."""
+    offsets, total = [], 0
+    for v in traffic.vehicles:
+        offsets.append(total)
+        total += v.n_dof
+    return offsets
+
+
+class PrefetchedShapes:
+    """Mode shapes with a look-up table for contact points announced ahead (same values, fewer calls).
+
+    The vehicle announces its contact points for many steps at once; :meth:`prefetch` evaluates the
+    real shapes for all of them in one vectorised call and :meth:`values`/:meth:`slopes` then serve
+    those exact arrays for the same (x, y); anything else goes to the real shapes.
+    """
+
+    def __init__(self, shapes) -> None:
+        self._shapes = shapes
+        self._table: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+
+    def __getattr__(self, name: str):
+        return getattr(self._shapes, name)
+
+    @staticmethod
+    def _key(x: np.ndarray, y: np.ndarray) -> bytes:
+        return np.ascontiguousarray(x, float).tobytes() + np.ascontiguousarray(y, float).tobytes()
+
+    def prefetch(self, x: np.ndarray, y: np.ndarray) -> None:
+        """Evaluate values and slopes at points (n_steps, nc) in one call and keep them per step."""
+        x = np.asarray(x, float)
+        y = np.broadcast_to(np.asarray(y, float), x.shape)
+        values = self._shapes.values(x.ravel(), y.ravel()).reshape(x.shape + (-1,))
+        slopes = self._shapes.slopes(x.ravel(), y.ravel()).reshape(x.shape + (-1,))
+        for i in range(x.shape[0]):
+            self._table[self._key(x[i], y[i])] = (np.ascontiguousarray(values[i]), np.ascontiguousarray(slopes[i]))
+
+    def forget(self, x: np.ndarray, y: np.ndarray) -> None:
+        """Drop the entry of one step once it has been used."""
+        self._table.pop(self._key(x, y), None)
+
+    def values(self, x, y) -> np.ndarray:
+        hit = self._table.get(self._key(x, np.broadcast_to(y, np.shape(x))))
+        return hit[0] if hit is not None else self._shapes.values(x, y)
+
+    def slopes(self, x, y) -> np.ndarray:
+        hit = self._table.get(self._key(x, np.broadcast_to(y, np.shape(x))))
+        return hit[1] if hit is not None else self._shapes.slopes(x, y)
+
+
+def contact_points_block(traffic: Traffic, t: np.ndarray) -> list[ContactPoints]:
+    """Contact points and the road input under them at several times (s), in one vectorised call each."""
+    x, y, v = traffic.contact_kinematics(np.asarray(t, float))
+    y = np.asarray(y, float)
+    flat = ContactPoints(x=x.ravel(), y=np.broadcast_to(y, x.shape).ravel(), speed=v.ravel())
+    r, rd = (a.reshape(x.shape) for a in road_input(traffic, flat))
+    return [ContactPoints(x=x[i].copy(), y=y.copy(), speed=v[i].copy(), r=r[i].copy(), rd=rd[i].copy())
+            for i in range(x.shape[0])]
