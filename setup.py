@@ -45,6 +45,7 @@ setup(
             'bridge_node = vbi_twin.ros.bridge_node:main',
             'vehicle_node = vbi_twin.ros.vehicle_node:main',
             'monitor_node = vbi_twin.ros.monitor_node:main',
+            'replay_node = vbi_twin.ros.replay_node:main',
         ],
     },
 )

@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from .node_support import EXIT_BAD_INPUT, EXIT_OK, domain_id_from_pid
+from .exit_codes import EXIT_BAD_INPUT, EXIT_OK, domain_id_from_pid
 
 
 def _log(message: str) -> None:

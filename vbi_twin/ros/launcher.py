@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .node_support import EXIT_BAD_INPUT, EXIT_FAILURE, EXIT_OK
+from .node_support import EXIT_BAD_INPUT, EXIT_FAILURE, EXIT_OK, make_executor
 from .params import NODE_SPECS, ParamValue, TwinParameterError, check_params_file
 from .twin_model import TwinConfigError, load_built
 
@@ -170,8 +170,6 @@ def run_in_process(options: TwinOptions, values: Mapping[str, Mapping[str, Param
     """All three nodes on one executor in this process, sharing one built scenario."""
     import rclpy
     from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.experimental.events_executor import EventsExecutor
     from rclpy.parameter import Parameter
     from rclpy.task import Future
 
@@ -194,8 +192,7 @@ def run_in_process(options: TwinOptions, values: Mapping[str, Mapping[str, Param
 
             nodes['replay_node'] = BagReplayNode(parameter_overrides=[
                 Parameter(k, value=v) for k, v in values['replay_node'].items()], context=context)
-        executor = EventsExecutor(context=context) if options.executor == 'events' else \
-            SingleThreadedExecutor(context=context)
+        executor = make_executor(options.executor, context)
         for node in nodes.values():
             executor.add_node(node)
         settled = Future()      # the bridge and the monitor are done (the crossing is over, or failed)

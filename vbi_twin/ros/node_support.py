@@ -18,13 +18,13 @@ from rclpy.node import Node
 from rclpy.task import Future
 
 from .conversions import REJECT_REASONS
+from .exit_codes import EXIT_BAD_INPUT, EXIT_FAILURE, EXIT_OK, domain_id_from_pid  # noqa: F401  (re-exported)
 from .params import TwinParameterError
 from .twin_model import TwinConfigError
 
 OK, WARN, ERROR, STALE = 0, 1, 2, 3   # DiagnosticStatus levels as integers (the field is a byte)
 LEVEL_NAMES = {OK: 'OK', WARN: 'WARN', ERROR: 'ERROR', STALE: 'STALE'}
 
-EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 SPIN_SLICE_S = 0.2
 
 
@@ -123,6 +123,16 @@ def make_executor(kind: str | None = None, context=None):
         return SingleThreadedExecutor(context=context)
     from rclpy.experimental.events_executor import EventsExecutor
 
+    try:
+        sys.stderr.fileno()
+    except (AttributeError, OSError, ValueError):
+        # rclpy's EventsExecutor enables faulthandler on sys.stderr, which must be a real file; under an
+        # output capture (pytest, notebooks) hand it the process's own stderr.
+        captured, sys.stderr = sys.stderr, sys.__stderr__
+        try:
+            return EventsExecutor(context=context)
+        finally:
+            sys.stderr = captured
     return EventsExecutor(context=context)
 
 
@@ -168,6 +178,3 @@ def wall_timer(node: Node, period_s: float, callback: Callable[[], None]):
     return node.create_timer(period_s, callback, clock=Clock(clock_type=ClockType.STEADY_TIME))
 
 
-def domain_id_from_pid(pid: int | None = None) -> int:
-    """A ROS_DOMAIN_ID in 1..101 derived from a process id (for isolated runs and tests)."""
-    return (pid if pid is not None else os.getpid()) % 101 + 1
