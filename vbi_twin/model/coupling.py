@@ -389,6 +389,24 @@ def _contiguous_modal_steps(bridge, dt: float) -> StepMatrices:
     return sm
 
 
+def _batch_kinematics(traffics: list[Traffic], t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Contact x (B, nt, nc), y (B, nt, nc) and speeds (B, nt, nc) of every traffic at times t (vectorised
+    over the batch; the same formulas as VehiclePath.position/velocity)."""
+    vehicles = traffics[0].vehicles
+    cx = np.concatenate([v.contact_x for v in vehicles])
+    cy = np.concatenate([v.contact_y for v in vehicles])
+    owner = np.repeat(np.arange(len(vehicles)), [v.n_contacts for v in vehicles])
+    par = np.array([[(p.x0, p.speed, p.accel, p.y, p.t_start) for p in tr.paths] for tr in traffics])  # (B, nv, 5)
+    x0, v0, acc, y0, ts = (par[:, owner, i][:, None, :] for i in range(5))                             # (B, 1, nc)
+    tau = np.clip(t[None, :, None] - ts, 0.0, None)
+    stop = np.where(acc < 0, v0 / np.where(acc < 0, -acc, 1.0), np.inf)
+    tau = np.minimum(tau, stop)
+    X = x0 + v0 * tau + 0.5 * acc * tau**2 + cx
+    S = np.where(t[None, :, None] < ts, 0.0, v0 + acc * tau)
+    Y = np.broadcast_to(y0 + cy, X.shape).copy()
+    return X, Y, S
+
+
 def _check_dt(dt: float) -> None:
     if not (np.isfinite(dt) and dt > 0):
         raise ValueError(f"simulation.dt: must be a positive time step in s, got {dt}")
@@ -410,13 +428,19 @@ def simulate_batch(bridge, traffics: list[Traffic], dt: float, durations: list[f
         raise ValueError(f"coupling.max_iter: must be >= 1, got {max_iter}")
     veh = traffics[0].combined
     for tr in traffics[1:]:
+        if len(tr.vehicles) == len(traffics[0].vehicles) and all(
+                a is b for a, b in zip(tr.vehicles, traffics[0].vehicles, strict=True)):
+            continue  # the same model objects
         other = tr.combined
         if other.M.shape != veh.M.shape or other.n_contacts != veh.n_contacts or not (
                 np.array_equal(other.M, veh.M) and np.array_equal(other.K, veh.K)
                 and np.array_equal(other.C, veh.C) and np.array_equal(other.L, veh.L)
                 and np.array_equal(other.static_load, veh.static_load)
                 and np.array_equal(other.k_contact, veh.k_contact)
-                and np.array_equal(other.c_contact, veh.c_contact)):
+                and np.array_equal(other.c_contact, veh.c_contact)
+                and np.array_equal(other.contact_x, veh.contact_x)
+                and np.array_equal(other.contact_y, veh.contact_y)
+                and [v.n_contacts for v in tr.vehicles] == [v.n_contacts for v in traffics[0].vehicles]):
             raise ValueError("simulate_batch: all traffics must share the same vehicle models")
     durations = np.broadcast_to(np.asarray(durations, float), (len(traffics),))
     if np.any(~np.isfinite(durations)) or np.any(durations <= 0):
@@ -432,12 +456,13 @@ def simulate_batch(bridge, traffics: list[Traffic], dt: float, durations: list[f
     kc, cc, P0 = veh.k_contact.copy(), veh.c_contact.copy(), veh.static_load.copy()
     ns = 2 * veh.n_dof
 
-    kin = [tr.contact_kinematics(t) for tr in traffics]
-    X = np.stack([k[0] for k in kin])          # (B, nt, nc)
-    Y = np.stack([np.broadcast_to(k[1], (nt, nc)) for k in kin])
-    S = np.stack([k[2] for k in kin])
-    R = np.stack([tr.road.elevation(X[b], Y[b]) for b, tr in enumerate(traffics)])
-    RD = np.stack([tr.road.slope(X[b], Y[b]) for b, tr in enumerate(traffics)]) * S
+    X, Y, S = _batch_kinematics(traffics, t)
+    R = np.zeros((B, nt, nc))
+    RD = np.zeros((B, nt, nc))
+    for b, tr in enumerate(traffics):
+        if not tr.road.is_smooth:
+            R[b] = tr.road.elevation(X[b], Y[b])
+            RD[b] = tr.road.slope(X[b], Y[b]) * S[b]
 
     out_xi = np.zeros((B, nt, m))
     out_xid = np.zeros((B, nt, m))

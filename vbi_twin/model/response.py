@@ -21,6 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from .coupling import SimulationResult, Traffic
 
@@ -55,32 +56,54 @@ def quasi_static_response(flexibility, traffic: Traffic, t: np.ndarray) -> np.nd
 
 
 # ----------------------------------------------------------------------------- peaks and DAF
+@njit(cache=True)
+def _hermite_peaks(t, w, wd, out):
+    """out[c] = max over time of |p_c(t)|, p the cubic Hermite interpolant of (w, w') per column."""
+    nt, nc = w.shape
+    for c in range(nc):
+        best = 0.0
+        for k in range(nt):
+            best = max(best, abs(w[k, c]))
+        for k in range(nt - 1):
+            h = t[k + 1] - t[k]
+            w0, w1 = w[k, c], w[k + 1, c]
+            m0, m1 = wd[k, c] * h, wd[k + 1, c] * h
+            # |p| <= max(|w0|, |w1|) + 4/27 (|m0| + |m1|): skip intervals that cannot beat the best
+            if max(abs(w0), abs(w1)) + (abs(m0) + abs(m1)) * (4.0 / 27.0) <= best:
+                continue
+            a = 6 * w0 + 3 * m0 - 6 * w1 + 3 * m1   # p'(s) = a s² + b s + c0
+            b = -6 * w0 - 4 * m0 + 6 * w1 - 2 * m1
+            c0 = m0
+            roots = np.empty(2)
+            n_roots = 0
+            if abs(a) > 1e-300:
+                disc = b * b - 4 * a * c0
+                if disc >= 0:
+                    sq = np.sqrt(disc)
+                    roots[0] = (-b + sq) / (2 * a)
+                    roots[1] = (-b - sq) / (2 * a)
+                    n_roots = 2
+            elif abs(b) > 1e-300:
+                roots[0] = -c0 / b
+                n_roots = 1
+            for i in range(n_roots):
+                s = roots[i]
+                if 0.0 < s < 1.0:
+                    p = ((2 * s**3 - 3 * s**2 + 1) * w0 + (s**3 - 2 * s**2 + s) * m0
+                         + (-2 * s**3 + 3 * s**2) * w1 + (s**3 - s**2) * m1)
+                    best = max(best, abs(p))
+        out[c] = best
+
+
 def refined_peak_abs(t: np.ndarray, w: np.ndarray, w_dot: np.ndarray) -> np.ndarray:
     """Largest |w| over time per column, between samples from the cubic Hermite interpolant of
     (w, w') — 4th-order accurate, so large time steps do not clip the peak. w: (nt,) or (nt, n)."""
-    t = np.asarray(t, float)
-    w2 = np.asarray(w, float).reshape(t.size, -1)
-    wd2 = np.asarray(w_dot, float).reshape(t.size, -1)
-    best = np.max(np.abs(w2), axis=0)
-    if t.size < 2:
-        return best.reshape(np.shape(w)[1:])
-    h = np.diff(t)[:, None]
-    w0, w1 = w2[:-1], w2[1:]
-    m0, m1 = wd2[:-1] * h, wd2[1:] * h
-    a = 6 * w0 + 3 * m0 - 6 * w1 + 3 * m1   # p'(s) = a s² + b s + c
-    b = -6 * w0 - 4 * m0 + 6 * w1 - 2 * m1
-    c = m0
-    disc = np.clip(b * b - 4 * a * c, 0.0, None)
-    sq = np.sqrt(disc)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        roots = [np.where(np.abs(a) > 1e-300, (-b + sq) / (2 * a), -c / b),
-                 np.where(np.abs(a) > 1e-300, (-b - sq) / (2 * a), -c / b)]
-    for s in roots:
-        s = np.where(np.isfinite(s) & (s > 0) & (s < 1), s, 0.0)
-        p = ((2 * s**3 - 3 * s**2 + 1) * w0 + (s**3 - 2 * s**2 + s) * m0 + (-2 * s**3 + 3 * s**2) * w1
-             + (s**3 - s**2) * m1)
-        best = np.maximum(best, np.max(np.abs(p), axis=0))
-    return best.reshape(np.shape(w)[1:])
+    t = np.ascontiguousarray(t, dtype=float)
+    w2 = np.ascontiguousarray(np.asarray(w, float).reshape(t.size, -1))
+    wd2 = np.ascontiguousarray(np.asarray(w_dot, float).reshape(t.size, -1))
+    out = np.empty(w2.shape[1])
+    _hermite_peaks(t, w2, wd2, out)
+    return out.reshape(np.shape(w)[1:])
 
 
 def daf(dynamic_peak: np.ndarray, static_peak: np.ndarray) -> np.ndarray:
