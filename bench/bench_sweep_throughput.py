@@ -1,7 +1,7 @@
 """Benchmark: sweep throughput of the batched PIM kernel and of ``vbi-twin sweep``.
 
 Prints, from one run:
-1. the half-vehicle benchmark (paper Tab. 1, dt = 1 µs): a 100-speed sweep (100..1000 m/s) on one core
+1. the half-vehicle benchmark (paper Tab. 1, the scenario's dt): a 100-speed sweep (100..1000 m/s) on one core
    (in-process) and on 2 cores (local process pool), crossings per second and Σ compute;
 2. the cost of the batched kernel against the number of modes and of steps, as mode-steps per second
    per core (target >= 1e7), counting only the steps each crossing needs;
@@ -50,7 +50,7 @@ def half_vehicle_sweep(n_speeds: int) -> None:
     serial = run_sweep(HALF_VEHICLE, grid, backend=Backend('serial', 1), progress=False)
     pool = run_sweep(HALF_VEHICLE, grid, backend=Backend('processes', 2), progress=False)
     steps = sum(r['n_steps'] for r in serial.rows)
-    print(f'\n1. half-vehicle benchmark, {n_speeds} speeds 100..1000 m/s, dt = 1 µs, '
+    print(f'\n1. half-vehicle benchmark, {n_speeds} speeds 100..1000 m/s, dt = {serial.rows[0]["dt_s"]:.0e} s, '
           f'{serial.rows[0]["n_modes"]} modes, {steps} crossing steps in all')
     print(f'   1 core  (in-process):      compute {serial.compute_s:7.3f} s   '
           f'{n_speeds / serial.compute_s:8.1f} crossings/s   (target: 100-speed sweep < 1 s of compute)')
