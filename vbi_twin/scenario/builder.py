@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -325,6 +326,31 @@ def _time_step(scenario: Scenario, basis: ModalBasis, models: list[veh.VehicleMo
     return 1.0 / (f_max * (sim.steps_per_period or DEFAULT_STEPS_PER_PERIOD))
 
 
+STEPS_PER_VEHICLE_PERIOD_MIN = 8
+
+
+def _warn_coarse_step(dt: float, models: Sequence[veh.VehicleModel], paths: Sequence[VehiclePath],
+                      duration: float, node_x: np.ndarray) -> None:
+    """Refuse (fewer than 2 steps per vehicle period: the coupled step is unstable) or warn (fewer than 8;
+    a wheel crossing more than one element per step) when dt cannot resolve the coupling: PIM is exact for
+    every bridge mode at any step, but the contact forces vary linearly within a step."""
+    f_vehicle = max((float(np.max(m.frequencies_hz(), initial=0.0)) for m in models), default=0.0)
+    if f_vehicle > 0 and dt * f_vehicle > 0.5:
+        # the coupled step (contact forces linear within the step) is unstable below 2 steps per period
+        raise ScenarioError('simulation.dt', f'must be <= {0.5 / f_vehicle:.4g} s (half the period of the fastest '
+                                             f'vehicle mode, {f_vehicle:.3g} Hz) for a stable coupled step '
+                                             f'(got {dt:g} s)')
+    if f_vehicle > 0 and dt * f_vehicle > 1.0 / STEPS_PER_VEHICLE_PERIOD_MIN:
+        warnings.warn(f'simulation.dt = {dt:g} s resolves the fastest vehicle mode ({f_vehicle:.3g} Hz) with only '
+                      f'{1 / (dt * f_vehicle):.1f} steps per period (use <= {1 / (8 * f_vehicle):.3g} s)',
+                      RuntimeWarning, stacklevel=3)
+    h = float(np.min(np.diff(node_x))) if node_x.size > 1 else np.inf
+    v_max = max((float(np.max(p.velocity(np.array([0.0, duration])))) for p in paths), default=0.0)
+    if v_max * dt > h:
+        warnings.warn(f'simulation.dt = {dt:g} s: a wheel crosses {v_max * dt / h:.1f} deck elements per step; '
+                      'the contact load is interpolated linearly across the step', RuntimeWarning, stacklevel=3)
+
+
 def _deck_grid(basis: ModalBasis, half_width: float) -> np.ndarray:
     """(3·n_nodes, m) unity-scaled ordinates on the centreline and both deck edges (the lines of an
     imported grid)."""
@@ -424,6 +450,7 @@ def build(scenario: Scenario, speed: float | None = None) -> BuiltScenario:
                                              f'(use a larger dt or fewer steps_per_period; got dt = {dt:g} s)')
     road = _road(scenario, models, paths, duration)
     traffic = Traffic(tuple(models), tuple(paths), road)
+    _warn_coarse_step(dt, models, paths, duration, np.asarray(bridge.shapes.node_x, float))
 
     node_x = np.asarray(bridge.shapes.node_x, float)
     field_x = np.unique(np.concatenate([node_x, [ref[0]]]))
