@@ -29,15 +29,12 @@ from vbi_twin.scenario import BuiltScenario
 
 from . import topics
 from .conversions import (
-    JointStateCodec,
     JointStateTemplate,
     RejectedMessageError,
-    StepClock,
     clock_msg,
     cloud_fields,
     cloud_msg,
     finite_arrays,
-    flexibility_names,
     imu_msg,
     ns_from_time,
     read_cloud,
@@ -56,7 +53,7 @@ from .node_support import (
     wall_timer,
 )
 from .params import BRIDGE, declare
-from .twin_model import ContactPoints, PrefetchedShapes, load_built, wheel_names
+from .twin_model import ContactPoints, PrefetchedShapes, load_built
 
 POSITION_COLUMNS = ('step', 'x', 'y', 'vx')
 FIELD_COLUMNS = ('x', 'y', 'z', 'vz', 'az')
@@ -75,22 +72,12 @@ class BridgeNode(TwinNodeMixin, Node):
         self.values = declare(self, BRIDGE)
         v = self.values
         self.exit_when_done = bool(v['exit_when_done'])
-        self.built = built or load_built(str(v['scenario']), float(v['speed']), list(v['overrides']))
+        self._init_exchange(built or load_built(str(v['scenario']), float(v['speed']), list(v['overrides'])))
         b = self.built
-        self.clock = StepClock(b.dt)
-        self.last_step = b.n_steps
         self.shapes = PrefetchedShapes(b.bridge.shapes)
         self.stepper = BridgeStepper(dataclasses.replace(b.bridge, shapes=self.shapes), b.dt)
-        self.wheels = wheel_names(b.traffic)
-        self.n_wheels = len(self.wheels)
-        self.wheels = list(self.wheels)
-        self.pred_names = flexibility_names(self.wheels)
-        nc = self.n_wheels
-        self.codec_prediction = JointStateCodec(self.pred_names, '', (nc + nc * nc, nc + nc * nc, 0))
-        self.codec_loads = JointStateCodec(self.wheels, topics.DECK_FRAME, (nc, nc, nc))
         self._no_effort = np.zeros(0)
         self.tpl_contact = JointStateTemplate(self.wheels, topics.DECK_FRAME)
-        self.tpl_trial = JointStateTemplate(self.wheels, topics.DECK_FRAME)
         self.mode_names = [f'mode_{int(i) + 1}' for i in b.selected]
         self.tpl_modal = JointStateTemplate(self.mode_names)
         node_x = np.asarray(b.bridge.shapes.node_x, float)

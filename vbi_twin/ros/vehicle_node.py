@@ -27,14 +27,10 @@ from vbi_twin.scenario import BuiltScenario
 
 from . import topics
 from .conversions import (
-    JointStateCodec,
-    JointStateTemplate,
     RejectedMessageError,
-    StepClock,
     cloud_fields,
     cloud_msg,
     finite_arrays,
-    flexibility_names,
     imu_msg,
     ns_from_time,
     point_msg,
@@ -60,7 +56,6 @@ from .twin_model import (
     load_built,
     road_input,
     vehicle_dof_offsets,
-    wheel_names,
 )
 
 POSITION_COLUMNS = ('step', 'x', 'y', 'vx')
@@ -78,23 +73,13 @@ class VehicleNode(TwinNodeMixin, Node):
         self.values = declare(self, VEHICLE)
         v = self.values
         self.exit_when_done = bool(v['exit_when_done'])
-        self.built = built or load_built(str(v['scenario']), float(v['speed']), list(v['overrides']))
+        self._init_exchange(built or load_built(str(v['scenario']), float(v['speed']), list(v['overrides'])))
         b = self.built
         sim = b.scenario.simulation
         self.traffic = b.traffic
         self.vehicle = b.traffic.combined
         self.stepper = VehicleStepper(self.vehicle, b.dt, method=sim.method, tol=sim.tol, max_iter=sim.max_iter,
                                       relax=sim.relax)
-        self.clock = StepClock(b.dt)
-        self.last_step = b.n_steps
-        self.wheels = wheel_names(b.traffic)
-        self.n_wheels = len(self.wheels)
-        self.wheels = list(self.wheels)
-        self.pred_names = flexibility_names(self.wheels)
-        nc = len(self.wheels)
-        self.codec_loads = JointStateCodec(self.wheels, topics.DECK_FRAME, (nc, nc, nc))
-        self.codec_prediction = JointStateCodec(self.pred_names, '', (nc + nc * nc, nc + nc * nc, 0))
-        self.tpl_trial = JointStateTemplate(self.wheels, topics.DECK_FRAME)
         self.iterate = v['exchange'] == 'iterate'
         self.output_decimation = int(v['output_decimation'])
         self.dof_offsets = vehicle_dof_offsets(b.traffic)
