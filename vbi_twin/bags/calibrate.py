@@ -143,20 +143,13 @@ class _Modes:
 
 def model_modes(mapping: dict[str, Any], base_dir: Path, n_modes: int) -> _Modes:
     """Frequencies (Hz), kinds and deck-grid shapes of the beam described by a scenario mapping."""
-    from vbi_twin.model.beam import PointMass, Section, Support, build_beam
     from vbi_twin.model.modes import modal_analysis
     from vbi_twin.scenario import scenario_from_mapping
+    from vbi_twin.scenario.builder import beam_model
     spec = scenario_from_mapping(mapping, base_dir).bridge
     if getattr(spec, 'type', '') != 'beam':
         raise CalibrationError('bridge.type', 'calibration needs a built-in FE beam (type beam), not imported modes')
-    sections = [Section(E=s.E, G=s.G, A=s.A, I=s.I, J=s.J, rho=s.rho, width=s.width, I_polar=s.I_polar)
-                for s in spec.sections]
-    ends = np.concatenate([[0.0], np.cumsum(spec.spans)])
-    supports = [Support(x=float(ends[i]), kind=s.kind, k_rot=s.k_rot, k_vert=s.k_vert)
-                for i, s in enumerate(spec.supports)]
-    points = [PointMass(x=p.x, mass=p.mass, y=p.y) for p in spec.point_masses]
-    beam = build_beam(list(spec.spans), list(spec.elements_per_span), sections, supports, points,
-                      added_mass=list(spec.added_mass), e_scale=spec.e_scale, torsion=spec.torsion)
+    beam = beam_model(spec)
     basis = modal_analysis(beam, min(n_modes, beam.n_dof - 1))
     x = np.asarray(beam.node_x, dtype=float)
     half = spec.width / 2.0

@@ -164,7 +164,8 @@ def _nanmax(values: np.ndarray) -> float | None:
 # --------------------------------------------------------------------------------------------------
 # bridge
 
-def _beam_model(spec: BeamSpec) -> BeamModel:
+def beam_model(spec: BeamSpec) -> BeamModel:
+    """The FE beam of a scenario's ``bridge`` (type beam); bad values raise ScenarioError naming the field."""
     sections = [Section(E=s.E, G=s.G, A=s.A, I=s.I, J=s.J, rho=s.rho, width=s.width, I_polar=s.I_polar)
                 for s in spec.sections]
     ends = np.concatenate([[0.0], np.cumsum(spec.spans)])
@@ -413,7 +414,7 @@ def build(scenario: Scenario, speed: float | None = None) -> BuiltScenario:
         scenario = scenario.with_speed(speed)
     beam: BeamModel | None = None
     if isinstance(scenario.bridge, BeamSpec):
-        beam = _beam_model(scenario.bridge)
+        beam = beam_model(scenario.bridge)
         all_modes = _beam_modes(scenario, beam)
         deck_length = beam.length
         half_width = beam.width / 2
