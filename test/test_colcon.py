@@ -29,7 +29,6 @@ def _colcon(args: list[str], cwd: Path, env: dict[str, str]) -> subprocess.Compl
                           timeout=80)
 
 
-@pytest.mark.skipif(not (BIN / 'colcon').exists(), reason='colcon-common-extensions not installed')
 def test_colcon_build_and_test_in_a_workspace(tmp_path):
     src = tmp_path / 'src' / 'vbi_twin'
     shutil.copytree(ROOT, src, ignore=lambda d, names: [n for n in names if n in EXCLUDE or n.endswith('.pyc')])
