@@ -217,3 +217,16 @@ def test_validate_lists_every_problem_one_line_each(capsys):
     assert code == 2
     assert json.loads(out) == {'ok': False, 'problems': [{'field': 'vehicles[0].speed',
                                                           'message': 'must be > 0 m/s (got -1)'}]}
+
+
+def test_modes_mpn_over_a_chosen_node_set(capsys):
+    """Eq. 8 over the whole deck is Eq. 7 (MPS); over a part it is a share that still sums to 1."""
+    code, out, _ = run_cli(capsys, 'modes', LAB, '--json', '--mpn-range', '0,2.16')
+    assert code == 0
+    rows = json.loads(out)['modes']
+    np.testing.assert_allclose([r['mpn_range'] for r in rows], [r['mps'] for r in rows], rtol=1e-12, atol=1e-15)
+    code, out, _ = run_cli(capsys, 'modes', LAB, '--json', '--mpn-range', '1.3,2.16')
+    part = [r['mpn_range'] for r in json.loads(out)['modes']]
+    assert sum(part) == pytest.approx(1.0) and part != pytest.approx([r['mps'] for r in rows])
+    code, _, err = run_cli(capsys, 'modes', LAB, '--mpn-range', '3,4')
+    assert code == 2 and err.strip().splitlines()[-1].startswith('error: --mpn-range')

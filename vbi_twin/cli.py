@@ -217,19 +217,30 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------------------------------
 # modes
 
+def _x_range(text: str) -> tuple[float, float]:
+    try:
+        x0, x1 = (float(v) for v in text.split(','))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'expected X0,X1 in m (got {text!r})') from None
+    if not (math.isfinite(x0) and math.isfinite(x1) and 0 <= x0 < x1):
+        raise argparse.ArgumentTypeError(f'need 0 <= X0 < X1 (m), got {text!r}')
+    return x0, x1
+
+
 def _cmd_modes(args: argparse.Namespace) -> int:
     from .scenario import build
     from .scenario.builder import mode_participation
 
     scenario = scenario_from_args(args)
     built = build(scenario, speed=_speed(args.speed))
-    part = mode_participation(built)
+    part = mode_participation(built, args.mpn_range)
     basis = built.all_modes
     selected = set(int(i) for i in built.selected)
     rows = [{'mode': r + 1, 'frequency_hz': float(basis.frequencies_hz[r]), 'modal_mass_kg': float(basis.modal_mass[r]),
              'dmx': float(basis.dmx[r]), 'kind': basis.kind[r], 'zeta': float(basis.zeta[r]),
              'mps': float(part['mps'][r]), 'cumulative_mps': float(part['cumulative_mps'][r]),
-             'mpn_reference': float(part['mpn_reference'][r]), 'selected': r in selected}
+             'mpn_reference': float(part['mpn_reference'][r]), 'selected': r in selected,
+             **({'mpn_range': float(part['mpn_range'][r])} if 'mpn_range' in part else {})}
             for r in range(basis.n_modes)]
     if args.plot is not None:
         from . import plots
@@ -250,11 +261,13 @@ def _cmd_modes(args: argparse.Namespace) -> int:
     print(f'{scenario.name}: {basis.n_modes} modes, {len(selected)} selected ({how}); '
           f'MPN at x = {built.midspan[0]:.4g} m; * = selected')
     print(f'{"":1} {"mode":>4} {"f (Hz)":>11} {"modal mass (kg)":>15} {"DMX":>10} {"kind":>8} {"zeta":>7} '
-          f'{"MPS %":>8} {"cum. %":>7} {"MPN %":>8}')
+          f'{"MPS %":>8} {"cum. %":>7} {"MPN %":>8}' + (f' {"MPN range %":>11}' if args.mpn_range else ''))
     for row in rows:
+        extra = f' {100 * row["mpn_range"]:>11.3f}' if 'mpn_range' in row else ''
         print(f'{"*" if row["selected"] else " "} {row["mode"]:>4} {row["frequency_hz"]:>11.5g} '
               f'{row["modal_mass_kg"]:>15.5g} {row["dmx"]:>10.4g} {row["kind"]:>8} {row["zeta"]:>7.4f} '
-              f'{100 * row["mps"]:>8.3f} {100 * row["cumulative_mps"]:>7.2f} {100 * row["mpn_reference"]:>8.3f}')
+              f'{100 * row["mps"]:>8.3f} {100 * row["cumulative_mps"]:>7.2f} {100 * row["mpn_reference"]:>8.3f}'
+              + extra)
     return 0
 
 
@@ -464,6 +477,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_scenario_arguments(p)
     p.add_argument('--speed', type=float, metavar='V', help='speed of the pre-run, m/s (> 0)')
     p.add_argument('--plot', metavar='PNG', help='write the MPN bar chart to this PNG')
+    p.add_argument('--mpn-range', type=_x_range, metavar='X0,X1',
+                   help='also MPN over the deck nodes with X0 <= x <= X1 (m): Eq. 8 over a chosen part of the deck')
     p.set_defaults(func=_cmd_modes)
 
     p = sub.add_parser('validate', help='check a scenario file and explain what is wrong (every problem, '

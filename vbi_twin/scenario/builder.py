@@ -390,19 +390,31 @@ def _select(scenario: Scenario, basis: ModalBasis, pre_run: SimulationResult | N
     return resp.select_modes(part.mps, ms.threshold), part
 
 
-def mode_participation(built: BuiltScenario) -> dict[str, np.ndarray]:
+def mode_participation(built: BuiltScenario, mpn_range: tuple[float, float] | None = None
+                       ) -> dict[str, np.ndarray]:
     """MPS over the deck grid and MPN at the DAF reference point for every mode of ``built.all_modes``,
-    from the moving-force pre-run (run here when the selection did not need it)."""
+    from the moving-force pre-run (run here when the selection did not need it); with ``mpn_range``
+    (x0, x1 in m) also MPN over the deck-grid nodes in that part of the deck (Eq. 8's chosen node set)."""
     pre = built.pre_run
     if pre is None:
         pre = moving_force_pre_run(built.scenario, built.all_modes, built.traffic.vehicles, built.traffic.paths,
                                    built.duration)
     half_width = built.half_width
-    mps = resp.modal_participation(pre.xi, _deck_grid(built.all_modes, half_width)).mps
+    grid = _deck_grid(built.all_modes, half_width)
+    mps = resp.modal_participation(pre.xi, grid).mps
     x_ref, y_ref = built.midspan
     at_ref = built.all_modes.shapes.values(np.array([x_ref]), np.array([y_ref]))
-    mpn = resp.modal_participation(pre.xi, at_ref).mpn
-    return {'mps': mps, 'mpn_reference': mpn, 'cumulative_mps': np.cumsum(mps)}
+    out = {'mps': mps, 'mpn_reference': resp.modal_participation(pre.xi, at_ref).mpn,
+           'cumulative_mps': np.cumsum(mps)}
+    if mpn_range is not None:
+        x0, x1 = (float(v) for v in mpn_range)
+        node_x = np.asarray(built.all_modes.shapes.node_x, float)
+        lines = grid.shape[0] // node_x.size
+        in_range = np.tile((node_x >= x0) & (node_x <= x1), lines)
+        if not np.any(in_range):
+            raise ScenarioError('--mpn-range', f'no deck node in [{x0:g}, {x1:g}] m (deck: 0 to {node_x[-1]:g} m)')
+        out['mpn_range'] = resp.modal_participation(pre.xi, grid, node_set=np.flatnonzero(in_range)).mpn
+    return out
 
 
 # --------------------------------------------------------------------------------------------------
