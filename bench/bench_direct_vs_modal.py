@@ -38,6 +38,7 @@ from bench_opensees import (  # noqa: E402  (sibling benchmark: moving-force cas
     MovingForceCase,
     refined_peak,
 )
+from timing import best_of  # noqa: E402
 
 ALPHAS = (0.2, 0.5)            # speed parameter v / (2 f1 L_span) of one 30 m span
 N_SPANS = 3
@@ -123,15 +124,6 @@ def reference_peak(beam, case: MultiSpanCase) -> float:
     """Full-FE peak converged in time: Newmark at REFERENCE_STEPS steps (8x the finest ladder step;
     the sampled peak converges non-monotonically, so no extrapolation; spread ~1e-4 relative)."""
     return direct_peak(beam, case, REFERENCE_STEPS)
-
-
-def best_of(fn, repeats: int) -> float:
-    best = np.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
 
 
 def main() -> int:

@@ -19,7 +19,6 @@ import importlib.util
 import os
 import sys
 import tempfile
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,6 +34,9 @@ from scipy.optimize import minimize_scalar  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from timing import best_of  # noqa: E402
 
 TARGET = 1e-3          # relative accuracy on the peak midspan deflection
 GRAVITY = 9.8
@@ -278,16 +280,6 @@ def engine_crossing_only(case: MovingForceCase, n_elements: int, n_modes: int, n
 ALPHAS = (0.1, 0.2, 0.3, 0.5)   # speed parameters crossed; a setting must pass all of them
 
 
-def timed(fn: Callable[[], object], repeats: int) -> float:
-    """Best wall time (s) of ``repeats`` calls."""
-    best = np.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
-
-
 def cheapest_converged(label: str, ladder: list[dict], run: Callable[..., float],
                        cases: list[MovingForceCase], references: list[float]) -> dict:
     """First setting of ``ladder`` (cheapest first) whose peak is within TARGET of Frýba at every case."""
@@ -305,7 +297,7 @@ def interleaved_best(variants: dict[str, Callable[[], object]], repeats: int) ->
     best = dict.fromkeys(variants, np.inf)
     for _ in range(repeats):
         for name, fn in variants.items():
-            best[name] = min(best[name], timed(fn, 1))
+            best[name] = min(best[name], best_of(fn, 1))
     return best
 
 
