@@ -190,7 +190,7 @@ def replay_setup(options: TwinOptions, built) -> tuple[dict[str, ParamValue], di
             offset = found
     prefix = 'replay'
     monitor = {'external_imu_topics': [f'{prefix}/{t.lstrip("/")}' for t in sensors.values()],
-               'external_imu_sensors': list(sensors), 'external_time_offset': offset}
+               'external_imu_sensors': list(sensors), 'external_time_offset': offset, 'wait_for_external': True}
     # start the replay at the crossing start so the bag and the twin run side by side
     skip = max(0.0, offset - info.start_ns * 1e-9)
     replay = {'bag': str(Path(options.replay).resolve()), 'rate_factor': float(options.realtime_factor or 1.0),

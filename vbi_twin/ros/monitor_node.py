@@ -68,6 +68,7 @@ from .state_batch import StateBatchLayout
 from .twin_model import load_built, static_flexibility, wheel_names
 
 DAF_LEVEL_MIN_STATIC = 0.2    # DAF levels apply once the static peak so far is 20 % of the crossing's
+EARLY_POSITIONS = 1000        # vehicle positions held until the crossing start reaches the monitor (seconds' worth)
 REFERENCE_POINT = 'reference'  # DAF point name of the scenario's reference point (``built.daf_point``)
 
 
@@ -137,21 +138,25 @@ class MonitorNode(TwinNodeMixin, Node):
         self.external: dict[str, dict[str, Any]] = {}
         for topic, sensor in external_imus(v, b.sensors):
             x, y = b.sensors[sensor]
-            self.external[topic] = {'sensor': sensor, 'phi': b.bridge.shapes.values(np.array([x]), np.array([y]))[0],
-                                    'stats': PairStatistics(), 'pending': [], 'last_wall': None, 'count': 0}
-            self.create_subscription(Imu, topic, lambda msg, t=topic: self._on_external(t, msg), topics.SENSOR_QOS)
+            self.external[topic] = ext = {'sensor': sensor, 'stats': PairStatistics(), 'pending': [],
+                                          'phi': b.bridge.shapes.values(np.array([x]), np.array([y]))[0],
+                                          'last_wall': None, 'count': 0}
+            ext['subscription'] = self.create_subscription(Imu, topic, lambda msg, t=topic: self._on_external(t, msg),
+                                                           topics.SENSOR_QOS)
 
         self.pub_daf = self.create_publisher(JointState, topics.DAF, topics.STATE_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS)
-        self.create_subscription(PointCloud2, topics.STATE_BATCH, self._on_batch, topics.STATE_QOS)
         self.create_subscription(PointStamped, topics.VEHICLE_POSITION, self._on_vehicle_position, topics.STATE_QOS)
         self.create_subscription(JointState, topics.CROSSING_START, self._on_crossing_start, topics.START_QOS)
-        wall_timer(self, float(v['diagnostics_period']), self._publish_diagnostics)
-        wall_timer(self, 0.1, self._watchdog)
         self.recorder = self._make_recorder()
         self.recorded_before_start = 0            # messages before the twin's step 0 (or its time base), not recorded
         self.time_base_known = False              # the crossing start (or the first state batch) has arrived
         self._unplaced: deque = deque(maxlen=100_000)   # messages to record once the time base is known
+        self._early_positions: deque = deque(maxlen=EARLY_POSITIONS)   # positions to check once the time base is known
+        self.batch_subscription = None            # bridge/state_batch: the bridge's step 0 waits for it (_connect_inputs)
+        self._connect_inputs()
+        wall_timer(self, float(v['diagnostics_period']), self._publish_diagnostics)
+        wall_timer(self, 0.1, self._watchdog)
         if self.recorder is not None:
             self._subscribe_for_recording()
         ext_names = [e['sensor'] for e in self.external.values()] or 'none'
@@ -212,7 +217,14 @@ class MonitorNode(TwinNodeMixin, Node):
 
     def _on_vehicle_position(self, msg: PointStamped) -> None:
         """Wall-time liveness of the vehicle node (its position topic). Positions are announced ahead of the
-        steps they belong to, so the simulation-time lag is measured on the loads the bridge applied."""
+        steps they belong to, so the simulation-time lag is measured on the loads the bridge applied.
+
+        The vehicle starts on the crossing start it receives itself; a position that reaches the monitor before
+        the monitor has that start (live: stamped t₀ + k·dt, unknown here yet) is held and checked once it has it,
+        never rejected for a time base the monitor does not know yet."""
+        if not self.time_base_known:
+            self._early_positions.append(msg)
+            return
         try:
             self.clock.step_of(msg.header.stamp)
         except RejectedMessageError as exc:
@@ -350,8 +362,33 @@ class MonitorNode(TwinNodeMixin, Node):
                                f'{self.rejected.total} messages rejected', rej, self.twin_id))
         self.pub_diag.publish(diagnostic_array(self.clock.stamp(max(self.last_modal_step, 0)), statuses))
 
+    def _connect_inputs(self) -> None:
+        """Subscribe to ``bridge/state_batch`` — the subscriber the bridge waits for before its step 0 — once
+        the inputs that must be there from the crossing's first instant are connected.
+
+        With ``wait_for_external`` (set by ``vbi-twin twin --replay``) that is every external IMU topic with a
+        matched publisher: the replayed IMUs are best effort, so a sample the replay publishes before it has
+        matched this subscription is lost, and the replay starts at the crossing start. Waiting here puts the
+        discovery of the replay (seconds across processes under load) before the twin's t₀ instead of inside
+        the crossing. After half of ``peer_timeout`` the monitor subscribes anyway, with a warning, so a missing
+        replay never makes the bridge's own peer wait fail in its place. Without it: at once."""
+        if self.batch_subscription is not None:
+            return
+        if self.values['wait_for_external']:
+            missing = [t for t, ext in self.external.items() if ext['subscription'].get_publisher_count() == 0]
+            limit = 0.5 * float(self.values['peer_timeout'])
+            if missing and time.monotonic() - self.start_wall < limit:
+                return
+            if missing:
+                self.get_logger().warning(f'no publisher on {", ".join(missing)} after {limit:g} s; starting the '
+                                          f'twin without it')
+        self.batch_subscription = self.create_subscription(PointCloud2, topics.STATE_BATCH, self._on_batch,
+                                                           topics.STATE_QOS)
+
     def _watchdog(self) -> None:
-        """Give up (summary of what arrived, fault) when the bridge never starts or stops mid-crossing."""
+        """Connect the inputs at start-up; give up (summary of what arrived, fault) when the bridge never
+        starts or stops mid-crossing."""
+        self._connect_inputs()
         if self.summary is not None or not self.exit_when_done:
             return
         now = time.monotonic()
@@ -562,6 +599,8 @@ class MonitorNode(TwinNodeMixin, Node):
         self.time_base_known = True
         while self._unplaced:
             self._record(*self._unplaced.popleft())
+        while self._early_positions:
+            self._on_vehicle_position(self._early_positions.popleft())
 
 
 def _header_stamp_ns(data: bytes) -> int:

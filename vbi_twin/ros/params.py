@@ -178,6 +178,8 @@ MONITOR = parameter_table(
     NodeParameter('external_imu_topics', [], 'external (measured or replayed) sensor_msgs/Imu topics'),
     NodeParameter('external_imu_sensors', [], 'scenario sensor name of each external IMU topic (same order)'),
     NodeParameter('external_time_offset', 0.0, 'subtracted from external stamps to get twin time, s', -1e10, 1e10),
+    NodeParameter('wait_for_external', False, 'start the twin (subscribe to bridge/state_batch, which the bridge '
+                  'waits for) once every external IMU topic has a publisher (a replay); at most peer_timeout / 2'),
     NodeParameter('external_gravity', 9.80665, 'gravity on z in the external IMUs (REP 145), m/s²', 0.0, 20.0,
                   dynamic=True),
     NodeParameter('summary_path', '', 'end-of-crossing summary JSON file (empty = none)', dynamic=True),

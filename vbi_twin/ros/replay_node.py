@@ -26,6 +26,9 @@ from .node_support import TwinNodeMixin, exit_now, run_node_main, wall_timer
 from .params import REPLAY, declare, string_list
 
 
+CATCH_UP_BURST = 64    # messages published per 2 ms tick at most: a late start catches up in steps, not one burst
+
+
 def message_class(msgtype: str):
     """The rclpy message class of a rosbag2 type name (``sensor_msgs/msg/Imu``)."""
     parts = msgtype.replace('/msg/', '/').split('/')
@@ -87,33 +90,40 @@ class BagReplayNode(TwinNodeMixin, Node):
         if self.twin_start_ns is None and (not session or msg.header.frame_id == session):
             self.twin_start_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
 
+    def _unmatched(self) -> list[str]:
+        """The ``wait_topics`` (empty: the bag's bridge/imu topics, one matched is enough) without a matched
+        subscriber yet, as seen by this node's publishers: a best-effort message published before its reader
+        is matched here is lost."""
+        wanted = ['/' + t.lstrip('/') for t in string_list(self.values['wait_topics'])]
+        if wanted:
+            return [t for t in wanted if t in self._raw_publishers
+                    and self._raw_publishers[t].get_subscription_count() == 0]
+        imus = {t: p for t, p in self._raw_publishers.items() if '/bridge/imu/' in t}
+        return sorted(imus) if imus and all(p.get_subscription_count() == 0 for p in imus.values()) else []
+
     def _ready(self) -> bool:
-        """Start once the IMU topics have subscribers (or the peer timeout passed), and, when following the
-        twin, at its crossing start (the wall time since that stamp counted as already replayed)."""
+        """Start once the wait topics have matched subscribers and, when following the twin, its crossing start
+        has arrived (or, for either, the peer timeout passed): then the replay's time origin is that start's
+        stamp, so bag and twin run side by side, and what is already due is caught up at once (a few messages
+        per tick, see :data:`CATCH_UP_BURST`), not dropped."""
         v = self.values
         now = time.monotonic()
-        if v['follow_crossing_start']:
-            if self.twin_start_ns is None:
-                if now - self.created_wall < float(v['peer_timeout']):
-                    return False
-                self.get_logger().warning(f'no crossing start after {v["peer_timeout"]:g} s; replaying anyway')
-            else:
-                late_s = max(0.0, (self.get_clock().now().nanoseconds - self.twin_start_ns) * 1e-9)
-                self.start_wall = now - late_s
-                return True
-        wanted = ['/' + t.lstrip('/') for t in string_list(v['wait_topics'])]
-        if wanted:
-            waiting = any(t in self._raw_publishers and self._raw_publishers[t].get_subscription_count() == 0
-                          for t in wanted)
-        else:
-            imus = [p for t, p in self._raw_publishers.items() if '/bridge/imu/' in t]
-            waiting = bool(imus) and all(p.get_subscription_count() == 0 for p in imus)
-        waiting = waiting and bool(v['wait_for_subscribers'])
-        if waiting and now - self.created_wall < float(v['peer_timeout']):
+        waited = now - self.created_wall >= float(v['peer_timeout'])
+        unmatched = self._unmatched() if v['wait_for_subscribers'] else []
+        following = bool(v['follow_crossing_start'])
+        if (unmatched or (following and self.twin_start_ns is None)) and not waited:
             return False
-        if waiting:
-            self.get_logger().warning(f'no subscriber after {v["peer_timeout"]:g} s; replaying anyway')
-        self.start_wall = now + float(v['start_delay'])
+        if unmatched:
+            self.get_logger().warning(f'no subscriber on {", ".join(unmatched)} after {v["peer_timeout"]:g} s; '
+                                      f'replaying anyway')
+        if following and self.twin_start_ns is None:
+            self.get_logger().warning(f'no crossing start after {v["peer_timeout"]:g} s; replaying anyway')
+        if following and self.twin_start_ns is not None:
+            late_s = max(0.0, (self.get_clock().now().nanoseconds - self.twin_start_ns) * 1e-9)
+            self.start_wall = now - late_s
+            self.get_logger().info(f'replay starts with the crossing start, {late_s:.3f} s after it')
+        else:
+            self.start_wall = now + float(v['start_delay'])
         return True
 
     def _tick(self) -> None:
@@ -122,7 +132,8 @@ class BagReplayNode(TwinNodeMixin, Node):
         elapsed = time.monotonic() - self.start_wall
         if elapsed < 0 or self.done.done():
             return
-        while True:
+        burst = 0
+        while burst < CATCH_UP_BURST:
             if self._next is None:
                 self._next = next(self._stream, None)
                 if self._next is None:
@@ -141,6 +152,7 @@ class BagReplayNode(TwinNodeMixin, Node):
             if self.pub_clock is not None:
                 self.pub_clock.publish(clock_msg(time_from_ns(msg.timestamp_ns)))
             self.published += 1
+            burst += 1
             self._next = None
 
 
