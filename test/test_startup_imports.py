@@ -1,5 +1,8 @@
 """Start-up: each command imports only the heavy libraries it uses (plots, rough roads, bags, kernels).
 
+A small crossing interprets its kernels and never imports numba (``vbi_twin.model.jit``); a large one
+loads them compiled.
+
 Each case runs the real command line in a fresh interpreter and lists which heavy modules were loaded
 by the time it returned. ``bench/bench_startup.py`` times the same commands.
 """
@@ -32,6 +35,7 @@ print(json.dumps(dict(code=code, loaded=[m for m in HEAVY if m in sys.modules]))
 
 def loaded_by(*args: str) -> list[str]:
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get('PYTHONPATH')])))
+    env.pop('VBI_TWIN_KERNELS', None)            # the way kernels run is decided by each run's size
     proc = subprocess.run([sys.executable, '-c', PROBE, *args], cwd=ROOT, env=env, capture_output=True, text=True,
                           timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -45,8 +49,9 @@ def loaded_by(*args: str) -> list[str]:
     (['sweep', '--help'], []),
     (['bag', '--help'], []),
     (['validate', 'config/lab_beam.yaml', '--no-build'], []),
-    (['simulate', 'config/lin_trethewey_1990_undamped.yaml', '--json'], ['numba']),   # the kernel runs
-    (['simulate', 'config/lab_beam.yaml', '--json'], ['numba', 'scipy.interpolate']),   # + a rough road
+    (['validate', 'config/lin_trethewey_1990_undamped.yaml'], []),     # builds the model (no pre-run)
+    (['simulate', 'config/lin_trethewey_1990_undamped.yaml', '--json'], []),   # small: kernels interpreted
+    (['simulate', 'config/lab_beam.yaml', '--json'], ['numba', 'scipy.interpolate']),   # large, rough road
 ])
 def test_commands_load_only_what_they_use(args, allowed):
     assert sorted(loaded_by(*args)) == sorted(allowed)

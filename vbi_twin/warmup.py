@@ -1,9 +1,11 @@
 """Warm the numba cache at install time, so that no user's first crossing compiles.
 
-Every kernel of the project is ``@njit(cache=True)``: compiled once per signature and stored beside the
-source (or in ``NUMBA_CACHE_DIR``), then loaded in a fraction of a second by later processes. This
-module runs each kind of work the commands and nodes do, on small cases, so that every kernel is
-compiled for the argument types those paths pass:
+Every kernel of the project is compiled by numba with ``cache=True`` (``vbi_twin.model.jit.kernel``, or
+``@njit(cache=True)``): compiled once per signature and stored beside the source (or in
+``NUMBA_CACHE_DIR``), then loaded in a fraction of a second by later processes. (A small run does not
+use numba at all: ``vbi_twin.model.jit`` interprets its kernels.) This module runs each kind of work the
+commands and nodes do, on small cases, with every kernel compiled (``VBI_TWIN_KERNELS=compiled``, also
+for its child process), so that every kernel is compiled for the argument types those paths pass:
 
 - a crossing of every shipped scenario (``vbi-twin simulate``, ``demo``, the node's model build);
 - a two-row sweep batch (``vbi-twin sweep``: ``simulate_batch`` and the sweep's DAF);
@@ -26,6 +28,7 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -35,6 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from vbi_twin.cli import CONFIG_DIR  # the shipped scenarios (source tree or installed share/)
+from vbi_twin.model import jit
 
 HALF_VEHICLE = 'lin_trethewey_1990_undamped.yaml'
 LAB_BEAM = 'lab_beam.yaml'
@@ -115,10 +119,10 @@ def workloads() -> dict[str, Callable[[], None]]:
 
 
 def project_kernels() -> dict[str, Any]:
-    """Every numba dispatcher defined in a loaded ``vbi_twin`` module, by qualified name."""
+    """The numba dispatcher of every kernel defined in a loaded ``vbi_twin`` module, by qualified name."""
     from numba.core.dispatcher import Dispatcher
 
-    kernels: dict[str, Any] = {}
+    kernels: dict[str, Any] = {name: k.dispatcher for name, k in jit.kernels().items()}
     for name, module in list(sys.modules.items()):
         if not name.startswith('vbi_twin.') or module is None:
             continue
@@ -130,6 +134,7 @@ def project_kernels() -> dict[str, Any]:
 
 def warm_up() -> dict[str, Any]:
     """Run the workloads; returns timings and, per kernel, its signatures and how they were obtained."""
+    os.environ[jit.ENV] = 'compiled'         # every run compiled, here and in the twin's child process
     timings: dict[str, float] = {}
     problems: dict[str, str] = {}
     for name, job in workloads().items():

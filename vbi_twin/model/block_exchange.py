@@ -36,11 +36,11 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
 from vbi_twin.errors import FieldError
 
 from . import step_kernels as kern
+from .jit import kernel
 from .steppers import BridgeStepper, VehicleStepper, modal_steps, solver_settings, vehicle_step_matrices
 
 #: Wall time budgeted for one round trip (predict, solve, commit, two DDS hops) in the live latency, s.
@@ -121,7 +121,7 @@ class BlockSolution:
 
 
 # ----------------------------------------------------------------------------- jitted block kernels
-@njit(cache=True)
+@kernel
 def _block_free_response(T, g0, g1, dmx2, xi, xid, p, Phi, Phix, speed, w, wd, Aw, Av):
     """Free contact response and diagonal flexibility of every step of a block (no loads in the block)."""
     n, nc, m = Phi.shape
@@ -136,7 +136,7 @@ def _block_free_response(T, g0, g1, dmx2, xi, xid, p, Phi, Phix, speed, w, wd, A
             sp[r] = 0.0
 
 
-@njit(cache=True)
+@kernel
 def _block_commit(T, g0, g1, dmx2, Phi, Phiv, Q, xi, xid, p, out_xi, out_xid, out_p, out_w, out_wd):
     """Commit the block's loads step by step (the fused kernel's predict + commit), in place."""
     n, nc, m = Phi.shape
@@ -158,7 +158,7 @@ def _block_commit(T, g0, g1, dmx2, Phi, Phiv, Q, xi, xid, p, out_xi, out_xid, ou
             out_wd[j, a] = sv
 
 
-@njit(cache=True)
+@kernel
 def _block_solve(pred, co, r, rd, y, F, settings, buf, out_Q, out_y, out_F, out_it):
     """Forward substitution over the block: per step, the free response minus the effect of the loads
     already found for the block's earlier steps, then the per-step contact kernel with the diagonal

@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..errors import FieldError
+from . import jit
 from . import step_kernels as kern
 from .results import SimulationResult
 from .steppers import (
@@ -190,6 +191,8 @@ def simulate_batch(bridge: ModalBasis, traffics: list[Traffic], dt: float, durat
     active = np.arange(t.size)[None, :] < n_samples[:, None]          # (B, nt) steps each member really runs
     shapes_at = _contact_shapes(bridge, X, Y, on_deck & active[:, :, None])
     out = _allocate_outputs(len(traffics), t.size, bridge.omega.size, 2 * vehicle.n_dof, vehicle.n_contacts)
+    jit.plan(jit.crossing_work(int(n_samples.max()) - 1, vehicle.n_contacts, bridge.omega.size, 2 * vehicle.n_dof,
+                               len(traffics)))
     state = _initial_state(vehicle, co, shapes_at(0, 1)[0][:, 0], R, RD, out)
     _advance(co, shapes_at, S, R, RD, n_samples, state, out, settings, progress)
     _check_finite(out, dt)

@@ -31,7 +31,6 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 import scipy.linalg as sla
 import scipy.sparse.linalg as spla
-from numba import njit
 
 from vbi_twin.errors import FieldError
 from vbi_twin.model.beam import DOFS_PER_NODE, BeamModel
@@ -80,34 +79,35 @@ class ModeShapes(Protocol):
         ...
 
 
-@njit(cache=True)
+INTERPOLATION_BLOCK = 4096   # points per block of the vectorised interpolation (bounded scratch)
+
+
 def _hermite_interpolate(node_x, nodal, x, y, derivative, out):
     """out[k] = ordinate (derivative 0) or its ∂/∂x (1) of every mode at (x[k], y[k]): Hermite cubic w
     from (w, w') and linear θ, w + y·θ; zero off the deck. Same shape functions as
-    ``beam.shape_function_matrix`` (compiled: the ROS bridge node evaluates a few points per step)."""
+    ``beam.shape_function_matrix``. Vectorised numpy (no numba: as fast for the few points a ROS step
+    asks and for the chunks of a crossing), operations in a fixed order per point."""
     n_el = node_x.size - 1
-    m = nodal.shape[2]
-    for k in range(x.size):
-        xk = x[k]
-        if xk < node_x[0] or xk > node_x[-1]:
-            for r in range(m):
-                out[k, r] = 0.0
-            continue
-        e = min(max(np.searchsorted(node_x, xk, side='right') - 1, 0), n_el - 1)
+    for lo in range(0, x.size, INTERPOLATION_BLOCK):
+        hi = min(x.size, lo + INTERPOLATION_BLOCK)
+        xk, yk = x[lo:hi], y[lo:hi]
+        off = (xk < node_x[0]) | (xk > node_x[-1])
+        e = np.minimum(np.maximum(np.searchsorted(node_x, xk, side='right') - 1, 0), n_el - 1)
         h = node_x[e + 1] - node_x[e]
         s = (xk - node_x[e]) / h
         s2 = s * s
         s3 = s2 * s
-        yk = y[k]
         if derivative == 0:
-            n0, n1, n2 = 1.0 - 3.0 * s2 + 2.0 * s3, h * (s - 2.0 * s2 + s3), yk * (1.0 - s)
-            n3, n4, n5 = 3.0 * s2 - 2.0 * s3, h * (s3 - s2), yk * s
+            n = (1.0 - 3.0 * s2 + 2.0 * s3, h * (s - 2.0 * s2 + s3), yk * (1.0 - s),
+                 3.0 * s2 - 2.0 * s3, h * (s3 - s2), yk * s)
         else:
-            n0, n1, n2 = (6.0 * s2 - 6.0 * s) / h, 1.0 - 4.0 * s + 3.0 * s2, -yk / h
-            n3, n4, n5 = (6.0 * s - 6.0 * s2) / h, 3.0 * s2 - 2.0 * s, yk / h
-        for r in range(m):
-            out[k, r] = (n0 * nodal[e, 0, r] + n1 * nodal[e, 1, r] + n2 * nodal[e, 2, r]
-                         + n3 * nodal[e + 1, 0, r] + n4 * nodal[e + 1, 1, r] + n5 * nodal[e + 1, 2, r])
+            n = ((6.0 * s2 - 6.0 * s) / h, 1.0 - 4.0 * s + 3.0 * s2, -yk / h,
+                 (6.0 * s - 6.0 * s2) / h, 3.0 * s2 - 2.0 * s, yk / h)
+        block = n[0][:, None] * nodal[e, 0]
+        for i in range(1, 6):
+            block += n[i][:, None] * nodal[e + i // 3, i % 3]
+        block[off] = 0.0
+        out[lo:hi] = block
 
 
 @dataclass(frozen=True, eq=False)

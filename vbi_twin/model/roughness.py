@@ -41,7 +41,7 @@ class RoadProfile:
     """Elevation tracks r(x) (m) at lateral positions ``tracks_y`` (m); ``tracks`` None means smooth."""
 
     tracks_y: np.ndarray
-    tracks: tuple[Interpolant, ...] | None
+    tracks: Sequence[Interpolant] | None
     x_range: tuple[float, float] = (-np.inf, np.inf)
     label: str = "smooth"
 
@@ -116,14 +116,34 @@ def _iso8608_cached(road_class: str, x_start: float, x_end: float, seed: int, tr
     j = np.arange(int(np.ceil((x_end - x_start) / dx)) + 1)
     x = x_start + j * dx
     carrier = np.exp(2j * np.pi * n[0] * j * dx)
-    from scipy.interpolate import CubicSpline
-    splines = []
+    samples = []
     for phase in phases:
         coeff = amp * np.exp(1j * (phase + 2 * np.pi * n * x_start))
         periodic = np.fft.ifft(coeff, n_fft) * n_fft
-        splines.append(CubicSpline(x, np.real(carrier * periodic[j % n_fft])))
-    return RoadProfile(np.asarray(tracks_y, float), tuple(splines), (float(x[0]), float(x[-1])),
+        samples.append(np.real(carrier * periodic[j % n_fft]))
+    return RoadProfile(np.asarray(tracks_y, float), _CubicTracks(x, tuple(samples)), (float(x[0]), float(x[-1])),
                        f"ISO 8608 class {road_class}, seed {seed}")
+
+
+class _CubicTracks(Sequence):
+    """The C² cubic splines through sampled tracks, built at first use: a process that never evaluates the
+    road (the bridge node, which needs only the contact positions) never imports scipy.interpolate."""
+
+    def __init__(self, x: np.ndarray, samples: tuple[np.ndarray, ...]) -> None:
+        self._x, self._samples = x, samples
+        self._splines: tuple[CubicSpline, ...] | None = None
+
+    def _built(self) -> tuple[CubicSpline, ...]:
+        if self._splines is None:
+            from scipy.interpolate import CubicSpline
+            self._splines = tuple(CubicSpline(self._x, r) for r in self._samples)
+        return self._splines
+
+    def __getitem__(self, index):
+        return self._built()[index]
+
+    def __len__(self) -> int:
+        return len(self._samples)
 
 
 def iso8608_harmonics(road_class: str, seed: int, n_tracks: int, n_min: float = 0.011, n_max: float = 2.83,

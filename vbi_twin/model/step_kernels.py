@@ -1,4 +1,5 @@
-"""The jitted pieces of one coupled vehicle–bridge step (numba), and the fused batch loop.
+"""The kernels of one coupled vehicle–bridge step, and the fused batch loop (``vbi_twin.model.jit``:
+compiled by numba, or interpreted for a small run).
 
 Within one step both subsystems are linear and each is integrated exactly (PIM) for contact forces
 varying linearly across the step. The deck response under the wheels at step k+1 is then
@@ -18,7 +19,8 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
+
+from .jit import kernel
 
 # contact solvers (SolverSettings.method)
 NEWTON = 0        # Newton on the contact forces: exact Jacobian, one update, confirmed by the residual
@@ -115,7 +117,7 @@ def step_buffers(m: int, nc: int, ns: int) -> StepBuffers:
                        Q=np.zeros(nc))
 
 
-@njit(cache=True)
+@kernel
 def bridge_predict(T, g0, xi, xid, p, xp, vp):
     """Free modal state at k+1 (the known load p_k applied, p_{k+1} = 0) into xp, vp."""
     for r in range(xi.shape[0]):
@@ -123,7 +125,7 @@ def bridge_predict(T, g0, xi, xid, p, xp, vp):
         vp[r] = T[r, 1, 0] * xi[r] + T[r, 1, 1] * xid[r] + g0[r, 1] * p[r]
 
 
-@njit(cache=True)
+@kernel
 def contact_response(Phi, Phix, speed, g1, dmx2, xp, vp, w_free, wd_free, Aw, Av):
     """Free contact displacement/velocity and contact flexibility (A_w, A_v) at step k+1."""
     nc, m = Phi.shape
@@ -147,7 +149,7 @@ def contact_response(Phi, Phix, speed, g1, dmx2, xp, vp, w_free, wd_free, Aw, Av
             Av[j, l] = sv
 
 
-@njit(cache=True)
+@kernel
 def vehicle_predict(Tv, Pv0, Pv1, L, y, F, yp, z_free, zd_free, Bd, Bv):
     """Free vehicle state at k+1 and the sensitivity of L·d, L·d' to the new contact forces."""
     ns = y.shape[0]
@@ -178,7 +180,7 @@ def vehicle_predict(Tv, Pv0, Pv1, L, y, F, yp, z_free, zd_free, Bd, Bv):
             Bv[j, l] = bv
 
 
-@njit(cache=True)
+@kernel
 def _solve_small(A, b, x, work):
     """x = A⁻¹ b by Gaussian elimination with partial pivoting (work: (n, n+1) scratch)."""
     n = b.shape[0]
@@ -207,7 +209,7 @@ def _solve_small(A, b, x, work):
         x[i] = s / work[i, i]
 
 
-@njit(cache=True)
+@kernel
 def solve_contact(w_free, wd_free, Aw, Av, z_free, zd_free, Bd, Bv, kc, cc, P0, r, rd, F, settings, buf):
     """Dynamic contact forces F (N, upward on the vehicle) closing the step, in place (F holds the
     initial guess on entry). Returns the iterations, negative if not converged within max_iter."""
@@ -252,7 +254,7 @@ def solve_contact(w_free, wd_free, Aw, Av, z_free, zd_free, Bd, Bv, kc, cc, P0, 
     return -settings.max_iter
 
 
-@njit(cache=True)
+@kernel
 def bridge_commit(xp, vp, g1, dmx2, Phi, Q, xi, xid, p):
     """Modal state at k+1 under the compressive contact loads Q, into xi, xid, p."""
     nc, m = Phi.shape
@@ -265,7 +267,7 @@ def bridge_commit(xp, vp, g1, dmx2, Phi, Q, xi, xid, p):
         xid[r] = vp[r] + g1[r, 1] * p[r]
 
 
-@njit(cache=True)
+@kernel
 def vehicle_commit(yp, Pv1, F, y):
     """Vehicle state at k+1 under the step's dynamic contact forces F, into y."""
     for i in range(y.shape[0]):
@@ -275,7 +277,7 @@ def vehicle_commit(yp, Pv1, F, y):
         y[i] = s
 
 
-@njit(cache=True)
+@kernel
 def run_steps(co, inputs, state, out, settings, buf):
     """Advance B independent crossings by up to ``inputs.Phi.shape[1]`` steps (member b stops after
     ``inputs.n_active[b]``): ``state`` is updated in place, every step is written to ``out``, and

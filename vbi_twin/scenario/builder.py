@@ -25,6 +25,7 @@ import numpy as np
 import yaml
 
 from ..errors import FieldError
+from ..model import jit
 from ..model import response as resp
 from ..model import vehicles as veh
 from ..model.beam import BeamModel, PointMass, Section, Support, build_beam, static_influence_lines
@@ -597,6 +598,8 @@ def build(scenario: Scenario) -> BuiltScenario:
     else:
         static = resp.ModalStaticFlexibility(all_modes, points[:, 0], points[:, 1])
     t3 = time.perf_counter()
+    vehicle = traffic.combined       # how the crossing's kernels run (the nodes step it): model/jit.py
+    jit.plan(jit.crossing_work(int(round(duration / dt)), vehicle.n_contacts, bridge.n_modes, 2 * vehicle.n_dof))
     return BuiltScenario(
         scenario=scenario, beam=beam, all_modes=all_modes, bridge=bridge, selected=np.asarray(selected),
         traffic=traffic, static=static, static_points=points, dt=float(dt), duration=float(duration),

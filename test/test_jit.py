@@ -1,0 +1,98 @@
+"""The kernels give the same numbers bit for bit compiled (numba) and interpreted (their Python source).
+
+A small run is interpreted and a large one compiled (``vbi_twin.model.jit.plan``), and a scenario's
+``simulate`` and its ROS nodes may decide differently (a test process has numba loaded already): the
+bit-identity tests between them hold only because both ways agree exactly. Checked here on every
+shipped scenario for the fused loop, and on the lab beam for the steppers and the block exchange.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vbi_twin.model import jit
+from vbi_twin.model.block_exchange import BlockBridge, BlockVehicle
+from vbi_twin.model.coupling import BridgeStepper, VehicleStepper, simulate
+from vbi_twin.scenario import build, load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIOS = sorted(p.name for p in (ROOT / 'config').glob('*.yaml') if p.name != 'twin.params.yaml')
+FIELDS = ('xi', 'xi_dot', 'xi_ddot', 'vehicle_d', 'vehicle_v', 'contact_force', 'contact_deck_w', 'iterations')
+MAX_STEPS = 1500      # interpreted steps per scenario (the first ones of the crossing: entry, lift-off, roads)
+
+
+def _both_ways(fn):
+    with jit.way(False):
+        interpreted = fn()
+    with jit.way(True):
+        compiled = fn()
+    return interpreted, compiled
+
+
+@pytest.mark.parametrize('name', SCENARIOS)
+def test_fused_loop_is_the_same_both_ways(name):
+    built = build(load_scenario(ROOT / 'config' / name))
+    sim = built.scenario.simulation
+    duration = min(built.duration, MAX_STEPS * built.dt)
+    interpreted, compiled = _both_ways(lambda: simulate(built.bridge, built.traffic, built.dt, duration,
+                                                        method=sim.method, tol=sim.tol, max_iter=sim.max_iter,
+                                                        relax=sim.relax))
+    assert np.any(interpreted.on_deck)
+    for field in FIELDS:
+        np.testing.assert_array_equal(getattr(interpreted, field), getattr(compiled, field), err_msg=field)
+
+
+def _exchange(built, block: int, n_steps: int):
+    """The bridge/vehicle halves as the nodes run them: per step (block 0) or in blocks."""
+    traffic, sim = built.traffic, built.scenario.simulation
+    t = np.arange(n_steps + 1) * built.dt
+    x, y, speed = traffic.contact_kinematics(t)
+    r = traffic.road.elevation(x, np.broadcast_to(y, x.shape))
+    rd = traffic.road.slope(x, np.broadcast_to(y, x.shape)) * speed
+    bridge = BridgeStepper(built.bridge, built.dt)
+    vehicle = VehicleStepper(traffic.combined, built.dt, method=sim.method, tol=sim.tol, max_iter=sim.max_iter,
+                             relax=sim.relax)
+    loads = [vehicle.initialize(r[0], rd[0])]
+    bridge.initialize(x[0], y, loads[0])
+    if block == 0:
+        for k in range(1, t.size):
+            loads.append(vehicle.solve(bridge.predict(x[k], y, speed[k]), r[k], rd[k]))
+            bridge.commit(loads[-1])
+        return np.array(loads), bridge.xi.copy()
+    blocks_b, blocks_v = BlockBridge(bridge, block), BlockVehicle(vehicle, built.dt, sim.method, sim.tol, sim.max_iter,
+                                                                  sim.relax)
+    for lo in range(1, t.size, block):
+        sl = slice(lo, min(t.size, lo + block))
+        pred = blocks_b.predict(x[sl], y, speed[sl])
+        solution = blocks_v.solve(pred, r[sl], rd[sl])
+        blocks_b.commit(pred, solution.Q)
+        loads.extend(solution.Q)
+    return np.array(loads), bridge.xi.copy()
+
+
+@pytest.mark.parametrize('block', [0, 7])
+def test_exchange_is_the_same_both_ways(block):
+    built = build(load_scenario(ROOT / 'config' / 'lab_beam.yaml'))
+    n_steps = 400
+    x, _, _ = built.traffic.contact_kinematics(np.arange(n_steps + 1) * built.dt)
+    assert built.bridge.shapes.on_deck(x.ravel()).any()     # wheels on the deck for part of the steps
+    (q_i, xi_i), (q_c, xi_c) = _both_ways(lambda: _exchange(built, block, n_steps))
+    np.testing.assert_array_equal(q_i, q_c)
+    np.testing.assert_array_equal(xi_i, xi_c)
+
+
+def test_a_small_run_does_not_load_numba_and_a_large_one_does():
+    probe = ('import sys\nfrom vbi_twin.model import jit\n'
+             'small = jit.plan(jit.crossing_work(1843, 2, 10, 4))\nloaded = "numba" in sys.modules\n'
+             'large = jit.plan(jit.crossing_work(6938, 4, 5, 6))\nprint(small, loaded, large, jit.plan(0.0))')
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get('PYTHONPATH')])))
+    env.pop(jit.ENV, None)
+    out = subprocess.run([sys.executable, '-c', probe], env=env, capture_output=True, text=True, timeout=120,
+                         check=True).stdout.split()
+    assert out == ['False', 'False', 'True', 'True']   # small: Python; large: compiled, and it stays so
