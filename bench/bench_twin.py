@@ -8,7 +8,8 @@ the same scenario at its own step (dt = T_min/20 ≈ 0.646 ms, 1.55 kHz):
   per-step exchange, bit-identical to simulate) and 100 steps, in one process (EventsExecutor) and with
   one process per node;
 - the partitioned baseline (contact forces iterated over DDS, one step per round trip);
-- live: the wall-clock latency of a block's first step behind its instant (``--realtime``).
+- live: the wall-clock latency of a block's first step behind its instant (``--realtime``): median, 99th
+  percentile and largest over the crossing's blocks (bound: ``max_latency`` = 20 ms).
 
 RTF is the monitor's (first state batch to the end of the crossing: node start-up excluded), best of
 ``--repeats``; accuracy is the largest modal-coordinate difference to the in-process run, relative to the
@@ -52,8 +53,9 @@ def twin_case(name: str, tmp: Path, reference, repeats: int, **options) -> dict:
         s = outcome.summary or {}
         row = {'case': name, 'exit_code': outcome.exit_code, 'real_time_factor': s.get('real_time_factor'),
                'steps_per_s': s.get('steps_per_s'), 'wall_s': outcome.wall_time_s, 'runs': repeats}
-        row.update({f'bridge.{k}': v for k, v in outcome.node_stats.get('bridge_node', {}).items()
-                    if k in ('block_steps', 'blocks', 'latency_max_s')})
+        keys = ('block_steps', 'blocks') + (('latency_median_s', 'latency_p99_s', 'latency_max_s')
+                                            if options.get('realtime') else ())
+        row.update({f'bridge.{k}': v for k, v in outcome.node_stats.get('bridge_node', {}).items() if k in keys})
         if outcome.exit_code != 0:
             row['message'] = outcome.message
             return row
@@ -94,12 +96,13 @@ def main(argv: list[str] | None = None) -> int:
     print(f'ROS twin benchmark, lab_beam ({built.n_steps} steps at {built.dt * 1e3:.3f} ms, '
           f'{built.duration:.2f} s); load average {load_before[0]:.2f} before, {load_after[0]:.2f} after, on '
           f'{os.cpu_count()} cores; best of {r}', file=sys.stderr)
-    print(f'{"case":52s} {"RTF":>6s} {"steps/s":>8s} {"block":>5s} {"latency ms":>10s} {"max rel diff":>12s} '
-          f'{"bits":>4s}', file=sys.stderr)
+    print(f'{"case":52s} {"RTF":>6s} {"steps/s":>8s} {"block":>5s} {"latency ms: median p99 max":>26s} '
+          f'{"max rel diff":>12s} {"bits":>4s}', file=sys.stderr)
     for row in rows:
-        lat = row.get('bridge.latency_max_s')
+        lat = ' '.join(_f(row[f'bridge.latency_{q}_s'] * 1e3 if f'bridge.latency_{q}_s' in row else None, 8, 2)
+                       for q in ('median', 'p99', 'max'))
         print(f'{row["case"]:52s} {_f(row.get("real_time_factor"), 6, 2)} {_f(row.get("steps_per_s"), 8, 0)} '
-              f'{_f(row.get("bridge.block_steps"), 5, 0)} {_f(lat * 1e3 if lat else None, 10, 2)} '
+              f'{_f(row.get("bridge.block_steps"), 5, 0)} {lat:>26s} '
               f'{_f(row.get("xi_max_rel_diff"), 12, 1, True)} '
               f'{"yes" if row.get("bit_identical") else "-":>4s}', file=sys.stderr)
     by = {row['case']: row for row in rows}

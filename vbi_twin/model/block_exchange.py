@@ -43,7 +43,8 @@ from vbi_twin.errors import FieldError
 from . import step_kernels as kern
 from .steppers import BridgeStepper, VehicleStepper, modal_steps, solver_settings, vehicle_step_matrices
 
-#: Wall time budgeted for one round trip (predict, solve, commit, two DDS hops) in the live latency, s.
+#: Wall time budgeted for one round trip (predict, solve, commit, two DDS hops) in the live latency, s:
+#: the bridge releases a block at its instant (a timer armed for it), so this is processing time only.
 EXCHANGE_ALLOWANCE_S = 0.005
 
 

@@ -12,7 +12,9 @@ state they produce, until the vehicle sends final loads. All numerics are in ``v
 
 from __future__ import annotations
 
+import math
 import time
+from collections import deque
 from collections.abc import Sequence
 
 import numpy as np
@@ -54,6 +56,7 @@ FIELD_COLUMNS = ('x', 'y', 'z', 'vz', 'az')
 ACK_TIMEOUT_S = 1.0           # wall time to wait for subscribers to acknowledge the last step
 CLOCK_STOPPED_S = 1.0         # wall s without /clock progress after which a live run stops waiting for it
 FREE_RUN_CHUNK = 200          # free-vibration steps per timer callback (keeps the executor responsive)
+LATENCY_WINDOW = 4096         # live: blocks whose latency the median and 99th percentile are taken over
 
 
 class BridgeNode(TwinNodeMixin, Node):
@@ -126,6 +129,7 @@ class BridgeNode(TwinNodeMixin, Node):
         self.prediction: BlockPrediction | None = None
         self.blocks_done = 0
         self.latency_max_s = 0.0                       # live: wall delay of a block's first step behind its instant
+        self.latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)    # the last blocks' delays, s
         self.last_request_wall = 0.0
         self.pace_origin_wall: float | None = None     # wall time of step 0 (live pacing origin)
         self.free_steps = 0
@@ -156,9 +160,9 @@ class BridgeNode(TwinNodeMixin, Node):
             self.create_subscription(Header, topics.TRIGGER, self._on_trigger, q)
         wall_timer(self, 0.05, self._watchdog)
         wall_timer(self, float(v['diagnostics_period']), self._publish_diagnostics)
-        self.pacing_timer = None
-        if v['realtime']:
-            self.pacing_timer = wall_timer(self, float(v['realtime_tick']), self._pump)
+        # live: a one-shot timer on ROS time, armed for the instant the next block is due (``_arm_pacing``);
+        # on /clock (use_sim_time) it fires when /clock reaches it, and the watchdog pumps a stopped /clock
+        self.pacing_timer = self.create_timer(1.0, self._on_pacing, autostart=False) if self.live else None
         self.free_timer = None
         self.free_until = self.last_step
         self.get_logger().info(
@@ -263,17 +267,33 @@ class BridgeNode(TwinNodeMixin, Node):
     def _ros_now_ns(self) -> int:
         return int(self.get_clock().now().nanoseconds)
 
+    def _due_ns(self, step: int) -> int:
+        """Live: the ROS time (ns) at which step ``step`` is due, its instant epoch + k·dt scaled by
+        ``realtime_factor``."""
+        return self.out_clock.epoch_ns + math.ceil(self.clock.ns(step) / float(self.values['realtime_factor']))
+
     def _due(self, step: int) -> bool:
-        """Live pacing on ROS time: may step ``step`` (its instant epoch + k·dt) be computed now?"""
+        """Live pacing on ROS time: may step ``step`` be computed now?"""
         if not self.live:
             return True
         now = self._ros_now_ns()
         if now != self.clock_seen[0]:
             self.clock_seen = (now, time.monotonic())
         elif time.monotonic() - self.clock_seen[1] > CLOCK_STOPPED_S and self.get_parameter('use_sim_time').value:
-            return True                             # /clock stopped (the replayed bag is over): run on
-        factor = float(self.values['realtime_factor'])
-        return (now - self.out_clock.epoch_ns) * factor >= self.clock.ns(step)
+            self.paced_block = False                # /clock stopped (the replayed bag is over): run on, unpaced
+            return True
+        return now >= self._due_ns(step)
+
+    def _arm_pacing(self, step: int) -> None:
+        """Live: fire the pacing timer once, when step ``step`` is due (no polling: a block is released at
+        its instant, up to the executor's wake-up)."""
+        timer = self.pacing_timer
+        timer.timer_period_ns = max(self._due_ns(step) - self._ros_now_ns(), 1)
+        timer.reset()
+
+    def _on_pacing(self) -> None:
+        self.pacing_timer.cancel()                  # one shot: _pump arms it again for the next block
+        self._pump()
 
     # ------------------------------------------------------------------ crossings and events
     def _on_peers(self) -> None:
@@ -398,6 +418,7 @@ class BridgeNode(TwinNodeMixin, Node):
                 return
             if not self._due(first + n - 1):
                 self.paced_block = True
+                self._arm_pacing(first + n - 1)
                 return
             pts = self._take_positions(first, n)
             self.prediction = self.blocks.predict(pts[:, :, 0], pts[:, :, 1], pts[:, :, 2])
@@ -418,9 +439,17 @@ class BridgeNode(TwinNodeMixin, Node):
         """Live: how late (s) a paced block's first step is committed behind its instant (ROS time); blocks
         computed while catching up after a late trigger are not paced and not counted."""
         if self.live and self.paced_block:
-            late = (self._ros_now_ns() - self.out_clock.ns(first)) * 1e-9
+            late = (self._ros_now_ns() - self._due_ns(first)) * 1e-9
             self.latency_max_s = max(self.latency_max_s, late)
+            self.latencies.append(late)
         self.paced_block = False
+
+    def latency_stats(self) -> dict[str, float]:
+        """Live: the delay (s) of a paced block's first step behind its instant, largest since the start and
+        median and 99th percentile over the last ``LATENCY_WINDOW`` blocks (NaN before the first)."""
+        lat = np.asarray(self.latencies, float)
+        median, p99 = np.percentile(lat, (50, 99)) if lat.size else (math.nan, math.nan)
+        return {'latency_max_s': self.latency_max_s, 'latency_median_s': float(median), 'latency_p99_s': float(p99)}
 
     def _publish_outputs(self, first: int, xi: np.ndarray, xid: np.ndarray, p: np.ndarray, contact_x: np.ndarray,
                          contact_w: np.ndarray, contact_wd: np.ndarray, contact_q: np.ndarray,
@@ -505,6 +534,8 @@ class BridgeNode(TwinNodeMixin, Node):
         if self.start_on_clock and self._ros_now_ns() > 0:
             self.start_on_clock = False
             self._on_peers()
+        if self.live and self.phase == Phase.RUNNING and self.paced_block and self.prediction is None:
+            self._pump()                        # a block held for its instant: the fallback if /clock stopped
         if self.phase == Phase.RUNNING and self.prediction is not None and self.sent_prediction is not None \
                 and not self.iterate and now - max(self.last_request_wall, self.last_resend_wall) > topics.RESEND_S:
             self.pub_prediction.publish(self.sent_prediction)
@@ -550,8 +581,8 @@ class BridgeNode(TwinNodeMixin, Node):
                   'free_vibration_steps': self.free_steps, 'trial_replies': self.trial_replies,
                   'session': self.session, 'block_steps': self.block_steps, 'blocks': self.blocks_done,
                   'resent': self.resent, 'duplicates_ignored': self.duplicates}
-        if self.pacing_timer is not None:
-            values['latency_max_s'] = f'{self.latency_max_s:.6f}'
+        if self.live:
+            values.update({k: f'{v:.6f}' for k, v in self.latency_stats().items()})
         self.publish_node_status(step, values)
 
 

@@ -414,7 +414,7 @@ def run_in_process(options: TwinOptions, run: TwinRun, built=None) -> TwinOutcom
                          'bridge_node': {'steps': bri.step, 'trial_replies': bri.trial_replies,
                                          'block_steps': bri.block_steps, 'blocks': bri.blocks_done,
                                          'ignored_other_session': bri.other_session,
-                                         'latency_max_s': bri.latency_max_s,
+                                         **bri.latency_stats(),
                                          'free_vibration_steps': bri.free_steps, 'rejected': bri.rejected.total}}
         finally:
             for node in nodes.values():

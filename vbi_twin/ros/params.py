@@ -140,7 +140,6 @@ BRIDGE = parameter_table(
     NodeParameter('realtime', False, 'live twin: run on ROS time (the wall clock, or /clock with use_sim_time), '
                   'stamp the outputs in it and publish no /clock'),
     NodeParameter('realtime_factor', 1.0, 'simulated seconds per wall second when realtime', 0.01, 1000.0),
-    NodeParameter('realtime_tick', 0.005, 'wall period of the realtime pacing timer, s', 0.0005, 1.0),
     NodeParameter('publish_clock', True, 'publish /clock (false when a replayed bag owns /clock)'),
     NodeParameter('wait_for_monitor', True, 'hold step 0 until a monitor subscribes to the modal state'),
     NodeParameter('clock_decimation', 10, 'publish /clock every N steps (and at the last step)', 1, 1_000_000),

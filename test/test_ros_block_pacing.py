@@ -1,0 +1,134 @@
+"""Live pacing of the block exchange on ROS time driven by /clock (the bridge's ``use_sim_time``).
+
+The bridge arms a one-shot timer on ROS time for the instant its next block is due (no polling). On
+``/clock`` that timer fires when ``/clock`` reaches the instant, so a replayed clock paces the twin: every
+block is released at or after its instant on that clock, and the crossing is still exactly the in-process
+one. A ``/clock`` that stops (a replayed bag is over) holds the twin back for ``CLOCK_STOPPED_S`` at most:
+the bridge's watchdog then runs the rest unpaced. Latency figures are measured in ``bench/bench_twin.py``
+(performance is measured, not asserted here).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip('rclpy')
+
+from vbi_twin.ros.node_support import domain_id_from_pid  # noqa: E402
+
+os.environ['ROS_DOMAIN_ID'] = str(domain_id_from_pid())
+
+import rclpy  # noqa: E402
+from rclpy.context import Context  # noqa: E402
+from rclpy.experimental.events_executor import EventsExecutor  # noqa: E402
+from rclpy.node import Node  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+from rosgraph_msgs.msg import Clock  # noqa: E402
+
+from vbi_twin.ros import topics  # noqa: E402
+from vbi_twin.ros.bridge_node import CLOCK_STOPPED_S, BridgeNode  # noqa: E402
+from vbi_twin.ros.conversions import time_from_ns  # noqa: E402
+from vbi_twin.ros.monitor_node import MonitorNode  # noqa: E402
+from vbi_twin.ros.node_support import wall_timer  # noqa: E402
+from vbi_twin.ros.vehicle_node import VehicleNode  # noqa: E402
+from vbi_twin.scenario import build, load_scenario, run  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+LAB = str(ROOT / 'config' / 'lab_beam.yaml')
+CLOCK_START_NS = 1_000_000_000          # /clock starts at 1 s (ROS time 0 means "not started yet")
+pytestmark = [pytest.mark.ros]
+
+
+class _ClockSource(Node):
+    """/clock running ``speed`` times faster than the wall clock, from 1 s; with ``stop_after_s`` it stops
+    that long (on /clock) after the bridge's crossing started."""
+
+    def __init__(self, context, bridge: BridgeNode, speed: float, stop_after_s: float | None) -> None:
+        super().__init__('clock_source', context=context)
+        self.pub = self.create_publisher(Clock, topics.CLOCK, topics.CLOCK_QOS)
+        self.bridge, self.speed, self.stop_after_s = bridge, speed, stop_after_s
+        self.wall0: float | None = None
+        self.stopped = False
+        self.now_ns = 0
+        wall_timer(self, 0.001, self._tick)
+
+    def _tick(self) -> None:
+        if self.wall0 is None:
+            self.wall0 = time.monotonic()
+        ns = CLOCK_START_NS + int((time.monotonic() - self.wall0) * self.speed * 1e9)
+        if self.stop_after_s is not None and self.bridge.crossing_active and \
+                ns > self.bridge.out_clock.epoch_ns + self.stop_after_s * 1e9:
+            self.stopped = True
+        if self.stopped:
+            return
+        self.now_ns = ns
+        self.pub.publish(Clock(clock=time_from_ns(ns)))
+
+
+@pytest.fixture(scope='module')
+def reference():
+    built = build(load_scenario(LAB))
+    return built, run(built)
+
+
+def _run(reference, tmp_path: Path, stop_after_s: float | None):
+    """A live crossing with the bridge, vehicle and monitor on the clock source's /clock, in one process."""
+    built, ref = reference
+    context = Context()
+    rclpy.init(context=context)
+    common = [Parameter('scenario', value=LAB), Parameter('session', value='pacing_test'),
+              Parameter('use_sim_time', value=True)]
+    nodes = []
+    try:
+        monitor = MonitorNode(built, parameter_overrides=common + [
+            Parameter('history_path', value=str(tmp_path / 'h.npz'))], context=context)
+        bridge = BridgeNode(built, parameter_overrides=common + [Parameter('realtime', value=True)], context=context)
+        vehicle = VehicleNode(built, parameter_overrides=common, context=context)
+        source = _ClockSource(context, bridge, speed=2.0, stop_after_s=stop_after_s)
+        nodes = [monitor, bridge, vehicle, source]
+        executor = EventsExecutor(context=context)
+        for n in nodes:
+            executor.add_node(n)
+        t0 = time.monotonic()
+        executor.spin_until_future_complete(monitor.done, timeout_sec=90)
+        wall = time.monotonic() - t0
+        executor.shutdown()
+        assert monitor.done.done() and monitor.summary['complete'], monitor.summary
+        assert bridge.fault is None and bridge.step == built.n_steps
+        h = np.load(tmp_path / 'h.npz')
+        assert np.max(np.abs(h['xi'] - ref.result.xi)) <= 1e-12 * np.max(np.abs(ref.result.xi))
+        return bridge, source, wall
+    finally:
+        for n in nodes:
+            n.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
+@pytest.mark.timeout(180)
+def test_replayed_clock_paces_every_block_at_its_instant(reference, tmp_path):
+    built, _ = reference
+    bridge, source, wall = _run(reference, tmp_path, stop_after_s=None)
+    lat = np.asarray(bridge.latencies)
+    # the pacing timer fired on /clock: blocks were held for their instant and never released before it (how
+    # many were held depends on the machine's load: a twin behind /clock runs the due blocks at once)
+    assert lat.size > 0 and np.all(lat >= 0)
+    epoch = bridge.out_clock.epoch_ns
+    assert epoch >= CLOCK_START_NS                      # the crossing started on /clock
+    assert source.now_ns - epoch >= built.n_steps * built.dt * 1e9 * 0.999   # and kept pace with it
+    assert wall >= 0.8 * built.duration / source.speed  # at /clock's speed, not faster
+
+
+@pytest.mark.timeout(180)
+def test_stopped_clock_holds_the_twin_back_for_a_bounded_time(reference, tmp_path):
+    built, _ = reference
+    bridge, source, wall = _run(reference, tmp_path, stop_after_s=0.5)
+    assert source.now_ns - bridge.out_clock.epoch_ns < 0.6e9 < 0.2 * built.duration * 1e9   # /clock stopped early
+    # held for CLOCK_STOPPED_S, then the rest ran unpaced (paced to the end it would need ~1 s more and, with
+    # the clock stopped and no fallback, would never finish)
+    assert wall < CLOCK_STOPPED_S + 20.0
+    assert bridge.latencies and np.all(np.asarray(bridge.latencies) >= 0)
