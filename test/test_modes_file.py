@@ -223,3 +223,14 @@ def test_valid_minimal_mapping_and_file_errors(tmp_path):
     (tmp_path / 'x.txt').write_text('x')
     with pytest.raises(FieldError, match='extension'):
         load_modes(tmp_path / 'x.txt')
+
+
+@pytest.mark.parametrize('content', [bytes(range(256)) * 2, b'PK\x03\x04 truncated archive', b''])
+def test_corrupt_npz_is_named_as_such(tmp_path, content):
+    """Bytes that are no zip archive, or a broken one, give one FieldError on the file: not numpy's advice
+    to unpickle it, and not a runtime BadZipFile."""
+    bad = tmp_path / 'bad.modes.npz'
+    bad.write_bytes(content)
+    with pytest.raises(FieldError, match=r'bad\.modes\.npz.*(not an \.npz archive|cannot parse)') as info:
+        load_modes(bad)
+    assert 'pickle' not in str(info.value)

@@ -27,6 +27,7 @@ positive), modal mass 1/DMX_r².
 from __future__ import annotations
 
 import json
+import zipfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -295,6 +296,8 @@ def modes_from_mapping(data: Mapping, path: str | Path | None = None,
 def _read(path: Path) -> Mapping:
     suffix = path.suffix.lower()
     if suffix == '.npz':
+        if not zipfile.is_zipfile(path):    # np.load would take other bytes for a pickle and say so
+            raise _file_error('', 'not an .npz archive (a zip of .npy arrays, as numpy.savez writes)', path)
         with np.load(path, allow_pickle=False) as z:
             return {k: (z[k].item() if z[k].dtype.kind in 'US' and z[k].ndim == 0 else z[k]) for k in z.files}
     text = path.read_text(encoding='utf-8')
@@ -314,7 +317,7 @@ def load_modes(path: str | Path, damping: Damping | float | Sequence[float] | No
         raise _file_error('', 'file not found', path)
     try:
         data = _read(path)
-    except (yaml.YAMLError, json.JSONDecodeError, OSError, ValueError) as exc:
+    except (yaml.YAMLError, json.JSONDecodeError, OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
         if isinstance(exc, FieldError):
             raise
         raise _file_error('', f'cannot parse the file: {exc}', path) from exc
