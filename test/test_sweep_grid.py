@@ -69,9 +69,10 @@ def test_parse_speeds_list_and_inclusive_range():
 
 
 @pytest.mark.parametrize('text, fragment', [
-    ('', 'empty'), ('10,abc', "'abc' is not a number"), ('0,10', '> 0'), ('-5', '> 0'),
+    ('', 'empty'), ('10,abc', "'abc' is not a number"), ('0,10', 'in [0.001, 10000] m/s'),
+    ('-5', 'in [0.001, 10000] m/s'), ('0.5,1e-9', 'got 1e-09'), ('0:20:5', 'got 0.0'), ('20000', 'got 20000'),
     ('10,10', 'distinct'), ('1:2', 'START:STOP:COUNT'), ('1:5:0', 'COUNT must be in 1..100000, got 0'),
-    ('0.3:0.8:1000000000', 'COUNT must be in 1..100000'), ('nan', 'finite'),
+    ('0.3:0.8:1000000000', 'COUNT must be in 1..100000'), ('nan', 'got nan'),
 ])
 def test_parse_speeds_errors_name_the_option(text, fragment):
     with pytest.raises(FieldError) as err:

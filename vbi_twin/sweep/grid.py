@@ -8,6 +8,7 @@ import math
 from dataclasses import dataclass
 
 from vbi_twin.errors import FieldError
+from vbi_twin.scenario.schema import RANGES
 
 ROAD_CLASSES = ('A', 'B', 'C', 'D', 'E', 'F', 'G', 'H')
 # Bounds of the grid: each axis and the whole grid (rows, tasks and results are held in memory,
@@ -100,6 +101,9 @@ def _split(text: str) -> list[str]:
     return [item.strip() for item in text.split(',') if item.strip()]
 
 
+SPEED_RANGE = RANGES['speed']                   # m/s, the scenario's vehicle speed range
+
+
 def parse_speeds(text: str) -> tuple[float, ...]:
     """``"10,20.5,30"`` or a range ``"START:STOP:COUNT"`` (inclusive, like numpy.linspace), m/s."""
     field = '--speeds'
@@ -129,9 +133,10 @@ def parse_speeds(text: str) -> tuple[float, ...]:
                 speeds.append(float(item))
             except ValueError:
                 raise FieldError(field, f'{item!r} is not a number (m/s)') from None
+    low, high = SPEED_RANGE['ge'], SPEED_RANGE['le']
     for v in speeds:
-        if not math.isfinite(v) or v <= 0.0:
-            raise FieldError(field, f'every speed must be finite and > 0 m/s, got {v!r}')
+        if not (math.isfinite(v) and low <= v <= high):
+            raise FieldError(field, f'every speed must be in [{low:g}, {high:g}] m/s (a vehicle speed), got {v!r}')
     if len(set(speeds)) != len(speeds):
         raise FieldError(field, 'speeds must be distinct')
     return tuple(speeds)
