@@ -48,6 +48,34 @@ def test_fused_loop_is_the_same_both_ways(name):
         np.testing.assert_array_equal(getattr(interpreted, field), getattr(compiled, field), err_msg=field)
 
 
+@pytest.mark.parametrize('name', ['lab_beam.yaml', 'lin_trethewey_1990_undamped.yaml'])
+def test_mode_shape_interpolation_array_form_is_the_loop(name):
+    """The interpreted way's array form of the interpolation gives the compiled loop's numbers bit for bit."""
+    shapes = build(load_scenario(ROOT / 'config' / name)).all_modes.shapes
+    rng = np.random.default_rng(3)
+    x = np.concatenate([rng.uniform(-0.1, shapes.length + 0.1, 5000), shapes.node_x, [np.nan]])
+    y = rng.uniform(-0.2, 0.2, x.size)
+    for values in (shapes.values, shapes.slopes):
+        interpreted, compiled = _both_ways(lambda: values(x, y))
+        np.testing.assert_array_equal(interpreted, compiled)
+        assert np.all(compiled[(x < 0) | (x > shapes.length)] == 0.0) and np.isnan(compiled[-1]).all()
+
+
+def test_peak_refinement_array_form_is_the_loop():
+    """The interpreted way's array form of the Hermite peak refinement gives the loop's peaks bit for bit."""
+    from vbi_twin.model.response import refined_peak_abs
+
+    rng = np.random.default_rng(5)
+    t = np.arange(3000) * 1e-3
+    freq = rng.uniform(5, 80, 12)
+    w, wd = np.sin(t[:, None] * freq + 1.0), freq * np.cos(t[:, None] * freq + 1.0)
+    w[:, 0], wd[:, 0] = 0.0, 0.0                         # a column that never moves
+    for rows in (slice(None), slice(0, 1), slice(0, 2)):
+        interpreted, compiled = _both_ways(lambda: refined_peak_abs(t[rows], w[rows], wd[rows]))
+        np.testing.assert_array_equal(interpreted, compiled)
+    assert np.all(compiled[1:] > np.abs(w[:2, 1:]).max(axis=0) - 1e-12)
+
+
 def _exchange(built, block: int, n_steps: int):
     """The bridge/vehicle halves as the nodes run them: per step (block 0) or in blocks."""
     traffic, sim = built.traffic, built.scenario.simulation

@@ -13,7 +13,8 @@ for its child process), so that every kernel is compiled for the argument types 
 - the ROS twin in one process over the half-vehicle crossing (the nodes' block exchange and message
   codecs), in a child process on a ROS domain of its own; skipped when rclpy is not installed;
 
-and then counts the project's kernels and how many signatures were compiled now rather than loaded
+after byte-compiling the package (so that no process compiles its sources, even where it may not write
+byte-code), and then counts the project's kernels and how many signatures were compiled now rather than loaded
 from the cache (0 on a second run: the cache is warm). ``make install`` runs it after ``pip install`` (``make demo`` and
 ``make test`` depend on it). Run by hand:
 
@@ -109,9 +110,20 @@ def twin_one_process() -> None:
         raise RuntimeError(f'vbi-twin twin exited {proc.returncode}: {lines[-1] if lines else ""}')
 
 
+def byte_code() -> None:
+    """Byte-compile the package (``compileall``): a process that may not write byte-code itself
+    (``PYTHONDONTWRITEBYTECODE``, a read-only install) would otherwise compile every module it imports."""
+    import compileall
+
+    import vbi_twin
+    if not compileall.compile_dir(str(Path(vbi_twin.__file__).parent), quiet=1):
+        raise RuntimeError('some modules could not be byte-compiled (read-only install?)')
+
+
 def workloads() -> dict[str, Callable[[], None]]:
     """Name -> workload, in the order they run."""
-    jobs: dict[str, Callable[[], None]] = {f'crossing {p.name}': (lambda p=p: crossing(p)) for p in shipped_scenarios()}
+    jobs: dict[str, Callable[[], None]] = {'byte-code': byte_code}
+    jobs.update({f'crossing {p.name}': (lambda p=p: crossing(p)) for p in shipped_scenarios()})
     jobs['sweep batch'] = sweep_batch
     jobs['lock-step exchange'] = lockstep_exchange
     jobs['ROS twin, one process'] = twin_one_process

@@ -17,6 +17,12 @@ of the process. ``simulate_batch`` plans each call; ``scenario.build`` plans the
 which is what the ROS nodes then step. So ``vbi-twin simulate`` of a small scenario and the nodes of
 the same scenario decide alike, from the same size, and neither imports numba.
 
+One kernel, the mode-shape interpolation (``modes._hermite_interpolate``, called for every point a
+crossing or a ROS step evaluates), declares an array form for the interpreted way
+(:meth:`Kernel.interpreted`): its loop costs about 40 µs a point interpreted, the numpy form under 1 µs,
+while compiled the loop is the faster (1 µs for the few points of a step, against 70 µs of numpy
+overhead). The step kernels have no second form.
+
 The two ways give the same numbers bit for bit: the kernels use only IEEE-754 double arithmetic
 (``+ − × /``, comparisons, ``abs``, ``max``) in a fixed order, which numba compiles without fast-math
 (no reassociation, no fused multiply-add), so each operation rounds as in the interpreter
@@ -99,7 +105,14 @@ class Kernel:
     def __init__(self, py_func: Callable[..., Any]) -> None:
         self.py_func = py_func
         self._dispatcher: Any = None
+        self._interpreted: Callable[..., Any] = py_func
         functools.update_wrapper(self, py_func)
+
+    def interpreted(self, array_form: Callable[..., Any]) -> Callable[..., Any]:
+        """Decorator: ``array_form`` runs instead of ``py_func`` when interpreted, for a loop too slow in
+        the interpreter; it must give the loop's numbers bit for bit (``test/test_jit.py`` checks)."""
+        self._interpreted = array_form
+        return array_form
 
     @property
     def dispatcher(self) -> Any:
@@ -120,7 +133,7 @@ class Kernel:
             plan(math.inf)
         if _state['compiled']:
             return self.dispatcher(*args)
-        return self.py_func(*args)
+        return self._interpreted(*args)
 
     def __repr__(self) -> str:
         return f'<kernel {self.py_func.__module__}.{self.py_func.__qualname__}>'

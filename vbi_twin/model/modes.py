@@ -34,6 +34,7 @@ import scipy.sparse.linalg as spla
 
 from vbi_twin.errors import FieldError
 from vbi_twin.model.beam import DOFS_PER_NODE, BeamModel
+from vbi_twin.model.jit import kernel
 
 __all__ = [
     'BeamModeShapes',
@@ -79,14 +80,44 @@ class ModeShapes(Protocol):
         ...
 
 
-INTERPOLATION_BLOCK = 4096   # points per block of the vectorised interpolation (bounded scratch)
-
-
+@kernel
 def _hermite_interpolate(node_x, nodal, x, y, derivative, out):
     """out[k] = ordinate (derivative 0) or its ∂/∂x (1) of every mode at (x[k], y[k]): Hermite cubic w
     from (w, w') and linear θ, w + y·θ; zero off the deck. Same shape functions as
-    ``beam.shape_function_matrix``. Vectorised numpy (no numba: as fast for the few points a ROS step
-    asks and for the chunks of a crossing), operations in a fixed order per point."""
+    ``beam.shape_function_matrix``. Compiled, this loop costs about 1 µs for the few points a ROS step
+    asks; interpreted, a run uses the array form below (the same operations per point, bit for bit)."""
+    n_el = node_x.size - 1
+    m = nodal.shape[2]
+    for k in range(x.size):
+        xk = x[k]
+        if xk < node_x[0] or xk > node_x[-1]:
+            for r in range(m):
+                out[k, r] = 0.0
+            continue
+        e = min(max(np.searchsorted(node_x, xk, side='right') - 1, 0), n_el - 1)
+        h = node_x[e + 1] - node_x[e]
+        s = (xk - node_x[e]) / h
+        s2 = s * s
+        s3 = s2 * s
+        yk = y[k]
+        if derivative == 0:
+            n0, n1, n2 = 1.0 - 3.0 * s2 + 2.0 * s3, h * (s - 2.0 * s2 + s3), yk * (1.0 - s)
+            n3, n4, n5 = 3.0 * s2 - 2.0 * s3, h * (s3 - s2), yk * s
+        else:
+            n0, n1, n2 = (6.0 * s2 - 6.0 * s) / h, 1.0 - 4.0 * s + 3.0 * s2, -yk / h
+            n3, n4, n5 = (6.0 * s - 6.0 * s2) / h, 3.0 * s2 - 2.0 * s, yk / h
+        for r in range(m):
+            out[k, r] = (n0 * nodal[e, 0, r] + n1 * nodal[e, 1, r] + n2 * nodal[e, 2, r]
+                         + n3 * nodal[e + 1, 0, r] + n4 * nodal[e + 1, 1, r] + n5 * nodal[e + 1, 2, r])
+
+
+INTERPOLATION_BLOCK = 4096   # points per block of the array form (bounded scratch)
+
+
+@_hermite_interpolate.interpreted
+def _hermite_interpolate_arrays(node_x, nodal, x, y, derivative, out):
+    """:func:`_hermite_interpolate` in numpy array operations, for interpreted runs (the loop, interpreted,
+    costs about 40 µs a point over 10 modes; this form, under 1 µs)."""
     n_el = node_x.size - 1
     for lo in range(0, x.size, INTERPOLATION_BLOCK):
         hi = min(x.size, lo + INTERPOLATION_BLOCK)

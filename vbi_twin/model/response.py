@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import FieldError
+from .jit import kernel
 from .results import SimulationResult
 from .traffic import Traffic
 
@@ -76,11 +77,50 @@ def quasi_static_response(flexibility, traffic: Traffic, t: np.ndarray) -> np.nd
 
 
 # ----------------------------------------------------------------------------- peaks and DAF
+@kernel
 def _hermite_peaks(t, w, wd, out):
-    """out[c] = max over time of |p_c(t)|, p the cubic Hermite interpolant of (w, w') per column.
+    """out[c] = max over time of |p_c(t)|, p the cubic Hermite interpolant of (w, w') per column
+    (compiled; interpreted, a run uses the array form below)."""
+    nt, nc = w.shape
+    for c in range(nc):
+        best = 0.0
+        for k in range(nt):
+            best = max(best, abs(w[k, c]))
+        for k in range(nt - 1):
+            h = t[k + 1] - t[k]
+            w0, w1 = w[k, c], w[k + 1, c]
+            m0, m1 = wd[k, c] * h, wd[k + 1, c] * h
+            # |p| <= max(|w0|, |w1|) + 4/27 (|m0| + |m1|): skip intervals that cannot beat the best
+            if max(abs(w0), abs(w1)) + (abs(m0) + abs(m1)) * (4.0 / 27.0) <= best:
+                continue
+            a = 6 * w0 + 3 * m0 - 6 * w1 + 3 * m1   # p'(s) = a s² + b s + c0
+            b = -6 * w0 - 4 * m0 + 6 * w1 - 2 * m1
+            c0 = m0
+            roots = np.empty(2)
+            n_roots = 0
+            if abs(a) > 1e-300:
+                disc = b * b - 4 * a * c0
+                if disc >= 0:
+                    sq = np.sqrt(disc)
+                    roots[0] = (-b + sq) / (2 * a)
+                    roots[1] = (-b - sq) / (2 * a)
+                    n_roots = 2
+            elif abs(b) > 1e-300:
+                roots[0] = -c0 / b
+                n_roots = 1
+            for i in range(n_roots):
+                s = roots[i]
+                if 0.0 < s < 1.0:
+                    p = ((2 * s**3 - 3 * s**2 + 1) * w0 + (s**3 - 2 * s**2 + s) * m0
+                         + (-2 * s**3 + 3 * s**2) * w1 + (s**3 - s**2) * m1)
+                    best = max(best, abs(p))
+        out[c] = best
 
-    Vectorised: the samples' max, then only the intervals whose bound
-    |p| <= max(|w0|, |w1|) + 4/27 (|m0| + |m1|) exceeds it are solved for their interior extrema."""
+
+@_hermite_peaks.interpreted
+def _hermite_peaks_arrays(t, w, wd, out):
+    """:func:`_hermite_peaks` in numpy array operations, for interpreted runs: the samples' max, then the
+    interior extrema of only the intervals whose bound exceeds it (the loop's result, bit for bit)."""
     nt, nc = w.shape
     best = np.abs(w).max(axis=0) if nt else np.zeros(nc)
     if nt > 1:
@@ -104,7 +144,7 @@ def _hermite_peaks(t, w, wd, out):
             inside = (s > 0.0) & (s < 1.0)
             s, cc = s[inside], c[inside]
             s2 = s * s
-            s3 = s * s2        # s·s², as numba evaluated s**3: the former compiled kernel's peaks, bit for bit
+            s3 = s * s2        # s·s², as numba evaluates the loop's s**3
             p = ((2 * s3 - 3 * s2 + 1) * w0[inside] + (s3 - 2 * s2 + s) * m0[inside]
                  + (-2 * s3 + 3 * s2) * w1[inside] + (s3 - s2) * m1[inside])
             np.maximum.at(best, cc, np.abs(p))
