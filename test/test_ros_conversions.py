@@ -197,3 +197,19 @@ def test_patched_message_bytes_equal_serialising_the_message_with_those_values()
     assert point.encode(12, 1.5, -2e-3) == serialize_message(cv.point_msg(cv.time_from_ns(12), 'deck', 1.5, 0.1, -2e-3))
     clock = cv.PatchedMessage(Clock(), stamp_path='clock')
     assert clock.encode(1_500_000_000) == serialize_message(cv.clock_msg(cv.time_from_ns(1_500_000_000)))
+
+
+def test_cloud_encoder_bytes_equal_serialising_the_cloud():
+    """Raw PointCloud2s (serialised once per point count, stamp and data patched) are what rclpy serialises."""
+    from rclpy.serialization import serialize_message
+
+    fields = cv.cloud_fields(('x', 'y', 'z', 'vz', 'az'))
+    raw = cv.CloudEncoder('deck', fields)
+    rng = np.random.default_rng(3)
+    for n in (7, 3, 7):
+        data = rng.normal(size=(n, 5))
+        expected = serialize_message(cv.cloud_msg(cv.time_from_ns(2_000_000_011 * n), 'deck', fields, data))
+        assert raw.encode(2_000_000_011 * n, data) == expected
+    with pytest.raises(ValueError, match='data'):
+        cv.PatchedMessage(cv.cloud_msg(cv.time_from_ns(0), 'deck', fields, np.zeros((2, 5))),
+                          data_path='data').encode(0, data=np.zeros(3))

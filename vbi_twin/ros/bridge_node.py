@@ -33,6 +33,7 @@ from vbi_twin.scenario import BuiltScenario
 from . import topics
 from .conversions import (
     BlockWire,
+    CloudEncoder,
     JointStateCodec,
     JointStateTemplate,
     OtherSessionError,
@@ -40,13 +41,12 @@ from .conversions import (
     RejectedMessageError,
     StepClock,
     cloud_fields,
-    cloud_msg,
     ns_from_time,
     read_cloud,
     read_joint_state,
     virtual_imu,
 )
-from .node_support import Phase, TwinNodeMixin, exit_now, missing_peers, run_node_main, wall_timer
+from .node_support import Phase, TwinNodeMixin, exit_now, missing_peers, raw_sender, run_node_main, wall_timer
 from .params import BRIDGE, declare
 from .state_batch import StateBatchLayout
 from .twin_model import block_steps, load_built
@@ -57,6 +57,16 @@ ACK_TIMEOUT_S = 1.0           # wall time to wait for subscribers to acknowledge
 CLOCK_STOPPED_S = 1.0         # wall s without /clock progress after which a live run stops waiting for it
 FREE_RUN_CHUNK = 200          # free-vibration steps per timer callback (keeps the executor responsive)
 LATENCY_WINDOW = 4096         # live: blocks whose latency the median and 99th percentile are taken over
+
+
+def due_rows(first: int, n: int, decimation: int, last: int) -> list[int]:
+    """Rows j (0 … n − 1) of a block from step ``first`` whose step is a multiple of ``decimation`` or at
+    least ``last`` (the last output step is always published)."""
+    rows = list(range(-first % decimation, n, decimation))
+    tail = max(last - first, 0)
+    if tail < n:
+        rows = sorted(set(rows).union(range(tail, n)))
+    return rows
 
 
 class BridgeNode(TwinNodeMixin, Node):
@@ -91,14 +101,18 @@ class BridgeNode(TwinNodeMixin, Node):
         self.sensor_names = list(b.sensors)
         sxy = np.array([b.sensors[s] for s in self.sensor_names], float).reshape(-1, 2)
         self.sensor_phi = b.bridge.shapes.values(sxy[:, 0], sxy[:, 1]) if len(sxy) else np.zeros((0, 0))
-        self.field_fields = cloud_fields(FIELD_COLUMNS)
+        self.raw_field = CloudEncoder(topics.DECK_FRAME, cloud_fields(FIELD_COLUMNS))
         self.batch_layout = StateBatchLayout(b.bridge.n_modes, self.wheels)
-        self.batch_fields = cloud_fields(self.batch_layout.columns)
+        # frame_id: the session, as on the lock-step (the monitor takes only its own twin's batches)
+        self.raw_batch = CloudEncoder(self.session or topics.DECK_FRAME, cloud_fields(self.batch_layout.columns))
         self.batch = np.zeros((int(v['batch_steps']), self.batch_layout.width))
         self.batch_rows = 0
+        self._two_zeta_omega, self._omega2 = 2 * b.bridge.zeta * b.bridge.omega, b.bridge.omega**2
+        self.decimation = {k: int(v[f'{k}_decimation']) for k in ('clock', 'state', 'field', 'imu')}
 
         # live: ROS time, events
         self.live = bool(v['realtime'])
+        self.publish_clock = bool(v['publish_clock']) and not self.live    # live: ROS time is another's
         self.out_clock = StepClock(b.dt)               # output stamps: epoch (ROS time of step 0) + k·dt
         self.triggered = self.live and bool(v['trigger'])
         self.crossing_last_step = self.last_step       # the vehicle's last step; outputs run on to last_step
@@ -153,6 +167,10 @@ class BridgeNode(TwinNodeMixin, Node):
         self.raw_clock = PatchedMessage(Clock(), stamp_path='clock')
         self.raw_imu = [virtual_imu(f'imu_{s}', b.gravity) for s in self.sensor_names]
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS)
+        self.send_prediction, self.send_clock, self.send_contact, self.send_modal, self.send_field, self.send_batch = (
+            raw_sender(pub) for pub in (self.pub_prediction, self.pub_clock, self.pub_contact, self.pub_modal,
+                                        self.pub_field, self.pub_batch))
+        self.send_imu = [raw_sender(pub) for pub in self.pub_imu]
         self.create_subscription(PointCloud2, topics.WHEEL_POSITIONS, self._on_positions, q)
         self.create_subscription(JointState, topics.WHEEL_LOADS, self._on_loads, q, raw=True)
         self.create_subscription(JointState, topics.TRIAL_LOADS, self._on_trial_loads, q)
@@ -426,7 +444,7 @@ class BridgeNode(TwinNodeMixin, Node):
             self.last_request_wall = time.monotonic()
             if not self.iterate:
                 self.sent_prediction = self.wire.encode_prediction(self.clock.ns(first), self.prediction)
-                self.pub_prediction.publish(self.sent_prediction)
+                self.send_prediction(self.sent_prediction)
             else:
                 # iterate exchange: open the step with the deck state under the previous step's loads
                 q = self.contact_q
@@ -455,56 +473,53 @@ class BridgeNode(TwinNodeMixin, Node):
                          contact_w: np.ndarray, contact_wd: np.ndarray, contact_q: np.ndarray,
                          vehicle_loads: bool = True) -> None:
         """Everything the bridge publishes for committed steps first … first + n − 1 (arrays (n, ·)),
-        each stamped step·dt."""
+        each stamped step·dt. The values of the decimated outputs are computed for all their steps at once
+        and written into messages serialised once (``PatchedMessage``, ``JointStateCodec``, ``CloudEncoder``)."""
         n = xi.shape[0]
-        b = self.built.bridge
-        xidd = p - 2 * b.zeta * b.omega * xid - b.omega**2 * xi
+        xidd = p - self._two_zeta_omega * xid - self._omega2 * xi
         self.contact_x, self.contact_w, self.contact_wd, self.contact_q = (
             contact_x[-1], contact_w[-1], contact_wd[-1], contact_q[-1])
-        rows = np.empty((n, self.batch_layout.width))
-        self.batch_layout.fill(rows, np.arange(first, first + n), vehicle_loads, xi, xid, xidd, contact_x, contact_q)
         done = 0
         while done < n:
             take = min(n - done, self.batch.shape[0] - self.batch_rows)
-            self.batch[self.batch_rows:self.batch_rows + take] = rows[done:done + take]
+            r, k = slice(self.batch_rows, self.batch_rows + take), slice(done, done + take)
+            self.batch_layout.fill(self.batch[r], np.arange(first + done, first + done + take), vehicle_loads, xi[k],
+                                   xid[k], xidd[k], contact_x[k], contact_q[k])
             self.batch_rows += take
             done += take
             if self.batch_rows == self.batch.shape[0] or first + done - 1 >= self.output_last:
                 self._flush_batch()
-        v = self.values
-        steps = np.arange(first, first + n)
-        last = steps >= self.output_last
-
-        def due(decimation: str) -> np.ndarray:
-            return np.flatnonzero((steps % int(v[decimation]) == 0) | last)
-
-        if v['publish_clock'] and not self.live:
-            for j in due('clock_decimation'):
-                self.pub_clock.publish(self.raw_clock.encode(self.clock.ns(int(steps[j]))))
-        for j in due('state_decimation'):
-            ns = self.out_clock.ns(int(steps[j]))
-            self.pub_contact.publish(self.raw_contact.encode(ns, contact_w[j], contact_wd[j], contact_q[j]))
-            self.pub_modal.publish(self.raw_modal.encode(ns, xi[j], xid[j], xidd[j]))
-        for j in due('field_decimation'):
-            data = np.column_stack([self.field_xy, self.field_phi @ xi[j], self.field_phi @ xid[j],
-                                    self.field_phi @ xidd[j]])
-            self.pub_field.publish(cloud_msg(self.out_clock.stamp(int(steps[j])), topics.DECK_FRAME, self.field_fields,
-                                             data))
-        if self.sensor_names:
-            for j in due('imu_decimation'):
-                ns = self.out_clock.ns(int(steps[j]))
-                acc = self.sensor_phi @ xidd[j] + self.built.gravity
-                for pub, raw, a in zip(self.pub_imu, self.raw_imu, acc, strict=True):
-                    pub.publish(raw.encode(ns, a))
+        dec, last, ns_of = self.decimation, self.output_last, self.out_clock.ns
+        if self.publish_clock:
+            for j in due_rows(first, n, dec['clock'], last):
+                self.send_clock(self.raw_clock.encode(self.clock.ns(first + j)))
+        for j in due_rows(first, n, dec['state'], last):
+            ns = ns_of(first + j)
+            self.send_contact(self.raw_contact.encode(ns, contact_w[j], contact_wd[j], contact_q[j]))
+            self.send_modal(self.raw_modal.encode(ns, xi[j], xid[j], xidd[j]))
+        rows = due_rows(first, n, dec['field'], last)
+        if rows:
+            field = np.empty((len(rows),) + self.field_xy.shape[:1] + (len(FIELD_COLUMNS),))
+            field[:, :, :2] = self.field_xy                     # (k, n_nodes, 5): x, y, then w, w', w''
+            field[:, :, 2] = xi[rows] @ self.field_phi.T
+            field[:, :, 3] = xid[rows] @ self.field_phi.T
+            field[:, :, 4] = xidd[rows] @ self.field_phi.T
+            for i, j in enumerate(rows):
+                self.send_field(self.raw_field.encode(ns_of(first + j), field[i]))
+        rows = due_rows(first, n, dec['imu'], last) if self.sensor_names else []
+        if rows:
+            acc = (xidd[rows] @ self.sensor_phi.T + self.built.gravity).tolist()
+            for j, values in zip(rows, acc, strict=True):
+                ns = ns_of(first + j)
+                for send, raw, a in zip(self.send_imu, self.raw_imu, values, strict=True):
+                    send(raw.encode(ns, a))
 
     def _flush_batch(self) -> None:
         """Publish the buffered rows (one per step) on bridge/state_batch, stamped with the first step."""
         if self.batch_rows == 0:
             return
         rows = self.batch[:self.batch_rows]
-        # frame_id: the session, as on the lock-step (the monitor takes only its own twin's batches)
-        self.pub_batch.publish(cloud_msg(self.out_clock.stamp(int(rows[0, 0])), self.session or topics.DECK_FRAME,
-                                         self.batch_fields, rows))
+        self.send_batch(self.raw_batch.encode(self.out_clock.ns(int(rows[0, 0])), rows))
         self.batch_rows = 0
 
     def _complete(self) -> None:

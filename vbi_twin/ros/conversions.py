@@ -10,6 +10,7 @@ count them per reason in their diagnostics and leave their state untouched.
 from __future__ import annotations
 
 import array
+import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -21,6 +22,7 @@ from sensor_msgs.msg import Imu, JointState, PointCloud2, PointField
 
 from vbi_twin.model.block_exchange import BlockPrediction
 
+_STAMP = struct.Struct('<iI')          # builtin_interfaces/Time in little-endian CDR: sec, nanosec
 REJECT_REASONS = ('non_finite', 'wheel_count', 'names', 'stale_stamp', 'future_stamp', 'bad_stamp',
                   'layout')
 
@@ -52,6 +54,18 @@ def time_from_ns(ns: int) -> Time:
 def ns_from_time(stamp: Time) -> int:
     """Integer nanoseconds of a builtin_interfaces/Time."""
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def header_stamp_ns(data: bytes, msg_type) -> int:
+    """``header.stamp`` (integer ns) of a serialised message whose first field is a std_msgs/Header, read
+    from the bytes (little-endian CDR: the stamp follows the 4-byte encapsulation); other encodings are
+    deserialised as ``msg_type``."""
+    if data[:2] == b'\x00\x01' and len(data) >= 12:
+        sec, nanosec = _STAMP.unpack_from(data, 4)
+        return sec * 1_000_000_000 + nanosec
+    from rclpy.serialization import deserialize_message
+
+    return ns_from_time(deserialize_message(data, msg_type).header.stamp)
 
 
 @dataclass(frozen=True)
@@ -225,6 +239,24 @@ def read_cloud(msg: PointCloud2, columns: Sequence[str], n_points: int | None = 
     return arr
 
 
+class CloudEncoder:
+    """Raw PointCloud2s of float64 columns (:func:`cloud_msg`'s layout) in one frame: serialised once per
+    point count (``PatchedMessage``), then only the stamp and the data are written per message."""
+
+    def __init__(self, frame_id: str, fields: list[PointField]) -> None:
+        self.frame_id, self.fields = frame_id, fields
+        self._by_points: dict[int, PatchedMessage] = {}
+
+    def encode(self, ns: int, data: np.ndarray) -> bytes:
+        """The serialised cloud of ``data`` (n_points, n_fields), stamped ``ns`` (integer ns)."""
+        data = np.ascontiguousarray(data, dtype='<f8')
+        raw = self._by_points.get(data.shape[0])
+        if raw is None:
+            raw = self._by_points[data.shape[0]] = PatchedMessage(
+                cloud_msg(Time(), self.frame_id, self.fields, np.zeros(data.shape)), data_path='data')
+        return raw.encode(ns, data=data)
+
+
 # --- sensors ---------------------------------------------------------------------------------------
 
 def imu_msg(stamp: Time, frame_id: str, accel_z: float, gravity: float) -> Imu:
@@ -243,16 +275,19 @@ def imu_msg(stamp: Time, frame_id: str, accel_z: float, gravity: float) -> Imu:
 
 
 class PatchedMessage:
-    """A message serialised once and republished with a new stamp and new float64 values in place.
+    """A message serialised once and republished with a new stamp, new float64 values and new bytes in place.
 
     For messages of fixed layout (strings and arrays keep their lengths): the byte offsets of the stamp
-    (``stamp_path``, a builtin_interfaces/Time) and of each float64 field in ``fields`` (dotted paths, e.g.
-    ``'linear_acceleration.z'``) are found once by serialising distinct sentinel values; :meth:`encode`
-    writes into a copy of the bytes, which the publisher sends raw. Same bytes as serialising the message
-    with those values (``test_ros_conversions``), without a Python message object per publish.
+    (``stamp_path``, a builtin_interfaces/Time), of each float64 field in ``fields`` (dotted paths, e.g.
+    ``'linear_acceleration.z'``) and of the content of the ``uint8[]`` field ``data_path`` (e.g. a
+    PointCloud2's ``'data'``, of the length it has in ``msg``) are found once by serialising distinct
+    sentinel values; :meth:`encode` writes into the buffer and returns a copy, which the publisher sends
+    raw. Same bytes as serialising the message with those values (``test_ros_conversions``), without a
+    Python message object per publish.
     """
 
-    def __init__(self, msg, fields: Sequence[str] = (), stamp_path: str = 'header.stamp') -> None:
+    def __init__(self, msg, fields: Sequence[str] = (), stamp_path: str = 'header.stamp',
+                 data_path: str | None = None) -> None:
         import struct
 
         from rclpy.serialization import serialize_message
@@ -291,15 +326,34 @@ class PatchedMessage:
                 setattr(obj, leaf, sentinel if on else old)
 
             self._offsets.append(locate(set_value, struct.pack('<d', sentinel)))
+        self._data = slice(0, 0)
+        if data_path is not None:
+            obj, leaf = attr(data_path)
+            old = bytes(getattr(obj, leaf))
+            if len(old) < 16:
+                raise ValueError(f'{type(msg).__name__}.{data_path}: at least 16 bytes to patch, got {len(old)}')
+            sentinel = (np.arange(len(old)) * 2654435761 % 251 + 3).astype(np.uint8).tobytes()
+
+            def set_data(on: bool) -> None:
+                setattr(obj, leaf, sentinel if on else old)
+
+            at = locate(set_data, sentinel)
+            self._data = slice(at, at + len(old))
         self.buffer = bytearray(serialize_message(msg))
         self._time = struct.Struct('<iI')
         self._f64 = struct.Struct('<d')
 
-    def encode(self, ns: int, *values: float) -> bytes:
-        """The serialised message stamped ``ns`` (integer ns) with ``values`` for the fields, in order."""
+    def encode(self, ns: int, *values: float, data: bytes | np.ndarray | None = None) -> bytes:
+        """The serialised message stamped ``ns`` (integer ns) with ``values`` for the fields, in order, and
+        ``data`` (bytes, or an array whose bytes are taken, of the data field's length) for the data field."""
         self._time.pack_into(self.buffer, self._stamp_at, *divmod(int(ns), 1_000_000_000))
         for offset, value in zip(self._offsets, values, strict=True):
             self._f64.pack_into(self.buffer, offset, float(value))
+        if data is not None:
+            raw = memoryview(data).cast('B') if isinstance(data, np.ndarray) else data
+            if len(raw) != self._data.stop - self._data.start:
+                raise ValueError(f'data: {len(raw)} bytes for a field of {self._data.stop - self._data.start}')
+            self.buffer[self._data] = raw
         return bytes(self.buffer)
 
 
@@ -387,6 +441,10 @@ class JointStateCodec:
         self._expected = np.frombuffer(self.template, dtype=np.uint8)[index].copy()
         self._views = [np.frombuffer(self.buffer, dtype='<f8', count=n, offset=4 + off)
                        for n, off in zip(lengths, self.array_offsets, strict=True)]
+        # the bytes between the stamp and the arrays' values (padding included, zero as encode writes it)
+        edges = [12] + [x for n, off in zip(lengths, self.array_offsets, strict=True)
+                        for x in (4 + off, 4 + off + 8 * n)] + [len(self.template)]
+        self._fixed = [(lo, hi, self.template[lo:hi]) for lo, hi in zip(edges[::2], edges[1::2], strict=True)]
 
     def encode(self, ns: int, *arrays: np.ndarray) -> bytes:
         """Serialised message stamped ``ns`` with the arrays (position, velocity, effort)."""
@@ -400,9 +458,10 @@ class JointStateCodec:
         """(stamp ns, [position, velocity, effort] copies), or None if ``data`` is not this layout."""
         if len(data) < len(self.template):
             return None
-        head = np.frombuffer(data, dtype=np.uint8, count=len(self.template))
-        if not np.array_equal(head[self._index], self._expected):
-            return None
+        if data[:4] != self.template[:4] or any(data[lo:hi] != raw for lo, hi, raw in self._fixed):
+            head = np.frombuffer(data, dtype=np.uint8, count=len(self.template))   # padding may differ
+            if not np.array_equal(head[self._index], self._expected):
+                return None
         sec, nanosec = self._struct.unpack_from(data, 4)
         arrays = [np.frombuffer(data, dtype='<f8', count=n, offset=4 + off).astype(np.float64)
                   for n, off in zip(self.lengths, self.array_offsets, strict=True)]
@@ -412,7 +471,7 @@ class JointStateCodec:
 def finite_arrays(arrays: Sequence[np.ndarray], what: str) -> None:
     """Reject (``non_finite``) if any array holds NaN or inf."""
     for arr in arrays:
-        if not np.all(np.isfinite(arr)):
+        if not np.isfinite(arr).all():
             raise RejectedMessageError('non_finite', f'{what} contains NaN or inf')
 
 

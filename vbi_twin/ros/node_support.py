@@ -383,3 +383,10 @@ def _shutdown(node: Node | None) -> None:
 def wall_timer(node: Node, period_s: float, callback: Callable[[], None]):
     """A timer on the steady (wall) clock: it fires even while simulation time is frozen (use_sim_time)."""
     return node.create_timer(period_s, callback, clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+
+def raw_sender(publisher) -> Callable[[bytes], None]:
+    """Send serialised bytes on ``publisher`` without rclpy's per-message wrapper (``Publisher.publish``:
+    a type dispatch and a handle guard, which cost more than the send itself): for a twin node's hot
+    outputs, sent from its executor's one thread and never after the node is destroyed."""
+    return publisher.handle.publish_raw

@@ -31,19 +31,20 @@ from vbi_twin.scenario import BuiltScenario
 from . import topics
 from .conversions import (
     BlockWire,
+    CloudEncoder,
     JointStateTemplate,
     OtherSessionError,
     PatchedMessage,
     RejectedMessageError,
     StepClock,
     cloud_fields,
-    cloud_msg,
+    header_stamp_ns,
     ns_from_time,
     point_msg,
     read_joint_state,
     virtual_imu,
 )
-from .node_support import Phase, TwinNodeMixin, exit_now, missing_peers, run_node_main, wall_timer
+from .node_support import Phase, TwinNodeMixin, exit_now, missing_peers, raw_sender, run_node_main, wall_timer
 from .params import VEHICLE, declare
 from .twin_model import (
     block_steps,
@@ -54,6 +55,31 @@ from .twin_model import (
 
 POSITION_COLUMNS = ('step', 'x', 'y', 'vx')
 ACK_TIMEOUT_S = 1.0
+
+
+class _VehicleOutputs:
+    """One vehicle's output topics (``vehicle/position``, ``vehicle/imu``), their messages serialised once,
+    its DOF indices in the combined vehicle and its reference position at every step of the crossing."""
+
+    def __init__(self, node: Node, i: int, vehicle, path, offset: int, t: np.ndarray) -> None:
+        g = node.built.gravity
+        dofs = vehicle.body_dofs
+        nd = node.vehicle.n_dof
+
+        def index(name: str, base: int = 0) -> int | None:
+            return base + offset + dofs[name] if name in dofs else None
+
+        self.bounce = index('bounce')
+        self.roll, self.pitch = index('roll', nd), index('pitch', nd)     # rates: in the velocity half of y
+        self.rates = 'pitch' in dofs or 'roll' in dofs
+        self.x_ref = np.asarray(path.position(t), float)
+        self.raw_position = PatchedMessage(point_msg(Time(), topics.DECK_FRAME, 0.0, path.y), ['point.x', 'point.z'])
+        self.raw_imu = virtual_imu(f'{vehicle.name}_imu', g, rates=self.rates)
+        self.pub_position = node.create_publisher(
+            PointStamped, topics.vehicle_topic(topics.VEHICLE_POSITION, i, vehicle.name), topics.STATE_QOS)
+        self.pub_imu = node.create_publisher(
+            Imu, topics.vehicle_topic(topics.VEHICLE_IMU, i, vehicle.name), topics.STATE_QOS)
+        self.send_position, self.send_imu = raw_sender(self.pub_position), raw_sender(self.pub_imu)
 
 
 class VehicleNode(TwinNodeMixin, Node):
@@ -84,7 +110,7 @@ class VehicleNode(TwinNodeMixin, Node):
         self.tpl_trial = JointStateTemplate(self.wheels, self.session)
         self.output_decimation = int(v['output_decimation'])
         self.dof_offsets = vehicle_dof_offsets(b.traffic)
-        self.position_fields = cloud_fields(POSITION_COLUMNS)
+        self.raw_positions = CloudEncoder(self.session, cloud_fields(POSITION_COLUMNS))
 
         self.step = -1
         # the crossing's contact track, the same for every crossing: x, y, speed, road r, r' per step (one
@@ -109,22 +135,15 @@ class VehicleNode(TwinNodeMixin, Node):
         q = topics.EXCHANGE_QOS
         self.pub_positions = self.create_publisher(PointCloud2, topics.WHEEL_POSITIONS, q)
         self.pub_loads = self.create_publisher(JointState, topics.WHEEL_LOADS, q)
+        self.send_positions, self.send_loads = raw_sender(self.pub_positions), raw_sender(self.pub_loads)
         self.pub_trial = self.create_publisher(JointState, topics.TRIAL_LOADS, q)
-        self.pub_position = []
-        self.pub_imu = []
-        self.raw_position = [PatchedMessage(point_msg(Time(), topics.DECK_FRAME, 0.0, path.y), ['point.x', 'point.z'])
-                             for path in b.traffic.paths]
-        self.raw_imu = [virtual_imu(f'{veh.name}_imu', b.gravity, rates='pitch' in veh.body_dofs or
-                                    'roll' in veh.body_dofs) for veh in b.traffic.vehicles]
-        for i, vehicle in enumerate(b.traffic.vehicles):
-            self.pub_position.append(self.create_publisher(
-                PointStamped, topics.vehicle_topic(topics.VEHICLE_POSITION, i, vehicle.name), topics.STATE_QOS))
-            self.pub_imu.append(self.create_publisher(
-                Imu, topics.vehicle_topic(topics.VEHICLE_IMU, i, vehicle.name), topics.STATE_QOS))
+        steps_t = np.arange(self.last_step + 1) * self.clock.dt
+        self.outputs = [_VehicleOutputs(self, i, vehicle, path, self.dof_offsets[i], steps_t)
+                        for i, (vehicle, path) in enumerate(zip(b.traffic.vehicles, b.traffic.paths, strict=True))]
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS)
         self.create_subscription(JointState, topics.CONTACT_PREDICTION, self._on_prediction, q, raw=True)
         self.create_subscription(JointState, topics.TRIAL_CONTACT_STATE, self._on_trial_state, q)
-        self.create_subscription(JointState, topics.CONTACT_STATE, self._on_contact_state, topics.STATE_QOS)
+        self.create_subscription(JointState, topics.CONTACT_STATE, self._on_contact_state, topics.STATE_QOS, raw=True)
         self.create_subscription(JointState, topics.CROSSING_START, self._on_crossing_start, topics.START_QOS)
         wall_timer(self, 0.05, self._watchdog)
         wall_timer(self, float(v['diagnostics_period']), self._publish_diagnostics)
@@ -146,8 +165,8 @@ class VehicleNode(TwinNodeMixin, Node):
             x, y, speed = self._track(current, last - current + 1)[:3, first - current:]
             rows = np.column_stack([np.repeat(np.arange(first, last + 1, dtype=float), self.n_wheels), x.ravel(),
                                     y.ravel(), speed.ravel()])
-            self.last_horizon = cloud_msg(self.clock.stamp(first), self.session, self.position_fields, rows)
-            self.pub_positions.publish(self.last_horizon)
+            self.last_horizon = self.raw_positions.encode(self.clock.ns(first), rows)
+            self.send_positions(self.last_horizon)
             self.sent_until = last
 
     def _on_crossing_start(self, msg: JointState) -> None:
@@ -185,39 +204,38 @@ class VehicleNode(TwinNodeMixin, Node):
         self._publish_block(0, BlockSolution(q0[None], st.y[None], st.F[None], np.zeros(1, dtype=np.int64)))
 
     def _publish_block(self, first: int, sol: BlockSolution) -> None:
-        """Wheel loads of the solved steps first … first + n − 1, then the vehicle position and IMU topics."""
+        """Wheel loads of the solved steps first … first + n − 1, then the vehicle position and IMU topics
+        (their values computed for all their steps at once, written into messages serialised once)."""
         n = sol.Q.shape[0]
         track = self._track(first, n)
         self._announce_positions(first + n - 1)
         self.last_loads = (first, self.wire.encode_loads(self.clock.ns(first), track[0], track[2], sol.Q))
-        self.pub_loads.publish(self.last_loads[1])
+        self.send_loads(self.last_loads[1])
         self.last_send_wall = time.monotonic()
-        steps = np.arange(first, first + n)
-        due = np.flatnonzero((steps % self.output_decimation == 0) | (steps >= self.last_step))
-        if due.size == 0:
+        dec = self.output_decimation
+        rows = list(range(-first % dec, n, dec))
+        if first + n - 1 >= self.last_step and (not rows or rows[-1] != n - 1):
+            rows.append(n - 1)
+        if not rows:
             return
-        acc = self.blocks.accelerations(sol)
-        nd = self.vehicle.n_dof
-        x_ref = [path.position(steps[due] * self.clock.dt) for path in self.traffic.paths]
-        g = self.built.gravity
-        for n_out, j in enumerate(due):
-            ns = self.out_clock.ns(int(steps[j]))
-            disp, vel = sol.y[j, :nd], sol.y[j, nd:]
-            for i, vehicle in enumerate(self.traffic.vehicles):
-                off = self.dof_offsets[i]
-                dofs = vehicle.body_dofs
-                z = float(disp[off + dofs['bounce']]) if 'bounce' in dofs else 0.0
-                self.pub_position[i].publish(self.raw_position[i].encode(ns, x_ref[i][n_out], z))
-                if 'bounce' not in dofs:
-                    continue
-                a_z = float(acc[j, off + dofs['bounce']]) + g
-                if 'pitch' in dofs or 'roll' in dofs:
-                    # REP 103 body axes: roll about +x, nose-up pitch is a negative rotation about +y
-                    roll = float(vel[off + dofs['roll']]) if 'roll' in dofs else 0.0
-                    pitch = -float(vel[off + dofs['pitch']]) if 'pitch' in dofs else 0.0
-                    self.pub_imu[i].publish(self.raw_imu[i].encode(ns, a_z, roll, pitch))
-                else:
-                    self.pub_imu[i].publish(self.raw_imu[i].encode(ns, a_z))
+        steps = [first + j for j in rows]
+        stamps = [self.out_clock.ns(k) for k in steps]
+        y = sol.y[rows]
+        acc = self.blocks.accelerations(BlockSolution(sol.Q[rows], y, sol.F[rows], sol.iterations[rows]))
+        for out in self.outputs:
+            x_ref = out.x_ref[steps].tolist()
+            z = y[:, out.bounce].tolist() if out.bounce is not None else [0.0] * len(rows)
+            for ns, x, zk in zip(stamps, x_ref, z, strict=True):
+                out.send_position(out.raw_position.encode(ns, x, zk))
+            if out.bounce is None:
+                continue
+            imu = [acc[:, out.bounce] + self.built.gravity]
+            if out.rates:
+                # REP 103 body axes: roll about +x, nose-up pitch is a negative rotation about +y
+                imu.append(y[:, out.roll] if out.roll is not None else np.zeros(len(rows)))
+                imu.append(-y[:, out.pitch] if out.pitch is not None else np.zeros(len(rows)))
+            for ns, values in zip(stamps, np.column_stack(imu).tolist(), strict=True):
+                out.send_imu(out.raw_imu.encode(ns, *values))
 
     def _on_prediction(self, data: bytes) -> None:
         """The bridge's block prediction, received raw: fixed-layout fast path, full deserialisation otherwise."""
@@ -242,8 +260,10 @@ class VehicleNode(TwinNodeMixin, Node):
             'w_free', 'wd_free', 'A_w', 'A_v', 'phi', 'phi_v', 'lag_w', 'lag_v')))
         r, rd = self._track(first, pred.n_steps)[3:]
         sol = self.blocks.solve(pred, r, rd)
-        for it in sol.iterations:
-            self._count_iterations(int(it))
+        it = np.abs(sol.iterations)
+        self.iterations_total += int(it.sum())
+        self.iterations_max = max(self.iterations_max, int(it.max()))
+        self.not_converged += int(np.count_nonzero(sol.iterations < 0))
         self._advance(first, sol)
 
     def _advance(self, first: int, sol: BlockSolution) -> None:
@@ -321,9 +341,11 @@ class VehicleNode(TwinNodeMixin, Node):
         return omega
 
     # ------------------------------------------------------------------ completion, faults
-    def _on_contact_state(self, msg: JointState) -> None:
+    def _on_contact_state(self, data: bytes) -> None:
+        """The bridge's contact state, received raw (only its stamp is read): after the last step, the end of
+        the crossing."""
         try:
-            step = self.out_clock.step_of(msg.header.stamp)
+            step = self.out_clock.step_of_ns(header_stamp_ns(data, JointState))
         except RejectedMessageError as exc:
             self.reject(topics.CONTACT_STATE, exc)
             return
