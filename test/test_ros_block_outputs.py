@@ -1,0 +1,153 @@
+"""The twin's decimated outputs over real DDS: every message at its rate, with the in-process crossing's values.
+
+The bridge and vehicle compute the values of a block's decimated outputs at once and write them into
+messages serialised once; this checks what a subscriber receives, topic by topic, against
+``vbi-twin simulate``'s history of the same crossing (to round-off): ``/clock``, ``bridge/modal_state``,
+``bridge/contact_state``, ``bridge/imu/<sensor>``, ``bridge/deck_field``, ``vehicle/position`` and
+``vehicle/imu`` — the steps published (every N-th and the last) and the message contents.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip('rclpy')
+
+from vbi_twin.ros.node_support import domain_id_from_pid  # noqa: E402
+
+os.environ['ROS_DOMAIN_ID'] = str(domain_id_from_pid())
+
+import rclpy  # noqa: E402
+from geometry_msgs.msg import PointStamped  # noqa: E402
+from rclpy.context import Context  # noqa: E402
+from rclpy.experimental.events_executor import EventsExecutor  # noqa: E402
+from rclpy.node import Node  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+from rosgraph_msgs.msg import Clock  # noqa: E402
+from sensor_msgs.msg import Imu, JointState, PointCloud2  # noqa: E402
+
+from vbi_twin.ros import topics  # noqa: E402
+from vbi_twin.ros.bridge_node import FIELD_COLUMNS, BridgeNode  # noqa: E402
+from vbi_twin.ros.conversions import ns_from_time, read_cloud  # noqa: E402
+from vbi_twin.ros.monitor_node import MonitorNode  # noqa: E402
+from vbi_twin.ros.vehicle_node import VehicleNode  # noqa: E402
+from vbi_twin.scenario import build, load_scenario, run  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+LAB = str(ROOT / 'config' / 'lab_beam.yaml')
+pytestmark = [pytest.mark.ros]
+
+
+class _Probe(Node):
+    """Subscribes to every decimated output and keeps (step, values) per topic."""
+
+    def __init__(self, context, dt: float, sensors) -> None:
+        super().__init__('probe', context=context)
+        self.dt = dt
+        self.got: dict[str, list] = {}
+        q = topics.STATE_QOS
+        self._sub(Clock, topics.CLOCK, lambda m: (m.clock, []), topics.CLOCK_QOS)
+        self._sub(JointState, topics.MODAL_STATE, lambda m: (m.header.stamp, [m.position, m.velocity, m.effort]), q)
+        self._sub(JointState, topics.CONTACT_STATE, lambda m: (m.header.stamp, [m.position, m.velocity, m.effort]), q)
+        for s in sensors:
+            self._sub(Imu, topics.virtual_imu_topic(s), lambda m: (m.header.stamp, [m.linear_acceleration.z]), q)
+        self._sub(PointCloud2, topics.DECK_FIELD, lambda m: (m.header.stamp, [read_cloud(m, FIELD_COLUMNS)]), q)
+        self._sub(PointStamped, topics.VEHICLE_POSITION,
+                  lambda m: (m.header.stamp, [m.point.x, m.point.y, m.point.z]), q)
+        self._sub(Imu, topics.VEHICLE_IMU, lambda m: (m.header.stamp, [
+            m.linear_acceleration.z, m.angular_velocity.x, m.angular_velocity.y]), q)
+
+    def _sub(self, msg_type, topic: str, read, qos) -> None:
+        rows = self.got.setdefault(topic, [])
+
+        def take(msg) -> None:
+            stamp, values = read(msg)
+            rows.append((round(ns_from_time(stamp) / (self.dt * 1e9)), [np.asarray(v, float) for v in values]))
+
+        self.create_subscription(msg_type, topic, take, qos)
+
+    def steps(self, topic: str) -> np.ndarray:
+        return np.array([k for k, _ in self.got[topic]])
+
+    def values(self, topic: str, i: int) -> np.ndarray:
+        return np.array([v[i] for _, v in self.got[topic]])
+
+
+@pytest.mark.timeout(180)
+def test_every_decimated_output_carries_the_in_process_values_at_its_rate():
+    built = build(load_scenario(LAB))
+    ref = run(built).result
+    context = Context()
+    rclpy.init(context=context)
+    common = [Parameter('scenario', value=LAB), Parameter('session', value='outputs_test')]
+    sim = [Parameter('use_sim_time', value=True)]
+    nodes = []
+    try:
+        monitor = MonitorNode(built, parameter_overrides=common + sim, context=context)
+        bridge = BridgeNode(built, parameter_overrides=common, context=context)
+        vehicle = VehicleNode(built, parameter_overrides=common + sim, context=context)
+        probe = _Probe(context, built.dt, list(built.sensors))
+        nodes = [monitor, bridge, vehicle, probe]
+        executor = EventsExecutor(context=context)
+        for n in nodes:
+            executor.add_node(n)
+        executor.spin_until_future_complete(monitor.done, timeout_sec=90)
+        for _ in range(20):                                  # the last messages to the probe
+            executor.spin_once(timeout_sec=0.05)
+        executor.shutdown()
+        assert monitor.summary['complete']
+        last = built.n_steps
+
+        def expected_steps(decimation: int) -> np.ndarray:
+            return np.union1d(np.arange(0, last + 1, decimation), [last])
+
+        v = bridge.values
+        p = probe
+        assert np.array_equal(p.steps(topics.CLOCK), expected_steps(v['clock_decimation']))
+        k = expected_steps(v['state_decimation'])
+        for topic in (topics.MODAL_STATE, topics.CONTACT_STATE):
+            assert np.array_equal(p.steps(topic), k), topic
+        for i, want in enumerate((ref.xi, ref.xi_dot, ref.xi_ddot)):
+            got = p.values(topics.MODAL_STATE, i)
+            assert np.max(np.abs(got - want[k])) <= 1e-9 * np.max(np.abs(want)), i
+        w = p.values(topics.CONTACT_STATE, 0)
+        assert np.max(np.abs(w[1:] - ref.contact_deck_w[k][1:])) <= 1e-9 * np.max(np.abs(ref.contact_deck_w))
+        q = p.values(topics.CONTACT_STATE, 2)
+        assert np.max(np.abs(q - ref.contact_force[k])) <= 1e-9 * np.max(ref.contact_force)
+        k_imu = expected_steps(v['imu_decimation'])
+        for name, (x, y) in built.sensors.items():
+            topic = topics.virtual_imu_topic(name)
+            assert np.array_equal(p.steps(topic), k_imu), topic
+            phi = built.bridge.shapes.values(np.array([x]), np.array([y]))[0]
+            want = ref.xi_ddot[k_imu] @ phi + built.gravity
+            assert np.max(np.abs(p.values(topic, 0) - want)) <= 1e-9 * np.max(np.abs(ref.xi_ddot[k_imu] @ phi))
+        k_field = expected_steps(v['field_decimation'])
+        assert np.array_equal(p.steps(topics.DECK_FIELD), k_field)
+        field = p.values(topics.DECK_FIELD, 0)                        # (steps, nodes, 5)
+        node_x = built.bridge.shapes.node_x
+        phi = built.bridge.shapes.values(node_x, np.zeros_like(node_x))
+        assert np.array_equal(field[:, :, 0], np.broadcast_to(node_x, field.shape[:2])) and not field[:, :, 1].any()
+        for c, want in zip((2, 3, 4), (ref.xi, ref.xi_dot, ref.xi_ddot), strict=True):
+            assert np.max(np.abs(field[:, :, c] - want[k_field] @ phi.T)) <= 1e-9 * np.max(np.abs(want @ phi.T)) * 10
+        k_veh = expected_steps(vehicle.values['output_decimation'])
+        for topic in (topics.VEHICLE_POSITION, topics.VEHICLE_IMU):
+            assert np.array_equal(p.steps(topic), k_veh), topic
+        path = built.traffic.paths[0]
+        assert np.array_equal(p.values(topics.VEHICLE_POSITION, 0), path.position(k_veh * built.dt))
+        assert np.all(p.values(topics.VEHICLE_POSITION, 1) == path.y)
+        dofs = built.traffic.vehicles[0].body_dofs
+        d_scale = np.max(np.abs(ref.vehicle_d))
+        assert np.max(np.abs(p.values(topics.VEHICLE_POSITION, 2) - ref.vehicle_d[k_veh, dofs['bounce']])) \
+            <= 1e-9 * d_scale
+        a_z = ref.vehicle_a[k_veh, dofs['bounce']] + built.gravity
+        assert np.max(np.abs(p.values(topics.VEHICLE_IMU, 0) - a_z)) <= 1e-9 * np.max(np.abs(ref.vehicle_a))
+        assert np.max(np.abs(p.values(topics.VEHICLE_IMU, 1) - ref.vehicle_v[k_veh, dofs['roll']])) <= 1e-9
+        assert np.max(np.abs(p.values(topics.VEHICLE_IMU, 2) + ref.vehicle_v[k_veh, dofs['pitch']])) <= 1e-9
+    finally:
+        for n in nodes:
+            n.destroy_node()
+        rclpy.try_shutdown(context=context)
