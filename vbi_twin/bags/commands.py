@@ -165,6 +165,9 @@ def register(subparsers: Any) -> None:
     p.add_argument('--ambient-rms', type=_non_negative_float('--ambient-rms'), default=None, metavar='M_S2',
                    help='a record: ambient vibration (white-noise modal loads on the selected modes below '
                         '0.4 × rate), scaled to this RMS deck acceleration at the DAF reference point, m/s²')
+    p.add_argument('--bias', dest='biases', action='append', default=[], metavar='SENSOR=VALUE[,DRIFT]',
+                   help='add a sensor bias to bridge/imu/SENSOR: VALUE m/s² at the first sample, plus DRIFT '
+                        'm/s²/s × t (default 0); repeatable')
     p.add_argument('--duration', type=_positive_float('--duration'), default=None, metavar='S',
                    help='a record: its length, s (default: the last vehicle leaves the deck, then --tail)')
     p.add_argument('--overwrite', action='store_true', help='replace DIR if it exists')
@@ -271,14 +274,15 @@ def register(subparsers: Any) -> None:
 def _synth(args: argparse.Namespace) -> int:
     from vbi_twin.errors import FieldError
 
-    from .synth import SynthOptions, VehicleEvent, epoch_from_text, synth_bag, synth_record
+    from .synth import SensorBias, SynthOptions, VehicleEvent, epoch_from_text, synth_bag, synth_record
     from .twin import load_built, twin_signals
     record = args.events is not None or args.ambient_rms is not None or args.duration is not None
     try:
         opts = SynthOptions(rate_hz=args.rate, noise_std=args.noise, seed=args.seed, band_hz=args.band,
                             delay_s=args.delay, include_vehicle=not args.no_vehicle, storage=args.storage,
                             speed=args.speed, include_position=not args.no_position,
-                            epoch_ns=epoch_from_text(args.epoch), ambient_rms=args.ambient_rms or 0.0)
+                            epoch_ns=epoch_from_text(args.epoch), ambient_rms=args.ambient_rms or 0.0,
+                            bias=tuple(SensorBias.parse(text, i) for i, text in enumerate(args.biases)))
         opts.validate()
         out = Path(args.out)
         if out.exists() and not args.overwrite:

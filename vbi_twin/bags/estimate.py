@@ -26,7 +26,7 @@ from vbi_twin.model import kalman
 from . import reader, topics
 from .cdr import TYPESTORE
 
-REST_MIN_S = 0.25            # rest before the entry needed to take the sensor level (g + bias) from it, s
+REST_MIN_S = 0.25            # rest before the entry needed to take the noise floor from it, s
 DEFAULT_NOISE_STD = 0.01     # m/s², measurement noise when neither the bag nor the options give one
 DAF_POINT = 'daf'
 
@@ -294,7 +294,7 @@ class EstimateResult:
     t: np.ndarray                          # s after the first IMU stamp
     points: dict[str, PointEstimate]
     fused: list[str]
-    measured: dict[str, np.ndarray]        # sensor -> bias-free measured acceleration (NaN = none), m/s²
+    measured: dict[str, np.ndarray]        # sensor -> measured acceleration − g − estimated bias (NaN = none), m/s²
     crossing: Crossing
     rate_hz: float
     load_scale: list[dict[str, Any]]
@@ -306,6 +306,7 @@ class EstimateResult:
     quasi_static_modes_hz: list[float]
     warnings: list[str]
     synthetic: bool = False
+    bias: dict[str, dict[str, float]] = field(default_factory=dict)   # fused sensor -> smoothed bias, m/s²
 
     def to_json(self) -> dict[str, Any]:
         """The JSON of ``bag estimate --json``."""
@@ -318,28 +319,19 @@ class EstimateResult:
                 'mismatch': any(v['verdict'] == 'mismatch' for v in self.nis.values()),
                 'noise_std_m_s2': self.noise_std, 'rejected': self.rejected,
                 'dynamic_modes_hz': self.dynamic_modes_hz, 'quasi_static_modes_hz': self.quasi_static_modes_hz,
-                'warnings': self.warnings}
+                'bias': self.bias, 'warnings': self.warnings}
 
 
-def _sensor_levels(meas: Measurements, t_enter: float, warnings: list[str]) -> np.ndarray:
-    """Constant level (g + bias) of each sensor: the median of the rest before the entry when at least
-    REST_MIN_S of it is recorded, else the median of the whole record. An IMU reading −g at rest
-    (upside down) has its sign flipped (returned as a negative level)."""
-    t = meas.t
-    rest = t < t_enter
-    levels = np.zeros(len(meas.names))
+def _sensor_signs(meas: Measurements, warnings: list[str]) -> np.ndarray:
+    """+1 per sensor, −1 for an IMU reading −g (upside down: the median of its record below −g/2).
+    The rest of its level (bias, local g) is a filter state (``NoiseSettings.bias_std``)."""
+    signs = np.ones(len(meas.names))
     for j, name in enumerate(meas.names):
-        col = meas.z[:, j]
-        use = rest & np.isfinite(col)
-        if use.sum() * meas.dt >= REST_MIN_S:
-            levels[j] = float(np.median(col[use]))
-        else:
-            levels[j] = float(np.nanmedian(col))
-            warnings.append(f'{name}: less than {REST_MIN_S:g} s of rest before the entry: the sensor level '
-                            f'(g + bias) is the median of the whole record')
-        if levels[j] < -0.5 * 9.80665:
-            warnings.append(f'{name}: z reads {levels[j]:.3g} m/s² at rest (upside down): sign flipped')
-    return levels
+        level = float(np.nanmedian(meas.z[:, j]))
+        if level < -0.5 * 9.80665:
+            signs[j] = -1.0
+            warnings.append(f'{name}: z reads {level:.3g} m/s² (upside down): sign flipped')
+    return signs
 
 
 def _noise_std(meas: Measurements, acc: np.ndarray, t_enter: float, opts: EstimateOptions,
@@ -397,9 +389,8 @@ def estimate_bag(bag: str | os.PathLike[str], scenario: str | os.PathLike[str],
     twin = twin_input(scenario, crossing, meas.dt, opts.overrides)
     built, result = twin.built, twin.result
 
-    # measurements: level (g + bias) removed, sign of an upside-down IMU flipped
-    levels = _sensor_levels(meas, crossing.t_enter_s, warnings)
-    acc = (meas.z - levels) * np.where(levels < -0.5 * 9.80665, -1.0, 1.0)
+    # measurements: g removed, sign of an upside-down IMU flipped; the sensor bias is a filter state
+    acc = meas.z * _sensor_signs(meas, warnings) - float(built.gravity)
     noise = _noise_std(meas, acc, crossing.t_enter_s, opts, warnings)
 
     setup = filter_setup(twin, fused, opts, crossing.mass_scale)
@@ -410,6 +401,8 @@ def estimate_bag(bag: str | os.PathLike[str], scenario: str | os.PathLike[str],
     kalman.smooth_record(model, load, rec)
     out = kalman.record_outputs(model, load, rec)
     open_loop = kalman.open_loop_outputs(model, load, meas.z.shape[0])
+    bias, bias_sd = kalman.record_bias(model, rec)
+    acc[:, cols] -= bias
 
     t = meas.t
     estimates = {}
@@ -455,7 +448,8 @@ def estimate_bag(bag: str | os.PathLike[str], scenario: str | os.PathLike[str],
                           {s: acc[:, j] for j, s in enumerate(meas.names)}, crossing, 1.0 / meas.dt, load_scale, nis,
                           {s: float(noise[j]) for j, s in enumerate(meas.names)}, meas.rejected, peaks,
                           [float(f) for f in built.bridge.frequencies_hz[model.dynamic]],
-                          [float(f) for f in built.bridge.frequencies_hz[~model.dynamic]], warnings, info.synthetic)
+                          [float(f) for f in built.bridge.frequencies_hz[~model.dynamic]], warnings, info.synthetic,
+                          {s: kalman.bias_summary(bias[:, i], bias_sd[:, i]) for i, s in enumerate(fused)})
 
 
 def _ratio(a: float, b: float) -> float | None:

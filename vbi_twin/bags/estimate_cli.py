@@ -69,6 +69,11 @@ def add_estimate_parser(bag_sub: Any) -> None:
                    help=f'prior std of each vehicle\'s load scale (default {d.scale_std:g})')
     p.add_argument('--scale-walk', type=_number('--scale-walk'), default=d.scale_walk, metavar='S',
                    help=f'random-walk std of a load scale, 1/√s (default {d.scale_walk:g})')
+    p.add_argument('--bias-std', type=_number('--bias-std'), default=d.bias_std, metavar='M_S2',
+                   help='prior std of each fused IMU\'s constant bias (reading at rest − g), m/s²; 0: no bias '
+                        f'states (default {d.bias_std:g})')
+    p.add_argument('--bias-walk', type=_number('--bias-walk'), default=d.bias_walk, metavar='M_S2',
+                   help=f'random-walk std (drift) of a bias, m/s²/√s (default {d.bias_walk:g})')
     p.add_argument('--dynamic-band', type=_number('--dynamic-band', 0.0, True), default=DEFAULT_DYNAMIC_BAND,
                    metavar='F', help='modes below F·rate are filter states, the others quasi-static (default '
                                      f'{DEFAULT_DYNAMIC_BAND:g})')
@@ -90,7 +95,8 @@ def handle_estimate(args: argparse.Namespace) -> int:
         print(message, file=sys.stderr, flush=True)
 
     noise = NoiseSettings(contact_noise_rel=args.contact_noise, load_noise_rel=args.load_noise,
-                          scale_std=args.scale_std, scale_walk=args.scale_walk)
+                          scale_std=args.scale_std, scale_walk=args.scale_walk, bias_std=args.bias_std,
+                          bias_walk=args.bias_walk)
     opts = EstimateOptions(speed=args.speed, entry_time_s=args.entry_time,
                            sensors=tuple(args.sensors) if args.sensors else None, noise_std=args.noise_std,
                            noise=noise, dynamic_band=args.dynamic_band, overrides=tuple(args.overrides))

@@ -107,7 +107,9 @@ class SynthOptions:
     crossing only); include_vehicle: write vehicle/position and vehicle/imu; include_position: write
     vehicle/position (``--no-position`` clears it); storage: mcap | sqlite3; epoch_ns: stamp of the first
     sample (ns since 1970; 0: stamps start at 0); ambient_rms: ambient deck acceleration RMS at the DAF
-    reference point (m/s², ≥ 0; records only).
+    reference point (m/s², ≥ 0; records only); bias: a sensor bias per bridge IMU, ``SensorBias`` (name,
+    m/s² at the first sample, drift m/s²/s) added to its linear_acceleration.z (after noise and band
+    limit: a constant offset of the sensor, as a MEMS zero-g offset).
     """
 
     rate_hz: float = 128.0
@@ -121,6 +123,7 @@ class SynthOptions:
     include_position: bool = True
     epoch_ns: int = 0
     ambient_rms: float = 0.0
+    bias: tuple[SensorBias, ...] = ()
 
     def validate(self) -> None:
         """Raise FieldError naming the bad field and its allowed range."""
@@ -140,6 +143,51 @@ class SynthOptions:
             raise FieldError('epoch', f'must be ≥ 0 ns, got {self.epoch_ns}')
         if not (math.isfinite(self.ambient_rms) and self.ambient_rms >= 0):
             raise FieldError('ambient_rms', f'must be ≥ 0 m/s², got {self.ambient_rms}')
+        for i, b in enumerate(self.bias):
+            b.validate(f'bias[{i}]')
+
+    def bias_series(self, sensors: Sequence[str], n: int) -> dict[str, np.ndarray]:
+        """The bias (m/s²) of each sensor at samples k = 0..n-1 (absent: none); FieldError naming an
+        unknown sensor."""
+        out: dict[str, np.ndarray] = {}
+        t = np.arange(n) / self.rate_hz
+        for i, b in enumerate(self.bias):
+            if b.sensor not in sensors:
+                raise FieldError(f'bias[{i}].sensor', f'{b.sensor!r} is no scenario sensor: {sorted(sensors)}')
+            out[b.sensor] = out.get(b.sensor, 0.0) + b.value_m_s2 + b.drift_m_s3 * t
+        return out
+
+
+@dataclass(frozen=True)
+class SensorBias:
+    """A bias on one bridge IMU's z axis: ``value_m_s2`` at the first sample plus ``drift_m_s3``·t."""
+
+    sensor: str
+    value_m_s2: float
+    drift_m_s3: float = 0.0
+
+    @classmethod
+    def parse(cls, text: str, index: int = 0) -> SensorBias:
+        """``SENSOR=VALUE[,DRIFT]`` (m/s², m/s²/s), e.g. ``midspan=0.03`` or ``midspan=0.03,1e-4``."""
+        field = f'bias[{index}]'
+        name, sep, rest = text.partition('=')
+        parts = [p.strip() for p in rest.split(',')]
+        try:
+            values = [float(p) for p in parts]
+        except ValueError:
+            values = []
+        if not sep or not name.strip() or not 1 <= len(values) <= 2:
+            raise FieldError(field, f'must be SENSOR=VALUE[,DRIFT] (m/s², m/s²/s), got {text!r}')
+        bias = cls(name.strip(), *values)
+        bias.validate(field)
+        return bias
+
+    def validate(self, field: str = 'bias') -> None:
+        """FieldError for a value outside [−100, 100] m/s² or a drift outside [−10, 10] m/s²/s."""
+        if not (math.isfinite(self.value_m_s2) and abs(self.value_m_s2) <= 100):
+            raise FieldError(f'{field}.value', f'must be in [-100, 100] m/s², got {self.value_m_s2}')
+        if not (math.isfinite(self.drift_m_s3) and abs(self.drift_m_s3) <= 10):
+            raise FieldError(f'{field}.drift', f'must be in [-10, 10] m/s²/s, got {self.drift_m_s3}')
 
 
 @dataclass(frozen=True)
@@ -291,8 +339,9 @@ def synth_bag(signals: TwinSignals, out: str | os.PathLike[str], opts: SynthOpti
     g = signals.gravity
     stamps = stamps_ns(n, opts.rate_hz, opts.epoch_ns)
     channels: dict[str, tuple[str, Encoder]] = {}
+    bias = opts.bias_series(list(signals.sensors), n)
     for name in sorted(signals.sensors):
-        a = _sensor_series(signals.sensors[name], fs, opts, n, rng)
+        a = _sensor_series(signals.sensors[name], fs, opts, n, rng) + bias.get(name, 0.0)
         channels[imu_topic(name)] = (IMU_TYPE, _imu_encoder(stamps, a + g, f'{name}_imu_synthetic'))
     if opts.include_vehicle:
         if opts.include_position:
@@ -502,10 +551,11 @@ def synth_record(built: Any, events: Sequence[VehicleEvent], out: str | os.PathL
     fs = 1.0 / built.dt
     g = float(built.gravity)
     channels: dict[str, tuple[str, Encoder]] = {}
+    bias = opts.bias_series(names, n)
     for j, name in enumerate(names):
         deck = UniformSignal(antialias(vehicles[:, j], fs, opts.rate_hz), fs)(t_bag) + ambient[:, j]
-        channels[imu_topic(name)] = (IMU_TYPE, _imu_encoder(stamps, _finish(deck, opts, noise_rng) + g,
-                                                                  f'{name}_imu_synthetic'))
+        channels[imu_topic(name)] = (IMU_TYPE, _imu_encoder(stamps, _finish(deck, opts, noise_rng) + g
+                                                            + bias.get(name, 0.0), f'{name}_imu_synthetic'))
     base = built.traffic.vehicles[0]
     if opts.include_vehicle and opts.include_position and ordered:
         enters = np.array([e.t_enter_s for e in ordered])

@@ -1,10 +1,13 @@
 """Virtual sensing: Kalman filter and Rauch–Tung–Striebel smoother on the modal state of the bridge.
 
 State ``x = [ξ (m_d), ξ̇ (m_d), θ (q)]``: the modal coordinates and velocities of the *dynamic* modes
-(those resolved by the IMU sample rate) and ``q`` input parameters. The load is the twin's modal load
-(``p = DMX²·φᵀF`` from the contact forces of the twin's vehicles on the identified crossing) written as
-``p(t) = Σ_i θ_i p_i(t)``: one load scale θ_i per vehicle (a random walk, so a vehicle heavier than
-modelled does not bias the deflection), optionally plus a modal load residual per dynamic mode (a
+(those resolved by the IMU sample rate) and ``q`` parameters: the load scales, the optional load
+residuals and a constant bias per fused sensor (a slow random walk, ``NoiseSettings.bias_std`` 0: none;
+a steady load has no acceleration, so a constant one is no modal response: the bias is observable and a
+MEMS offset does not bias the deflection). The load is the twin's modal load (``p = DMX²·φᵀF`` from the
+contact forces of the twin's vehicles on the identified crossing) written as ``p(t) = Σ_i θ_i p_i(t)``:
+one load scale θ_i per vehicle (a random walk, so a vehicle heavier than modelled does not bias the
+deflection), optionally plus a modal load residual per dynamic mode (a
 random walk too). Between filter samples the transition is the PIM propagator ``T = exp(HΔt)``; the
 input enters through the twin's own forced response over the step, ``u_k = v_i(t_{k+1}) − T v_i(t_k)``
 (``v_i`` the modal state of the twin under vehicle i's contact forces alone), which is exact whatever the
@@ -259,6 +262,7 @@ class ModalFilterModel:
     P0: np.ndarray                # (n, n) prior covariance
     x0: np.ndarray                # (n,) prior mean
     residual: bool                # modal load residual states present
+    n_bias: int = 0               # sensor bias states (0, or one per sensor), the last of the state
 
     @property
     def m(self) -> int:
@@ -272,8 +276,13 @@ class ModalFilterModel:
 
     @property
     def q(self) -> int:
-        """Input parameters: the load scales, then the residuals."""
+        """Parameters: the load scales, then the residuals, then the sensor biases."""
         return self.n - 2 * self.m
+
+    @property
+    def bias_index(self) -> int:
+        """State index of the first sensor's bias (the biases are the last ``n_bias`` states)."""
+        return self.n - self.n_bias
 
     @classmethod
     def build(cls, basis, dt: float, sensors: dict[str, tuple[float, float]],
@@ -314,14 +323,17 @@ class ModalFilterModel:
         G_res[idx, idx] = g[:, 0]
         G_res[m + idx, idx] = g[:, 1]
         residual = noise.residual_walk > 0
-        q = n_vehicles + (m if residual else 0)
+        n_bias = len(sensors) if noise.bias_std > 0 else 0
+        q = n_vehicles + (m if residual else 0) + n_bias
         n = 2 * m + q
+        b0 = n - n_bias
         sigma = noise.load_noise_rel * np.asarray(peak_load, float)[dynamic] + noise.load_noise_abs
         Q = np.zeros((n, n))
         Q[:2 * m, :2 * m] = (G_res * sigma**2) @ G_res.T
         Q[2 * m:2 * m + n_vehicles, 2 * m:2 * m + n_vehicles] = np.eye(n_vehicles) * noise.scale_walk**2 * dt
         if residual:
-            Q[2 * m + n_vehicles:, 2 * m + n_vehicles:] = np.eye(m) * noise.residual_walk**2 * dt
+            Q[2 * m + n_vehicles:b0, 2 * m + n_vehicles:b0] = np.eye(m) * noise.residual_walk**2 * dt
+        Q[b0:, b0:] = np.eye(n_bias) * noise.bias_walk**2 * dt
         P0 = np.zeros((n, n))
         a0 = noise.initial_accel_std
         P0[idx, idx] = (a0 / omega**2)**2
@@ -329,11 +341,12 @@ class ModalFilterModel:
         P0[2 * m:2 * m + n_vehicles, 2 * m:2 * m + n_vehicles] = np.eye(n_vehicles) * noise.scale_std**2
         if residual:
             residual_prior = noise.scale_std * np.asarray(peak_load, float)[dynamic]
-            P0[2 * m + n_vehicles:, 2 * m + n_vehicles:] = np.diag(residual_prior**2 + noise.residual_walk**2 * dt)
+            P0[2 * m + n_vehicles:b0, 2 * m + n_vehicles:b0] = np.diag(residual_prior**2 + noise.residual_walk**2 * dt)
+        P0[b0:, b0:] = np.eye(n_bias) * noise.bias_std**2
         x0 = np.zeros(n)
         x0[2 * m:2 * m + n_vehicles] = 1.0 if scale_prior is None else np.asarray(scale_prior, float)
         return cls(float(dt), omega, zeta, dynamic, shapes(sensors), shapes(points), tuple(sensors), tuple(points),
-                   int(n_vehicles), T, G_res, Q, P0, x0, residual)
+                   int(n_vehicles), T, G_res, Q, P0, x0, residual, n_bias)
 
     def fill_transition(self, load: LoadInput, k: int, F: np.ndarray) -> None:
         """Write the transition matrix of step k → k+1 into F (only the input columns change)."""
@@ -346,14 +359,21 @@ class ModalFilterModel:
             cols[:] = load.u[i].T
 
     def acceleration_rows(self, phi: np.ndarray) -> np.ndarray:
-        """Acceleration output rows ``a = H x`` (n_pts, n) for shapes ``phi`` (n_pts, m_d), with zero load
-        columns (:meth:`set_load_rows` fills them per step)."""
+        """Deck acceleration rows ``a = H x`` (n_pts, n) for shapes ``phi`` (n_pts, m_d), with zero load
+        columns (:meth:`set_load_rows` fills them per step) and no sensor bias."""
         m = self.m
         H = np.zeros((phi.shape[0], self.n))
         H[:, :m] = -phi * self.omega**2
         H[:, m:2 * m] = -phi * (2 * self.zeta * self.omega)
         if self.residual:
-            H[:, 2 * m + self.n_vehicles:] = phi
+            H[:, 2 * m + self.n_vehicles:self.bias_index] = phi
+        return H
+
+    def sensor_rows(self) -> np.ndarray:
+        """Measurement rows of the sensors: their deck acceleration plus their own bias state."""
+        H = self.acceleration_rows(self.phi_sensors)
+        if self.n_bias:
+            H[:, self.bias_index:] = np.eye(self.n_bias)
         return H
 
     def set_load_rows(self, load: LoadInput, k: int, phi: np.ndarray, H: np.ndarray) -> None:
@@ -466,7 +486,7 @@ def initial_transition(model: ModalFilterModel) -> np.ndarray:
     F = np.eye(n)
     F[:2 * m, :2 * m] = model.T
     if model.residual:
-        F[:2 * m, 2 * m + model.n_vehicles:] = model.G_residual
+        F[:2 * m, 2 * m + model.n_vehicles:model.bias_index] = model.G_residual
     return F
 
 
@@ -545,7 +565,7 @@ class ModalKalmanFilter:
         self._w_fixed, self._a_fixed = np.zeros(len(model.point_names)), np.zeros(len(model.point_names))
         self.x_pred, self.P_pred = model.x0.copy(), model.P0.copy()
         self._work, self._ph = np.zeros((n, n)), np.zeros(n)
-        self.H_s = model.acceleration_rows(model.phi_sensors)
+        self.H_s = model.sensor_rows()
         self.H_a = model.acceleration_rows(model.phi_points)
         self.H_w = model.deflection_rows()
         self.innovation = np.full(ns, np.nan)
@@ -592,6 +612,17 @@ class ModalKalmanFilter:
         """Current load scale per vehicle (1 = the twin's vehicle)."""
         m = self.model
         return self.x[2 * m.m:2 * m.m + m.n_vehicles]
+
+    def bias(self, value: np.ndarray, var: np.ndarray) -> None:
+        """Current bias estimate per sensor (m/s², what it reads above its deck acceleration + g) and its
+        variance, into the (n_s,) buffers; 0 and 0 without bias states."""
+        b = self.model.bias_index
+        if self.model.n_bias:
+            value[:] = self.x[b:]
+            np.copyto(var, np.diagonal(self.P)[b:])
+        else:
+            value[:] = 0.0
+            var[:] = 0.0
 
 
 def point_outputs(model: ModalFilterModel, load: LoadInput, k: int, x: np.ndarray, P: np.ndarray,
@@ -676,6 +707,22 @@ def record_outputs(model: ModalFilterModel, load: LoadInput, rec: FilterRecord, 
         point_outputs(model, load, rec.k0 + i, x[i], P[i], H_w, H_a, out['w'][i], out['w_var'][i], out['a'][i],
                       out['a_var'][i], w_fixed, a_fixed)
     return out
+
+
+def record_bias(model: ModalFilterModel, rec: FilterRecord, smoothed: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Each sensor's bias estimate (N, n_s), m/s², and its 1-σ (zeros without bias states)."""
+    x, P = (rec.x_smooth, rec.P_smooth) if smoothed and rec.x_smooth is not None else (rec.x_filt, rec.P_filt)
+    b, ns = model.bias_index, model.n_bias
+    if not ns:
+        zero = np.zeros((rec.n_steps, len(model.sensor_names)))
+        return zero, zero.copy()
+    return x[:, b:].copy(), np.sqrt(np.diagonal(P, axis1=1, axis2=2)[:, b:])
+
+
+def bias_summary(bias: np.ndarray, sd: np.ndarray) -> dict[str, float]:
+    """One sensor's bias history as reported: median, its median 1-σ, the range (drift), m/s²."""
+    return {'bias_m_s2': float(np.median(bias)), 'sigma_m_s2': float(np.median(sd)),
+            'min_m_s2': float(np.min(bias)), 'max_m_s2': float(np.max(bias))}
 
 
 def open_loop_outputs(model: ModalFilterModel, load: LoadInput, n_steps: int, k0: int = 0) -> dict[str, np.ndarray]:

@@ -14,6 +14,10 @@ Publishes, every ``publish_decimation`` steps, stamped with the step's ROS time,
   rotations not estimated (1e9);
 - ``estimator/<point>/acceleration`` (geometry_msgs/AccelWithCovarianceStamped): accel.linear.z = deck
   acceleration (m/s², + up, gravity excluded), covariance[14] = its variance (m²/s⁴); the rest 0 / 1e9;
+- ``estimator/<sensor>/bias`` (geometry_msgs/AccelWithCovarianceStamped), per fused sensor, every
+  ``diagnostics_period`` s once the filter runs: accel.linear.z = the estimated constant bias of the IMU's z
+  reading (m/s², what it reads above its deck acceleration + ``external_gravity``), covariance[14] = its
+  variance; frame = the IMU messages' frame_id; the rest 0 / 1e9 (a filter state, ``bias_std`` 0: none);
 - ``/diagnostics``: per fused sensor the NIS (mean over the last ``nis_window`` fused samples and since
   the start) against its 95 % χ² bounds: OK inside, WARN above (model–bridge mismatch), STALE when the
   sensor has been silent for ``stale_after`` s.
@@ -64,6 +68,10 @@ ESTIMATOR = parameter_table(
                   'unmodelled modal load per filter step / peak modal load', 0.0, 100.0),
     NodeParameter('scale_std', kalman.NoiseSettings.scale_std, 'prior std of each vehicle load scale', 1e-6, 100.0),
     NodeParameter('scale_walk', kalman.NoiseSettings.scale_walk, 'random-walk std of a load scale, 1/sqrt(s)',
+                  0.0, 100.0),
+    NodeParameter('bias_std', kalman.NoiseSettings.bias_std, 'prior std of each IMU\'s constant bias, m/s² '
+                  '(0: no bias states)', 0.0, 100.0),
+    NodeParameter('bias_walk', kalman.NoiseSettings.bias_walk, 'random-walk std (drift) of a bias, m/s²/sqrt(s)',
                   0.0, 100.0),
     NodeParameter('dynamic_band', kalman.DEFAULT_DYNAMIC_BAND, 'modes below this fraction of imu_rate are filter '
                   'states, the others quasi-static', 0.01, 0.5),
@@ -139,6 +147,10 @@ class EstimatorNode(TwinNodeMixin, Node):
         self._msg_w = {p: self._pose_template(p) for p in self.point_names}
         self._msg_a = {p: self._accel_template() for p in self.point_names}
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS)
+        self.pub_bias = [self.create_publisher(AccelWithCovarianceStamped, f'estimator/{s}/bias', topics.STATE_QOS)
+                         for s in sensors]
+        self._msg_bias = [self._accel_template() for _ in sensors]
+        self.bias, self.bias_var = np.zeros(ns), np.zeros(ns)
         # sensor-data QoS (best effort, volatile) with a deep queue, so a busy moment does not drop samples
         qos = QoSProfile(depth=IMU_QUEUE_DEPTH, history=HistoryPolicy.KEEP_LAST,
                          reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE)
@@ -159,7 +171,8 @@ class EstimatorNode(TwinNodeMixin, Node):
         entry = path.time_at(-float(np.max(base.traffic.vehicles[0].contact_x)))
         speed = float(v['speed']) or float(path.speed)
         noise = kalman.NoiseSettings(contact_noise_rel=float(v['contact_noise']), load_noise_rel=float(v['load_noise']),
-                                     scale_std=float(v['scale_std']), scale_walk=float(v['scale_walk']))
+                                     scale_std=float(v['scale_std']), scale_walk=float(v['scale_walk']),
+                                     bias_std=float(v['bias_std']), bias_walk=float(v['bias_walk']))
         opts = EstimateOptions(noise=noise, dynamic_band=float(v['dynamic_band']), overrides=tuple(v['overrides']))
         twin = twin_input(str(v['scenario']), Crossing(entry, speed, 1.0, 'scenario'), dt, tuple(v['overrides']))
         self.dt = dt
@@ -216,6 +229,7 @@ class EstimatorNode(TwinNodeMixin, Node):
             self.counts['rejected_non_finite'] += 1
             return
         if not math.isfinite(self.r[j]):
+            self._msg_bias[j].header.frame_id = msg.header.frame_id
             var = float(msg.linear_acceleration_covariance[8])
             self.r[j] = var if math.isfinite(var) and var > 0 else float(self.values['noise_std'])**2
             if self.kf is not None:
@@ -317,9 +331,23 @@ class EstimatorNode(TwinNodeMixin, Node):
             ma.accel.covariance[14] = float(o['a_var'][i])
             self.pub_a[p].publish(ma)
 
+    def _publish_bias(self) -> None:
+        """Each fused IMU's bias estimate, stamped with the filter step's ROS time."""
+        self.kf.bias(self.bias, self.bias_var)
+        if not self.setup.model.n_bias:
+            return
+        stamp = time_from_ns(self.offset_ns + int(round(self.kf.k * self.dt * 1e9)))
+        for j, msg in enumerate(self._msg_bias):
+            msg.header.stamp = stamp
+            msg.accel.accel.linear.z = float(self.bias[j])
+            msg.accel.covariance[14] = float(self.bias_var[j])
+            self.pub_bias[j].publish(msg)
+
     # ------------------------------------------------------------------ diagnostics
     def _publish_diagnostics(self) -> None:
         statuses = []
+        if self.kf is not None:
+            self._publish_bias()
         now = time.monotonic()
         stale_after = float(self.values['stale_after'])
         for s, name in enumerate(self.sensors):
@@ -327,6 +355,8 @@ class EstimatorNode(TwinNodeMixin, Node):
             total = self.kf.stats[s] if self.kf is not None else kalman.InnovationStats()
             values: dict[str, object] = {'fused': total.fused, 'missing': total.missing,
                                          'nis_mean': total.nis_mean}
+            if self.kf is not None and self.setup.model.n_bias:
+                values.update(bias_m_s2=float(self.bias[s]), bias_sigma_m_s2=math.sqrt(self.bias_var[s]))
             level, message = OK, 'consistent'
             if window:
                 mean = float(np.mean(window))
