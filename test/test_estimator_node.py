@@ -19,7 +19,7 @@ pytest.importorskip('rclpy')
 
 import rclpy  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
-from geometry_msgs.msg import PoseWithCovarianceStamped  # noqa: E402
+from geometry_msgs.msg import AccelWithCovarianceStamped, PoseWithCovarianceStamped  # noqa: E402
 from rclpy.context import Context  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
@@ -55,6 +55,105 @@ def _samples(n: int, lead: int, dead_from: int, seed: int = 3) -> np.ndarray:
     return z
 
 
+def _node(namespace: str, domain: int, offset_ns: int, *params: str) -> subprocess.Popen:
+    """An estimator node in its own process on the lab beam's two IMUs at 128 Hz (``params``: more -p)."""
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), PYTHONPATH=str(ROOT))
+    cmd = [sys.executable, '-m', 'vbi_twin.ros.estimator_node', '--ros-args', '-r', f'__ns:={namespace}',
+           '-p', f'scenario:={LAB}', '-p', "imu_topics:=['imu/quarter_span','imu/midspan']",
+           '-p', "imu_sensors:=['quarter_span','midspan']", '-p', 'imu_rate:=128.0',
+           '-p', f'external_time_offset:={offset_ns * 1e-9!r}', *[a for p in params for a in ('-p', p)]]
+    return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+class _Driver:
+    """The test's side over real DDS: per estimator namespace, IMU publishers and subscriptions to the
+    midspan deflection (step stamp ns -> (w, var)), the IMU biases and /diagnostics; publishes samples
+    z (n, 2) (deck acceleration + what the IMU adds: g, bias) stamped ``t0_ns + k / 128 s``."""
+
+    def __init__(self, domain: int, namespaces: list[str], t0_ns: int) -> None:
+        self.context = Context()
+        rclpy.init(context=self.context, domain_id=domain)
+        self.node = Node('estimator_test_driver', context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.t0_ns, self.namespaces = t0_ns, namespaces
+        self.received: dict[str, dict[int, tuple[float, float]]] = {ns: {} for ns in namespaces}
+        self.bias: dict[str, dict[str, list]] = {ns: {s: [] for s in SENSORS} for ns in namespaces}
+        self.diagnostics: list[DiagnosticArray] = []
+        self.pubs = {}
+        for ns in namespaces:
+            self.node.create_subscription(
+                PoseWithCovarianceStamped, f'{ns}/estimator/midspan/deflection',
+                lambda m, ns=ns: self.received[ns].__setitem__(ns_from_time(m.header.stamp),
+                                                               (m.pose.pose.position.z, m.pose.covariance[14])),
+                topics.STATE_QOS)
+            for s in SENSORS:
+                self.node.create_subscription(AccelWithCovarianceStamped, f'{ns}/estimator/{s}/bias',
+                                              self.bias[ns][s].append, topics.STATE_QOS)
+            self.pubs[ns] = [self.node.create_publisher(Imu, f'{ns}/imu/{s}', topics.SENSOR_QOS) for s in SENSORS]
+        self.node.create_subscription(DiagnosticArray, '/diagnostics', self.diagnostics.append,
+                                      topics.DIAGNOSTICS_QOS)
+        self.msg = Imu()
+        self.msg.linear_acceleration_covariance[8] = 0.002**2
+
+    def spin(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=0.05)
+
+    def publish(self, ns: str, z: np.ndarray, k: int) -> None:
+        msg = self.msg
+        msg.header.stamp = time_from_ns(self.t0_ns + k * 1_000_000_000 // 128)
+        for j, p in enumerate(self.pubs[ns]):
+            if np.isfinite(z[k, j]):
+                msg.header.frame_id = f'{SENSORS[j]}_imu'
+                msg.linear_acceleration.z = float(z[k, j])
+                p.publish(msg)
+
+    def run(self, procs: dict[str, subprocess.Popen], samples: dict[str, np.ndarray], expected: int) -> None:
+        """Wait for discovery, publish every namespace's samples at 128 Hz (wall clock), collect."""
+        deadline = time.monotonic() + 90
+        while any(p.get_subscription_count() == 0 for pubs in self.pubs.values() for p in pubs) or any(
+                self.node.count_publishers(f'{ns}/estimator/midspan/deflection') == 0 for ns in self.namespaces):
+            dead = [name for name, proc in procs.items() if proc.poll() is not None]
+            assert time.monotonic() < deadline and not dead, procs[dead[0]].stdout.read() if dead else 'timeout'
+            self.executor.spin_once(timeout_sec=0.05)
+        # the first sample again until its estimate comes back: discovery is complete both ways (a repeat
+        # the node already has is rejected as a duplicate)
+        deadline = time.monotonic() + 20
+        while not all(self.received.values()):
+            assert time.monotonic() < deadline, 'no estimate of the first sample'
+            for ns in self.namespaces:
+                if not self.received[ns]:
+                    self.publish(ns, samples[ns], 0)
+            for _ in range(4):
+                self.executor.spin_once(timeout_sec=0.05)
+        n = min(z.shape[0] for z in samples.values())
+        start = time.monotonic()
+        for k in range(1, n):
+            for ns in self.namespaces:
+                self.publish(ns, samples[ns], k)
+            self.executor.spin_once(timeout_sec=0.0)
+            while time.monotonic() < start + k / RATE:
+                self.executor.spin_once(timeout_sec=max(0.0, start + k / RATE - time.monotonic()))
+        deadline = time.monotonic() + 20
+        while (any(len(r) < expected for r in self.received.values()) or not self.diagnostics) and \
+                time.monotonic() < deadline:
+            self.executor.spin_once(timeout_sec=0.05)
+        self.spin(1.0)
+
+    def close(self) -> None:
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+    def online(self, ns: str, offset_ns: int, lead: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Record rows (step + lead) of the received midspan deflection, its values and variances."""
+        steps = {int(round((stamp - offset_ns) * 1e-9 * RATE)): v for stamp, v in self.received[ns].items()}
+        ks = np.array(sorted(steps))
+        return ks + lead, np.array([steps[k][0] for k in ks]), np.array([steps[k][1] for k in ks])
+
+
 @pytest.mark.timeout(120)
 def test_live_estimator_equals_offline_filter_and_reports_a_dead_imu():
     n, lead, dead_from = 320, 64, 192
@@ -63,68 +162,12 @@ def test_live_estimator_equals_offline_filter_and_reports_a_dead_imu():
     namespace = f'/est{os.getpid()}'
     t0_ns = time.time_ns() + 100 * 1_000_000_000          # stamps ahead of ROS time: only the samples pace the filter
     offset_ns = t0_ns + lead * 1_000_000_000 // 128
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), PYTHONPATH=str(ROOT))
-    cmd = [sys.executable, '-m', 'vbi_twin.ros.estimator_node', '--ros-args', '-r', f'__ns:={namespace}',
-           '-p', f'scenario:={LAB}', '-p', "imu_topics:=['imu/quarter_span','imu/midspan']",
-           '-p', "imu_sensors:=['quarter_span','midspan']", '-p', 'imu_rate:=128.0',
-           '-p', f'external_time_offset:={offset_ns * 1e-9!r}', '-p', 'stale_after:=0.5',
-           '-p', 'diagnostics_period:=0.2']
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    context = Context()
-    rclpy.init(context=context, domain_id=domain)
-    node = Node('estimator_test_driver', namespace=namespace, context=context)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
-    received: dict[int, tuple[float, float]] = {}
-    diagnostics: list[DiagnosticArray] = []
+    proc = _node(namespace, domain, offset_ns, 'stale_after:=0.5', 'diagnostics_period:=0.2')
+    driver = _Driver(domain, [namespace], t0_ns)
     try:
-        node.create_subscription(PoseWithCovarianceStamped, 'estimator/midspan/deflection',
-                                 lambda m: received.__setitem__(ns_from_time(m.header.stamp),
-                                                                (m.pose.pose.position.z, m.pose.covariance[14])),
-                                 topics.STATE_QOS)
-        node.create_subscription(DiagnosticArray, '/diagnostics', diagnostics.append, topics.DIAGNOSTICS_QOS)
-        pubs = [node.create_publisher(Imu, f'imu/{s}', topics.SENSOR_QOS) for s in SENSORS]
-        deadline = time.monotonic() + 60
-        while any(p.get_subscription_count() == 0 for p in pubs) or node.count_publishers(
-                'estimator/midspan/deflection') == 0:
-            assert time.monotonic() < deadline and proc.poll() is None, proc.stdout.read() if proc.poll() else 'timeout'
-            executor.spin_once(timeout_sec=0.05)
-        msg = Imu()
-        msg.linear_acceleration_covariance[8] = 0.002**2
-
-        def publish(k: int) -> None:
-            msg.header.stamp = time_from_ns(t0_ns + k * 1_000_000_000 // 128)
-            for j, p in enumerate(pubs):
-                if np.isfinite(z[k, j]):
-                    msg.header.frame_id = f'{SENSORS[j]}_imu'
-                    msg.linear_acceleration.z = float(z[k, j] + G)
-                    p.publish(msg)
-
-        # the first sample again until its estimate comes back: discovery is complete both ways (a repeat
-        # the node already has is rejected as a duplicate)
-        deadline = time.monotonic() + 20
-        while not received:
-            assert time.monotonic() < deadline, 'no estimate of the first sample'
-            publish(0)
-            for _ in range(4):
-                executor.spin_once(timeout_sec=0.05)
-        start = time.monotonic()
-        for k in range(1, n):
-            publish(k)
-            executor.spin_once(timeout_sec=0.0)
-            while time.monotonic() < start + k / RATE:
-                executor.spin_once(timeout_sec=max(0.0, start + k / RATE - time.monotonic()))
-        expected = n - 8                                      # the last max_latency of steps waits for ROS time
-        deadline = time.monotonic() + 20
-        while (len(received) < expected or not diagnostics) and time.monotonic() < deadline:
-            executor.spin_once(timeout_sec=0.05)
-        settle = time.monotonic() + 1.0
-        while time.monotonic() < settle:
-            executor.spin_once(timeout_sec=0.05)
+        driver.run({'estimator_node': proc}, {namespace: z + G}, n - 8)  # the last max_latency of steps waits
     finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown(context=context)
+        driver.close()
         stop_processes({'estimator_node': proc}, signal.SIGINT, grace_s=10.0)
     assert proc.returncode == 130, proc.stdout.read()          # SIGINT: a clean shutdown
 
@@ -134,21 +177,97 @@ def test_live_estimator_equals_offline_filter_and_reports_a_dead_imu():
     rec = kalman.filter_record(setup.model, setup.load, z, np.full(2, 0.002**2), k0=-lead)
     offline = kalman.record_outputs(setup.model, setup.load, rec, smoothed=False)
     j = list(setup.points).index('midspan')
-    steps = {int(round((stamp - offset_ns) * 1e-9 * RATE)): value for stamp, value in received.items()}
-    assert len(steps) >= n - 10
-    ks = np.array(sorted(steps))
-    online_w = np.array([steps[k][0] for k in ks])
-    online_var = np.array([steps[k][1] for k in ks])
+    rows, online_w, online_var = driver.online(namespace, offset_ns, lead)
+    assert rows.size >= n - 10
     peak = np.abs(offline['w'][:, j]).max()
-    assert np.max(np.abs(online_w - offline['w'][ks + lead, j])) < 1e-9 * peak
-    assert np.allclose(online_var, offline['w_var'][ks + lead, j], rtol=1e-9, atol=0)
+    assert np.max(np.abs(online_w - offline['w'][rows, j])) < 1e-9 * peak
+    assert np.allclose(online_var, offline['w_var'][rows, j], rtol=1e-9, atol=0)
     # the dead IMU: its samples stop being fused, and /diagnostics says it is silent
-    latest = {s.name: s for d in diagnostics for s in d.status}
+    latest = {s.name: s for d in driver.diagnostics for s in d.status}
     mid = latest['vbi_twin/estimator/midspan']
     assert level_int(mid.level) == 3, mid.message            # STALE
     values = {kv.key: kv.value for kv in mid.values}
-    assert int(values['fused']) == dead_from and int(values['missing']) >= len(ks) - dead_from - 1
+    assert int(values['fused']) == dead_from and int(values['missing']) >= rows.size - dead_from - 1
     assert level_int(latest['vbi_twin/estimator/quarter_span'].level) == 3   # silent now too (the stream ended)
+
+
+DAMPED = 'modes.damping={type: modal, ratios: 0.01}'     # ambient vibration needs damped modes
+BIAS = (0.05, 0.03)                                       # m/s² on quarter_span, midspan: typical MEMS offsets
+
+
+@pytest.mark.timeout(300)
+def test_live_estimator_is_not_biased_by_a_constant_imu_bias(tmp_path):
+    """Three estimator nodes (own processes, one domain, three namespaces) fed a ``bag synth`` record of the
+    damped lab beam (ambient vibration 2 mm/s², noise 1 mm/s²) at 128 Hz, wall-clock stamped: node ``bias``
+    gets it with 0.05 / 0.03 m/s² of IMU bias, ``plain`` the same with its bias states off
+    (``bias_std:=0``), ``clean`` it without bias. The midspan deflection error against the truth (the
+    matched twin's crossing) of ``bias`` is that of ``clean`` and ten times smaller than ``plain``'s; it
+    equals the offline filter on the same samples; the bias estimate is published (frame of the IMU) and
+    on /diagnostics."""
+    from vbi_twin.bags.estimate import read_measurements
+    from vbi_twin.bags.synth import SensorBias, SynthOptions, VehicleEvent, synth_record
+    from vbi_twin.bags.twin import load_built
+    built = load_built(LAB, overrides=[DAMPED])
+    entry_twin = built.traffic.paths[0].time_at(-float(np.max(built.traffic.vehicles[0].contact_x)))
+    lead, duration = 128, 7.0                                # 1 s of ambient vibration before the twin starts
+    event = VehicleEvent(entry_twin + lead / RATE, 0.5)
+    epoch = time.time_ns()
+    records = {}
+    for name, bias in (('clean', ()), ('bias', tuple(SensorBias(s, b) for s, b in zip(SENSORS, BIAS, strict=True)))):
+        synth_record(built, [event], tmp_path / name, SynthOptions(noise_std=0.001, ambient_rms=0.002, seed=6,
+                                                                   include_position=False, epoch_ns=epoch,
+                                                                   bias=bias), duration)
+        meas = read_measurements(tmp_path / name, list(SENSORS))
+        assert meas.names == list(SENSORS)
+        records[name] = meas.z                               # as the IMUs report it: g (and bias) included
+    n = records['clean'].shape[0]
+    domain = (domain_id_from_pid() + 43) % 101 + 1
+    t0_ns = time.time_ns() + 100 * 1_000_000_000          # stamps ahead of ROS time: only the samples pace the filter
+    offset_ns = t0_ns + lead * 1_000_000_000 // 128
+    spaces = {label: f'/bias_{label}{os.getpid()}' for label in ('bias', 'plain', 'clean')}
+    common = (f'overrides:=["{DAMPED}"]', 'diagnostics_period:=0.5')
+    procs = {label: _node(ns, domain, offset_ns, *common, *(('bias_std:=0.0',) if label == 'plain' else ()))
+             for label, ns in spaces.items()}
+    driver = _Driver(domain, list(spaces.values()), t0_ns)
+    samples = {spaces['bias']: records['bias'], spaces['plain']: records['bias'], spaces['clean']: records['clean']}
+    try:
+        driver.run(procs, samples, n - 8)
+    finally:
+        driver.close()
+        stop_processes(procs, signal.SIGINT, grace_s=10.0)
+    assert all(p.returncode == 130 for p in procs.values()), {k: p.stdout.read()[-2000:] for k, p in procs.items()}
+
+    # the truth: the matched twin's crossing (open loop), on the node's own model and time base
+    twin = twin_input(LAB, Crossing(entry_twin, 0.5, 1.0, 'scenario'), 1 / RATE, (DAMPED,))
+    setup = filter_setup(twin, list(SENSORS), EstimateOptions(overrides=(DAMPED,)))
+    j = list(setup.points).index('midspan')
+    truth = kalman.open_loop_outputs(setup.model, setup.load, n, k0=-lead)['w'][:, j]
+    peak = np.abs(truth).max()
+    errors = {}
+    for label, ns in spaces.items():
+        rows, w, _ = driver.online(ns, offset_ns, lead)
+        assert rows.size >= n - 10, (label, rows.size)
+        errors[label] = float(np.sqrt(np.mean((w - truth[rows])**2)) / peak)
+    assert errors['clean'] < 0.03, errors
+    assert errors['bias'] < 1.1 * errors['clean'], errors
+    assert errors['plain'] > 5 * errors['bias'], errors      # measured: 0.0099 / 0.0099 / 0.102 (10×)
+    # offline equals online with the bias states
+    rec = kalman.filter_record(setup.model, setup.load, records['bias'] - G, np.full(2, 0.002**2), k0=-lead)
+    offline = kalman.record_outputs(setup.model, setup.load, rec, smoothed=False)
+    rows, w, var = driver.online(spaces['bias'], offset_ns, lead)
+    assert np.max(np.abs(w - offline['w'][rows, j])) < 1e-9 * peak
+    assert np.allclose(var, offline['w_var'][rows, j], rtol=1e-9, atol=0)
+    # the bias estimate: published in the IMU's frame and on /diagnostics; none without bias states
+    for s, b in zip(SENSORS, BIAS, strict=True):
+        last = driver.bias[spaces['bias']][s][-1]
+        assert last.header.frame_id == f'{s}_imu'
+        assert abs(last.accel.accel.linear.z - b) < max(3 * np.sqrt(last.accel.covariance[14]), 2e-3), last
+        assert abs(driver.bias[spaces['clean']][s][-1].accel.accel.linear.z) < 2e-3
+        assert not driver.bias[spaces['plain']][s]
+    values = {kv.key: float(kv.value) for d in driver.diagnostics for st in d.status
+              if st.name == 'vbi_twin/estimator/midspan' and st.hardware_id == f'{spaces["bias"]}/estimator_node'
+              for kv in st.values if kv.key.startswith('bias')}
+    assert abs(values['bias_m_s2'] - BIAS[1]) < 2e-3 and values['bias_sigma_m_s2'] > 0
 
 
 def test_estimate_needs_imus_and_takes_the_replayed_bag_rate():

@@ -346,6 +346,7 @@ class EstimatorNode(TwinNodeMixin, Node):
     # ------------------------------------------------------------------ diagnostics
     def _publish_diagnostics(self) -> None:
         statuses = []
+        node_id = self.get_fully_qualified_name()          # hardware_id: which estimator (several may run)
         if self.kf is not None:
             self._publish_bias()
         now = time.monotonic()
@@ -369,11 +370,11 @@ class EstimatorNode(TwinNodeMixin, Node):
             last = self.last_wall[s]
             if last is None or now - last > stale_after:
                 level, message = STALE, 'no samples' if last is None else f'silent for {now - last:.1f} s'
-            statuses.append(status(f'vbi_twin/estimator/{name}', level, message, values))
+            statuses.append(status(f'vbi_twin/estimator/{name}', level, message, values, node_id))
         scale = self.kf.load_scale if self.kf is not None else np.ones(len(self.base.traffic.vehicles))
         statuses.append(status('vbi_twin/estimator', OK, 'running' if self.kf is not None else 'waiting for IMUs',
                                {**self.counts, 'step': self.kf.k if self.kf is not None else -1,
-                                'load_scale': ', '.join(f'{x:.4f}' for x in scale)}))
+                                'load_scale': ', '.join(f'{x:.4f}' for x in scale)}, node_id))
         self.pub_diag.publish(diagnostic_array(self.get_clock().now().to_msg(), statuses))
 
 
