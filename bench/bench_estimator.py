@@ -1,14 +1,16 @@
 """Benchmark of virtual sensing: does the estimator keep pace with four IMUs at 1 kHz?
 
 Lab beam with four IMUs (1/8, 1/4, 1/2, 3/4 span), filter at 1 kHz (every selected mode is a filter
-state: 5 modes + 1 load scale = 11 states). Measured in one run:
+state: 5 modes + 1 load scale + 4 sensor biases = 15 states; 11 without the biases). Measured in one run,
+with the bias states (the default) and without them (``bias_std`` 0), as a same-run ratio:
 
 1. the filter alone (``ModalKalmanFilter.step`` with four scalar updates, plus the point outputs), against
    the bare PIM propagation of the same state (``x ← F x``, the same-run baseline): steps per second and
-   the real-time factor at 1 kHz, best of ``--repeats``;
+   the real-time factor at 1 kHz, best of ``--repeats`` (wall and this process's CPU time), interleaved;
 2. the live node (``estimator_node`` in its own process, real DDS, own domain): four IMU topics published
    at 1 kHz (wall-clock paced) for ``--seconds``; the node's CPU time per second of data (< 1 keeps pace
-   on one core), the steps it fused, and how far its last estimate trailed the last sample (wall s).
+   on one core), the steps it fused, and how far its last estimate trailed the last sample (wall s); run
+   without and then with the bias states.
 
 The load average is printed before and after: the machine is shared, so figures move with its load.
 Prints a summary and one JSON object on stdout.
@@ -38,27 +40,39 @@ SENSORS = ('s1', 's2', 's3', 's4')
 SENSOR_SET = ('sensors=[{name: s1, x: 0.27}, {name: s2, x: 0.54}, {name: s3, x: 1.08}, {name: s4, x: 1.62}]')
 
 
-def _setup():
+def _setups():
+    """The filter setups with the default bias states and without them (bias_std 0)."""
     from vbi_twin.bags.estimate import Crossing, EstimateOptions, filter_setup, twin_input
+    from vbi_twin.model import kalman
     twin = twin_input(LAB, Crossing(0.0, 0.5, 1.0, 'scenario'), 1 / RATE, (SENSOR_SET,))
-    return filter_setup(twin, list(SENSORS), EstimateOptions(overrides=(SENSOR_SET,)))
+    return {label: filter_setup(twin, list(SENSORS), EstimateOptions(overrides=(SENSOR_SET,),
+                                                                     noise=kalman.NoiseSettings(bias_std=b)))
+            for label, b in (('bias', kalman.NoiseSettings.bias_std), ('no_bias', 0.0))}
 
 
 def filter_throughput(n_steps: int, repeats: int) -> dict[str, float]:
     from vbi_twin.model import kalman
-    setup = _setup()
-    model, load = setup.model, setup.load
+    setups = _setups()
     rng = np.random.default_rng(0)
     z = rng.normal(0.0, 1e-3, (n_steps, len(SENSORS)))
-    npts = len(setup.points)
+    npts = len(setups['bias'].points)
     out = [np.zeros(npts) for _ in range(4)]
+    cpu: dict[str, list[float]] = {}
 
-    def run_filter() -> None:
-        kf = kalman.ModalKalmanFilter(model, load, np.full(len(SENSORS), 1e-6))
+    def timed(name, fn):
+        def run() -> None:
+            c0 = time.process_time()
+            fn()
+            cpu.setdefault(name, []).append(time.process_time() - c0)
+        return run
+
+    def run_filter(setup) -> None:
+        kf = kalman.ModalKalmanFilter(setup.model, setup.load, np.full(len(SENSORS), 1e-6))
         for k in range(n_steps):
             kf.step(z[k])
             kf.outputs(*out)
 
+    model, load = setups['bias'].model, setups['bias'].load
     F = kalman.initial_transition(model)
 
     def run_propagation() -> None:
@@ -68,13 +82,20 @@ def filter_throughput(n_steps: int, repeats: int) -> dict[str, float]:
             np.matmul(F, x, out=y)
             x, y = y, x
 
-    run_filter()                                     # compile / warm up
-    t = time_interleaved({'filter': run_filter, 'propagation': run_propagation}, repeats)
-    best_f, best_p = t['filter'].best, t['propagation'].best
-    return {'states': model.n, 'dynamic_modes': model.m, 'steps': n_steps, 'filter_s': best_f,
-            'propagation_s': best_p, 'filter_steps_per_s': n_steps / best_f,
+    for setup in setups.values():
+        run_filter(setup)                            # compile / warm up
+    t = time_interleaved({'filter': timed('filter', lambda: run_filter(setups['bias'])),
+                          'filter_no_bias': timed('filter_no_bias', lambda: run_filter(setups['no_bias'])),
+                          'propagation': timed('propagation', run_propagation)}, repeats)
+    best_f, best_n, best_p = t['filter'].best, t['filter_no_bias'].best, t['propagation'].best
+    return {'states': model.n, 'states_no_bias': setups['no_bias'].model.n, 'dynamic_modes': model.m,
+            'steps': n_steps, 'filter_s': best_f, 'filter_no_bias_s': best_n, 'propagation_s': best_p,
+            'filter_cpu_s': min(cpu['filter']), 'filter_no_bias_cpu_s': min(cpu['filter_no_bias']),
+            'bias_over_no_bias': ratio(best_f, best_n),
+            'bias_over_no_bias_cpu': ratio(min(cpu['filter']), min(cpu['filter_no_bias'])),
+            'filter_steps_per_s': n_steps / best_f,
             'real_time_factor_1khz': n_steps / best_f / RATE, 'filter_over_propagation': ratio(best_f, best_p),
-            'us_per_step': best_f / n_steps * 1e6}
+            'us_per_step': best_f / n_steps * 1e6, 'us_per_step_no_bias': best_n / n_steps * 1e6}
 
 
 def _cpu_seconds(pid: int) -> float:
@@ -83,7 +104,7 @@ def _cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
 
 
-def live_node(seconds: float) -> dict[str, float]:
+def live_node(seconds: float, bias_std: float | None = None) -> dict[str, float]:
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import PoseWithCovarianceStamped
@@ -106,7 +127,7 @@ def live_node(seconds: float) -> dict[str, float]:
            '-p', f'scenario:={LAB}', '-p', f'overrides:=["{SENSOR_SET}"]', '-p', f'imu_topics:={names}',
            '-p', f'imu_sensors:={sensors}', '-p', f'imu_rate:={RATE!r}',
            '-p', f'external_time_offset:={t0_ns * 1e-9!r}', '-p', 'publish_decimation:=10',
-           '-p', 'diagnostics_period:=0.25']
+           '-p', 'diagnostics_period:=0.25', *(('-p', f'bias_std:={bias_std!r}') if bias_std is not None else ())]
     proc = subprocess.Popen(cmd, env=dict(os.environ, ROS_DOMAIN_ID=str(domain), PYTHONPATH=str(ROOT)),
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     context = Context()
@@ -192,16 +213,23 @@ def main() -> None:
     result['filter'] = f
     print(f"filter: {f['states']} states, {f['us_per_step']:.1f} µs per step with 4 updates + outputs "
           f"({f['filter_steps_per_s']:.0f} steps/s, RTF {f['real_time_factor_1khz']:.1f} at 1 kHz; "
-          f"{f['filter_over_propagation']:.1f}× the bare propagation)")
+          f"{f['filter_over_propagation']:.1f}× the bare propagation); without the 4 bias states "
+          f"({f['states_no_bias']} states) {f['us_per_step_no_bias']:.1f} µs: with / without "
+          f"{f['bias_over_no_bias']:.2f}× (wall), {f['bias_over_no_bias_cpu']:.2f}× (CPU)")
     if not args.no_live:
-        live = live_node(args.seconds)
-        result['live'] = live
-        print(f"live node: {live['node_cpu_per_data_s']:.2f} CPU s per s of 4 × 1 kHz data; received "
-              f"{live['samples_received']} of {4 * live['steps_published']} samples, fused {live['fused_steps']} of "
-              f"{live['steps_published']} steps ({live['predict_only_steps']} predict-only), "
-              f"{live['rejected_late']} late; estimate lag behind the sample "
-              f"median {live['lag_median_s'] * 1e3:.1f} ms, p95 {live['lag_p95_s'] * 1e3:.1f} ms; the driver was late "
-              f"on {live['driver_late_steps']} steps")
+        lives = {'no_bias': live_node(args.seconds, 0.0), 'bias': live_node(args.seconds)}
+        result['live'], result['live_no_bias'] = lives['bias'], lives['no_bias']
+        for label, live in lives.items():
+            print(f"live node ({'with' if label == 'bias' else 'without'} bias states): "
+                  f"{live['node_cpu_per_data_s']:.2f} CPU s per s of 4 × 1 kHz data; received "
+                  f"{live['samples_received']} of {4 * live['steps_published']} samples, fused "
+                  f"{live['fused_steps']} of {live['steps_published']} steps ({live['predict_only_steps']} "
+                  f"predict-only), {live['rejected_late']} late; estimate lag behind the sample "
+                  f"median {live['lag_median_s'] * 1e3:.1f} ms, p95 {live['lag_p95_s'] * 1e3:.1f} ms; the driver "
+                  f"was late on {live['driver_late_steps']} steps")
+        result['live_bias_over_no_bias_cpu'] = ratio(lives['bias']['node_cpu_per_data_s'],
+                                                     lives['no_bias']['node_cpu_per_data_s'])
+        print(f"live node CPU per data s, with / without bias states: {result['live_bias_over_no_bias_cpu']:.2f}×")
     result['load_after'] = load_average()
     footer()
     print(json.dumps(result))

@@ -45,7 +45,9 @@ NIS_ALPHA = 0.05             # two-sided significance of the χ² consistency bo
 # ----------------------------------------------------------------------------- compiled step functions
 @njit(cache=True)
 def predict(F, Q, x, P, x_out, P_out, work):
-    """x_out = F x, P_out = F P Fᵀ + Q (work: (n, n) scratch). Buffers must not alias x, P."""
+    """x_out = F x, P_out = F P Fᵀ + Q (work: (n, n) scratch). Buffers must not alias x, P. The zeros of F
+    are skipped: the modal transition is 2 × 2 per mode and the parameters are random walks (identity
+    rows), so F is mostly zeros and the cost grows with its non-zeros, not with n³."""
     n = x.shape[0]
     for i in range(n):
         s = 0.0
@@ -54,15 +56,19 @@ def predict(F, Q, x, P, x_out, P_out, work):
         x_out[i] = s
     for i in range(n):
         for j in range(n):
-            s = 0.0
-            for k in range(n):
-                s += F[i, k] * P[k, j]
-            work[i, j] = s
-    for i in range(n):
-        for j in range(i, n):
+            work[i, j] = 0.0
+        for k in range(n):
+            f = F[i, k]
+            if f != 0.0:
+                for j in range(n):
+                    work[i, j] += f * P[k, j]
+    for j in range(n):
+        for i in range(j + 1):
             s = Q[i, j]
             for k in range(n):
-                s += work[i, k] * F[j, k]
+                f = F[j, k]
+                if f != 0.0:
+                    s += work[i, k] * f
             P_out[i, j] = s
             P_out[j, i] = s
 
@@ -93,6 +99,25 @@ def update_scalar(h, d, y, r, x, P, ph):
             P[i, j] = v
             P[j, i] = v
     return nu, S
+
+
+@njit(cache=True)
+def rows_mean_var(H, x, P, offset, mean, var):
+    """mean = H x + offset, var = diag(H P Hᵀ) for rows H (n_out, n)."""
+    n_out, n = H.shape
+    for r in range(n_out):
+        s = offset[r]
+        v = 0.0
+        for i in range(n):
+            h = H[r, i]
+            if h != 0.0:
+                s += h * x[i]
+                t = 0.0
+                for j in range(n):
+                    t += P[i, j] * H[r, j]
+                v += h * t
+        mean[r] = s
+        var[r] = v
 
 
 @njit(cache=True)
@@ -634,12 +659,8 @@ def point_outputs(model: ModalFilterModel, load: LoadInput, k: int, x: np.ndarra
     model.set_deflection_load_rows(load, k, H_w)
     model.set_load_rows(load, k, model.phi_points, H_a)
     load.fixed_outputs(k, model.phi_points, a_fixed, w_fixed)
-    np.matmul(H_w, x, out=w)
-    np.matmul(H_a, x, out=a)
-    w += w_fixed
-    a += a_fixed
-    np.einsum('ij,jk,ik->i', H_w, P, H_w, out=w_var)
-    np.einsum('ij,jk,ik->i', H_a, P, H_a, out=a_var)
+    rows_mean_var(H_w, x, P, w_fixed, w, w_var)
+    rows_mean_var(H_a, x, P, a_fixed, a, a_var)
 
 
 # ----------------------------------------------------------------------------- record drivers
