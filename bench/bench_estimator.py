@@ -189,6 +189,7 @@ def live_node(seconds: float, bias_std: float | None = None) -> dict[str, float]
         lag = np.array(lags) if lags else np.full(1, np.nan)
         return {'seconds_of_data': data_s, 'publish_wall_s': end_publish - start, 'driver_late_steps': behind,
                 'node_cpu_s': cpu, 'node_cpu_per_data_s': cpu / data_s, 'steps_published': n,
+                'node_cpu_us_per_sample': cpu / max(1, int(counts.get('received', 0))) * 1e6,
                 'samples_received': int(counts.get('received', -1)), 'fused_steps': int(counts.get('fused_steps', -1)),
                 'predict_only_steps': int(counts.get('predict_only_steps', -1)),
                 'rejected_late': int(counts.get('rejected_late', -1)), 'estimates_received': len(lags),
@@ -229,7 +230,11 @@ def main() -> None:
                   f"was late on {live['driver_late_steps']} steps")
         result['live_bias_over_no_bias_cpu'] = ratio(lives['bias']['node_cpu_per_data_s'],
                                                      lives['no_bias']['node_cpu_per_data_s'])
-        print(f"live node CPU per data s, with / without bias states: {result['live_bias_over_no_bias_cpu']:.2f}×")
+        result['live_bias_over_no_bias_cpu_per_sample'] = ratio(lives['bias']['node_cpu_us_per_sample'],
+                                                                lives['no_bias']['node_cpu_us_per_sample'])
+        print(f"live node CPU, with / without bias states: {result['live_bias_over_no_bias_cpu']:.2f}× per s of "
+              f"data, {result['live_bias_over_no_bias_cpu_per_sample']:.2f}× per sample received "
+              f"({lives['bias']['node_cpu_us_per_sample']:.0f} / {lives['no_bias']['node_cpu_us_per_sample']:.0f} µs)")
     result['load_after'] = load_average()
     footer()
     print(json.dumps(result))
