@@ -207,8 +207,8 @@ def _points(x, y, speed) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     x = np.ascontiguousarray(x, dtype=float)
     if x.ndim != 2:
         raise FieldError('x', f'contact positions must be (n_steps, n_contacts), got shape {x.shape}')
-    y = np.ascontiguousarray(np.broadcast_to(y, x.shape), dtype=float)
-    speed = np.ascontiguousarray(np.broadcast_to(speed, x.shape), dtype=float)
+    y, speed = (np.ascontiguousarray(a if np.shape(a) == x.shape else np.broadcast_to(a, x.shape), dtype=float)
+                for a in (y, speed))
     return x, y, speed
 
 
