@@ -94,3 +94,18 @@ def test_sensor_bias_does_not_bias_the_deflection(bags):
     # the reported measurement has the estimated bias removed
     for name in BIAS:
         assert abs(np.nanmedian(est_bias.measured[name] - est_clean.measured[name])) < 1e-3
+
+
+def test_bad_bias_names_the_field():
+    from vbi_twin.bags.synth import SensorBias
+    from vbi_twin.errors import FieldError
+    assert SensorBias.parse('midspan=0.03,1e-4') == SensorBias('midspan', 0.03, 1e-4)
+    for text, field in (('midspan', 'bias[0]'), ('midspan=x', 'bias[0]'), ('=0.1', 'bias[0]'),
+                        ('midspan=1000', 'bias[0].value'), ('midspan=0,50', 'bias[0].drift')):
+        with pytest.raises(FieldError, match=field.replace('[', r'\[').replace(']', r'\]')):
+            SensorBias.parse(text)
+    built = load_built(LAB)
+    with pytest.raises(FieldError, match=r'bias\[0\]\.sensor'):
+        SynthOptions(bias=(SensorBias('nowhere', 0.1),)).bias_series(list(built.sensors), 4)
+    with pytest.raises(FieldError, match='bias_std'):
+        kalman.NoiseSettings(bias_std=-1.0).validate()
