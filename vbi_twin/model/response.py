@@ -21,9 +21,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
 from ..errors import FieldError
+from .jit import kernel
 from .results import SimulationResult
 from .traffic import Traffic
 
@@ -77,9 +77,10 @@ def quasi_static_response(flexibility, traffic: Traffic, t: np.ndarray) -> np.nd
 
 
 # ----------------------------------------------------------------------------- peaks and DAF
-@njit(cache=True)
+@kernel
 def _hermite_peaks(t, w, wd, out):
-    """out[c] = max over time of |p_c(t)|, p the cubic Hermite interpolant of (w, w') per column."""
+    """out[c] = max over time of |p_c(t)|, p the cubic Hermite interpolant of (w, w') per column
+    (compiled; interpreted, a run uses the array form below)."""
     nt, nc = w.shape
     for c in range(nc):
         best = 0.0
@@ -114,6 +115,40 @@ def _hermite_peaks(t, w, wd, out):
                          + (-2 * s**3 + 3 * s**2) * w1 + (s**3 - s**2) * m1)
                     best = max(best, abs(p))
         out[c] = best
+
+
+@_hermite_peaks.interpreted
+def _hermite_peaks_arrays(t, w, wd, out):
+    """:func:`_hermite_peaks` in numpy array operations, for interpreted runs: the samples' max, then the
+    interior extrema of only the intervals whose bound exceeds it (the loop's result, bit for bit)."""
+    nt, nc = w.shape
+    best = np.abs(w).max(axis=0) if nt else np.zeros(nc)
+    if nt > 1:
+        h = np.diff(t)[:, None]
+        w0, w1 = w[:-1], w[1:]
+        m0, m1 = wd[:-1] * h, wd[1:] * h
+        bound = np.maximum(np.abs(w0), np.abs(w1)) + (np.abs(m0) + np.abs(m1)) * (4.0 / 27.0)
+        k, c = np.nonzero(bound > best)
+        w0, w1, m0, m1 = w0[k, c], w1[k, c], m0[k, c], m1[k, c]
+        a = 6 * w0 + 3 * m0 - 6 * w1 + 3 * m1   # p'(s) = a s² + b s + c0
+        b = -6 * w0 - 4 * m0 + 6 * w1 - 2 * m1
+        c0 = m0
+        quadratic = np.abs(a) > 1e-300
+        linear = ~quadratic & (np.abs(b) > 1e-300)
+        disc = b * b - 4 * a * c0
+        with np.errstate(divide='ignore', invalid='ignore'):
+            sq = np.sqrt(np.where(quadratic & (disc >= 0), disc, np.nan))
+            roots = (np.where(quadratic, (-b + sq) / (2 * a), np.where(linear, -c0 / b, np.nan)),
+                     np.where(quadratic, (-b - sq) / (2 * a), np.nan))
+        for s in roots:
+            inside = (s > 0.0) & (s < 1.0)
+            s, cc = s[inside], c[inside]
+            s2 = s * s
+            s3 = s * s2        # s·s², as numba evaluates the loop's s**3
+            p = ((2 * s3 - 3 * s2 + 1) * w0[inside] + (s3 - 2 * s2 + s) * m0[inside]
+                 + (-2 * s3 + 3 * s2) * w1[inside] + (s3 - s2) * m1[inside])
+            np.maximum.at(best, cc, np.abs(p))
+    out[:] = best
 
 
 def refined_peak_abs(t: np.ndarray, w: np.ndarray, w_dot: np.ndarray) -> np.ndarray:
