@@ -131,6 +131,36 @@ def test_vehicle_killed_mid_crossing_bridge_goes_free_and_launcher_fails(tmp_pat
     assert levels.get('vbi_twin/bridge_node', 0) == 2                      # bridge: ERROR, free vibration
 
 
+@pytest.mark.timeout(60)
+def test_monitor_reports_dead_vehicle_loads_without_any_position_seen():
+    """The vehicle's lag comes from the loads the bridge applied (state batches): a vehicle that died before its
+    vehicle/position reached the monitor (processes discover each other late under load) is still ERROR."""
+    built = build(load_scenario(LAB))
+    context = Context()
+    rclpy.init(context=context)
+    monitor = None
+    try:
+        monitor = MonitorNode(built, parameter_overrides=[Parameter('scenario', value=LAB),
+                                                          Parameter('session', value='dead_vehicle')],
+                              cli_args=['--ros-args', '-r', '__ns:=/unit_dead_vehicle'], context=context)
+        layout = monitor.batch_layout
+        loaded, free = 100, 2000                       # loads to step 99, then 1.2 s of free vibration
+        rows = np.zeros((loaded + free, layout.width))
+        rows[:, 0] = np.arange(loaded + free)
+        rows[:loaded, 1] = 1.0
+        fields = cloud_fields(layout.columns)
+        monitor._on_batch(cloud_msg(monitor.clock.stamp(0), 'dead_vehicle', fields, rows[:loaded]))
+        monitor._on_batch(cloud_msg(monitor.clock.stamp(loaded), 'dead_vehicle', fields, rows[loaded:]))
+        assert monitor.rejected.total == 0 and monitor.last_loads_wall is None     # no position ever
+        levels = {name: (level, message) for name, level, message, _ in monitor._levels()}
+        level, message = levels['vbi_twin/monitor: vehicle input']
+        assert level == 2, message                     # lag 2000·dt = 1.29 s ≥ stale_error (1 s)
+    finally:
+        if monitor is not None:
+            monitor.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
 class _Injector(Node):
     """Publishes malformed messages of the twin's session into the running lock-step, once each, at the bridge's
     next step, then a well-formed block of another session (ignored and counted, never taken)."""

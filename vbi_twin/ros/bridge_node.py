@@ -147,6 +147,7 @@ class BridgeNode(TwinNodeMixin, Node):
         self.last_request_wall = 0.0
         self.pace_origin_wall: float | None = None     # wall time of step 0 (live pacing origin)
         self.free_steps = 0
+        self.crossing_wall_s: float | None = None      # wall s from the start to the last step (its own pacing)
         self.trial_replies = 0
         self.contact_w = np.zeros(self.n_wheels)
         self.contact_wd = np.zeros(self.n_wheels)
@@ -525,7 +526,7 @@ class BridgeNode(TwinNodeMixin, Node):
     def _complete(self) -> None:
         self.phase = Phase.DONE
         self._publish_diagnostics()
-        wall = time.monotonic() - (self.run_start_wall or self.start_wall)
+        self.crossing_wall_s = wall = time.monotonic() - (self.run_start_wall or self.start_wall)
         sim = self.clock.seconds(self.step)
         self.get_logger().info(f'crossing done: {self.step} steps in {wall:.3f} s wall '
                                f'({self.step / max(wall, 1e-9):.0f} steps/s, RTF {sim / max(wall, 1e-9):.2f})')

@@ -36,7 +36,6 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import AccelWithCovarianceStamped, PoseWithCovarianceStamped
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Imu
 
 from vbi_twin.errors import FieldError
@@ -48,7 +47,6 @@ from .node_support import OK, STALE, WARN, TwinNodeMixin, diagnostic_array, exit
 from .params import COMMON, NodeParameter, declare, parameter_table, string_list
 
 UNKNOWN_VARIANCE = 1e9          # covariance of the quantities not estimated (rotations)
-IMU_QUEUE_DEPTH = 1000          # samples queued per IMU topic (1 s at 1 kHz)
 CATCH_UP_LIMIT_S = 10.0         # ROS time further ahead of the stamps than this is another time base
 RATE_SAMPLES = 16               # imu_rate 0: the rate from this many stamps of one sensor
 
@@ -151,11 +149,8 @@ class EstimatorNode(TwinNodeMixin, Node):
                          for s in sensors]
         self._msg_bias = [self._accel_template() for _ in sensors]
         self.bias, self.bias_var = np.zeros(ns), np.zeros(ns)
-        # sensor-data QoS (best effort, volatile) with a deep queue, so a busy moment does not drop samples
-        qos = QoSProfile(depth=IMU_QUEUE_DEPTH, history=HistoryPolicy.KEEP_LAST,
-                         reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE)
-        for j, topic in enumerate(imu_topics):
-            self.create_subscription(Imu, topic, lambda msg, j=j: self._on_imu(j, msg), qos)
+        for j, topic in enumerate(imu_topics):       # a deep queue: a busy moment does not drop samples
+            self.create_subscription(Imu, topic, lambda msg, j=j: self._on_imu(j, msg), topics.SENSOR_STREAM_QOS)
         self.create_timer(0.02, self._on_timer)              # on ROS time: fuses the steps of dead sensors
         from .node_support import wall_timer
         wall_timer(self, float(v['diagnostics_period']), self._publish_diagnostics)

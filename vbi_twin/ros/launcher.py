@@ -413,6 +413,7 @@ def run_in_process(options: TwinOptions, run: TwinRun, built=None) -> TwinOutcom
                                           'not_converged_steps': veh.not_converged},
                          'bridge_node': {'steps': bri.step, 'trial_replies': bri.trial_replies,
                                          'block_steps': bri.block_steps, 'blocks': bri.blocks_done,
+                                         'crossing_wall_s': bri.crossing_wall_s,
                                          'ignored_other_session': bri.other_session,
                                          **bri.latency_stats(),
                                          'free_vibration_steps': bri.free_steps, 'rejected': bri.rejected.total}}

@@ -110,7 +110,8 @@ class LiveEventsNode(TwinNodeMixin, Node):
             x, y = b.sensors[sensor]
             self.external[topic] = {'sensor': sensor, 'phi': b.bridge.shapes.values(np.array([x]), np.array([y]))[0],
                                     'buffer': SampleBuffer(BUFFER_S), 'last_wall': None, 'count': 0}
-            self.create_subscription(Imu, topic, lambda msg, t=topic: self._on_external(t, msg), topics.SENSOR_QOS)
+            self.create_subscription(Imu, topic, lambda msg, t=topic: self._on_external(t, msg),
+                                     topics.SENSOR_STREAM_QOS)
         self.ext_phi = np.array([e['phi'] for e in self.external.values()]).reshape(len(self.external),
                                                                                     b.bridge.n_modes)
         self.detector = None

@@ -68,7 +68,8 @@ from .state_batch import StateBatchLayout
 from .twin_model import load_built, static_flexibility, wheel_names
 
 DAF_LEVEL_MIN_STATIC = 0.2    # DAF levels apply once the static peak so far is 20 % of the crossing's
-EARLY_POSITIONS = 1000        # vehicle positions held until the crossing start reaches the monitor (seconds' worth)
+END_GRACE_S = 1.0             # wall s the summary waits at most after the last step for external samples in flight
+EARLY_POSITIONS = 1000        # vehicle positions held until the monitor has the crossing start (6 s, lab beam)
 REFERENCE_POINT = 'reference'  # DAF point name of the scenario's reference point (``built.daf_point``)
 
 
@@ -131,6 +132,7 @@ class MonitorNode(TwinNodeMixin, Node):
         self.other_session = 0                   # state batches of another twin session, ignored
         self.first_wall: float | None = None     # wall time the first batch arrived ...
         self.first_batch_step = 0                # ... and the last step it held (rates are measured from there)
+        self.last_step_wall: float | None = None  # wall time the crossing's last step arrived
         self.summary: dict[str, Any] | None = None
         self.point_history: np.ndarray | None = None
 
@@ -140,9 +142,9 @@ class MonitorNode(TwinNodeMixin, Node):
             x, y = b.sensors[sensor]
             self.external[topic] = ext = {'sensor': sensor, 'stats': PairStatistics(), 'pending': [],
                                           'phi': b.bridge.shapes.values(np.array([x]), np.array([y]))[0],
-                                          'last_wall': None, 'count': 0}
+                                          'last_wall': None, 'count': 0, 'newest_s': -math.inf, 'spacing_s': 0.0}
             ext['subscription'] = self.create_subscription(Imu, topic, lambda msg, t=topic: self._on_external(t, msg),
-                                                           topics.SENSOR_QOS)
+                                                           topics.SENSOR_STREAM_QOS)
 
         self.pub_daf = self.create_publisher(JointState, topics.DAF, topics.STATE_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS)
@@ -152,8 +154,8 @@ class MonitorNode(TwinNodeMixin, Node):
         self.recorded_before_start = 0            # messages before the twin's step 0 (or its time base), not recorded
         self.time_base_known = False              # the crossing start (or the first state batch) has arrived
         self._unplaced: deque = deque(maxlen=100_000)   # messages to record once the time base is known
-        self._early_positions: deque = deque(maxlen=EARLY_POSITIONS)   # positions to check once the time base is known
-        self.batch_subscription = None            # bridge/state_batch: the bridge's step 0 waits for it (_connect_inputs)
+        self._early_positions: deque = deque(maxlen=EARLY_POSITIONS)   # to check once the time base is known
+        self.batch_subscription = None            # bridge/state_batch, which the bridge's step 0 waits for
         self._connect_inputs()
         wall_timer(self, float(v['diagnostics_period']), self._publish_diagnostics)
         wall_timer(self, 0.1, self._watchdog)
@@ -213,15 +215,14 @@ class MonitorNode(TwinNodeMixin, Node):
             self._record(topics.STATE_BATCH, 'sensor_msgs/msg/PointCloud2', msg, topics.STATE_QOS)
             self._record(topics.DAF, 'sensor_msgs/msg/JointState', daf, topics.STATE_QOS)
         if self.last_modal_step >= self.last_step:
-            self._finish_crossing()
+            self.last_step_wall = now
+            self._finish_when_paired()
 
     def _on_vehicle_position(self, msg: PointStamped) -> None:
-        """Wall-time liveness of the vehicle node (its position topic). Positions are announced ahead of the
-        steps they belong to, so the simulation-time lag is measured on the loads the bridge applied.
-
-        The vehicle starts on the crossing start it receives itself; a position that reaches the monitor before
-        the monitor has that start (live: stamped t₀ + k·dt, unknown here yet) is held and checked once it has it,
-        never rejected for a time base the monitor does not know yet."""
+        """Wall-time liveness of the vehicle node (its position topic); the simulation-time lag is measured on
+        the loads the bridge applied, since positions are announced ahead of their steps. A position that
+        arrives before the monitor has the crossing start (live: stamped t₀ + k·dt, t₀ not known here yet) is
+        held and checked once it is known, not rejected as a bad stamp."""
         if not self.time_base_known:
             self._early_positions.append(msg)
             return
@@ -274,11 +275,41 @@ class MonitorNode(TwinNodeMixin, Node):
             return
         ext['last_wall'] = time.monotonic()
         ext['count'] += 1
-        ext['pending'].append((ns_from_time(msg.header.stamp) * 1e-9, a))
+        stamp_s = ns_from_time(msg.header.stamp) * 1e-9
+        if stamp_s > ext['newest_s']:
+            if math.isfinite(ext['newest_s']):
+                ext['spacing_s'] = stamp_s - ext['newest_s']
+            ext['newest_s'] = stamp_s
+        ext['pending'].append((stamp_s, a))
         if self.recorder is not None:
             # on the time base of the twin's own outputs (k·dt, or t0 + k·dt on ROS time live)
             self._record(topic, 'sensor_msgs/msg/Imu', msg, topics.SENSOR_QOS, external=True)
         self._drain_external()
+        if self.last_step_wall is not None:
+            self._finish_when_paired()
+
+    def _finish_when_paired(self) -> None:
+        """After the last step: write the summary once no external IMU can still deliver a sample inside the
+        crossing, or ``END_GRACE_S`` (wall s) after the last step at most.
+
+        An external stream runs beside the twin, not in lock-step with it (a replay paces on its own timer, a
+        sensor driver on its own), so its last samples of the crossing may arrive just after the bridge's last
+        state batch. A stream is waited for while its next sample (newest stamp + its last spacing, s) is still
+        inside the crossing and it is live (a sample within ``stale_warn`` wall s)."""
+        if self.summary is not None:
+            return
+        now = time.monotonic()
+        t_end = self.clock.seconds(self.last_step) + self._external_offset_s()     # on the external time base
+        in_flight = [ext for ext in self.external.values()
+                     if ext['newest_s'] + ext['spacing_s'] <= t_end and ext['last_wall'] is not None
+                     and now - ext['last_wall'] < float(self.values['stale_warn'])]
+        if in_flight and now - self.last_step_wall < END_GRACE_S:
+            return
+        if in_flight:
+            names = ', '.join(ext['sensor'] for ext in in_flight)
+            self.get_logger().warning(f'summary {END_GRACE_S:g} s after the last step without the crossing\'s last '
+                                      f'samples of {names}')
+        self._finish_crossing()
 
     def _drain_external(self) -> None:
         """Pair external samples with the virtual IMU (linear in time between steps) once the twin has them."""
@@ -318,16 +349,15 @@ class MonitorNode(TwinNodeMixin, Node):
         out.append(('vbi_twin/monitor: DAF', level, text, values))
         # stale inputs: simulation-time lag behind the bridge, or wall time without any message
         done = self.summary is not None
-        vehicle_step = self.last_loads_step
         for name, last_step, last_wall in (('bridge', self.last_modal_step, self.last_modal_wall),
-                                           ('vehicle', vehicle_step, self.last_loads_wall)):
+                                           ('vehicle', self.last_loads_step, self.last_loads_wall)):
             lag_sim = max(0, self.last_modal_step - last_step) * self.clock.dt
             gap = 0.0 if (last_wall is None or done) else now - last_wall
-            if name == 'vehicle' and vehicle_step >= self.last_step:
+            if last_step >= self.last_step:     # that input has delivered the whole crossing
                 gap = 0.0
             lag = max(lag_sim, gap)
             level = level_for(lag, v['stale_warn'], v['stale_error'])
-            if last_wall is None:
+            if last_wall is None and last_step < 0:    # (the vehicle's loads count without any position seen)
                 level, msg = OK, 'waiting for the first message'
             else:
                 msg = f'{name} input {level.name.lower() if level else "fresh"}: lag {lag:.3f} s'
@@ -363,15 +393,12 @@ class MonitorNode(TwinNodeMixin, Node):
         self.pub_diag.publish(diagnostic_array(self.clock.stamp(max(self.last_modal_step, 0)), statuses))
 
     def _connect_inputs(self) -> None:
-        """Subscribe to ``bridge/state_batch`` — the subscriber the bridge waits for before its step 0 — once
-        the inputs that must be there from the crossing's first instant are connected.
-
-        With ``wait_for_external`` (set by ``vbi-twin twin --replay``) that is every external IMU topic with a
-        matched publisher: the replayed IMUs are best effort, so a sample the replay publishes before it has
-        matched this subscription is lost, and the replay starts at the crossing start. Waiting here puts the
-        discovery of the replay (seconds across processes under load) before the twin's t₀ instead of inside
-        the crossing. After half of ``peer_timeout`` the monitor subscribes anyway, with a warning, so a missing
-        replay never makes the bridge's own peer wait fail in its place. Without it: at once."""
+        """Subscribe to ``bridge/state_batch``, the subscription the bridge waits for before its step 0, once the
+        inputs needed from the crossing's first instant are there: with ``wait_for_external`` (``vbi-twin twin
+        --replay``) a publisher on every external IMU topic, so the replay is discovered (seconds across
+        processes under load) before t₀ and not inside the crossing, whose best-effort samples sent before the
+        match would be lost. After ``peer_timeout``/2 (wall s) without one it subscribes anyway, with a
+        warning, so the bridge's own peer wait never fails for a missing replay."""
         if self.batch_subscription is not None:
             return
         if self.values['wait_for_external']:
@@ -389,6 +416,8 @@ class MonitorNode(TwinNodeMixin, Node):
         """Connect the inputs at start-up; give up (summary of what arrived, fault) when the bridge never
         starts or stops mid-crossing."""
         self._connect_inputs()
+        if self.last_step_wall is not None:
+            self._finish_when_paired()
         if self.summary is not None or not self.exit_when_done:
             return
         now = time.monotonic()
@@ -452,7 +481,7 @@ class MonitorNode(TwinNodeMixin, Node):
         self.point_history = point.history
         dyn, sta, dafs = point.max_dynamic, point.max_static, point.daf
         ref = self.point_names.index(REFERENCE_POINT) if REFERENCE_POINT in self.point_names else 0
-        wall = time.monotonic() - (self.first_wall or self.start_wall)
+        wall = (self.last_step_wall or time.monotonic()) - (self.first_wall or self.start_wall)
         timed_steps = self.last_modal_step - self.first_batch_step
         levels = {name: Level(level).name for name, level in self.worst_levels.items()}
         worst = Level(max(self.worst_levels.values(), default=OK))

@@ -208,7 +208,7 @@ REPLAY = parameter_table(
     NodeParameter('wait_topics', [], 'bag topics that must have a subscriber first (empty: any bridge/imu topic)'),
     NodeParameter('peer_timeout', 30.0, 'wall time to wait for those subscribers, s', 0.0, 600.0),
     NodeParameter('follow_crossing_start', False, 'start with the twin: at the stamp of its bridge/crossing_start '
-                  '(ROS time; a late start skips ahead by the delay, so bag and twin stay side by side)'),
+                  '(ROS time; seen late, what is already due is sent at once, so bag and twin stay side by side)'),
     NodeParameter('session', '', "the twin's session id: crossing starts of another session are ignored"),
     NodeParameter('exit_when_done', True, 'leave spin after the last message'),
 )

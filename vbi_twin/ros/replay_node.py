@@ -25,7 +25,6 @@ from .conversions import clock_msg, time_from_ns
 from .node_support import TwinNodeMixin, exit_now, run_node_main, wall_timer
 from .params import REPLAY, declare, string_list
 
-
 CATCH_UP_BURST = 64    # messages published per 2 ms tick at most: a late start catches up in steps, not one burst
 
 
@@ -79,7 +78,7 @@ class BagReplayNode(TwinNodeMixin, Node):
     def _publisher(self, topic: str, msgtype: str):
         pub = self._raw_publishers.get(topic)
         if pub is None:
-            qos = topics.SENSOR_QOS if msgtype.endswith('/Imu') else topics.STATE_QOS
+            qos = topics.SENSOR_STREAM_QOS if msgtype.endswith('/Imu') else topics.STATE_QOS
             pub = self.create_publisher(message_class(msgtype), self.topic_for(topic), qos)
             self._raw_publishers[topic] = pub
         return pub

@@ -102,5 +102,11 @@ START_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=Rel
 #: /diagnostics as diagnostic_updater publishes it.
 DIAGNOSTICS_QOS = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST,
                              reliability=ReliabilityPolicy.RELIABLE)
-#: External (measured or replayed) IMU streams: best effort sensor data.
+#: External (measured or replayed) IMU streams as IMU drivers publish them: sensor data (best effort, depth 5).
 SENSOR_QOS = qos_profile_sensor_data
+#: Reading an external IMU stream (monitor, live events, estimator) and the replay's IMU publishers: best
+#: effort and volatile like sensor data, so any driver matches, but 1000 samples deep (7.8 s at 128 Hz, 1 s
+#: at 1 kHz) instead of 5 (39 ms at 128 Hz): a monitor busy longer than that under load (its first state
+#: batches) lost up to 79 replayed samples from a 5-deep queue before it took them.
+SENSOR_STREAM_QOS = QoSProfile(depth=1000, history=HistoryPolicy.KEEP_LAST,
+                               reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE)
