@@ -97,8 +97,17 @@ def _non_negative_float(name: str):
     return parse
 
 
-def _speed_or_auto(text: str) -> float | str:
-    return 'auto' if text.strip().lower() == 'auto' else _positive_float('--speed')(text)
+def speed_or_auto(text: str) -> float | str:
+    """``--speed V|auto`` (``bag compare``, ``bag estimate``): 'auto' (any case) or a speed > 0 m/s."""
+    if text.strip().lower() == 'auto':
+        return 'auto'
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--speed: must be a speed in m/s or 'auto', got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f'--speed: must be > 0 m/s, got {text}')
+    return value
 
 
 def _range(name: str):
@@ -176,7 +185,7 @@ def register(subparsers: Any) -> None:
                                        'with the twin of SCENARIO; see docs/bags.md.')
     p.add_argument('bag', metavar='BAG', help='rosbag2 directory (or .mcap / .db3 file)')
     p.add_argument('--scenario', required=True, metavar='SCENARIO', help='scenario YAML file')
-    p.add_argument('--speed', type=_speed_or_auto, metavar='V|auto',
+    p.add_argument('--speed', type=speed_or_auto, metavar='V|auto',
                    help='vehicle speed, m/s (default: scenario); "auto" identifies it from the bag\'s first vehicle '
                         'event as bag events does')
     p.add_argument('--plot', metavar='PNG', help='write time-history and PSD overlays per sensor')

@@ -169,14 +169,15 @@ def _position_crossing(bag: str | os.PathLike[str], topic: str, t0_ns: int, fron
     return Crossing(t_enter, v, 1.0, 'vehicle/position')
 
 
-def _events_crossing(bag: str | os.PathLike[str], built: Any) -> Crossing:
-    """The first vehicle event found and identified in the bag (vbi_twin.bags.events)."""
+def _events_crossing(bag: str | os.PathLike[str], built: Any, sensors: tuple[str, ...] | None) -> Crossing:
+    """The first vehicle event found and identified in the bag (vbi_twin.bags.events) from the IMUs ``sensors``
+    (None: every scenario sensor the bag has): an IMU left out of the fusion stays out of the fit too."""
     try:
         from .events import find_events
     except ImportError:
         raise FieldError('--speed', 'the bag has no vehicle/position and event identification is not available: '
                                     'give --speed and --entry-time') from None
-    events = find_events(bag, built)
+    events = find_events(bag, built, sensors=sensors)
     if not events:
         raise FieldError('bag', 'no vehicle event found in the IMU record: give --speed and --entry-time')
     ev = events[0]
@@ -187,7 +188,7 @@ def identify_crossing(bag: str | os.PathLike[str], built: Any, t0_ns: int, opts:
     """Entry time and speed: the options, else vehicle/position, else (or with --speed auto) the events fit."""
     speed = opts.speed if isinstance(opts.speed, float) else None
     if opts.speed == 'auto':
-        found = _events_crossing(bag, built)
+        found = _events_crossing(bag, built, opts.sensors)
         if opts.entry_time_s is not None:
             found = Crossing(opts.entry_time_s, found.speed_m_s, found.mass_scale, 'events (entry time given)')
         return found
@@ -201,7 +202,7 @@ def identify_crossing(bag: str | os.PathLike[str], built: Any, t0_ns: int, opts:
             if opts.entry_time_s is not None:
                 found = Crossing(opts.entry_time_s, found.speed_m_s, 1.0, 'vehicle/position (entry time given)')
             return found
-    found = _events_crossing(bag, built)
+    found = _events_crossing(bag, built, opts.sensors)
     return Crossing(found.t_enter_s if opts.entry_time_s is None else opts.entry_time_s,
                     found.speed_m_s if speed is None else speed, found.mass_scale, found.source)
 

@@ -11,17 +11,7 @@ import math
 import sys
 from typing import Any
 
-
-def _speed(text: str) -> float | str:
-    if text == 'auto':
-        return text
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--speed: must be a speed in m/s or 'auto', got {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f'--speed: must be > 0 m/s, got {text}')
-    return value
+from .commands import speed_or_auto
 
 
 def _number(name: str, low: float = 0.0, strict: bool = False):
@@ -48,7 +38,7 @@ def add_estimate_parser(bag_sub: Any) -> None:
                     '(deck acceleration, + up) for every scenario sensor and the DAF point "daf".')
     p.add_argument('bag', metavar='BAG', help='rosbag2 directory (sqlite3 or mcap)')
     p.add_argument('--scenario', required=True, metavar='S', help='scenario YAML file')
-    p.add_argument('--speed', type=_speed, metavar='V|auto',
+    p.add_argument('--speed', type=speed_or_auto, metavar='V|auto',
                    help="vehicle speed, m/s, or 'auto' (the events fit); default: from vehicle/position, else the "
                         'events fit')
     p.add_argument('--entry-time', type=_number('--entry-time', -math.inf), metavar='T',

@@ -26,10 +26,11 @@ window around the event:
 
 from __future__ import annotations
 
+import copy
 import functools
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -60,6 +61,10 @@ class FitSettings:
     tail_s: float = 5.0          # metrics: the crossing and this long after it, s
     band_hz: float | None = None
     max_fine_speeds: int = 64
+    low_band: float | None = 0.65     # continuation's first band: low-pass at this × the fundamental (None: off)
+    mass_step: float | None = None    # relative step of the full band's mass grid (None: from the vehicle)
+    mass_cycles: float = 1.0          # ... neighbours: the vehicle fundamental's phase over the crossing differs by
+    bracket: float = 0.02             # the full band's speeds: within ± this (relative) of the low band's
 
     def validate(self) -> None:
         """Raise FieldError naming the bad range."""
@@ -80,6 +85,14 @@ class FitSettings:
             raise FieldError('max_fine_speeds', f'must be in [1, 1000], got {self.max_fine_speeds}')
         if not (math.isfinite(self.tail_s) and self.tail_s >= 0):
             raise FieldError('tail_s', f'must be ≥ 0 s, got {self.tail_s}')
+        if self.low_band is not None and not (math.isfinite(self.low_band) and 0 < self.low_band <= 10):
+            raise FieldError('low_band', f'must be in (0, 10] × the fundamental, or None, got {self.low_band}')
+        if self.mass_step is not None and not (math.isfinite(self.mass_step) and 0.005 <= self.mass_step <= 1):
+            raise FieldError('mass_step', f'must be in [0.005, 1], got {self.mass_step}')
+        if not (math.isfinite(self.mass_cycles) and 0 < self.mass_cycles <= 100):
+            raise FieldError('mass_cycles', f'must be in (0, 100], got {self.mass_cycles}')
+        if not (math.isfinite(self.bracket) and 0 < self.bracket < 0.5):
+            raise FieldError('bracket', f'must be in (0, 0.5), got {self.bracket}')
 
     def speeds(self, crossing_m: float, f1_hz: float) -> np.ndarray:
         """The grid speeds (m/s) for a crossing of ``crossing_m`` m over a deck of fundamental ``f1_hz``."""
@@ -146,6 +159,12 @@ class CrossingModel:
         self._points = np.array([built.sensors[name] for name in self.sensors], float).reshape(-1, 2)
         self._cache: dict[tuple[float, float], list[LocalCubic]] = {}
         self.simulations = 0
+
+    def banded(self, sos: np.ndarray) -> CrossingModel:
+        """The same crossings (one simulation cache) through this model's filter followed by ``sos``."""
+        other = copy.copy(self)
+        other.sos = sos if self.sos is None else np.vstack([self.sos, sos])
+        return other
 
     def crossing_s(self, speed: float) -> float:
         """Time from the front contact's entry to the rear contact's exit, s."""
@@ -250,6 +269,7 @@ class CrossingFit:
     t: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
     measured: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)), repr=False)
     fitted: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)), repr=False)
+    low_band: tuple[float, float] | None = None      # (entry s, speed m/s) of the continuation's first band
 
 
 def _sandwich_covariance(jac: np.ndarray, residuals: np.ndarray, smooth_bins: int = 2) -> np.ndarray:
@@ -332,16 +352,38 @@ def _refine(model: CrossingModel, t: np.ndarray, measured: np.ndarray, start: tu
     return sol, start
 
 
-def fit_crossing(model: CrossingModel, t: np.ndarray, measured: np.ndarray, entry_range: tuple[float, float],
-                 settings: FitSettings) -> CrossingFit:
-    """Fit (t_enter, speed, mass scale) to ``measured`` (n_sensors, n; filtered, rest level removed) on the
-    uniform window times ``t`` (s, at the model's rate) with the entry in ``entry_range`` (s)."""
-    settings.validate()
+def mass_grid(mass_range: tuple[float, float], step: float) -> tuple[np.ndarray, float]:
+    """(geometric mass scales over ``mass_range`` at most ``step`` apart (relative), the amplitude ratio that
+    covers half a step either side of each)."""
+    lo, hi = mass_range
+    n = int(math.ceil(math.log(hi / lo) / math.log1p(step))) + 1 if hi > lo else 1
+    masses = _geometric(lo, hi, n) if n > 1 else np.array([lo])
+    return masses, (float(masses[1] / masses[0]) ** 0.5 if n > 1 else 1.0)
+
+
+def _mass_step(model: CrossingModel, settings: FitSettings, slowest: float) -> float:
+    """The mass grid's relative step: given, else such that the vehicle's fundamental (on rigid ground; its
+    frequency ∝ 1/√mass) shifts by ``mass_cycles`` cycles over the slowest crossing between neighbours (so the
+    nearest is at most half that off), in [2 %, 50 %]; a
+    vehicle without degrees of freedom (moving forces: the response is linear in the mass) needs no grid."""
+    if settings.mass_step is not None:
+        return settings.mass_step
+    f_v = np.asarray(model.vehicle.frequencies_hz(), float)
+    f_v = f_v[np.isfinite(f_v) & (f_v > 0)]
+    if f_v.size == 0:
+        return 1.0
+    return float(np.clip(2.0 * settings.mass_cycles / (float(f_v[0]) * model.crossing_s(slowest)), 0.02, 0.5))
+
+
+def _grid_starts(model: CrossingModel, t: np.ndarray, measured: np.ndarray, entry_range: tuple[float, float],
+                 speeds: np.ndarray, masses: np.ndarray, ratio: float, settings: FitSettings
+                 ) -> list[tuple[float, tuple[float, float, float]]]:
+    """(misfit, (t_enter, speed, mass scale)) of the best few minima of the grid ``speeds`` × ``masses``
+    (each mass one batch; per speed and lag the best amplitude within ``ratio`` of the mass, inside the mass
+    range), each scanned again on a fine speed grid between its grid neighbours; lowest first."""
     fs = model.rate_hz
     n = t.size
-    speeds = settings.speeds(model.length_m, float(np.min(model.built.bridge.frequencies_hz)))
     mass_lo, mass_hi = settings.mass_range
-    scale0 = float(np.clip(1.0, mass_lo, mass_hi))
     lag_lo = max(0, int(math.floor((entry_range[0] - t[0]) * fs)))
     lag_hi = min(n - 2, int(math.ceil((entry_range[1] - t[0]) * fs)))
     if lag_hi < lag_lo:
@@ -349,40 +391,50 @@ def fit_crossing(model: CrossingModel, t: np.ndarray, measured: np.ndarray, entr
                                    f'data window {t[0]:.3f}–{t[-1]:.3f} s')
     lags = np.arange(lag_lo, lag_hi + 1)
     t_rel0 = np.arange(n) / fs
-    # the response is nearly proportional to the vehicle's mass: per speed and lag the best amplitude
-    # a = (m ⋆ τ)/‖τ‖² (within the mass range) stands in for a mass grid
 
-    def scan(grid_speeds: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(misfit, entry time s, mass scale) at the best lag of each speed."""
+    def scan(grid_speeds: np.ndarray, grid_masses: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(misfit, entry time s, mass scale) at the best mass and lag of each speed."""
         sse_best = np.full(grid_speeds.size, math.inf)
         t_best = np.zeros(grid_speeds.size)
-        s_best = np.full(grid_speeds.size, scale0)
-        for b, sigs in enumerate(model.grid_signals(grid_speeds, scale0)):
-            sse, amp = lag_misfits(measured, model.predicted(sigs, t_rel0), lags,
-                                   (mass_lo / scale0, mass_hi / scale0))
-            k = int(np.argmin(sse))
-            sse_best[b], t_best[b], s_best[b] = sse[k], t[0] + lags[k] / fs, scale0 * amp[k]
+        s_best = np.ones(grid_speeds.size)
+        for mass in grid_masses:
+            amplitude = (max(mass_lo, mass / ratio) / mass, min(mass_hi, mass * ratio) / mass)
+            for b, sigs in enumerate(model.grid_signals(grid_speeds, mass)):
+                sse, amp = lag_misfits(measured, model.predicted(sigs, t_rel0), lags, amplitude)
+                k = int(np.argmin(sse))
+                if sse[k] < sse_best[b]:
+                    sse_best[b], t_best[b], s_best[b] = sse[k], t[0] + lags[k] / fs, mass * amp[k]
         return sse_best, t_best, s_best
 
-    grid, grid_t, grid_s = scan(speeds)
-    fine_starts = []
+    grid, _, grid_s = scan(speeds, masses)
+    starts = []
     for b in _grid_minima(grid, settings.starts):
+        mass = masses[int(np.argmin(np.abs(np.log(masses / grid_s[b]))))]
         fine = settings.fine_speeds(float(speeds[max(b - 1, 0)]), float(speeds[min(b + 1, speeds.size - 1)]),
                                     model.length_m, fs)
-        sse, t_fine, s_fine = scan(fine)
+        sse, t_fine, s_fine = scan(fine, np.array([mass]))
         k = int(np.argmin(sse))
-        fine_starts.append((float(t_fine[k]), float(fine[k]), float(s_fine[k])))
-    lo_abs = np.array([entry_range[0] - 1.0 / fs, 0.8 * settings.speed_range[0], 0.8 * settings.mass_range[0]])
-    hi_abs = np.array([entry_range[1] + 1.0 / fs, 1.25 * settings.speed_range[1], 1.25 * settings.mass_range[1]])
+        starts.append((float(sse[k]), (float(t_fine[k]), float(fine[k]), float(s_fine[k]))))
+    return sorted(starts)
+
+
+def _fit_band(model: CrossingModel, t: np.ndarray, measured: np.ndarray, entry_range: tuple[float, float],
+              speeds: np.ndarray, masses: np.ndarray, ratio: float, settings: FitSettings,
+              speed_bounds: tuple[float, float]) -> CrossingFit:
+    """The grid's starts (:func:`_grid_starts`), each refined (speed within ``speed_bounds``), the lowest
+    misfit kept, with its uncertainty and metrics."""
+    fs = model.rate_hz
+    mass_lo, mass_hi = settings.mass_range
+    lo_abs = np.array([entry_range[0] - 1.0 / fs, speed_bounds[0], 0.8 * mass_lo])
+    hi_abs = np.array([entry_range[1] + 1.0 / fs, speed_bounds[1], 1.25 * mass_hi])
     sol = None
-    for start in fine_starts:
+    for _, start in _grid_starts(model, t, measured, entry_range, speeds, masses, ratio, settings):
         candidate = _refine(model, t, measured, start, lo_abs, hi_abs)
         if sol is None or candidate[0].cost < sol[0].cost:
             sol = candidate
     assert sol is not None
     sol, (t_grid, v_grid, s_grid) = sol
-    u = sol.x
-    t_enter, speed, scale = _unscaled(u, (t_grid, v_grid, s_grid), fs)
+    t_enter, speed, scale = _unscaled(sol.x, (t_grid, v_grid, s_grid), fs)
     res = sol.fun.reshape(measured.shape)
     try:
         sig_u = np.sqrt(np.clip(np.diag(_sandwich_covariance(sol.jac, res)), 0.0, None))
@@ -400,3 +452,39 @@ def fit_crossing(model: CrossingModel, t: np.ndarray, measured: np.ndarray, entr
                        sigma_mass_scale=float(sig_u[2] * s_grid), correlation=correlation, nrmse=nrmse,
                        cost=float(sol.cost), evaluations=int(sol.nfev), success=bool(sol.success),
                        message=str(sol.message), t=t, measured=measured, fitted=fitted)
+
+
+def fit_crossing(model: CrossingModel, t: np.ndarray, measured: np.ndarray, entry_range: tuple[float, float],
+                 settings: FitSettings) -> CrossingFit:
+    """Fit (t_enter, speed, mass scale) to ``measured`` (n_sensors, n; filtered, rest level removed) on the
+    uniform window times ``t`` (s, at the model's rate) with the entry in ``entry_range`` (s)."""
+    settings.validate()
+    fs = model.rate_hz
+    f1 = float(np.min(model.built.bridge.frequencies_hz))
+    speeds = settings.speeds(model.length_m, f1)
+    lo, hi = settings.speed_range
+    full_bounds = (0.8 * lo, 1.25 * hi)
+    scale0 = np.array([float(np.clip(1.0, *settings.mass_range))])
+    f_low = None if settings.low_band is None else settings.low_band * f1
+    if f_low is None or f_low >= 0.45 * fs or (settings.band_hz is not None and f_low >= settings.band_hz):
+        # one band: the speed grid at the scenario's mass, the amplitude standing in for the mass
+        return _fit_band(model, t, measured, entry_range, speeds, scale0, math.inf, settings, full_bounds)
+    # continuation over band: the low band (quasi-static + fundamental) first, over the whole speed range,
+    # on the grid only (its best fine-scan point) ...
+    sos_low = signal.butter(4, f_low, fs=fs, output='sos')
+    measured_low = np.vstack([signal.sosfilt(sos_low, row) for row in measured])
+    [(_, (t_low, v_low, _)), *_] = _grid_starts(model.banded(sos_low), t, measured_low, entry_range, speeds,
+                                                scale0, math.inf, replace(settings, band_hz=f_low))
+    # ... then the full band in its bracket, over a mass grid (the vehicle's own frequencies move with its mass)
+    rel = settings.bracket
+    v_lo, v_hi = max(full_bounds[0], v_low * (1 - rel)), min(full_bounds[1], v_low * (1 + rel))
+    half = max(0.5 * model.crossing_s(v_low) * rel, 2.0 / fs)
+    entry = (max(entry_range[0], t_low - half), min(entry_range[1], t_low + half))
+    if entry[1] < entry[0]:
+        entry = entry_range
+    bracket = replace(settings, speed_range=(v_lo, v_hi), n_speeds=None)
+    masses, ratio = mass_grid(settings.mass_range, _mass_step(model, settings, v_lo))
+    fit = _fit_band(model, t, measured, entry, bracket.speeds(model.length_m, f1), masses, ratio, settings,
+                    (v_lo, v_hi))
+    fit.low_band = (t_low, v_low)
+    return fit
