@@ -1,9 +1,11 @@
 """Warm the numba cache at install time, so that no user's first crossing compiles.
 
-Every kernel of the project is ``@njit(cache=True)``: compiled once per signature and stored beside the
-source (or in ``NUMBA_CACHE_DIR``), then loaded in a fraction of a second by later processes. This
-module runs each kind of work the commands and nodes do, on small cases, so that every kernel is
-compiled for the argument types those paths pass:
+Every kernel of the project is compiled by numba with ``cache=True`` (``vbi_twin.model.jit.kernel``, or
+``@njit(cache=True)``): compiled once per signature and stored beside the source (or in
+``NUMBA_CACHE_DIR``), then loaded in a fraction of a second by later processes. (A small run does not
+use numba at all: ``vbi_twin.model.jit`` interprets its kernels.) This module runs each kind of work the
+commands and nodes do, on small cases, with every kernel compiled (``VBI_TWIN_KERNELS=compiled``, also
+for its child process), so that every kernel is compiled for the argument types those paths pass:
 
 - a crossing of every shipped scenario (``vbi-twin simulate``, ``demo``, the node's model build);
 - a two-row sweep batch (``vbi-twin sweep``: ``simulate_batch`` and the sweep's DAF);
@@ -11,7 +13,8 @@ compiled for the argument types those paths pass:
 - the ROS twin in one process over the half-vehicle crossing (the nodes' block exchange and message
   codecs), in a child process on a ROS domain of its own; skipped when rclpy is not installed;
 
-and then counts the project's kernels and how many signatures were compiled now rather than loaded
+after byte-compiling the package (so that no process compiles its sources, even where it may not write
+byte-code), and then counts the project's kernels and how many signatures were compiled now rather than loaded
 from the cache (0 on a second run: the cache is warm). ``make install`` runs it after ``pip install`` (``make demo`` and
 ``make test`` depend on it). Run by hand:
 
@@ -26,6 +29,7 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -35,6 +39,7 @@ from pathlib import Path
 from typing import Any
 
 from vbi_twin.cli import CONFIG_DIR  # the shipped scenarios (source tree or installed share/)
+from vbi_twin.model import jit
 
 HALF_VEHICLE = 'lin_trethewey_1990_undamped.yaml'
 LAB_BEAM = 'lab_beam.yaml'
@@ -105,9 +110,20 @@ def twin_one_process() -> None:
         raise RuntimeError(f'vbi-twin twin exited {proc.returncode}: {lines[-1] if lines else ""}')
 
 
+def byte_code() -> None:
+    """Byte-compile the package (``compileall``): a process that may not write byte-code itself
+    (``PYTHONDONTWRITEBYTECODE``, a read-only install) would otherwise compile every module it imports."""
+    import compileall
+
+    import vbi_twin
+    if not compileall.compile_dir(str(Path(vbi_twin.__file__).parent), quiet=1):
+        raise RuntimeError('some modules could not be byte-compiled (read-only install?)')
+
+
 def workloads() -> dict[str, Callable[[], None]]:
     """Name -> workload, in the order they run."""
-    jobs: dict[str, Callable[[], None]] = {f'crossing {p.name}': (lambda p=p: crossing(p)) for p in shipped_scenarios()}
+    jobs: dict[str, Callable[[], None]] = {'byte-code': byte_code}
+    jobs.update({f'crossing {p.name}': (lambda p=p: crossing(p)) for p in shipped_scenarios()})
     jobs['sweep batch'] = sweep_batch
     jobs['lock-step exchange'] = lockstep_exchange
     jobs['ROS twin, one process'] = twin_one_process
@@ -115,10 +131,10 @@ def workloads() -> dict[str, Callable[[], None]]:
 
 
 def project_kernels() -> dict[str, Any]:
-    """Every numba dispatcher defined in a loaded ``vbi_twin`` module, by qualified name."""
+    """The numba dispatcher of every kernel defined in a loaded ``vbi_twin`` module, by qualified name."""
     from numba.core.dispatcher import Dispatcher
 
-    kernels: dict[str, Any] = {}
+    kernels: dict[str, Any] = {name: k.dispatcher for name, k in jit.kernels().items()}
     for name, module in list(sys.modules.items()):
         if not name.startswith('vbi_twin.') or module is None:
             continue
@@ -130,6 +146,7 @@ def project_kernels() -> dict[str, Any]:
 
 def warm_up() -> dict[str, Any]:
     """Run the workloads; returns timings and, per kernel, its signatures and how they were obtained."""
+    os.environ[jit.ENV] = 'compiled'         # every run compiled, here and in the twin's child process
     timings: dict[str, float] = {}
     problems: dict[str, str] = {}
     for name, job in workloads().items():

@@ -12,7 +12,9 @@ state they produce, until the vehicle sends final loads. All numerics are in ``v
 
 from __future__ import annotations
 
+import math
 import time
+from collections import deque
 from collections.abc import Sequence
 
 import numpy as np
@@ -31,6 +33,7 @@ from vbi_twin.scenario import BuiltScenario
 from . import topics
 from .conversions import (
     BlockWire,
+    CloudEncoder,
     JointStateCodec,
     JointStateTemplate,
     OtherSessionError,
@@ -38,13 +41,12 @@ from .conversions import (
     RejectedMessageError,
     StepClock,
     cloud_fields,
-    cloud_msg,
     ns_from_time,
     read_cloud,
     read_joint_state,
     virtual_imu,
 )
-from .node_support import Phase, TwinNodeMixin, exit_now, missing_peers, run_node_main, wall_timer
+from .node_support import Phase, TwinNodeMixin, exit_now, missing_peers, raw_sender, run_node_main, wall_timer
 from .params import BRIDGE, declare
 from .state_batch import StateBatchLayout
 from .twin_model import block_steps, load_built
@@ -54,6 +56,17 @@ FIELD_COLUMNS = ('x', 'y', 'z', 'vz', 'az')
 ACK_TIMEOUT_S = 1.0           # wall time to wait for subscribers to acknowledge the last step
 CLOCK_STOPPED_S = 1.0         # wall s without /clock progress after which a live run stops waiting for it
 FREE_RUN_CHUNK = 200          # free-vibration steps per timer callback (keeps the executor responsive)
+LATENCY_WINDOW = 4096         # live: blocks whose latency the median and 99th percentile are taken over
+
+
+def due_rows(first: int, n: int, decimation: int, last: int) -> list[int]:
+    """Rows j (0 … n − 1) of a block from step ``first`` whose step is a multiple of ``decimation`` or at
+    least ``last`` (the last output step is always published)."""
+    rows = list(range(-first % decimation, n, decimation))
+    tail = max(last - first, 0)
+    if tail < n:
+        rows = sorted(set(rows).union(range(tail, n)))
+    return rows
 
 
 class BridgeNode(TwinNodeMixin, Node):
@@ -88,14 +101,18 @@ class BridgeNode(TwinNodeMixin, Node):
         self.sensor_names = list(b.sensors)
         sxy = np.array([b.sensors[s] for s in self.sensor_names], float).reshape(-1, 2)
         self.sensor_phi = b.bridge.shapes.values(sxy[:, 0], sxy[:, 1]) if len(sxy) else np.zeros((0, 0))
-        self.field_fields = cloud_fields(FIELD_COLUMNS)
+        self.raw_field = CloudEncoder(topics.DECK_FRAME, cloud_fields(FIELD_COLUMNS))
         self.batch_layout = StateBatchLayout(b.bridge.n_modes, self.wheels)
-        self.batch_fields = cloud_fields(self.batch_layout.columns)
+        # frame_id: the session, as on the lock-step (the monitor takes only its own twin's batches)
+        self.raw_batch = CloudEncoder(self.session or topics.DECK_FRAME, cloud_fields(self.batch_layout.columns))
         self.batch = np.zeros((int(v['batch_steps']), self.batch_layout.width))
         self.batch_rows = 0
+        self._two_zeta_omega, self._omega2 = 2 * b.bridge.zeta * b.bridge.omega, b.bridge.omega**2
+        self.decimation = {k: int(v[f'{k}_decimation']) for k in ('clock', 'state', 'field', 'imu')}
 
         # live: ROS time, events
         self.live = bool(v['realtime'])
+        self.publish_clock = bool(v['publish_clock']) and not self.live    # live: ROS time is another's
         self.out_clock = StepClock(b.dt)               # output stamps: epoch (ROS time of step 0) + k·dt
         self.triggered = self.live and bool(v['trigger'])
         self.crossing_last_step = self.last_step       # the vehicle's last step; outputs run on to last_step
@@ -126,6 +143,7 @@ class BridgeNode(TwinNodeMixin, Node):
         self.prediction: BlockPrediction | None = None
         self.blocks_done = 0
         self.latency_max_s = 0.0                       # live: wall delay of a block's first step behind its instant
+        self.latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)    # the last blocks' delays, s
         self.last_request_wall = 0.0
         self.pace_origin_wall: float | None = None     # wall time of step 0 (live pacing origin)
         self.free_steps = 0
@@ -149,6 +167,10 @@ class BridgeNode(TwinNodeMixin, Node):
         self.raw_clock = PatchedMessage(Clock(), stamp_path='clock')
         self.raw_imu = [virtual_imu(f'imu_{s}', b.gravity) for s in self.sensor_names]
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS)
+        self.send_prediction, self.send_clock, self.send_contact, self.send_modal, self.send_field, self.send_batch = (
+            raw_sender(pub) for pub in (self.pub_prediction, self.pub_clock, self.pub_contact, self.pub_modal,
+                                        self.pub_field, self.pub_batch))
+        self.send_imu = [raw_sender(pub) for pub in self.pub_imu]
         self.create_subscription(PointCloud2, topics.WHEEL_POSITIONS, self._on_positions, q)
         self.create_subscription(JointState, topics.WHEEL_LOADS, self._on_loads, q, raw=True)
         self.create_subscription(JointState, topics.TRIAL_LOADS, self._on_trial_loads, q)
@@ -156,9 +178,9 @@ class BridgeNode(TwinNodeMixin, Node):
             self.create_subscription(Header, topics.TRIGGER, self._on_trigger, q)
         wall_timer(self, 0.05, self._watchdog)
         wall_timer(self, float(v['diagnostics_period']), self._publish_diagnostics)
-        self.pacing_timer = None
-        if v['realtime']:
-            self.pacing_timer = wall_timer(self, float(v['realtime_tick']), self._pump)
+        # live: a one-shot timer on ROS time, armed for the instant the next block is due (``_arm_pacing``);
+        # on /clock (use_sim_time) it fires when /clock reaches it, and the watchdog pumps a stopped /clock
+        self.pacing_timer = self.create_timer(1.0, self._on_pacing, autostart=False) if self.live else None
         self.free_timer = None
         self.free_until = self.last_step
         self.get_logger().info(
@@ -263,17 +285,33 @@ class BridgeNode(TwinNodeMixin, Node):
     def _ros_now_ns(self) -> int:
         return int(self.get_clock().now().nanoseconds)
 
+    def _due_ns(self, step: int) -> int:
+        """Live: the ROS time (ns) at which step ``step`` is due, its instant epoch + k·dt scaled by
+        ``realtime_factor``."""
+        return self.out_clock.epoch_ns + math.ceil(self.clock.ns(step) / float(self.values['realtime_factor']))
+
     def _due(self, step: int) -> bool:
-        """Live pacing on ROS time: may step ``step`` (its instant epoch + k·dt) be computed now?"""
+        """Live pacing on ROS time: may step ``step`` be computed now?"""
         if not self.live:
             return True
         now = self._ros_now_ns()
         if now != self.clock_seen[0]:
             self.clock_seen = (now, time.monotonic())
         elif time.monotonic() - self.clock_seen[1] > CLOCK_STOPPED_S and self.get_parameter('use_sim_time').value:
-            return True                             # /clock stopped (the replayed bag is over): run on
-        factor = float(self.values['realtime_factor'])
-        return (now - self.out_clock.epoch_ns) * factor >= self.clock.ns(step)
+            self.paced_block = False                # /clock stopped (the replayed bag is over): run on, unpaced
+            return True
+        return now >= self._due_ns(step)
+
+    def _arm_pacing(self, step: int) -> None:
+        """Live: fire the pacing timer once, when step ``step`` is due (no polling: a block is released at
+        its instant, up to the executor's wake-up)."""
+        timer = self.pacing_timer
+        timer.timer_period_ns = max(self._due_ns(step) - self._ros_now_ns(), 1)
+        timer.reset()
+
+    def _on_pacing(self) -> None:
+        self.pacing_timer.cancel()                  # one shot: _pump arms it again for the next block
+        self._pump()
 
     # ------------------------------------------------------------------ crossings and events
     def _on_peers(self) -> None:
@@ -398,6 +436,7 @@ class BridgeNode(TwinNodeMixin, Node):
                 return
             if not self._due(first + n - 1):
                 self.paced_block = True
+                self._arm_pacing(first + n - 1)
                 return
             pts = self._take_positions(first, n)
             self.prediction = self.blocks.predict(pts[:, :, 0], pts[:, :, 1], pts[:, :, 2])
@@ -405,7 +444,7 @@ class BridgeNode(TwinNodeMixin, Node):
             self.last_request_wall = time.monotonic()
             if not self.iterate:
                 self.sent_prediction = self.wire.encode_prediction(self.clock.ns(first), self.prediction)
-                self.pub_prediction.publish(self.sent_prediction)
+                self.send_prediction(self.sent_prediction)
             else:
                 # iterate exchange: open the step with the deck state under the previous step's loads
                 q = self.contact_q
@@ -418,64 +457,69 @@ class BridgeNode(TwinNodeMixin, Node):
         """Live: how late (s) a paced block's first step is committed behind its instant (ROS time); blocks
         computed while catching up after a late trigger are not paced and not counted."""
         if self.live and self.paced_block:
-            late = (self._ros_now_ns() - self.out_clock.ns(first)) * 1e-9
+            late = (self._ros_now_ns() - self._due_ns(first)) * 1e-9
             self.latency_max_s = max(self.latency_max_s, late)
+            self.latencies.append(late)
         self.paced_block = False
+
+    def latency_stats(self) -> dict[str, float]:
+        """Live: the delay (s) of a paced block's first step behind its instant, largest since the start and
+        median and 99th percentile over the last ``LATENCY_WINDOW`` blocks (NaN before the first)."""
+        lat = np.asarray(self.latencies, float)
+        median, p99 = np.percentile(lat, (50, 99)) if lat.size else (math.nan, math.nan)
+        return {'latency_max_s': self.latency_max_s, 'latency_median_s': float(median), 'latency_p99_s': float(p99)}
 
     def _publish_outputs(self, first: int, xi: np.ndarray, xid: np.ndarray, p: np.ndarray, contact_x: np.ndarray,
                          contact_w: np.ndarray, contact_wd: np.ndarray, contact_q: np.ndarray,
                          vehicle_loads: bool = True) -> None:
         """Everything the bridge publishes for committed steps first … first + n − 1 (arrays (n, ·)),
-        each stamped step·dt."""
+        each stamped step·dt. The values of the decimated outputs are computed for all their steps at once
+        and written into messages serialised once (``PatchedMessage``, ``JointStateCodec``, ``CloudEncoder``)."""
         n = xi.shape[0]
-        b = self.built.bridge
-        xidd = p - 2 * b.zeta * b.omega * xid - b.omega**2 * xi
+        xidd = p - self._two_zeta_omega * xid - self._omega2 * xi
         self.contact_x, self.contact_w, self.contact_wd, self.contact_q = (
             contact_x[-1], contact_w[-1], contact_wd[-1], contact_q[-1])
-        rows = np.empty((n, self.batch_layout.width))
-        self.batch_layout.fill(rows, np.arange(first, first + n), vehicle_loads, xi, xid, xidd, contact_x, contact_q)
         done = 0
         while done < n:
             take = min(n - done, self.batch.shape[0] - self.batch_rows)
-            self.batch[self.batch_rows:self.batch_rows + take] = rows[done:done + take]
+            r, k = slice(self.batch_rows, self.batch_rows + take), slice(done, done + take)
+            self.batch_layout.fill(self.batch[r], np.arange(first + done, first + done + take), vehicle_loads, xi[k],
+                                   xid[k], xidd[k], contact_x[k], contact_q[k])
             self.batch_rows += take
             done += take
             if self.batch_rows == self.batch.shape[0] or first + done - 1 >= self.output_last:
                 self._flush_batch()
-        v = self.values
-        steps = np.arange(first, first + n)
-        last = steps >= self.output_last
-
-        def due(decimation: str) -> np.ndarray:
-            return np.flatnonzero((steps % int(v[decimation]) == 0) | last)
-
-        if v['publish_clock'] and not self.live:
-            for j in due('clock_decimation'):
-                self.pub_clock.publish(self.raw_clock.encode(self.clock.ns(int(steps[j]))))
-        for j in due('state_decimation'):
-            ns = self.out_clock.ns(int(steps[j]))
-            self.pub_contact.publish(self.raw_contact.encode(ns, contact_w[j], contact_wd[j], contact_q[j]))
-            self.pub_modal.publish(self.raw_modal.encode(ns, xi[j], xid[j], xidd[j]))
-        for j in due('field_decimation'):
-            data = np.column_stack([self.field_xy, self.field_phi @ xi[j], self.field_phi @ xid[j],
-                                    self.field_phi @ xidd[j]])
-            self.pub_field.publish(cloud_msg(self.out_clock.stamp(int(steps[j])), topics.DECK_FRAME, self.field_fields,
-                                             data))
-        if self.sensor_names:
-            for j in due('imu_decimation'):
-                ns = self.out_clock.ns(int(steps[j]))
-                acc = self.sensor_phi @ xidd[j] + self.built.gravity
-                for pub, raw, a in zip(self.pub_imu, self.raw_imu, acc, strict=True):
-                    pub.publish(raw.encode(ns, a))
+        dec, last, ns_of = self.decimation, self.output_last, self.out_clock.ns
+        if self.publish_clock:
+            for j in due_rows(first, n, dec['clock'], last):
+                self.send_clock(self.raw_clock.encode(self.clock.ns(first + j)))
+        for j in due_rows(first, n, dec['state'], last):
+            ns = ns_of(first + j)
+            self.send_contact(self.raw_contact.encode(ns, contact_w[j], contact_wd[j], contact_q[j]))
+            self.send_modal(self.raw_modal.encode(ns, xi[j], xid[j], xidd[j]))
+        rows = due_rows(first, n, dec['field'], last)
+        if rows:
+            field = np.empty((len(rows),) + self.field_xy.shape[:1] + (len(FIELD_COLUMNS),))
+            field[:, :, :2] = self.field_xy                     # (k, n_nodes, 5): x, y, then w, w', w''
+            field[:, :, 2] = xi[rows] @ self.field_phi.T
+            field[:, :, 3] = xid[rows] @ self.field_phi.T
+            field[:, :, 4] = xidd[rows] @ self.field_phi.T
+            for i, j in enumerate(rows):
+                self.send_field(self.raw_field.encode(ns_of(first + j), field[i]))
+        rows = due_rows(first, n, dec['imu'], last) if self.sensor_names else []
+        if rows:
+            acc = (xidd[rows] @ self.sensor_phi.T + self.built.gravity).tolist()
+            for j, values in zip(rows, acc, strict=True):
+                ns = ns_of(first + j)
+                for send, raw, a in zip(self.send_imu, self.raw_imu, values, strict=True):
+                    send(raw.encode(ns, a))
 
     def _flush_batch(self) -> None:
         """Publish the buffered rows (one per step) on bridge/state_batch, stamped with the first step."""
         if self.batch_rows == 0:
             return
         rows = self.batch[:self.batch_rows]
-        # frame_id: the session, as on the lock-step (the monitor takes only its own twin's batches)
-        self.pub_batch.publish(cloud_msg(self.out_clock.stamp(int(rows[0, 0])), self.session or topics.DECK_FRAME,
-                                         self.batch_fields, rows))
+        self.send_batch(self.raw_batch.encode(self.out_clock.ns(int(rows[0, 0])), rows))
         self.batch_rows = 0
 
     def _complete(self) -> None:
@@ -505,6 +549,8 @@ class BridgeNode(TwinNodeMixin, Node):
         if self.start_on_clock and self._ros_now_ns() > 0:
             self.start_on_clock = False
             self._on_peers()
+        if self.live and self.phase == Phase.RUNNING and self.paced_block and self.prediction is None:
+            self._pump()                        # a block held for its instant: the fallback if /clock stopped
         if self.phase == Phase.RUNNING and self.prediction is not None and self.sent_prediction is not None \
                 and not self.iterate and now - max(self.last_request_wall, self.last_resend_wall) > topics.RESEND_S:
             self.pub_prediction.publish(self.sent_prediction)
@@ -550,8 +596,8 @@ class BridgeNode(TwinNodeMixin, Node):
                   'free_vibration_steps': self.free_steps, 'trial_replies': self.trial_replies,
                   'session': self.session, 'block_steps': self.block_steps, 'blocks': self.blocks_done,
                   'resent': self.resent, 'duplicates_ignored': self.duplicates}
-        if self.pacing_timer is not None:
-            values['latency_max_s'] = f'{self.latency_max_s:.6f}'
+        if self.live:
+            values.update({k: f'{v:.6f}' for k, v in self.latency_stats().items()})
         self.publish_node_status(step, values)
 
 
