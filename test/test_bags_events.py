@@ -5,6 +5,7 @@ twin, against the truth the records were made with (real rosbag2 files, mcap and
 from __future__ import annotations
 
 import json
+import math
 import time
 from pathlib import Path
 
@@ -456,3 +457,17 @@ def test_uncertainties_are_consistent_with_the_errors_over_seeds(tmp_path, built
     rms = np.sqrt(np.mean(np.square(z), axis=0))
     lo, hi = np.sqrt(stats.chi2.ppf([0.005, 0.995], 8) / 8)
     assert np.all((lo < rms) & (rms < hi)), (rms, lo, hi)
+
+
+def test_fit_settings_bridge_nuisance_fields_reject_bad_values():
+    """The bridge nuisance of the crossing fit: κ over ``frequency_range`` (0.5 ≤ low ≤ 1 ≤ high ≤ 2, or None:
+    κ = 1) and δ up to ``max_added_damping`` (in [0, 0.5]); a bad value is a FieldError naming the field."""
+    from vbi_twin.bags.identify import FitSettings
+    FitSettings(speed_range=(0.25, 1.0)).validate()
+    FitSettings(speed_range=(0.25, 1.0), frequency_range=None, max_added_damping=0.0).validate()
+    for bad in ((0.4, 1.1), (1.05, 1.1), (0.9, 0.95), (0.9, 2.5), (math.nan, 1.1), (0.9, math.inf)):
+        with pytest.raises(FieldError, match='^frequency_range: '):
+            FitSettings(speed_range=(0.25, 1.0), frequency_range=bad).validate()
+    for bad in (-0.01, 0.6, math.nan):
+        with pytest.raises(FieldError, match='^max_added_damping: '):
+            FitSettings(speed_range=(0.25, 1.0), max_added_damping=bad).validate()

@@ -204,7 +204,7 @@ def test_speed_auto_takes_the_crossing_from_the_events_fit(tmp_path):
     """No vehicle/position and no speed given (``--speed auto``): the entry time and speed come from the
     events fit of the bag, which on the estimator's own model recovers the truth (entry at 1 s, 0.5 m/s),
     and the estimate is then that of the given crossing: the same deflection history to 1 % of its peak (the
-    events fit's mass scale, here within 1 % of 1, is the prior of the load scale, whose σ is about 0.3)."""
+    events fit's mass scale, here within 1 % of 1, is the twin vehicle's; the bridge nuisance is nil)."""
     _truth_bag(tmp_path / 'matched', (), seed=7)
     est = estimate_bag(tmp_path / 'matched', SCENARIO,
                        EstimateOptions(overrides=(SENSORS,), speed='auto', sensors=FUSED))
@@ -213,5 +213,39 @@ def test_speed_auto_takes_the_crossing_from_the_events_fit(tmp_path):
     assert abs(crossing['t_enter_s'] - DELAY_S) < 1 / 128 / 8
     assert abs(crossing['speed_m_s'] - 0.5) < 1e-3 * 0.5
     given = estimate_bag(tmp_path / 'matched', SCENARIO, _options())
-    assert abs(crossing['mass_scale_prior'] - 1.0) < 0.01
+    assert abs(crossing['mass_scale'] - 1.0) < 0.01
+    assert abs(crossing['bridge_frequency_scale'] - 1.0) < 1e-4 and abs(crossing['bridge_damping_added']) < 1e-4
     assert _rms_rel(est.points['midspan'].w, given.points['midspan'].w) < 0.01
+
+
+@pytest.mark.timeout(240)
+def test_speed_auto_on_the_perturbed_bag_finds_the_crossing_and_halves_the_errors(perturbed):
+    """The real-world case: no vehicle/position, wall-clock stamps, ambient vibration and a bridge and vehicle
+    that differ from the scenario (the hidden truth of ``perturbed``). The events fit estimates the bridge's
+    frequency scale κ and added damping δ with the crossing (nuisance parameters: without them the undamped
+    twin's ringing leaves a residual 36× the ambient level, docs/bags.md); measured here: entry −0.05
+    samples at 128 Hz, speed −0.012 %, mass scale 1.3006 (truth 1.3), κ 1.0226 (the truth's frequency
+    ratios are 1.018–1.028 over the modes), δ 0.0102 (truth 0.01). The twin's vehicle is simulated at the
+    fitted mass, and the estimate with the found crossing beats both open-loop twins at least twice over:
+    measured, the midspan deflection error 1.1 % of its peak against 9.1 % for the scenario's twin at the
+    true crossing and 3.4 % for the twin of the fitted crossing; the left-out probe's acceleration 0.9 %
+    against 49 % and 34 %."""
+    bag, built, result, given = perturbed
+    est = estimate_bag(bag, SCENARIO, EstimateOptions(overrides=(SENSORS,), speed='auto', sensors=FUSED))
+    crossing = est.to_json()['crossing']
+    assert crossing['source'] == 'events'
+    assert abs(crossing['t_enter_s'] - DELAY_S) < 1 / 128
+    assert abs(crossing['speed_m_s'] - 0.5) < 0.005 * 0.5
+    assert abs(crossing['mass_scale'] - 1.3) < 0.02 * 1.3
+    assert 1.015 < crossing['bridge_frequency_scale'] < 1.03
+    assert abs(crossing['bridge_damping_added'] - 0.01) < 0.002
+    w_true = _truth_deflection(built, result, est.t, built.sensors['midspan'])
+    mid = est.points['midspan']
+    err_w = _rms_rel(mid.w, w_true)
+    assert _rms_rel(given.points['midspan'].twin_w, w_true) / err_w >= 2.0
+    assert _rms_rel(mid.twin_w, w_true) / err_w >= 2.0
+    assert np.mean(np.abs(mid.w - w_true) <= 3 * mid.w_sd) > 0.9
+    a_meas = est.measured['probe']
+    err_a = _rms_rel(est.points['probe'].a, a_meas)
+    assert _rms_rel(given.points['probe'].twin_a, a_meas) / err_a >= 2.0
+    assert _rms_rel(est.points['probe'].twin_a, a_meas) / err_a >= 2.0

@@ -446,7 +446,7 @@ def _events(args: argparse.Namespace) -> int:
         metrics = '  '.join(f'{s}: r = {e.correlation[s]:.4f} nrmse = {e.nrmse[s]:.3f}' for s in report.sensors)
         _log(f'  event {i}: t_enter = {e.t_enter_s:.4f} ± {e.sigma_t_enter_s:.1e} s  speed = {e.speed_m_s:.3f} ± '
              f'{e.sigma_speed_m_s:.1e} m/s  mass = {e.mass_kg:.4g} ± {e.sigma_mass_kg:.2g} kg  DAF = {e.daf:.4f}  '
-             f'{metrics}')
+             f'bridge: frequencies × {e.bridge_frequency_scale:.4f}, damping + {e.bridge_damping_added:.4f}  {metrics}')
     try:
         if args.csv:
             from vbi_twin.atomic import atomic_write_text

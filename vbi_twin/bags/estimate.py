@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -145,12 +145,17 @@ def read_measurements(bag: str | os.PathLike[str], sensor_names: list[str]) -> M
 @dataclass(frozen=True)
 class Crossing:
     """The identified crossing: front contact entering x = 0 at ``t_enter_s`` (s after the first IMU
-    stamp), at ``speed_m_s``; ``mass_scale`` vehicle 0's mass over the scenario's (the load-scale prior)."""
+    stamp), at ``speed_m_s``; ``mass_scale`` vehicle 0's mass over the scenario's (the twin's vehicle 0 is
+    simulated with it: its own frequencies move with its mass, so a load scale alone cannot stand in for it).
+    From the events fit also its bridge nuisance, reported only (the twin keeps the scenario's bridge):
+    ``frequency_scale`` κ (the bridge's frequencies over the scenario's) and ``damping_added`` δ."""
 
     t_enter_s: float
     speed_m_s: float
     mass_scale: float
     source: str
+    frequency_scale: float = 1.0
+    damping_added: float = 0.0
 
 
 def _position_crossing(bag: str | os.PathLike[str], topic: str, t0_ns: int, front_x: float,
@@ -181,7 +186,9 @@ def _events_crossing(bag: str | os.PathLike[str], built: Any, sensors: tuple[str
     if not events:
         raise FieldError('bag', 'no vehicle event found in the IMU record: give --speed and --entry-time')
     ev = events[0]
-    return Crossing(float(ev.t_enter_s), float(ev.speed_m_s), float(ev.mass_scale), 'events')
+    kappa, delta = (1.0, 0.0) if ev.fit is None else (ev.fit.frequency_scale, ev.fit.damping_added)
+    return Crossing(float(ev.t_enter_s), float(ev.speed_m_s), float(ev.mass_scale), 'events', float(kappa),
+                    float(delta))
 
 
 def identify_crossing(bag: str | os.PathLike[str], built: Any, t0_ns: int, opts: EstimateOptions) -> Crossing:
@@ -190,7 +197,7 @@ def identify_crossing(bag: str | os.PathLike[str], built: Any, t0_ns: int, opts:
     if opts.speed == 'auto':
         found = _events_crossing(bag, built, opts.sensors)
         if opts.entry_time_s is not None:
-            found = Crossing(opts.entry_time_s, found.speed_m_s, found.mass_scale, 'events (entry time given)')
+            found = replace(found, t_enter_s=opts.entry_time_s, source='events (entry time given)')
         return found
     if speed is not None and opts.entry_time_s is not None:
         return Crossing(opts.entry_time_s, speed, 1.0, 'given')
@@ -203,8 +210,8 @@ def identify_crossing(bag: str | os.PathLike[str], built: Any, t0_ns: int, opts:
                 found = Crossing(opts.entry_time_s, found.speed_m_s, 1.0, 'vehicle/position (entry time given)')
             return found
     found = _events_crossing(bag, built, opts.sensors)
-    return Crossing(found.t_enter_s if opts.entry_time_s is None else opts.entry_time_s,
-                    found.speed_m_s if speed is None else speed, found.mass_scale, found.source)
+    return replace(found, t_enter_s=found.t_enter_s if opts.entry_time_s is None else opts.entry_time_s,
+                   speed_m_s=found.speed_m_s if speed is None else speed)
 
 
 # ----------------------------------------------------------------------------------------------- twin
@@ -223,7 +230,8 @@ class TwinInput:
 def twin_input(scenario: str | os.PathLike[str], crossing: Crossing, dt: float, overrides: tuple[str, ...] = ()
                ) -> TwinInput:
     """Simulate the scenario's crossing at the identified speed on a step dividing the IMU period ``dt``,
-    with every vehicle's entry shifted so that twin time 0 is a filter step."""
+    with every vehicle's entry shifted so that twin time 0 is a filter step, and vehicle 0's masses and
+    inertias × the crossing's ``mass_scale`` (:func:`vbi_twin.bags.synth.scaled_vehicle`)."""
     from .twin import load_built
     base = load_built(scenario, crossing.speed_m_s, overrides)
     path0 = base.traffic.paths[0]
@@ -237,6 +245,11 @@ def twin_input(scenario: str | os.PathLike[str], crossing: Crossing, dt: float, 
              f'simulation.duration={base.duration + shift!r}']
     extra += [f'vehicles.{i}.entry_time={p.t_start + shift!r}' for i, p in enumerate(base.traffic.paths)]
     built = load_built(scenario, crossing.speed_m_s, extra)
+    if crossing.mass_scale != 1.0:
+        from .synth import scaled_vehicle
+        vehicles = built.traffic.vehicles
+        built.traffic = replace(built.traffic, vehicles=(scaled_vehicle(vehicles[0], crossing.mass_scale),
+                                                         *vehicles[1:]))
     from vbi_twin.scenario import run
     return TwinInput(built, run(built).result, substeps, k0, float(dt))
 
@@ -252,8 +265,9 @@ class FilterSetup:
     points: dict[str, tuple[float, float]]
 
 
-def filter_setup(twin: TwinInput, fused: list[str], opts: EstimateOptions, mass_scale: float = 1.0) -> FilterSetup:
-    """The filter model of the twin's bridge at the IMU rate (sensors ``fused``) and the twin's load."""
+def filter_setup(twin: TwinInput, fused: list[str], opts: EstimateOptions) -> FilterSetup:
+    """The filter model of the twin's bridge at the IMU rate (sensors ``fused``) and the twin's load (each
+    vehicle's load scale, over the twin's vehicle, with prior 1)."""
     built, result = twin.built, twin.result
     points = {name: built.sensors[name] for name in built.sensors}
     points[DAF_POINT] = built.daf_point
@@ -261,7 +275,7 @@ def filter_setup(twin: TwinInput, fused: list[str], opts: EstimateOptions, mass_
     contacts = [v.n_contacts for v in built.traffic.vehicles]
     peak_load = np.max(np.abs(kalman.vehicle_modal_loads(result, contacts).sum(axis=1)), axis=0)
     model = kalman.ModalFilterModel.build(built.bridge, twin.dt, {s: built.sensors[s] for s in fused}, points,
-                                          peak_load, nv, opts.noise, [mass_scale] * nv, opts.dynamic_band)
+                                          peak_load, nv, opts.noise, [1.0] * nv, opts.dynamic_band)
     xy = np.array(list(points.values()), float)
     phi_all = built.bridge.shapes.values(xy[:, 0], xy[:, 1])
     load = kalman.twin_load_input(model, result, contacts, twin.substeps, twin.k0, phi_all,
@@ -314,7 +328,9 @@ class EstimateResult:
         return {'bag': self.bag, 'scenario': self.scenario, 'synthetic': self.synthetic,
                 'rate_hz': self.rate_hz, 'n_samples': int(self.t.size),
                 'crossing': {'t_enter_s': self.crossing.t_enter_s, 'speed_m_s': self.crossing.speed_m_s,
-                             'mass_scale_prior': self.crossing.mass_scale, 'source': self.crossing.source},
+                             'mass_scale': self.crossing.mass_scale, 'source': self.crossing.source,
+                             'bridge_frequency_scale': self.crossing.frequency_scale,
+                             'bridge_damping_added': self.crossing.damping_added},
                 'speed_m_s': self.crossing.speed_m_s,
                 'fused': self.fused, 'load_scale': self.load_scale, 'points': self.peaks, 'nis': self.nis,
                 'mismatch': any(v['verdict'] == 'mismatch' for v in self.nis.values()),
@@ -394,7 +410,7 @@ def estimate_bag(bag: str | os.PathLike[str], scenario: str | os.PathLike[str],
     acc = meas.z * _sensor_signs(meas, warnings) - float(built.gravity)
     noise = _noise_std(meas, acc, crossing.t_enter_s, opts, warnings)
 
-    setup = filter_setup(twin, fused, opts, crossing.mass_scale)
+    setup = filter_setup(twin, fused, opts)
     model, load, points = setup.model, setup.load, setup.points
     nv = len(built.traffic.vehicles)
     cols = [meas.names.index(s) for s in fused]
@@ -415,19 +431,23 @@ def estimate_bag(bag: str | os.PathLike[str], scenario: str | os.PathLike[str],
     scale = rec.x_smooth[:, s_idx:s_idx + nv]
     scale_sd = np.sqrt(np.stack([rec.P_smooth[:, s_idx + i, s_idx + i] for i in range(nv)], axis=1))
     on_deck = _on_deck_steps(result, twin, t.size)
-    load_scale = []
+    # each vehicle's load scale at its exit, over the twin's vehicle (rel) and reported over the scenario's
+    # (vehicle 0 is simulated × the crossing's mass scale)
+    load_scale, rel = [], np.ones(nv)
     for i, v in enumerate(built.traffic.vehicles):
         k = int(np.flatnonzero(on_deck[:, i])[-1]) if on_deck[:, i].any() else t.size - 1
-        load_scale.append({'vehicle': v.name or f'vehicle_{i}', 'scale': float(scale[k, i]),
-                           'sigma': float(scale_sd[k, i])})
+        rel[i] = scale[k, i]
+        twin_scale = crossing.mass_scale if i == 0 else 1.0
+        load_scale.append({'vehicle': v.name or f'vehicle_{i}', 'scale': float(scale[k, i] * twin_scale),
+                           'sigma': float(scale_sd[k, i] * twin_scale)})
     # the quasi-static response of the estimated load, on the filter grid
     t_twin = (np.arange(t.size) - twin.k0) * meas.dt
     peaks = {}
     for name, est in estimates.items():
         sta = _static_history(twin, (est.x, est.y), np.clip(t_twin, 0.0, result.t[-1]))
         sta = np.where((t_twin >= 0)[:, None] & (t_twin <= result.t[-1])[:, None], sta, 0.0)
-        sta_est = sta @ np.array([ls['scale'] for ls in load_scale])
-        sta_twin = sta @ np.full(nv, crossing.mass_scale)
+        sta_est = sta @ rel
+        sta_twin = sta @ np.ones(nv)
         k = int(np.argmax(np.abs(est.w)))
         dyn = float(np.abs(est.w[k]))
         peaks[name] = {'x_m': est.x, 'y_m': est.y, 'fused': name in fused,

@@ -106,7 +106,9 @@ def handle_estimate(args: argparse.Namespace) -> int:
         log(f'error: cannot write output: {exc}')
         return 1
     c = result.crossing
-    log(f'crossing ({c.source}): entry {c.t_enter_s:.4f} s, speed {c.speed_m_s:.4g} m/s; '
+    fitted = (f', mass × {c.mass_scale:.3f} (bridge frequencies × {c.frequency_scale:.3f}, damping '
+              f'+{c.damping_added:.4f})' if c.source.startswith('events') else '')
+    log(f'crossing ({c.source}): entry {c.t_enter_s:.4f} s, speed {c.speed_m_s:.4g} m/s{fitted}; '
         f'fused {", ".join(result.fused)}')
     for s in result.load_scale:
         log(f'load scale {s["vehicle"]}: {s["scale"]:.3f} ± {s["sigma"]:.3f}')

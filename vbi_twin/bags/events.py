@@ -97,6 +97,16 @@ class IdentifiedEvent:
         return self.misfit_ratio > MAX_MISFIT_RATIO
 
     @property
+    def bridge_frequency_scale(self) -> float:
+        """κ, the bridge's frequencies over the scenario's, fitted with the crossing (a nuisance; NaN: not fitted)."""
+        return math.nan if self.fit is None else self.fit.frequency_scale
+
+    @property
+    def bridge_damping_added(self) -> float:
+        """δ, added to every modal damping ratio of the scenario, fitted with the crossing (NaN: not fitted)."""
+        return math.nan if self.fit is None else self.fit.damping_added
+
+    @property
     def fitted(self) -> bool:
         """False for an event flagged because its window overlaps an excluded stretch."""
         return self.fit is not None
@@ -110,6 +120,8 @@ class IdentifiedEvent:
                 'sigma_speed_m_s': num(self.sigma_speed_m_s), 'sigma_mass_kg': num(self.sigma_mass_kg),
                 'correlation': {k: num(v) for k, v in self.correlation.items()},
                 'nrmse': {k: num(v) for k, v in self.nrmse.items()}, 'daf': num(self.daf),
+                'bridge_frequency_scale': num(self.bridge_frequency_scale),
+                'bridge_damping_added': num(self.bridge_damping_added),
                 'detected': self.detected.to_json(), 'fitted': self.fitted, 'excluded_s': round(self.excluded_s, 6),
                 'misfit_ratio': num(self.misfit_ratio), 'overlap': self.overlap,
                 'fit': None if self.fit is None else {'evaluations': self.fit.evaluations,
@@ -514,7 +526,7 @@ def events_csv(report: EventsReport) -> str:
     import csv
     import io
     keys = ['t_enter_s', 'sigma_t_enter_s', 'speed_m_s', 'sigma_speed_m_s', 'mass_kg', 'sigma_mass_kg', 'mass_scale',
-            'daf']
+            'daf', 'bridge_frequency_scale', 'bridge_damping_added']
     head = ['event', *keys, *(f'correlation_{s}' for s in report.sensors), *(f'nrmse_{s}' for s in report.sensors),
             't_start_s', 't_end_s', 'peak_m_s2', 'excluded_s']
     buf = io.StringIO()

@@ -1,27 +1,35 @@
-"""Identification of one vehicle crossing from deck accelerations: entry time, speed and gross mass.
+"""Identification of one vehicle crossing from deck accelerations: entry time, speed and gross mass, with
+the bridge's frequency scale κ and added damping δ as nuisance parameters.
 
 The forward model is the twin: vehicle 0 of the scenario, its masses (and so its static loads) × a mass
-scale, crossing at constant speed with its front contact entering the deck at x = 0 at ``t_enter``, and
-the deck continuing in free vibration afterwards for as long as the fit window needs. The misfit is
-the sum over the sensors of the squared differences between the measured accelerations (rest level
-removed) and the twin's, both through the same causal low-pass (``bag compare``'s filter), over a fixed
-window around the event:
+scale, crossing at constant speed with its front contact entering the deck at x = 0 at ``t_enter``, on the
+scenario's modal basis with every frequency × κ and δ added to every damping ratio (a bridge stiffer or
+softer than modelled, with other damping: real bridges never match their model), and the deck continuing
+in free vibration afterwards for as long as the fit window needs. The misfit is the sum over the sensors
+of the squared differences between the measured accelerations (rest level removed) and the twin's, both
+through the same causal low-pass (``bag compare``'s filter), over a fixed window around the event:
 
 1. **coarse grid**: speeds × mass scales, each mass scale one batch of the engine's batched kernel
    (``simulate_batch``); for every grid crossing the entry time is found at once over all the admissible
    whole-sample lags by FFT cross-correlation (misfit = ‖m‖² − 2·(m ⋆ τ)(ℓ) + ‖τ inside the window‖²);
+   a continuation over band: first the low band (quasi-static + fundamental) over the whole speed range
+   at the scenario's mass, then the full band within ``bracket`` of that speed over a mass grid;
 2. **fine scan**: around each of the best few local minima of the coarse grid, the speeds between its two
    grid neighbours again, spaced so that the crossing time changes by at most 1/8 of a period at the fit
    band's upper edge (a road-driven vehicle mode makes the misfit's minima far narrower in speed than the
    fundamental alone would);
-3. **local refinement**: ``scipy.optimize.least_squares`` (trf, bounded) of (t_enter, speed, mass scale)
-   from the best grid point, the twin re-simulated for each new (speed, mass scale) and evaluated at
-   fractional entry times by cubic interpolation of the anti-aliased twin before filtering;
-4. **uncertainty** from the curvature of the misfit: the Jacobian J of the residuals at the optimum gives
-   cov = (JᵀJ)⁻¹ Ω (JᵀJ)⁻¹, with Ω the Newey–West (Bartlett-weighted) sum of the lagged products of the
-   per-sample scores Jᵀr over three decay times 1/(ζ₁ω₁) of the fundamental. The residuals are far from
+3. **bridge profile**: each start moved to the best (κ, δ) of a grid (κ over ``frequency_range``, spaced
+   by 1/4 cycle of the fundamental over the window; δ = 0 and a few values up to ``max_added_damping``):
+   the misfit is as multimodal in κ as in speed;
+4. **local refinement**: ``scipy.optimize.least_squares`` (trf, bounded) of (t_enter, speed, mass scale,
+   κ, δ) from the best start, the twin re-simulated for each new (speed, mass scale, κ, δ) and evaluated
+   at fractional entry times by cubic interpolation of the anti-aliased twin before filtering;
+5. **uncertainty** from the curvature of the misfit: the Jacobian J of the residuals at the optimum gives
+   cov = (JᵀJ)⁻¹ Ω (JᵀJ)⁻¹, with Ω the sum over frequencies of Re(Ĵᴴ S Ĵ)/n, S the residuals' cross-spectral
+   matrix over the sensors (:func:`_sandwich_covariance`). The residuals are far from
    white (filtered noise, and the narrow-band ambient vibration at the bridge's own frequencies, common
-   to all sensors), so s²(JᵀJ)⁻¹ would be several times too small.
+   to all sensors), so s²(JᵀJ)⁻¹ would be several times too small. The σ of (t_enter, speed, mass) are
+   marginal over κ and δ.
 """
 
 from __future__ import annotations
@@ -65,6 +73,8 @@ class FitSettings:
     mass_step: float | None = None    # relative step of the full band's mass grid (None: from the vehicle)
     mass_cycles: float = 1.0          # ... neighbours: the vehicle fundamental's phase over the crossing differs by
     bracket: float = 0.02             # the full band's speeds: within ± this (relative) of the low band's
+    frequency_range: tuple[float, float] | None = (0.9, 1.1)   # bridge frequency scale κ fitted (None: κ = 1)
+    max_added_damping: float = 0.05   # ... with δ added to every damping ratio, up to this
 
     def validate(self) -> None:
         """Raise FieldError naming the bad range."""
@@ -91,6 +101,12 @@ class FitSettings:
             raise FieldError('mass_step', f'must be in [0.005, 1], got {self.mass_step}')
         if not (math.isfinite(self.mass_cycles) and 0 < self.mass_cycles <= 100):
             raise FieldError('mass_cycles', f'must be in (0, 100], got {self.mass_cycles}')
+        if self.frequency_range is not None:
+            lo, hi = self.frequency_range
+            if not (math.isfinite(lo) and math.isfinite(hi) and 0.5 <= lo <= 1.0 <= hi <= 2.0):
+                raise FieldError('frequency_range', f'must be 0.5 ≤ low ≤ 1 ≤ high ≤ 2, got {lo:g},{hi:g}')
+        if not (math.isfinite(self.max_added_damping) and 0 <= self.max_added_damping <= 0.5):
+            raise FieldError('max_added_damping', f'must be in [0, 0.5], got {self.max_added_damping}')
         if not (math.isfinite(self.bracket) and 0 < self.bracket < 0.5):
             raise FieldError('bracket', f'must be in (0, 0.5), got {self.bracket}')
 
@@ -138,6 +154,9 @@ class LocalCubic:
         return out
 
 
+NOMINAL = (1.0, 0.0)     # bridge variant (frequency scale κ, damping ratio added δ) of the scenario itself
+
+
 class CrossingModel:
     """The twin crossing of vehicle 0 of ``built`` at any speed and mass scale, sampled for a bag.
 
@@ -157,8 +176,22 @@ class CrossingModel:
         self.nominal_mass_kg = vehicle_mass_kg(self.vehicle, float(built.gravity))
         self.length_m = float(built.deck_length + np.ptp(self.vehicle.contact_x))
         self._points = np.array([built.sensors[name] for name in self.sensors], float).reshape(-1, 2)
-        self._cache: dict[tuple[float, float], list[LocalCubic]] = {}
+        self._cache: dict[tuple[float, ...], list[LocalCubic]] = {}
+        self._bridges: dict[tuple[float, float], Any] = {}
         self.simulations = 0
+
+    def bridge(self, variant: tuple[float, float] = NOMINAL) -> Any:
+        """The scenario's modal basis with its frequencies × κ and δ added to every damping ratio
+        (``variant`` = (κ, δ); a stiffness factor κ² on a bridge whose mass is right, and other damping)."""
+        kappa, delta = float(variant[0]), float(variant[1])
+        if (kappa, delta) == NOMINAL:
+            return self.built.bridge
+        if (kappa, delta) not in self._bridges:
+            if len(self._bridges) > 64:
+                self._bridges.clear()
+            b = self.built.bridge
+            self._bridges[kappa, delta] = replace(b, omega=b.omega * kappa, zeta=np.clip(b.zeta + delta, 0.0, None))
+        return self._bridges[kappa, delta]
 
     def banded(self, sos: np.ndarray) -> CrossingModel:
         """The same crossings (one simulation cache) through this model's filter followed by ``sos``."""
@@ -177,9 +210,10 @@ class CrossingModel:
         path = VehiclePath(x0=-float(np.max(vehicle.contact_x)), speed=float(speed), y=self.path.y, t_start=0.0)
         return Traffic((vehicle,), (path,), self.built.traffic.road)
 
-    def simulate(self, speeds: Sequence[float], mass_scale: float, duration_s: float | None = None) -> list[Any]:
+    def simulate(self, speeds: Sequence[float], mass_scale: float, duration_s: float | None = None,
+                 variant: tuple[float, float] = NOMINAL) -> list[Any]:
         """SimulationResults at ``speeds`` (one batch of the engine's batched kernel), each until
-        ``duration_s`` (default: until the vehicle has left the deck)."""
+        ``duration_s`` (default: until the vehicle has left the deck), on the bridge ``variant``."""
         from vbi_twin.model.coupling import simulate_batch
         vehicle = scaled_vehicle(self.vehicle, float(mass_scale))
         sim = self.built.scenario.simulation
@@ -187,15 +221,15 @@ class CrossingModel:
         durations = ([self.crossing_s(v) + 2 * self.built.dt for v in speeds] if duration_s is None
                      else [duration_s] * len(traffics))
         self.simulations += len(traffics)
-        return simulate_batch(self.built.bridge, traffics, self.built.dt, durations,
+        return simulate_batch(self.bridge(variant), traffics, self.built.dt, durations,
                               method=sim.method, tol=sim.tol, max_iter=sim.max_iter, relax=sim.relax)
 
-    def _accelerations(self, result: Any) -> np.ndarray:
+    def _accelerations(self, result: Any, variant: tuple[float, float] = NOMINAL) -> np.ndarray:
         """(n, n_sensors) anti-aliased twin accelerations at t = k·dt from the entry: the crossing (coupled,
         until the vehicle has left), then the deck's free vibration (exact PIM steps from the state the
         vehicle left) to ``duration_s``."""
         from .synth import modal_response
-        bridge, dt = self.built.bridge, self.built.dt
+        bridge, dt = self.bridge(variant), self.built.dt
         phi = bridge.shapes.values(self._points[:, 0], self._points[:, 1])
         acc = result.xi_ddot @ phi.T
         n_total = int(math.ceil(self.duration_s / dt)) + 1
@@ -205,14 +239,14 @@ class CrossingModel:
             acc = np.vstack([acc, xidd[1:] @ phi.T])
         return antialias(acc, 1.0 / dt, self.rate_hz)
 
-    def signals(self, speed: float, mass_scale: float) -> list[LocalCubic]:
+    def signals(self, speed: float, mass_scale: float, variant: tuple[float, float] = NOMINAL) -> list[LocalCubic]:
         """Per sensor the anti-aliased twin acceleration, cubic between the twin's steps (0 before the entry),
-        cached: what the refinement evaluates at fractional entry times."""
-        key = (float(speed), float(mass_scale))
+        cached: what the refinement evaluates at fractional entry times (on the bridge ``variant``)."""
+        key = (float(speed), float(mass_scale), float(variant[0]), float(variant[1]))
         if key not in self._cache:
             if len(self._cache) > 64:
                 self._cache.clear()
-            acc = self._accelerations(self.simulate([speed], mass_scale)[0])
+            acc = self._accelerations(self.simulate([speed], mass_scale, variant=variant)[0], variant)
             self._cache[key] = [LocalCubic(acc[:, j], 1.0 / self.built.dt) for j in range(acc.shape[1])]
         return self._cache[key]
 
@@ -270,6 +304,8 @@ class CrossingFit:
     measured: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)), repr=False)
     fitted: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)), repr=False)
     low_band: tuple[float, float] | None = None      # (entry s, speed m/s) of the continuation's first band
+    frequency_scale: float = 1.0     # κ: the bridge's frequencies over the scenario's (nuisance)
+    damping_added: float = 0.0       # δ: added to every damping ratio of the scenario (nuisance)
 
 
 def _sandwich_covariance(jac: np.ndarray, residuals: np.ndarray, smooth_bins: int = 2) -> np.ndarray:
@@ -326,30 +362,89 @@ def _grid_minima(grid: np.ndarray, count: int, within: float = 2.0) -> list[int]
 
 _T_OFFSET = 10.0     # the entry time's scaled parameter is 10 + samples from the grid's: never near 0, so the
                      # relative finite-difference step of least_squares is 1e-3 samples, not 0
+_D_UNIT = 1e-3       # the damping nuisance's scaled parameter is 10 + δ / 0.1 %
+
+Start = tuple[float, float, float, float, float]     # (t_enter s, speed m/s, mass scale, κ, δ)
 
 
-def _unscaled(u: np.ndarray, start: tuple[float, float, float], fs: float) -> tuple[float, float, float]:
-    """(t_enter s, speed m/s, mass scale) from the refinement's scaled parameters."""
-    return start[0] + (u[0] - _T_OFFSET) / fs, start[1] * u[1], start[2] * u[2]
+def _unscaled(u: np.ndarray, start: Start, fs: float) -> Start:
+    """(t_enter s, speed m/s, mass scale, κ, δ) from the refinement's scaled parameters (3: κ, δ as started)."""
+    out = [start[0] + (u[0] - _T_OFFSET) / fs, start[1] * u[1], start[2] * u[2], start[3], start[4]]
+    if u.size > 3:
+        out[3], out[4] = start[3] * u[3], start[4] + (u[4] - _T_OFFSET) * _D_UNIT
+    return tuple(out)        # type: ignore[return-value]
 
 
-def _refine(model: CrossingModel, t: np.ndarray, measured: np.ndarray, start: tuple[float, float, float],
-            lo_abs: np.ndarray, hi_abs: np.ndarray) -> tuple[Any, tuple[float, float, float]]:
-    """least_squares of (t_enter, speed, mass scale) from ``start``; parameters scaled to O(1) (samples,
-    ratios) so that one relative finite-difference step suits all three."""
+def _refine(model: CrossingModel, t: np.ndarray, measured: np.ndarray, start: Start,
+            lo_abs: np.ndarray, hi_abs: np.ndarray) -> tuple[Any, Start]:
+    """least_squares of (t_enter, speed, mass scale[, κ, δ]) from ``start``, within the absolute bounds
+    ``lo_abs``/``hi_abs`` (3 or 5 entries: with 5 the bridge nuisance is fitted too); parameters scaled to
+    O(1) (samples, ratios, 0.1 % of damping) so that one relative finite-difference step suits all."""
     fs = model.rate_hz
-    t_grid, v_grid, s_grid = start
+    t_grid, v_grid, s_grid, k_grid, d_grid = start
+    p = lo_abs.size
 
     def residuals(u: np.ndarray) -> np.ndarray:
-        t_enter, v, s = _unscaled(u, start, fs)
-        return (measured - model.predicted(model.signals(v, s), t - t_enter)).ravel()
+        t_enter, v, s, kappa, delta = _unscaled(u, start, fs)
+        return (measured - model.predicted(model.signals(v, s, (kappa, delta)), t - t_enter)).ravel()
 
-    lo = np.array([(lo_abs[0] - t_grid) * fs + _T_OFFSET, lo_abs[1] / v_grid, lo_abs[2] / s_grid])
-    hi = np.array([(hi_abs[0] - t_grid) * fs + _T_OFFSET, hi_abs[1] / v_grid, hi_abs[2] / s_grid])
-    u0 = np.clip(np.array([_T_OFFSET, 1.0, 1.0]), lo + 1e-9, hi - 1e-9)
+    def scaled(a: np.ndarray) -> np.ndarray:
+        out = [(a[0] - t_grid) * fs + _T_OFFSET, a[1] / v_grid, a[2] / s_grid]
+        if p > 3:
+            out += [a[3] / k_grid, (a[4] - d_grid) / _D_UNIT + _T_OFFSET]
+        return np.array(out)
+
+    lo, hi = scaled(lo_abs), scaled(hi_abs)
+    u0 = np.clip(np.array([_T_OFFSET, 1.0, 1.0, 1.0, _T_OFFSET][:p]), lo + 1e-9, hi - 1e-9)
     sol = optimize.least_squares(residuals, u0, bounds=(lo, hi), method='trf', diff_step=1e-4,
-                                 x_scale=np.array([1.0, 0.01, 0.01]), xtol=1e-10, ftol=1e-12, max_nfev=60)
+                                 x_scale=np.array([1.0, 0.01, 0.01, 0.01, 1.0][:p]), xtol=1e-10, ftol=1e-12,
+                                 max_nfev=60)
     return sol, start
+
+
+def _profile_frequency(model: CrossingModel, t: np.ndarray, measured: np.ndarray, lags: np.ndarray,
+                       start: Start, ratio: float, settings: FitSettings) -> Start:
+    """The start moved to the best bridge variant (κ, δ) of a grid: κ over ``settings.frequency_range``, δ
+    over a few added damping ratios up to ``settings.max_added_damping``, at the start's speed and vehicle
+    (entry lag and amplitude at once, :func:`lag_misfits`, the amplitude within ``ratio`` of the start's
+    mass: the vehicle's own frequencies move with its mass, so the amplitude cannot stand in for more). The
+    misfit is as multimodal in κ as in speed (the free vibration's phase over the window), so the refinement
+    needs a start in the right minimum; the grid step moves the fundamental's phase by 1/4 cycle over the
+    window. δ is on the grid too: without damping a damped bridge's ringing is matched by a smaller
+    amplitude at a wrong κ."""
+    lo, hi = settings.frequency_range          # type: ignore[misc]
+    fs = model.rate_hz
+    f1 = float(np.min(model.built.bridge.frequencies_hz))
+    window = max(t[-1] - start[0], 1.0 / f1)
+    step = 1.0 / (4.0 * f1 * window)
+    n = int(math.ceil(math.log(hi / lo) / math.log1p(step))) + 1 if hi > lo else 1
+    kappas = np.unique(np.append(_geometric(lo, hi, min(n, 200)), 1.0))
+    deltas = damping_grid(model, settings.max_added_damping, window)
+    mass_lo, mass_hi = settings.mass_range
+    amplitude = (max(mass_lo, start[2] / ratio) / start[2], min(mass_hi, start[2] * ratio) / start[2])
+    t_rel0 = np.arange(t.size) / fs
+    best = (math.inf, start)
+    for delta in deltas:
+        for kappa in kappas:
+            sigs = model.signals(start[1], start[2], (float(kappa), float(delta)))
+            sse, amp = lag_misfits(measured, model.predicted(sigs, t_rel0), lags, amplitude)
+            k = int(np.argmin(sse))
+            if sse[k] < best[0]:
+                best = (float(sse[k]), (t[0] + lags[k] / fs, start[1], start[2] * float(amp[k]), float(kappa),
+                                        float(delta)))
+    return best[1]
+
+
+def damping_grid(model: CrossingModel, max_added: float, window_s: float) -> np.ndarray:
+    """Added damping ratios δ for the profile: 0, then geometric up to ``max_added`` from the δ whose decay
+    over the window is one e-fold at the fundamental, a factor 4 apart (the misfit is smooth in δ: the
+    refinement finds it from the nearest)."""
+    omega1 = float(np.min(model.built.bridge.omega))
+    first = 1.0 / (omega1 * window_s)
+    if max_added < first:
+        return np.array([0.0] if max_added == 0 else [0.0, max_added])
+    n = int(math.floor(math.log(max_added / first) / math.log(4.0))) + 1
+    return np.concatenate([[0.0], first * 4.0 ** np.arange(n)])
 
 
 def mass_grid(mass_range: tuple[float, float], step: float) -> tuple[np.ndarray, float]:
@@ -377,10 +472,10 @@ def _mass_step(model: CrossingModel, settings: FitSettings, slowest: float) -> f
 
 def _grid_starts(model: CrossingModel, t: np.ndarray, measured: np.ndarray, entry_range: tuple[float, float],
                  speeds: np.ndarray, masses: np.ndarray, ratio: float, settings: FitSettings
-                 ) -> list[tuple[float, tuple[float, float, float]]]:
-    """(misfit, (t_enter, speed, mass scale)) of the best few minima of the grid ``speeds`` × ``masses``
+                 ) -> tuple[list[tuple[float, Start]], np.ndarray]:
+    """(misfit, (t_enter, speed, mass scale, κ = 1, δ = 0)) of the best few minima of the grid ``speeds`` × ``masses``
     (each mass one batch; per speed and lag the best amplitude within ``ratio`` of the mass, inside the mass
-    range), each scanned again on a fine speed grid between its grid neighbours; lowest first."""
+    range), each scanned again on a fine speed grid between its grid neighbours, lowest first; and the lags."""
     fs = model.rate_hz
     n = t.size
     mass_lo, mass_hi = settings.mass_range
@@ -414,33 +509,44 @@ def _grid_starts(model: CrossingModel, t: np.ndarray, measured: np.ndarray, entr
                                     model.length_m, fs)
         sse, t_fine, s_fine = scan(fine, np.array([mass]))
         k = int(np.argmin(sse))
-        starts.append((float(sse[k]), (float(t_fine[k]), float(fine[k]), float(s_fine[k]))))
-    return sorted(starts)
+        starts.append((float(sse[k]), (float(t_fine[k]), float(fine[k]), float(s_fine[k]), *NOMINAL)))
+    return sorted(starts), lags
 
 
 def _fit_band(model: CrossingModel, t: np.ndarray, measured: np.ndarray, entry_range: tuple[float, float],
               speeds: np.ndarray, masses: np.ndarray, ratio: float, settings: FitSettings,
-              speed_bounds: tuple[float, float]) -> CrossingFit:
-    """The grid's starts (:func:`_grid_starts`), each refined (speed within ``speed_bounds``), the lowest
-    misfit kept, with its uncertainty and metrics."""
+              speed_bounds: tuple[float, float], nuisance: bool = False) -> CrossingFit:
+    """The grid's starts (:func:`_grid_starts`), each refined (speed within ``speed_bounds``; with
+    ``nuisance`` and a ``frequency_range``, the bridge's frequency scale κ and added damping δ too, each
+    start first moved to its best κ), the lowest misfit kept, with its uncertainty and metrics."""
     fs = model.rate_hz
     mass_lo, mass_hi = settings.mass_range
-    lo_abs = np.array([entry_range[0] - 1.0 / fs, speed_bounds[0], 0.8 * mass_lo])
-    hi_abs = np.array([entry_range[1] + 1.0 / fs, speed_bounds[1], 1.25 * mass_hi])
+    lo_abs = [entry_range[0] - 1.0 / fs, speed_bounds[0], 0.8 * mass_lo]
+    hi_abs = [entry_range[1] + 1.0 / fs, speed_bounds[1], 1.25 * mass_hi]
+    nuisance = nuisance and settings.frequency_range is not None
+    if nuisance:
+        lo_abs += [settings.frequency_range[0], -float(np.min(model.built.bridge.zeta))]   # type: ignore[index]
+        hi_abs += [settings.frequency_range[1], settings.max_added_damping]                 # type: ignore[index]
+        if hi_abs[4] <= lo_abs[4]:
+            hi_abs[4] = lo_abs[4] + 1e-6
     sol = None
-    for _, start in _grid_starts(model, t, measured, entry_range, speeds, masses, ratio, settings):
-        candidate = _refine(model, t, measured, start, lo_abs, hi_abs)
+    starts, lags = _grid_starts(model, t, measured, entry_range, speeds, masses, ratio, settings)
+    for _, start in starts:
+        if nuisance:
+            start = _profile_frequency(model, t, measured, lags, start, ratio, settings)
+        candidate = _refine(model, t, measured, start, np.array(lo_abs), np.array(hi_abs))
         if sol is None or candidate[0].cost < sol[0].cost:
             sol = candidate
     assert sol is not None
-    sol, (t_grid, v_grid, s_grid) = sol
-    t_enter, speed, scale = _unscaled(sol.x, (t_grid, v_grid, s_grid), fs)
+    sol, start = sol
+    t_enter, speed, scale, kappa, delta = _unscaled(sol.x, start, fs)
+    v_grid, s_grid = start[1], start[2]
     res = sol.fun.reshape(measured.shape)
     try:
         sig_u = np.sqrt(np.clip(np.diag(_sandwich_covariance(sol.jac, res)), 0.0, None))
     except np.linalg.LinAlgError:
         sig_u = np.full(3, math.inf)
-    fitted = model.predicted(model.signals(speed, scale), t - t_enter)
+    fitted = model.predicted(model.signals(speed, scale, (kappa, delta)), t - t_enter)
     inside = (t >= t_enter) & (t <= t_enter + model.crossing_s(speed) + settings.tail_s)
     correlation, nrmse = {}, {}
     for j, name in enumerate(model.sensors):
@@ -451,13 +557,15 @@ def _fit_band(model: CrossingModel, t: np.ndarray, measured: np.ndarray, entry_r
                        sigma_t_enter_s=float(sig_u[0] / fs), sigma_speed_m_s=float(sig_u[1] * v_grid),
                        sigma_mass_scale=float(sig_u[2] * s_grid), correlation=correlation, nrmse=nrmse,
                        cost=float(sol.cost), evaluations=int(sol.nfev), success=bool(sol.success),
-                       message=str(sol.message), t=t, measured=measured, fitted=fitted)
+                       message=str(sol.message), t=t, measured=measured, fitted=fitted,
+                       frequency_scale=float(kappa), damping_added=float(delta))
 
 
 def fit_crossing(model: CrossingModel, t: np.ndarray, measured: np.ndarray, entry_range: tuple[float, float],
                  settings: FitSettings) -> CrossingFit:
-    """Fit (t_enter, speed, mass scale) to ``measured`` (n_sensors, n; filtered, rest level removed) on the
-    uniform window times ``t`` (s, at the model's rate) with the entry in ``entry_range`` (s)."""
+    """Fit (t_enter, speed, mass scale) and the bridge nuisance (κ, δ; with ``settings.frequency_range``) to
+    ``measured`` (n_sensors, n; filtered, rest level removed) on the uniform window times ``t`` (s, at the
+    model's rate) with the entry in ``entry_range`` (s)."""
     settings.validate()
     fs = model.rate_hz
     f1 = float(np.min(model.built.bridge.frequencies_hz))
@@ -468,12 +576,12 @@ def fit_crossing(model: CrossingModel, t: np.ndarray, measured: np.ndarray, entr
     f_low = None if settings.low_band is None else settings.low_band * f1
     if f_low is None or f_low >= 0.45 * fs or (settings.band_hz is not None and f_low >= settings.band_hz):
         # one band: the speed grid at the scenario's mass, the amplitude standing in for the mass
-        return _fit_band(model, t, measured, entry_range, speeds, scale0, math.inf, settings, full_bounds)
+        return _fit_band(model, t, measured, entry_range, speeds, scale0, math.inf, settings, full_bounds, True)
     # continuation over band: the low band (quasi-static + fundamental) first, over the whole speed range,
     # on the grid only (its best fine-scan point) ...
     sos_low = signal.butter(4, f_low, fs=fs, output='sos')
     measured_low = np.vstack([signal.sosfilt(sos_low, row) for row in measured])
-    [(_, (t_low, v_low, _)), *_] = _grid_starts(model.banded(sos_low), t, measured_low, entry_range, speeds,
+    [(_, (t_low, v_low, *_)), *_], _ = _grid_starts(model.banded(sos_low), t, measured_low, entry_range, speeds,
                                                 scale0, math.inf, replace(settings, band_hz=f_low))
     # ... then the full band in its bracket, over a mass grid (the vehicle's own frequencies move with its mass)
     rel = settings.bracket
@@ -485,6 +593,6 @@ def fit_crossing(model: CrossingModel, t: np.ndarray, measured: np.ndarray, entr
     bracket = replace(settings, speed_range=(v_lo, v_hi), n_speeds=None)
     masses, ratio = mass_grid(settings.mass_range, _mass_step(model, settings, v_lo))
     fit = _fit_band(model, t, measured, entry, bracket.speeds(model.length_m, f1), masses, ratio, settings,
-                    (v_lo, v_hi))
+                    (v_lo, v_hi), nuisance=True)
     fit.low_band = (t_low, v_low)
     return fit
