@@ -69,9 +69,7 @@ def test_stepwise_api_reproduces_simulate(basis):
     dt = 2e-3
     ref = simulate(basis, tr, dt, 1.2)
     t = ref.t
-    x, y, s = tr.contact_kinematics(t)
-    r = road.elevation(x, np.broadcast_to(y, x.shape))
-    rd = road.slope(x, np.broadcast_to(y, x.shape)) * s
+    x, y, s, r, rd = tr.road_inputs(t)
     bridge, vehicle = BridgeStepper(basis, dt), VehicleStepper(veh, dt)
     Q = vehicle.initialize(r[0], rd[0])
     bridge.initialize(x[0], y, Q)

@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 
 from vbi_twin.model import jit
-from vbi_twin.model.block_exchange import BlockBridge, BlockVehicle
-from vbi_twin.model.coupling import BridgeStepper, VehicleStepper, simulate
+from vbi_twin.model.coupling import simulate
 from vbi_twin.scenario import build, load_scenario
+from vbi_twin.warmup import exchange
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = sorted(p.name for p in (ROOT / 'config').glob('*.yaml') if p.name != 'twin.params.yaml')
@@ -76,41 +76,13 @@ def test_peak_refinement_array_form_is_the_loop():
     assert np.all(compiled[1:] > np.abs(w[:2, 1:]).max(axis=0) - 1e-12)
 
 
-def _exchange(built, block: int, n_steps: int):
-    """The bridge/vehicle halves as the nodes run them: per step (block 0) or in blocks."""
-    traffic, sim = built.traffic, built.scenario.simulation
-    t = np.arange(n_steps + 1) * built.dt
-    x, y, speed = traffic.contact_kinematics(t)
-    r = traffic.road.elevation(x, np.broadcast_to(y, x.shape))
-    rd = traffic.road.slope(x, np.broadcast_to(y, x.shape)) * speed
-    bridge = BridgeStepper(built.bridge, built.dt)
-    vehicle = VehicleStepper(traffic.combined, built.dt, method=sim.method, tol=sim.tol, max_iter=sim.max_iter,
-                             relax=sim.relax)
-    loads = [vehicle.initialize(r[0], rd[0])]
-    bridge.initialize(x[0], y, loads[0])
-    if block == 0:
-        for k in range(1, t.size):
-            loads.append(vehicle.solve(bridge.predict(x[k], y, speed[k]), r[k], rd[k]))
-            bridge.commit(loads[-1])
-        return np.array(loads), bridge.xi.copy()
-    blocks_b, blocks_v = BlockBridge(bridge, block), BlockVehicle(vehicle, built.dt, sim.method, sim.tol, sim.max_iter,
-                                                                  sim.relax)
-    for lo in range(1, t.size, block):
-        sl = slice(lo, min(t.size, lo + block))
-        pred = blocks_b.predict(x[sl], y, speed[sl])
-        solution = blocks_v.solve(pred, r[sl], rd[sl])
-        blocks_b.commit(pred, solution.Q)
-        loads.extend(solution.Q)
-    return np.array(loads), bridge.xi.copy()
-
-
 @pytest.mark.parametrize('block', [0, 7])
 def test_exchange_is_the_same_both_ways(block):
     built = build(load_scenario(ROOT / 'config' / 'lab_beam.yaml'))
     n_steps = 400
     x, _, _ = built.traffic.contact_kinematics(np.arange(n_steps + 1) * built.dt)
     assert built.bridge.shapes.on_deck(x.ravel()).any()     # wheels on the deck for part of the steps
-    (q_i, xi_i), (q_c, xi_c) = _both_ways(lambda: _exchange(built, block, n_steps))
+    (q_i, xi_i), (q_c, xi_c) = _both_ways(lambda: exchange(built, block, n_steps))
     np.testing.assert_array_equal(q_i, q_c)
     np.testing.assert_array_equal(xi_i, xi_c)
 

@@ -67,27 +67,46 @@ def sweep_batch() -> None:
               chunk_size=2, progress=False)
 
 
-def lockstep_exchange() -> None:
-    """The per-step exchange of the bridge and vehicle nodes, in one process, for a few steps."""
+def exchange(built: Any, block: int, n_steps: int) -> tuple[Any, Any]:
+    """The bridge and vehicle halves of ``built`` stepped as the nodes step them, for ``n_steps`` steps:
+    per step (``block`` 0: ``BridgeStepper`` / ``VehicleStepper``) or ``block`` steps per round trip
+    (``BlockBridge`` / ``BlockVehicle``). Returns the contact loads of every step (n_steps + 1, nc) N and
+    the bridge's final modal displacements."""
     import numpy as np
 
+    from vbi_twin.model.block_exchange import BlockBridge, BlockVehicle
     from vbi_twin.model.coupling import BridgeStepper, VehicleStepper
-    from vbi_twin.scenario import build, load_scenario
 
-    built = build(load_scenario(Path(CONFIG_DIR) / LAB_BEAM))
     traffic, sim = built.traffic, built.scenario.simulation
-    t = np.arange(LOCKSTEP_STEPS + 1) * built.dt
-    x, y, speed = traffic.contact_kinematics(t)
-    r = traffic.road.elevation(x, np.broadcast_to(y, x.shape))
-    rd = traffic.road.slope(x, np.broadcast_to(y, x.shape)) * speed
+    x, y, speed, r, rd = traffic.road_inputs(np.arange(n_steps + 1) * built.dt)
     bridge = BridgeStepper(built.bridge, built.dt)
     vehicle = VehicleStepper(traffic.combined, built.dt, method=sim.method, tol=sim.tol, max_iter=sim.max_iter,
                              relax=sim.relax)
-    loads = vehicle.initialize(r[0], rd[0])
-    bridge.initialize(x[0], y, loads)
-    for k in range(1, t.size):
-        loads = vehicle.solve(bridge.predict(x[k], y, speed[k]), r[k], rd[k])
-        bridge.commit(loads)
+    loads = [vehicle.initialize(r[0], rd[0])]
+    bridge.initialize(x[0], y, loads[0])
+    if block == 0:
+        for k in range(1, n_steps + 1):
+            loads.append(vehicle.solve(bridge.predict(x[k], y, speed[k]), r[k], rd[k]))
+            bridge.commit(loads[-1])
+        return np.array(loads), bridge.xi.copy()
+    blocks_b = BlockBridge(bridge, block)
+    blocks_v = BlockVehicle(vehicle, built.dt, sim.method, sim.tol, sim.max_iter, sim.relax)
+    for lo in range(1, n_steps + 1, block):
+        sl = slice(lo, min(n_steps + 1, lo + block))
+        pred = blocks_b.predict(x[sl], y, speed[sl])
+        solution = blocks_v.solve(pred, r[sl], rd[sl])
+        blocks_b.commit(pred, solution.Q)
+        loads.extend(solution.Q)
+    return np.array(loads), bridge.xi.copy()
+
+
+def lockstep_exchange() -> None:
+    """The per-step and the block exchange of the bridge and vehicle nodes, in one process, for a few steps."""
+    from vbi_twin.scenario import build, load_scenario
+
+    built = build(load_scenario(Path(CONFIG_DIR) / LAB_BEAM))
+    exchange(built, 0, LOCKSTEP_STEPS)
+    exchange(built, 7, LOCKSTEP_STEPS)
 
 
 class WorkloadSkippedError(Exception):

@@ -36,6 +36,13 @@ class Traffic:
         x, y, speed = batch_contact_kinematics([self], np.asarray(t, float))
         return x[0], y[0], speed[0]
 
+    def road_inputs(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`contact_kinematics` at times t (s) and the road under each contact: x (nt, nc) m, y (nc,) m,
+        speed (nt, nc) m/s, elevation r (nt, nc) m and its rate rd = slope · speed (nt, nc) m/s."""
+        x, y, speed = self.contact_kinematics(t)
+        yy = np.broadcast_to(y, x.shape)
+        return x, y, speed, self.road.elevation(x, yy), self.road.slope(x, yy) * speed
+
 
 def batch_contact_kinematics(traffics: list[Traffic], t: np.ndarray
                              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
