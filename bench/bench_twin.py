@@ -8,7 +8,8 @@ the same scenario at its own step (dt = T_min/20 ≈ 0.646 ms, 1.55 kHz):
   per-step exchange, bit-identical to simulate) and 100 steps, in one process (EventsExecutor) and with
   one process per node;
 - the partitioned baseline (contact forces iterated over DDS, one step per round trip);
-- live: the wall-clock latency of a block's first step behind its instant (``--realtime``): median, 99th
+- live: the wall-clock latency of a block's first step behind its instant (``--realtime``; the bridge resizes
+  its blocks from the measured overhead, and the shortest block and the overhead budget are printed): median, 99th
   percentile and largest over the crossing's blocks (bound: ``max_latency`` = 20 ms).
 
 RTF is the monitor's (first state batch to the end of the crossing: node start-up excluded), best of
@@ -53,7 +54,8 @@ def twin_case(name: str, tmp: Path, reference, repeats: int, **options) -> dict:
         s = outcome.summary or {}
         row = {'case': name, 'exit_code': outcome.exit_code, 'real_time_factor': s.get('real_time_factor'),
                'steps_per_s': s.get('steps_per_s'), 'wall_s': outcome.wall_time_s, 'runs': repeats}
-        keys = ('block_steps', 'blocks') + (('latency_median_s', 'latency_p99_s', 'latency_max_s')
+        keys = ('block_steps', 'blocks') + (('latency_median_s', 'latency_p99_s', 'latency_max_s',
+                                             'block_steps_shortest', 'overhead_budget_s')
                                             if options.get('realtime') else ())
         row.update({f'bridge.{k}': v for k, v in outcome.node_stats.get('bridge_node', {}).items() if k in keys})
         if outcome.exit_code != 0:
@@ -104,7 +106,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f'{row["case"]:52s} {_f(row.get("real_time_factor"), 6, 2)} {_f(row.get("steps_per_s"), 8, 0)} '
               f'{_f(row.get("bridge.block_steps"), 5, 0)} {lat:>26s} '
               f'{_f(row.get("xi_max_rel_diff"), 12, 1, True)} '
-              f'{"yes" if row.get("bit_identical") else "-":>4s}', file=sys.stderr)
+              f'{"yes" if row.get("bit_identical") else "-":>4s}'
+              + (f'  shortest live block {row["bridge.block_steps_shortest"]:.0f}, overhead budget '
+                 f'{row["bridge.overhead_budget_s"] * 1e3:.1f} ms' if 'bridge.block_steps_shortest' in row else ''),
+              file=sys.stderr)
     by = {row['case']: row for row in rows}
     goals = {'simulate_rtf': rows[0]['real_time_factor'],
              'one_process_rtf': by['one process, default block']['real_time_factor'],

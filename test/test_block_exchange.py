@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from vbi_twin.errors import FieldError
-from vbi_twin.model.block_exchange import BlockBridge, BlockVehicle, block_steps_for_latency
+from vbi_twin.model.block_exchange import BlockBridge, BlockVehicle, LiveBlockSizer, block_steps_for_latency
 from vbi_twin.model.coupling import BridgeStepper, VehicleStepper
 from vbi_twin.ros.twin_model import contact_points_block
 from vbi_twin.scenario import build, load_scenario, run
@@ -112,6 +112,36 @@ def test_block_size_from_the_latency_bound():
     assert block_steps_for_latency(0.01, 0.001) == 1
     with pytest.raises(FieldError, match='max_latency'):
         block_steps_for_latency(dt, float('nan'))
+
+
+def test_live_block_sizer_keeps_the_latency_within_the_bound_under_a_measured_overhead():
+    """The live block follows the measured overhead (first-step delay beyond (n − 1)·dt): before any
+    measurement it is the default block; a busy spell shortens the next block to the largest n with
+    (n − 1)·dt + overhead ≤ max_latency; it grows back once the spell has left the window, never past the
+    default, never below 1."""
+    dt, bound = 0.02 / 31, 0.02
+    default = block_steps_for_latency(dt, bound)
+    sizer = LiveBlockSizer(dt, bound, default, window=8)
+    assert sizer.steps() == default and sizer.overhead_s == 0.005
+    for _ in range(8):                                   # a quiet machine: 2 ms round trips
+        sizer.record(default, (default - 1) * dt + 0.002)
+    assert sizer.steps() == default                      # room for 28 steps, but never past the default
+    sizer.record(default, (default - 1) * dt + 0.009)    # one block 9 ms late beyond its wait
+    n = sizer.steps()
+    assert (n - 1) * dt + 0.009 <= bound < n * dt + 0.009 and n < default
+    assert sizer.overhead_s == pytest.approx(0.009)
+    for _ in range(7):                                   # still inside the window: still budgeted
+        sizer.record(n, (n - 1) * dt + 0.002)
+        assert sizer.steps() == n
+    sizer.record(n, (n - 1) * dt + 0.002)                # the spell has left the window
+    assert sizer.steps() == default and sizer.shortest == n
+    sizer.record(default, float('nan'))                  # not a measurement
+    sizer.record(default, 0.5)                           # a stall longer than the bound
+    assert sizer.steps() == 1
+    for field, args in (('max_latency', (dt, -1.0, 4)), ('block_steps', (dt, bound, 0)),
+                        ('window', (dt, bound, 4, 0.005, 0)), ('dt', (0.0, bound, 4))):
+        with pytest.raises(FieldError, match=field):
+            LiveBlockSizer(*args)
 
 
 def test_free_vibration_jump_equals_stepping(case):

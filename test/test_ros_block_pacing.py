@@ -30,6 +30,7 @@ from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from rosgraph_msgs.msg import Clock  # noqa: E402
 
+from vbi_twin.model.block_exchange import block_steps_for_latency  # noqa: E402
 from vbi_twin.ros import topics  # noqa: E402
 from vbi_twin.ros.bridge_node import CLOCK_STOPPED_S, BridgeNode  # noqa: E402
 from vbi_twin.ros.conversions import time_from_ns  # noqa: E402
@@ -45,13 +46,15 @@ pytestmark = [pytest.mark.ros]
 
 
 class _ClockSource(Node):
-    """/clock running ``speed`` times faster than the wall clock, from 1 s; with ``stop_after_s`` it stops
-    that long (on /clock) after the bridge's crossing started."""
+    """/clock running ``speed`` times faster than the wall clock, from 1 s, in ticks of ``tick_ns`` (0: as
+    the 1 ms wall timer goes); with ``stop_after_s`` it stops that long (on /clock) after the bridge's
+    crossing started."""
 
-    def __init__(self, context, bridge: BridgeNode, speed: float, stop_after_s: float | None) -> None:
+    def __init__(self, context, bridge: BridgeNode, speed: float, stop_after_s: float | None,
+                 tick_ns: int = 0) -> None:
         super().__init__('clock_source', context=context)
         self.pub = self.create_publisher(Clock, topics.CLOCK, topics.CLOCK_QOS)
-        self.bridge, self.speed, self.stop_after_s = bridge, speed, stop_after_s
+        self.bridge, self.speed, self.stop_after_s, self.tick_ns = bridge, speed, stop_after_s, int(tick_ns)
         self.wall0: float | None = None
         self.stopped = False
         self.now_ns = 0
@@ -61,6 +64,8 @@ class _ClockSource(Node):
         if self.wall0 is None:
             self.wall0 = time.monotonic()
         ns = CLOCK_START_NS + int((time.monotonic() - self.wall0) * self.speed * 1e9)
+        if self.tick_ns:
+            ns -= ns % self.tick_ns
         if self.stop_after_s is not None and self.bridge.crossing_active and \
                 ns > self.bridge.out_clock.epoch_ns + self.stop_after_s * 1e9:
             self.stopped = True
@@ -76,7 +81,7 @@ def reference():
     return built, run(built)
 
 
-def _run(reference, tmp_path: Path, stop_after_s: float | None):
+def _run(reference, tmp_path: Path, stop_after_s: float | None, tick_ns: int = 0):
     """A live crossing with the bridge, vehicle and monitor on the clock source's /clock, in one process."""
     built, ref = reference
     context = Context()
@@ -89,7 +94,7 @@ def _run(reference, tmp_path: Path, stop_after_s: float | None):
             Parameter('history_path', value=str(tmp_path / 'h.npz'))], context=context)
         bridge = BridgeNode(built, parameter_overrides=common + [Parameter('realtime', value=True)], context=context)
         vehicle = VehicleNode(built, parameter_overrides=common, context=context)
-        source = _ClockSource(context, bridge, speed=2.0, stop_after_s=stop_after_s)
+        source = _ClockSource(context, bridge, speed=2.0, stop_after_s=stop_after_s, tick_ns=tick_ns)
         nodes = [monitor, bridge, vehicle, source]
         executor = EventsExecutor(context=context)
         for n in nodes:
@@ -132,3 +137,23 @@ def test_stopped_clock_holds_the_twin_back_for_a_bounded_time(reference, tmp_pat
     # the clock stopped and no fallback, would never finish)
     assert wall < CLOCK_STOPPED_S + 20.0
     assert bridge.latencies and np.all(np.asarray(bridge.latencies) >= 0)
+
+
+@pytest.mark.timeout(180)
+def test_a_coarse_clock_shortens_the_live_blocks_and_the_crossing_stays_exact(reference, tmp_path):
+    """/clock in 12 ms ticks: a block is released at the first tick at or after its last step's instant, so
+    its first step waits up to a tick more than its (n − 1)·dt, as on a busy machine. The bridge budgets that
+    measured overhead: it shortens its blocks below the default (24 steps of 0.646 ms within 20 ms, 5 ms
+    budgeted) to keep (n − 1)·dt + overhead within max_latency, and the crossing is still the in-process one
+    (checked in ``_run``): blocks of any length are exact."""
+    built, _ = reference
+    tick_s = 0.012
+    bridge, _, _ = _run(reference, tmp_path, stop_after_s=None, tick_ns=int(tick_s * 1e9))
+    sizer = bridge.sizer
+    assert sizer is not None and bridge.block_steps == 24
+    assert len(bridge.latencies) > 20                  # paced blocks, each with its first step's delay
+    # the largest overhead of the last blocks is most of a tick (the due instants fall at every phase of the
+    # ticks), more than the 5 ms budgeted before any measurement ...
+    assert sizer.overhead_s > 0.6 * tick_s
+    # ... and the blocks were shortened to budget it
+    assert sizer.shortest <= block_steps_for_latency(built.dt, 0.020, sizer.overhead_s) < bridge.block_steps

@@ -32,6 +32,7 @@ the in-process recurrence under the loads it receives.
 
 from __future__ import annotations
 
+import collections
 import math
 from dataclasses import dataclass
 
@@ -60,6 +61,47 @@ def block_steps_for_latency(dt: float, max_latency: float, allowance: float = EX
     if dt <= 0:
         raise FieldError('dt', f'must be > 0 s, got {dt!r}')
     return max(1, int(math.floor((max_latency - allowance) / dt + 1e-9)) + 1)
+
+
+class LiveBlockSizer:
+    """Live block length that follows the machine's load: the largest n ≤ ``n_max`` with
+    (n − 1)·dt + overhead ≤ ``max_latency``.
+
+    The overhead is what a block's first step waits beyond the (n − 1)·dt of its block: the round trip and
+    the pacing timer's wake-up, which grow when the machine is busy. It is taken as the largest measured
+    over the last ``window`` blocks (:meth:`record`), and as ``allowance`` (s) before any is measured. A
+    busy spell thus shortens the blocks from the next block on, and they grow back ``window`` blocks after
+    it. The exchange is exact at every block length, so only the latency and the round trips change.
+    """
+
+    def __init__(self, dt: float, max_latency: float, n_max: int, allowance: float = EXCHANGE_ALLOWANCE_S,
+                 window: int = 64) -> None:
+        block_steps_for_latency(dt, max_latency, allowance)        # validates dt, max_latency, allowance
+        if int(n_max) < 1:
+            raise FieldError('block_steps', f'must be >= 1, got {n_max}')
+        if int(window) < 1:
+            raise FieldError('window', f'must be >= 1 block, got {window}')
+        self.dt, self.max_latency, self.n_max = float(dt), float(max_latency), int(n_max)
+        self.allowance = float(allowance)
+        self._overheads: collections.deque[float] = collections.deque(maxlen=int(window))
+        self.shortest = self.n_max          # the shortest block :meth:`steps` has given
+
+    @property
+    def overhead_s(self) -> float:
+        """The overhead budgeted now, s: the largest of the window's, or the allowance before any."""
+        return max(self._overheads) if self._overheads else self.allowance
+
+    def steps(self) -> int:
+        """Steps of the next block."""
+        n = min(self.n_max, block_steps_for_latency(self.dt, self.max_latency, max(0.0, self.overhead_s)))
+        self.shortest = min(self.shortest, n)
+        return n
+
+    def record(self, n_steps: int, latency_s: float) -> None:
+        """A paced block of ``n_steps`` steps whose first step was committed ``latency_s`` (s) after its
+        instant; non-finite latencies are ignored."""
+        if math.isfinite(latency_s):
+            self._overheads.append(float(latency_s) - (int(n_steps) - 1) * self.dt)
 
 
 @dataclass(frozen=True)

@@ -26,7 +26,7 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Imu, JointState, PointCloud2
 from std_msgs.msg import Header
 
-from vbi_twin.model.block_exchange import BlockBridge, BlockPrediction, advance_free
+from vbi_twin.model.block_exchange import BlockBridge, BlockPrediction, LiveBlockSizer, advance_free
 from vbi_twin.model.coupling import BridgeStepper
 from vbi_twin.scenario import BuiltScenario
 
@@ -115,6 +115,9 @@ class BridgeNode(TwinNodeMixin, Node):
         self.publish_clock = bool(v['publish_clock']) and not self.live    # live: ROS time is another's
         self.out_clock = StepClock(b.dt)               # output stamps: epoch (ROS time of step 0) + k·dt
         self.triggered = self.live and bool(v['trigger'])
+        # live with the default block: its length follows the measured overhead, within max_latency
+        self.sizer = (LiveBlockSizer(b.dt, float(v['max_latency']), self.block_steps)
+                      if self.live and not self.iterate and int(v['block_steps']) == 0 else None)
         self.crossing_last_step = self.last_step       # the vehicle's last step; outputs run on to last_step
         self.tail_steps = int(round(float(v['event_tail']) / b.dt)) if self.triggered else 0
         self.output_last = self.last_step + self.tail_steps   # last output step of a crossing (tail included)
@@ -428,10 +431,11 @@ class BridgeNode(TwinNodeMixin, Node):
                 self.blocks_done += 1
                 self.contact_q = q[-1]
                 committed.append((pred.first_step, done.xi, done.xi_dot, done.p, self.pending_x, done.w, done.wd, q))
-                self._track_latency(pred.first_step)
+                self._track_latency(pred.first_step, pred.last_step - pred.first_step + 1)
                 continue
             first = self.step + 1
-            n = min(self.block_steps, self.crossing_last_step - self.step)
+            n = min(self.sizer.steps() if self.sizer is not None else self.block_steps,
+                    self.crossing_last_step - self.step)
             if self.positions_first + self.positions.shape[0] < first + n:
                 return
             if not self._due(first + n - 1):
@@ -453,21 +457,28 @@ class BridgeNode(TwinNodeMixin, Node):
                                                            p.wd_free[0] - p.A_v[0] @ q, q))
             return
 
-    def _track_latency(self, first: int) -> None:
-        """Live: how late (s) a paced block's first step is committed behind its instant (ROS time); blocks
+    def _track_latency(self, first: int, n_steps: int) -> None:
+        """Live: how late (s) a paced block (first step ``first``, ``n_steps`` steps) is committed behind its
+        first step's instant (ROS time), which also sizes the next blocks (:class:`LiveBlockSizer`); blocks
         computed while catching up after a late trigger are not paced and not counted."""
         if self.live and self.paced_block:
             late = (self._ros_now_ns() - self._due_ns(first)) * 1e-9
             self.latency_max_s = max(self.latency_max_s, late)
             self.latencies.append(late)
+            if self.sizer is not None:
+                self.sizer.record(n_steps, late)
         self.paced_block = False
 
     def latency_stats(self) -> dict[str, float]:
         """Live: the delay (s) of a paced block's first step behind its instant, largest since the start and
-        median and 99th percentile over the last ``LATENCY_WINDOW`` blocks (NaN before the first)."""
+        median and 99th percentile over the last ``LATENCY_WINDOW`` blocks (NaN before the first); with the
+        default block, the shortest block used and the overhead budgeted now (s)."""
         lat = np.asarray(self.latencies, float)
         median, p99 = np.percentile(lat, (50, 99)) if lat.size else (math.nan, math.nan)
-        return {'latency_max_s': self.latency_max_s, 'latency_median_s': float(median), 'latency_p99_s': float(p99)}
+        stats = {'latency_max_s': self.latency_max_s, 'latency_median_s': float(median), 'latency_p99_s': float(p99)}
+        if self.sizer is not None:
+            stats.update(block_steps_shortest=float(self.sizer.shortest), overhead_budget_s=self.sizer.overhead_s)
+        return stats
 
     def _publish_outputs(self, first: int, xi: np.ndarray, xid: np.ndarray, p: np.ndarray, contact_x: np.ndarray,
                          contact_w: np.ndarray, contact_wd: np.ndarray, contact_q: np.ndarray,
