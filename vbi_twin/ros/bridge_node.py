@@ -435,8 +435,7 @@ class BridgeNode(TwinNodeMixin, Node):
                 self._track_latency(pred.first_step, pred.last_step - pred.first_step + 1)
                 continue
             first = self.step + 1
-            n = min(self.sizer.steps() if self.sizer is not None else self.block_steps,
-                    self.crossing_last_step - self.step)
+            n = min(self._block_length(first), self.crossing_last_step - self.step)
             if self.positions_first + self.positions.shape[0] < first + n:
                 return
             if not self._due(first + n - 1):
@@ -457,6 +456,16 @@ class BridgeNode(TwinNodeMixin, Node):
                 self.pub_trial.publish(self.tpl_trial.fill(self.clock.ns(first), p.w_free[0] - p.A_w[0] @ q,
                                                            p.wd_free[0] - p.A_v[0] @ q, q))
             return
+
+    def _block_length(self, first: int) -> int:
+        """Steps of the block from step ``first``: live with the default block, the sizer's while the bridge keeps
+        up with its instants, and the default block once even that is already due. Behind its instants, a
+        shorter block cannot bring the latency within ``max_latency`` and only adds round trips; and no paced
+        block is measured then, so a stall's overhead stayed budgeted: under load the in-process twin went on
+        in 1-step blocks at RTF 0.47."""
+        if self.sizer is None or self._ros_now_ns() >= self._due_ns(first + self.block_steps - 1):
+            return self.block_steps
+        return self.sizer.steps()
 
     def _track_latency(self, first: int, n_steps: int) -> None:
         """Live: how late (s) a paced block (first step ``first``, ``n_steps`` steps) is committed behind its
