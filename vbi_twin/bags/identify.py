@@ -12,8 +12,9 @@ through the same causal low-pass (``bag compare``'s filter), over a fixed window
 1. **coarse grid**: speeds × mass scales, each mass scale one batch of the engine's batched kernel
    (``simulate_batch``); for every grid crossing the entry time is found at once over all the admissible
    whole-sample lags by FFT cross-correlation (misfit = ‖m‖² − 2·(m ⋆ τ)(ℓ) + ‖τ inside the window‖²);
-   a continuation over band: first the low band (quasi-static + fundamental) over the whole speed range
-   at the scenario's mass, then the full band within ``bracket`` of that speed over a mass grid;
+   a continuation over band: first the low band (the quasi-static response: 8th-order low-pass at
+   ``low_band`` × the fundamental) over the whole speed range at the scenario's mass, then the full band
+   within ``bracket`` of that speed over a mass grid;
 2. **fine scan**: around each of the best few local minima of the coarse grid, the speeds between its two
    grid neighbours again, spaced so that the crossing time changes by at most 1/8 of a period at the fit
    band's upper edge (a road-driven vehicle mode makes the misfit's minima far narrower in speed than the
@@ -69,9 +70,9 @@ class FitSettings:
     tail_s: float = 5.0          # metrics: the crossing and this long after it, s
     band_hz: float | None = None
     max_fine_speeds: int = 64
-    low_band: float | None = 0.65     # continuation's first band: low-pass at this × the fundamental (None: off)
+    low_band: float | None = 0.4      # continuation's first band: low-pass at this × the fundamental (None: off)
     mass_step: float | None = None    # relative step of the full band's mass grid (None: from the vehicle)
-    mass_cycles: float = 1.0          # ... neighbours: the vehicle fundamental's phase over the crossing differs by
+    mass_cycles: float = 0.5          # ... neighbours: the vehicle fundamental's phase over the crossing differs by
     bracket: float = 0.02             # the full band's speeds: within ± this (relative) of the low band's
     frequency_range: tuple[float, float] | None = (0.9, 1.1)   # bridge frequency scale κ fitted (None: κ = 1)
     max_added_damping: float = 0.05   # ... with δ added to every damping ratio, up to this
@@ -360,6 +361,8 @@ def _grid_minima(grid: np.ndarray, count: int, within: float = 2.0) -> list[int]
     return [b for value, b in minima[:max(1, count)] if value <= within * best or b == minima[0][1]]
 
 
+LOW_BAND_ORDER = 8   # the continuation's low-pass (Butterworth): −64 dB at the fundamental from 0.4 × it
+
 _T_OFFSET = 10.0     # the entry time's scaled parameter is 10 + samples from the grid's: never near 0, so the
                      # relative finite-difference step of least_squares is 1e-3 samples, not 0
 _D_UNIT = 1e-3       # the damping nuisance's scaled parameter is 10 + δ / 0.1 %
@@ -577,9 +580,9 @@ def fit_crossing(model: CrossingModel, t: np.ndarray, measured: np.ndarray, entr
     if f_low is None or f_low >= 0.45 * fs or (settings.band_hz is not None and f_low >= settings.band_hz):
         # one band: the speed grid at the scenario's mass, the amplitude standing in for the mass
         return _fit_band(model, t, measured, entry_range, speeds, scale0, math.inf, settings, full_bounds, True)
-    # continuation over band: the low band (quasi-static + fundamental) first, over the whole speed range,
+    # continuation over band: the low band (the quasi-static response) first, over the whole speed range,
     # on the grid only (its best fine-scan point) ...
-    sos_low = signal.butter(4, f_low, fs=fs, output='sos')
+    sos_low = signal.butter(LOW_BAND_ORDER, f_low, fs=fs, output='sos')
     measured_low = np.vstack([signal.sosfilt(sos_low, row) for row in measured])
     [(_, (t_low, v_low, *_)), *_], _ = _grid_starts(model.banded(sos_low), t, measured_low, entry_range, speeds,
                                                 scale0, math.inf, replace(settings, band_hz=f_low))
