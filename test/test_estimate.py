@@ -215,6 +215,7 @@ def test_speed_auto_takes_the_crossing_from_the_events_fit(tmp_path):
     given = estimate_bag(tmp_path / 'matched', SCENARIO, _options())
     assert abs(crossing['mass_scale'] - 1.0) < 0.01
     assert abs(crossing['bridge_frequency_scale'] - 1.0) < 1e-4 and abs(crossing['bridge_damping_added']) < 1e-4
+    assert est.to_json()['mismatch'] is False and est.to_json()['mismatch_sources'] == []
     assert _rms_rel(est.points['midspan'].w, given.points['midspan'].w) < 0.01
 
 
@@ -239,6 +240,8 @@ def test_speed_auto_on_the_perturbed_bag_finds_the_crossing_and_halves_the_error
     assert abs(crossing['mass_scale'] - 1.3) < 0.02 * 1.3
     assert 1.015 < crossing['bridge_frequency_scale'] < 1.03
     assert abs(crossing['bridge_damping_added'] - 0.01) < 0.002
+    data = est.to_json()                    # the NIS follows the fitted vehicle; κ and δ flag the bridge
+    assert data['mismatch'] is True and 'bridge' in data['mismatch_sources']
     w_true = _truth_deflection(built, result, est.t, built.sensors['midspan'])
     mid = est.points['midspan']
     err_w = _rms_rel(mid.w, w_true)

@@ -29,6 +29,11 @@ from .cdr import TYPESTORE
 REST_MIN_S = 0.25            # rest before the entry needed to take the noise floor from it, s
 DEFAULT_NOISE_STD = 0.01     # m/s², measurement noise when neither the bag nor the options give one
 DAF_POINT = 'daf'
+#: --speed auto: a fitted bridge frequency scale κ farther than this from 1 (0.5 %: 1 % in stiffness), or an
+#: added damping ratio δ larger than this in magnitude (0.2 %), flags a bridge mismatch (the NIS may not:
+#: the filter follows a few % of frequency error through its process noise)
+BRIDGE_FREQUENCY_TOLERANCE = 0.005
+BRIDGE_DAMPING_TOLERANCE = 0.002
 
 
 @dataclass(frozen=True)
@@ -156,6 +161,13 @@ class Crossing:
     source: str
     frequency_scale: float = 1.0
     damping_added: float = 0.0
+
+    @property
+    def bridge_mismatch(self) -> bool:
+        """Whether the fitted bridge nuisance says the scenario's bridge is off (see
+        :data:`BRIDGE_FREQUENCY_TOLERANCE`, :data:`BRIDGE_DAMPING_TOLERANCE`)."""
+        return (abs(self.frequency_scale - 1.0) > BRIDGE_FREQUENCY_TOLERANCE
+                or abs(self.damping_added) > BRIDGE_DAMPING_TOLERANCE)
 
 
 def _position_crossing(bag: str | os.PathLike[str], topic: str, t0_ns: int, front_x: float,
@@ -323,6 +335,13 @@ class EstimateResult:
     synthetic: bool = False
     bias: dict[str, dict[str, float]] = field(default_factory=dict)   # fused sensor -> smoothed bias, m/s²
 
+    @property
+    def mismatch_sources(self) -> list[str]:
+        """What flags a model mismatch: ``nis`` (a fused sensor's NIS above its bounds), ``bridge`` (the
+        events fit's κ or δ beyond their tolerances, ``--speed auto``); empty: none."""
+        return ((['nis'] if any(v['verdict'] == 'mismatch' for v in self.nis.values()) else [])
+                + (['bridge'] if self.crossing.bridge_mismatch else []))
+
     def to_json(self) -> dict[str, Any]:
         """The JSON of ``bag estimate --json``."""
         return {'bag': self.bag, 'scenario': self.scenario, 'synthetic': self.synthetic,
@@ -333,7 +352,7 @@ class EstimateResult:
                              'bridge_damping_added': self.crossing.damping_added},
                 'speed_m_s': self.crossing.speed_m_s,
                 'fused': self.fused, 'load_scale': self.load_scale, 'points': self.peaks, 'nis': self.nis,
-                'mismatch': any(v['verdict'] == 'mismatch' for v in self.nis.values()),
+                'mismatch': bool(self.mismatch_sources), 'mismatch_sources': self.mismatch_sources,
                 'noise_std_m_s2': self.noise_std, 'rejected': self.rejected,
                 'dynamic_modes_hz': self.dynamic_modes_hz, 'quasi_static_modes_hz': self.quasi_static_modes_hz,
                 'bias': self.bias, 'warnings': self.warnings}
@@ -464,6 +483,10 @@ def estimate_bag(bag: str | os.PathLike[str], scenario: str | os.PathLike[str],
             lo, hi = v['nis_bounds']
             warnings.append(f'{s}: NIS {v["nis_mean"]:.3g} above its 95 % chi-square bounds [{lo:.3g}, {hi:.3g}]: '
                             'model and bridge disagree (or the measurement noise is set too low)')
+    if crossing.bridge_mismatch:
+        warnings.append(f'the events fit puts the bridge off the scenario: frequencies × '
+                        f'{crossing.frequency_scale:.4f}, damping ratios {crossing.damping_added:+.4f}: calibrate '
+                        'the model (vbi-twin calibrate)')
     info = reader.bag_info(bag)
     return EstimateResult(str(bag), str(scenario), t, estimates, fused,
                           {s: acc[:, j] for j, s in enumerate(meas.names)}, crossing, 1.0 / meas.dt, load_scale, nis,
