@@ -195,6 +195,30 @@ def test_vertical_spring_supports_vs_transcendental_equation(kappa):
     np.testing.assert_allclose(basis.omega, omega_from_beta_l(beta, L), rtol=5e-6)
 
 
+@pytest.mark.parametrize('solver', ['dense', 'sparse'])
+def test_free_beam_is_a_mechanism_for_either_solver(solver):
+    """Springs of 1e-12 N/m: the rigid-body modes come out at ω² ≤ round-off, whether or not the LAPACK's
+    factorisation noticed the singular stiffness; a LinAlgError says so (the builder names bridge.supports).
+    Soft but real springs (κ = 1e-6: bounce at ω² = 2k/(mL), far above round-off) are not a mechanism."""
+    free = build_beam([L], 30, SEC, [Support(0, 'vertical_spring', k_vert=1e-12),
+                                     Support(L, 'vertical_spring', k_vert=1e-12)], torsion=False)
+    with pytest.raises(np.linalg.LinAlgError):       # LAPACK's own (dense, here) or the ω² check's
+        modal_analysis(free, 3, solver=solver)
+    k = 1e-6 * EI / L**3
+    soft = build_beam([L], 30, SEC, [Support(0, 'vertical_spring', k_vert=k),
+                                     Support(L, 'vertical_spring', k_vert=k)], torsion=False)
+    assert modal_analysis(soft, 3, solver=solver).omega[0] ** 2 == pytest.approx(2 * k / (MASS * L), rel=1e-3)
+
+
+def test_fine_mesh_is_not_a_mechanism():
+    """4000 elements per span: the lowest ω² is 9e-16 of the stiffness scale K_ii/M_ii (round-off warned
+    about), still above the mechanism threshold (ε), and the frequency is right to the warned round-off."""
+    beam = build_beam([L], 4000, SEC, ['pinned', 'roller'], torsion=False)
+    with pytest.warns(RuntimeWarning, match='round-off'):
+        basis = modal_analysis(beam, 1)
+    assert basis.omega[0] == pytest.approx(ss_omega(1), rel=1e-2)
+
+
 def test_mass_and_stiffness_scaling_laws():
     # ω ∝ sqrt(E) and ω ∝ 1/sqrt(mass per length) for a uniform beam
     base = modal_analysis(build_beam([L], 20, SEC, ['pinned', 'roller'], torsion=False), 3).omega

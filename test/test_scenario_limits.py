@@ -291,7 +291,7 @@ def test_no_vehicle_on_the_deck_is_an_input_error(capsys):
 def test_tiny_sweep_speed_is_refused_not_floating_point_error(tmp_path, capsys):
     code, _, err = run_cli(capsys, 'sweep', LAB, '--speeds', '1e-9', '--out', tmp_path / 'T.csv')
     assert code == 2 and err.count('\n') == 1, err                # was FloatingPointError, exit 1
-    assert 'must be in [0.001, 10000] m/s (got 1e-09)' in err
+    assert err.startswith('error: --speeds: ') and 'must be in [0.001, 10000] m/s' in err and '1e-09' in err
 
 
 def test_rayleigh_fit_with_negative_damping_is_refused(capsys):

@@ -405,6 +405,13 @@ def sign_convention(nodal: np.ndarray, node_width: np.ndarray) -> np.ndarray:
     return first_large_sign(grid)
 
 
+#: Lowest ω² (relative to the median K_ii / M_ii) at or below which the beam is taken as a mechanism: ε, so
+#: that ω² is zero within the round-off of the eigen-solution (a free beam's rigid-body modes come out at
+#: 0 or below). A simply supported beam of 4000 elements per span is still 4× above it; one on springs of
+#: 1e-12 N/m computes ω² ≤ 0 (measured)
+MECHANISM_RTOL = float(np.finfo(float).eps)
+
+
 def _lowest_eigenvalue_estimate(beam: BeamModel) -> float:
     """Rayleigh quotient of the static deflection under a uniform vertical load (≥ ω₁², within a few %)."""
     e = np.zeros(beam.n_dof)
@@ -475,7 +482,12 @@ def modal_analysis(beam: BeamModel, n_modes: int, damping: Damping | float | Seq
         lam, phi = spla.eigsh(beam.K.tocsc(), k=n_modes, M=beam.M.tocsc(), sigma=sigma, which='LM')
     order = np.argsort(lam)
     lam, phi = lam[order], phi[:, order]
-    lam = np.where(lam < 0, 0.0, lam)
+    # a (nearly) free beam: its rigid-body modes come out at ω² of the order of round-off (or below 0),
+    # whether or not the solver's factorisation noticed the singular stiffness (it depends on the LAPACK)
+    scale = float(np.median(beam.K.diagonal() / beam.M.diagonal()))
+    if lam[0] <= MECHANISM_RTOL * scale:
+        raise np.linalg.LinAlgError(f'the beam is (nearly) a mechanism: its lowest ω² = {lam[0]:.3g} rad²/s² is '
+                                    f'round-off against the stiffness scale {scale:.3g} rad²/s²')
     phi = _canonical_degenerate(lam, phi)
     omega = np.sqrt(lam)
     # mass-normalise (φᵀMφ = 1)
