@@ -73,41 +73,30 @@ def _bad_input(exc: BaseException) -> int:
     return 2
 
 
+def _bounded_float(name: str, text: str, strict: bool, unit: str = '', what: str = 'a number') -> float:
+    """``text`` as a finite float > 0 (``strict``) or ≥ 0; argparse.ArgumentTypeError naming ``name``."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'{name}: must be {what}, got {text!r}') from None
+    if not (math.isfinite(value) and (value > 0 if strict else value >= 0)):
+        raise argparse.ArgumentTypeError(f'{name}: must be {"> 0" if strict else "≥ 0"}{unit}, got {text}')
+    return value
+
+
 def _positive_float(name: str):
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f'{name}: not a number: {text!r}') from None
-        if not (math.isfinite(value) and value > 0):
-            raise argparse.ArgumentTypeError(f'{name}: must be > 0, got {text}')
-        return value
-    return parse
+    return lambda text: _bounded_float(name, text, strict=True)
 
 
 def _non_negative_float(name: str):
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f'{name}: not a number: {text!r}') from None
-        if not (math.isfinite(value) and value >= 0):
-            raise argparse.ArgumentTypeError(f'{name}: must be ≥ 0, got {text}')
-        return value
-    return parse
+    return lambda text: _bounded_float(name, text, strict=False)
 
 
 def speed_or_auto(text: str) -> float | str:
     """``--speed V|auto`` (``bag compare``, ``bag estimate``): 'auto' (any case) or a speed > 0 m/s."""
     if text.strip().lower() == 'auto':
         return 'auto'
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--speed: must be a speed in m/s or 'auto', got {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f'--speed: must be > 0 m/s, got {text}')
-    return value
+    return _bounded_float('--speed', text, strict=True, unit=' m/s', what="a speed in m/s or 'auto'")
 
 
 def _range(name: str):
