@@ -35,6 +35,7 @@ from vbi_twin.ros import topics  # noqa: E402
 from vbi_twin.ros.conversions import StepClock, imu_msg, point_msg, time_from_ns  # noqa: E402
 from vbi_twin.ros.launcher import TwinOptions, run_twin  # noqa: E402
 from vbi_twin.ros.monitor_node import END_GRACE_S, MonitorNode  # noqa: E402
+from vbi_twin.ros.node_support import STALE, Phase  # noqa: E402
 from vbi_twin.scenario import build, load_scenario, run  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -83,6 +84,8 @@ def test_replay_through_real_nodes_compares_measured_and_virtual_imus(bag, tmp_p
         assert ext['correlation'] > 0.9                # the bag is this scenario plus 1 mm/s² noise
         assert ext['nrmse'] < 0.5
         assert abs(ext['bias_m_s2']) < 1e-3            # gravity handled: REP 145 +g on z in both
+        # the replay starts with the crossing: not stale before its first sample (the summary's worst level)
+        assert s['diagnostics']['levels'][f'vbi_twin/monitor: {sensor} measured vs twin'] != 'STALE'
     info = bag_io.bag_info(record)          # topics recorded under their fully qualified names
     ns = outcome.namespace
     assert f'{ns}/replay/bridge/imu/midspan' in info.topics and f'{ns}/bridge/state_batch' in info.topics
@@ -243,5 +246,25 @@ def test_monitor_summary_does_not_wait_for_a_stream_gone_silent(context, lab):
         monitor._finish_when_paired()
         assert monitor.summary is not None             # silent for stale_warn: not waited for any longer
         assert time.monotonic() - monitor.last_step_wall < END_GRACE_S
+    finally:
+        monitor.destroy_node()
+
+
+@pytest.mark.timeout(60)
+def test_an_external_imu_is_not_late_before_the_crossing_but_silent_through_it_is_stale(context, lab):
+    """Before the crossing (and for stale_warn into it) an external IMU without a sample is STALE on
+    /diagnostics but not counted in the summary's worst levels; at the crossing's end a sensor that never
+    published is counted STALE."""
+    monitor = _monitor(context, lab, '/unit_pending', external_imu_topics=['site/imu/midspan'],
+                       external_imu_sensors=['midspan'])
+    name = 'vbi_twin/monitor: midspan measured vs twin'
+    try:
+        levels = {n: level for n, level, _, _ in monitor._levels()}
+        assert levels[name] == STALE                      # never OK without a sample
+        monitor._publish_diagnostics()
+        assert name not in monitor.worst_levels           # ... but not late yet: the crossing has not begun
+        monitor.phase = Phase.DONE                        # the crossing is over and nothing ever came
+        monitor._publish_diagnostics()
+        assert monitor.worst_levels[name] == STALE
     finally:
         monitor.destroy_node()

@@ -128,6 +128,7 @@ class MonitorNode(TwinNodeMixin, Node):
         self.last_modal_wall: float | None = None
         self.last_loads_wall: float | None = None
         self.worst_levels: dict[str, int] = {}
+        self._first_sample_pending: set[str] = set()   # external IMUs not late yet for their first sample
         self.session = str(v['session'])
         self.other_session = 0                   # state batches of another twin session, ignored
         self.first_wall: float | None = None     # wall time the first batch arrived ...
@@ -370,10 +371,23 @@ class MonitorNode(TwinNodeMixin, Node):
             level = level_for(nrmse, v['mismatch_warn'], v['mismatch_error']) if math.isfinite(nrmse) else OK
             gap = 0.0 if ext['last_wall'] is None or done else now - ext['last_wall']
             level = max(level, level_for(gap, v['stale_warn'], v['stale_error']))
+            text = f'NRMSE {nrmse:.3f}, {stats.n} pairs' if stats.n else 'no pairs yet'
+            name = f'vbi_twin/monitor: {ext["sensor"]} measured vs twin'
             if ext['last_wall'] is None:
                 level = STALE                   # never published since the monitor started: never OK
-            out.append((f'vbi_twin/monitor: {ext["sensor"]} measured vs twin', level,
-                        f'NRMSE {nrmse:.3f}, {stats.n} pairs' if stats.n else 'no pairs yet',
+                # ... but before the crossing and for stale_warn into it a stream that starts with the crossing
+                # (a replay) is not late yet: STALE on /diagnostics, not counted in the summary's worst levels
+                # (at the crossing's end it is: a sensor silent through a whole crossing is STALE there too)
+                running_s = 0.0 if self.first_wall is None else now - self.first_wall
+                if self.phase != Phase.DONE and running_s < float(v['stale_warn']):
+                    self._first_sample_pending.add(name)
+                    text = 'no sample yet'
+                else:
+                    self._first_sample_pending.discard(name)
+                    text = f'no sample {running_s:.1f} s into the crossing'
+            else:
+                self._first_sample_pending.discard(name)
+            out.append((name, level, text,
                         {'topic': topic, 'pairs': stats.n, 'nrmse': f'{nrmse:.6f}',
                          'correlation': f'{stats.correlation:.6f}', 'bias_m_s2': f'{stats.bias:.6f}',
                          'peak_ratio': f'{_metric(stats, "peak_ratio"):.6f}',
@@ -385,7 +399,8 @@ class MonitorNode(TwinNodeMixin, Node):
             return
         statuses = []
         for name, level, message, values in self._levels():
-            self.worst_levels[name] = max(self.worst_levels.get(name, OK), level)
+            if name not in self._first_sample_pending:
+                self.worst_levels[name] = max(self.worst_levels.get(name, OK), level)
             statuses.append(status(name, level, message, values, hardware_id=self.twin_id))
         rej = self.rejected.as_dict()
         statuses.append(status('vbi_twin/monitor: input validation', WARN if self.rejected.total else OK,
