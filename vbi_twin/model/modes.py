@@ -484,7 +484,8 @@ def modal_analysis(beam: BeamModel, n_modes: int, damping: Damping | float | Seq
     lam, phi = lam[order], phi[:, order]
     # a (nearly) free beam: its rigid-body modes come out at ω² of the order of round-off (or below 0),
     # whether or not the solver's factorisation noticed the singular stiffness (it depends on the LAPACK)
-    scale = float(np.median(beam.K.diagonal() / beam.M.diagonal()))
+    k_diag, m_diag = beam.K.diagonal(), beam.M.diagonal()
+    scale = float(np.median(k_diag[m_diag > 0] / m_diag[m_diag > 0]))
     if lam[0] <= MECHANISM_RTOL * scale:
         raise np.linalg.LinAlgError(f'the beam is (nearly) a mechanism: its lowest ω² = {lam[0]:.3g} rad²/s² is '
                                     f'round-off against the stiffness scale {scale:.3g} rad²/s²')
