@@ -213,3 +213,24 @@ def test_cloud_encoder_bytes_equal_serialising_the_cloud():
     with pytest.raises(ValueError, match='data'):
         cv.PatchedMessage(cv.cloud_msg(cv.time_from_ns(0), 'deck', fields, np.zeros((2, 5))),
                           data_path='data').encode(0, data=np.zeros(3))
+
+
+def test_header_stamp_read_off_the_bytes_equals_the_deserialised_stamp_in_both_byte_orders():
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import Imu, JointState
+
+    for msg in (Imu(), JointState()):
+        for ns in (0, 1, 1_734_000_000_123_456_789, 2**31 * 1_000_000_000 - 1):
+            msg.header.stamp = cv.time_from_ns(ns)
+            little = serialize_message(msg)
+            assert little[1] == 1                              # rmw serialises little-endian CDR
+            assert cv.header_stamp_ns(little) == ns
+            sec, nanosec = divmod(ns, 1_000_000_000)
+            big = b'\x00\x00\x00\x00' + sec.to_bytes(4, 'big', signed=True) + nanosec.to_bytes(4, 'big')
+            assert cv.header_stamp_ns(big) == ns
+    for bad, why in ((b'\x00\x01\x00\x00\x01', 'too short'),
+                     (b'\x00\x01\x00\x00' + (0).to_bytes(4, 'little') + (10**9).to_bytes(4, 'little'),
+                      'out of range')):
+        with pytest.raises(cv.RejectedMessageError, match=why) as err:
+            cv.header_stamp_ns(bad)
+        assert err.value.reason == 'layout'

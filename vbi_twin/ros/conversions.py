@@ -22,7 +22,7 @@ from sensor_msgs.msg import Imu, JointState, PointCloud2, PointField
 
 from vbi_twin.model.block_exchange import BlockPrediction
 
-_STAMP = struct.Struct('<iI')          # builtin_interfaces/Time in little-endian CDR: sec, nanosec
+_STAMP_LE, _STAMP_BE = struct.Struct('<iI'), struct.Struct('>iI')   # builtin_interfaces/Time in CDR: sec, nanosec
 REJECT_REASONS = ('non_finite', 'wheel_count', 'names', 'stale_stamp', 'future_stamp', 'bad_stamp',
                   'layout')
 
@@ -56,16 +56,17 @@ def ns_from_time(stamp: Time) -> int:
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
-def header_stamp_ns(data: bytes, msg_type) -> int:
+def header_stamp_ns(data: bytes) -> int:
     """``header.stamp`` (integer ns) of a serialised message whose first field is a std_msgs/Header, read
-    from the bytes (little-endian CDR: the stamp follows the 4-byte encapsulation); other encodings are
-    deserialised as ``msg_type``."""
-    if data[:2] == b'\x00\x01' and len(data) >= 12:
-        sec, nanosec = _STAMP.unpack_from(data, 4)
-        return sec * 1_000_000_000 + nanosec
-    from rclpy.serialization import deserialize_message
-
-    return ns_from_time(deserialize_message(data, msg_type).header.stamp)
+    from the bytes. CDR: a 4-byte encapsulation header (byte 1: 0 big endian, 1 little endian), then the
+    Header, whose first field is the builtin_interfaces/Time ``{int32 sec, uint32 nanosec}``.
+    RejectedMessageError (``layout``) if too short or the nanoseconds are out of range."""
+    if len(data) < 12:
+        raise RejectedMessageError('layout', f'{len(data)} bytes is too short for a stamped message')
+    sec, nanosec = (_STAMP_LE if data[1] & 1 else _STAMP_BE).unpack_from(data, 4)
+    if nanosec >= 1_000_000_000:
+        raise RejectedMessageError('layout', f'nanosec {nanosec} out of range')
+    return sec * 1_000_000_000 + nanosec
 
 
 @dataclass(frozen=True)

@@ -1,10 +1,8 @@
-"""What the live twin compares per vehicle event, and how it reads a stamp off any message (no rclpy).
+"""What the live twin compares per vehicle event (no rclpy).
 
 - :class:`SampleBuffer`: a bounded, time-ordered buffer of (stamp s, value) samples of one signal;
 - :func:`compare_window`: measured samples against the twin's per-step series over a time window
-  (linear in time between steps, the mean offset removed as in the monitor): correlation, NRMSE, pairs;
-- :func:`header_stamp_ns`: the ``header.stamp`` of a serialised message whose first field is a
-  ``std_msgs/Header`` (CDR, either byte order), read from the bytes without knowing the type.
+  (linear in time between steps, the mean offset removed as in the monitor): correlation, NRMSE, pairs.
 
 Times are seconds on ROS time, accelerations m/s² (z up, gravity removed).
 """
@@ -12,7 +10,6 @@ Times are seconds on ROS time, accelerations m/s² (z up, gravity removed).
 from __future__ import annotations
 
 import math
-import struct
 from collections import deque
 from dataclasses import dataclass
 from typing import Any
@@ -89,21 +86,6 @@ def compare_window(twin: TwinSeries, measured: SampleBuffer, t0: float, t1: floa
     stats = PairStatistics()
     stats.update(m[inside], v)
     return pair_summary(stats)
-
-
-def header_stamp_ns(data: bytes) -> int:
-    """``header.stamp`` (integer ns) of a serialised message that starts with a std_msgs/Header.
-
-    CDR: a 4-byte encapsulation header (byte 1: 0 big endian, 1 little endian), then the Header, whose
-    first field is the builtin_interfaces/Time ``{int32 sec, uint32 nanosec}``. ValueError if too short.
-    """
-    if len(data) < 12:
-        raise ValueError(f'{len(data)} bytes is too short for a stamped message')
-    order = '<' if data[1] & 1 else '>'
-    sec, nanosec = struct.unpack_from(order + 'iI', data, 4)
-    if nanosec >= 1_000_000_000:
-        raise ValueError(f'nanosec {nanosec} out of range')
-    return sec * 1_000_000_000 + nanosec
 
 
 def refine_entry(buffers: list[SampleBuffer], template: np.ndarray, template_dt: float, guess: float,

@@ -46,13 +46,14 @@ from . import topics
 from .conversions import (
     RejectedMessageError,
     StepClock,
+    header_stamp_ns,
     imu_vertical_acceleration,
     ns_from_time,
     read_cloud,
     read_joint_state,
     time_from_ns,
 )
-from .live_compare import SampleBuffer, TwinSeries, compare_window, header_stamp_ns, refine_entry
+from .live_compare import SampleBuffer, TwinSeries, compare_window, refine_entry
 from .node_support import (
     OK,
     STALE,
@@ -182,8 +183,8 @@ class LiveEventsNode(TwinNodeMixin, Node):
     def _on_trigger_message(self, data: bytes) -> None:
         try:
             entry_ns = header_stamp_ns(data)
-        except ValueError as exc:
-            self.reject(self.trigger, RejectedMessageError('layout', str(exc)))
+        except RejectedMessageError as exc:
+            self.reject(self.trigger, exc)
             return
         self._send_trigger(entry_ns, {'trigger': self.trigger})
 

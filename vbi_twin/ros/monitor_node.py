@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import json
 import math
-import struct
 import time
 from collections import deque
 from collections.abc import Sequence
@@ -43,6 +42,7 @@ from .conversions import (
     OtherSessionError,
     RejectedMessageError,
     StepClock,
+    header_stamp_ns,
     imu_vertical_acceleration,
     joint_state,
     ns_from_time,
@@ -628,7 +628,7 @@ class MonitorNode(TwinNodeMixin, Node):
                 self.recorded_before_start += 1
             self._unplaced.append((topic, msgtype, msg, qos, external))
             return
-        stamp_ns = _header_stamp_ns(msg) if isinstance(msg, bytes) else ns_from_time(msg.header.stamp)
+        stamp_ns = header_stamp_ns(msg) if isinstance(msg, bytes) else ns_from_time(msg.header.stamp)
         if external:
             stamp_ns -= round(self._external_offset_s() * 1e9) - self.clock.epoch_ns
         if stamp_ns < self.clock.epoch_ns:
@@ -645,13 +645,6 @@ class MonitorNode(TwinNodeMixin, Node):
             self._record(*self._unplaced.popleft())
         while self._early_positions:
             self._on_vehicle_position(self._early_positions.popleft())
-
-
-def _header_stamp_ns(data: bytes) -> int:
-    """``header.stamp`` (ns) of a serialised message that starts with a std_msgs/Header (CDR, either byte order)."""
-    order = '<' if data[1] & 1 else '>'
-    sec, nanosec = struct.unpack_from(order + 'iI', data, 4)
-    return sec * 1_000_000_000 + nanosec
 
 
 def _pair_summary(topic: str, stats: PairStatistics) -> dict[str, Any]:
