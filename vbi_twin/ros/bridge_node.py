@@ -49,7 +49,7 @@ from .conversions import (
 from .node_support import Phase, TwinNodeMixin, exit_now, missing_peers, raw_sender, run_node_main, wall_timer
 from .params import BRIDGE, declare
 from .state_batch import StateBatchLayout
-from .twin_model import block_steps, load_built
+from .twin_model import block_steps, due_rows, load_built
 
 POSITION_COLUMNS = ('step', 'x', 'y', 'vx')
 FIELD_COLUMNS = ('x', 'y', 'z', 'vz', 'az')
@@ -57,16 +57,6 @@ ACK_TIMEOUT_S = 1.0           # wall time to wait for subscribers to acknowledge
 CLOCK_STOPPED_S = 1.0         # wall s without /clock progress after which a live run stops waiting for it
 FREE_RUN_CHUNK = 200          # free-vibration steps per timer callback (keeps the executor responsive)
 LATENCY_WINDOW = 4096         # live: blocks whose latency the median and 99th percentile are taken over
-
-
-def due_rows(first: int, n: int, decimation: int, last: int) -> list[int]:
-    """Rows j (0 … n − 1) of a block from step ``first`` whose step is a multiple of ``decimation`` or at
-    least ``last`` (the last output step is always published)."""
-    rows = list(range(-first % decimation, n, decimation))
-    tail = max(last - first, 0)
-    if tail < n:
-        rows = sorted(set(rows).union(range(tail, n)))
-    return rows
 
 
 class BridgeNode(TwinNodeMixin, Node):

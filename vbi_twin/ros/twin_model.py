@@ -87,6 +87,16 @@ def block_steps(values: dict, dt: float) -> int:
     return n if n > 0 else block_steps_for_latency(dt, float(values['max_latency']))
 
 
+def due_rows(first: int, n: int, decimation: int, last: int) -> list[int]:
+    """Rows j (0 … n − 1) of a block from step ``first`` whose step is a multiple of ``decimation`` or at
+    least ``last`` (the last output step is always published)."""
+    rows = list(range(-first % decimation, n, decimation))
+    tail = max(last - first, 0)
+    if tail < n:
+        rows = sorted(set(rows).union(range(tail, n)))
+    return rows
+
+
 def contact_points_block(traffic: Traffic, t: np.ndarray) -> list[ContactPoints]:
     """Contact points and the road input under them at several times (s), in one vectorised call each."""
     x, y, v = traffic.contact_kinematics(np.asarray(t, float))

@@ -49,6 +49,7 @@ from .params import VEHICLE, declare
 from .twin_model import (
     block_steps,
     contact_points_block,
+    due_rows,
     load_built,
     vehicle_dof_offsets,
 )
@@ -212,10 +213,7 @@ class VehicleNode(TwinNodeMixin, Node):
         self.last_loads = (first, self.wire.encode_loads(self.clock.ns(first), track[0], track[2], sol.Q))
         self.send_loads(self.last_loads[1])
         self.last_send_wall = time.monotonic()
-        dec = self.output_decimation
-        rows = list(range(-first % dec, n, dec))
-        if first + n - 1 >= self.last_step and (not rows or rows[-1] != n - 1):
-            rows.append(n - 1)
+        rows = due_rows(first, n, self.output_decimation, self.last_step)
         if not rows:
             return
         steps = [first + j for j in rows]
@@ -260,10 +258,7 @@ class VehicleNode(TwinNodeMixin, Node):
             'w_free', 'wd_free', 'A_w', 'A_v', 'phi', 'phi_v', 'lag_w', 'lag_v')))
         r, rd = self._track(first, pred.n_steps)[3:]
         sol = self.blocks.solve(pred, r, rd)
-        it = np.abs(sol.iterations)
-        self.iterations_total += int(it.sum())
-        self.iterations_max = max(self.iterations_max, int(it.max()))
-        self.not_converged += int(np.count_nonzero(sol.iterations < 0))
+        self._count_iterations(sol.iterations)
         self._advance(first, sol)
 
     def _advance(self, first: int, sol: BlockSolution) -> None:
@@ -272,11 +267,12 @@ class VehicleNode(TwinNodeMixin, Node):
         if self.step >= self.last_step:
             self.phase = Phase.FINISHING
 
-    def _count_iterations(self, it: int) -> None:
-        self.iterations_total += abs(it)
-        self.iterations_max = max(self.iterations_max, abs(it))
-        if it < 0:
-            self.not_converged += 1
+    def _count_iterations(self, iterations: np.ndarray) -> None:
+        """Tally the contact iterations of solved steps (one count per step, negative: not converged)."""
+        it = np.abs(iterations)
+        self.iterations_total += int(it.sum())
+        self.iterations_max = max(self.iterations_max, int(it.max(initial=0)))
+        self.not_converged += int(np.count_nonzero(iterations < 0))
 
     # ------------------------------------------------------------------ iterated exchange
     def _response(self, w: np.ndarray, wd: np.ndarray, r: np.ndarray, rd: np.ndarray, step: int,
@@ -316,7 +312,7 @@ class VehicleNode(TwinNodeMixin, Node):
         converged = float(np.max(np.abs(residual), initial=0.0)) <= float(self.values['iterate_tol']) * scale
         if converged or self._trial_count >= int(self.values['iterate_max']):
             q = self._response(w, wd, r, rd, step, commit=True)
-            self._count_iterations(self._trial_count if converged else -self._trial_count)
+            self._count_iterations(np.array([self._trial_count if converged else -self._trial_count]))
             self._trial_count = 0
             self._aitken = None
             st = self.stepper
@@ -345,7 +341,7 @@ class VehicleNode(TwinNodeMixin, Node):
         """The bridge's contact state, received raw (only its stamp is read): after the last step, the end of
         the crossing."""
         try:
-            step = self.out_clock.step_of_ns(header_stamp_ns(data, JointState))
+            step = self.out_clock.step_of_ns(header_stamp_ns(data))
         except RejectedMessageError as exc:
             self.reject(topics.CONTACT_STATE, exc)
             return
