@@ -152,7 +152,7 @@ def test_monitor_reports_dead_vehicle_loads_without_any_position_seen():
         monitor._on_batch(cloud_msg(monitor.clock.stamp(0), 'dead_vehicle', fields, rows[:loaded]))
         monitor._on_batch(cloud_msg(monitor.clock.stamp(loaded), 'dead_vehicle', fields, rows[loaded:]))
         assert monitor.rejected.total == 0 and monitor.last_loads_wall is None     # no position ever
-        levels = {name: (level, message) for name, level, message, _ in monitor._levels()}
+        levels = {name: (level, message) for name, level, message, *_ in monitor._levels()}
         level, message = levels['vbi_twin/monitor: vehicle input']
         assert level == 2, message                     # lag 2000·dt = 1.29 s ≥ stale_error (1 s)
     finally:

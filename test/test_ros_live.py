@@ -259,7 +259,7 @@ def test_an_external_imu_is_not_late_before_the_crossing_but_silent_through_it_i
                        external_imu_sensors=['midspan'])
     name = 'vbi_twin/monitor: midspan measured vs twin'
     try:
-        levels = {n: level for n, level, _, _ in monitor._levels()}
+        levels = {n: level for n, level, *_ in monitor._levels()}
         assert levels[name] == STALE                      # never OK without a sample
         monitor._publish_diagnostics()
         assert name not in monitor.worst_levels           # ... but not late yet: the crossing has not begun

@@ -128,7 +128,6 @@ class MonitorNode(TwinNodeMixin, Node):
         self.last_modal_wall: float | None = None
         self.last_loads_wall: float | None = None
         self.worst_levels: dict[str, int] = {}
-        self._first_sample_pending: set[str] = set()   # external IMUs not late yet for their first sample
         self.session = str(v['session'])
         self.other_session = 0                   # state batches of another twin session, ignored
         self.first_wall: float | None = None     # wall time the first batch arrived ...
@@ -335,8 +334,9 @@ class MonitorNode(TwinNodeMixin, Node):
             ext['stats'].update(meas[ok], a0 + frac * (a1 - a0))
 
     # ------------------------------------------------------------------ diagnostics
-    def _levels(self) -> list[tuple[str, int, str, dict[str, object]]]:
-        """(status name, level, message, values) for the DAF, each input and each external IMU."""
+    def _levels(self) -> list[tuple[str, int, str, dict[str, object], bool]]:
+        """(status name, level, message, values, counted) for the DAF, each input and each external IMU;
+        ``counted``: the level goes into the summary's worst levels (False for an IMU not late yet)."""
         v = self.values
         now = time.monotonic()
         out = []
@@ -347,7 +347,7 @@ class MonitorNode(TwinNodeMixin, Node):
         level = level_for(worst, v['daf_warn'], v['daf_error']) if math.isfinite(worst) else OK
         text = f'max running DAF {worst:.4f}' if math.isfinite(worst) else 'no DAF yet'
         values = {n: f'{d:.6f}' for n, d in zip(self.point_names, self.running_daf, strict=True)}
-        out.append(('vbi_twin/monitor: DAF', level, text, values))
+        out.append(('vbi_twin/monitor: DAF', level, text, values, True))
         # stale inputs: simulation-time lag behind the bridge, or wall time without any message
         done = self.summary is not None
         for name, last_step, last_wall in (('bridge', self.last_modal_step, self.last_modal_wall),
@@ -363,7 +363,7 @@ class MonitorNode(TwinNodeMixin, Node):
             else:
                 msg = f'{name} input {level.name.lower() if level else "fresh"}: lag {lag:.3f} s'
             out.append((f'vbi_twin/monitor: {name} input', level, msg,
-                        {'last_step': last_step, 'lag_sim_s': f'{lag_sim:.6f}', 'wall_gap_s': f'{gap:.3f}'}))
+                        {'last_step': last_step, 'lag_sim_s': f'{lag_sim:.6f}', 'wall_gap_s': f'{gap:.3f}'}, True))
         # external IMUs: staleness and model–measurement mismatch
         for topic, ext in self.external.items():
             stats: PairStatistics = ext['stats']
@@ -373,33 +373,28 @@ class MonitorNode(TwinNodeMixin, Node):
             level = max(level, level_for(gap, v['stale_warn'], v['stale_error']))
             text = f'NRMSE {nrmse:.3f}, {stats.n} pairs' if stats.n else 'no pairs yet'
             name = f'vbi_twin/monitor: {ext["sensor"]} measured vs twin'
+            counted = True
             if ext['last_wall'] is None:
                 level = STALE                   # never published since the monitor started: never OK
                 # ... but before the crossing and for stale_warn into it a stream that starts with the crossing
                 # (a replay) is not late yet: STALE on /diagnostics, not counted in the summary's worst levels
                 # (at the crossing's end it is: a sensor silent through a whole crossing is STALE there too)
                 running_s = 0.0 if self.first_wall is None else now - self.first_wall
-                if self.phase != Phase.DONE and running_s < float(v['stale_warn']):
-                    self._first_sample_pending.add(name)
-                    text = 'no sample yet'
-                else:
-                    self._first_sample_pending.discard(name)
-                    text = f'no sample {running_s:.1f} s into the crossing'
-            else:
-                self._first_sample_pending.discard(name)
+                counted = self.phase == Phase.DONE or running_s >= float(v['stale_warn'])
+                text = f'no sample {running_s:.1f} s into the crossing' if counted else 'no sample yet'
             out.append((name, level, text,
                         {'topic': topic, 'pairs': stats.n, 'nrmse': f'{nrmse:.6f}',
                          'correlation': f'{stats.correlation:.6f}', 'bias_m_s2': f'{stats.bias:.6f}',
                          'peak_ratio': f'{_metric(stats, "peak_ratio"):.6f}',
-                         'wall_gap_s': f'{gap:.3f}', 'messages': ext['count']}))
+                         'wall_gap_s': f'{gap:.3f}', 'messages': ext['count']}, counted))
         return out
 
     def _publish_diagnostics(self) -> None:
         if self.first_wall is None and not self.external:
             return
         statuses = []
-        for name, level, message, values in self._levels():
-            if name not in self._first_sample_pending:
+        for name, level, message, values, counted in self._levels():
+            if counted:
                 self.worst_levels[name] = max(self.worst_levels.get(name, OK), level)
             statuses.append(status(name, level, message, values, hardware_id=self.twin_id))
         rej = self.rejected.as_dict()
