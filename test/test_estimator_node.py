@@ -55,12 +55,12 @@ def _samples(n: int, lead: int, dead_from: int, seed: int = 3) -> np.ndarray:
     return z
 
 
-def _node(namespace: str, domain: int, offset_ns: int, *params: str) -> subprocess.Popen:
-    """An estimator node in its own process on the lab beam's two IMUs at 128 Hz (``params``: more -p)."""
+def _node(namespace: str, domain: int, offset_ns: int, *params: str, rate: float = RATE) -> subprocess.Popen:
+    """An estimator node in its own process on the lab beam's two IMUs at ``rate`` Hz (``params``: more -p)."""
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain), PYTHONPATH=str(ROOT))
     cmd = [sys.executable, '-m', 'vbi_twin.ros.estimator_node', '--ros-args', '-r', f'__ns:={namespace}',
            '-p', f'scenario:={LAB}', '-p', "imu_topics:=['imu/quarter_span','imu/midspan']",
-           '-p', "imu_sensors:=['quarter_span','midspan']", '-p', 'imu_rate:=128.0',
+           '-p', "imu_sensors:=['quarter_span','midspan']", '-p', f'imu_rate:={rate!r}',
            '-p', f'external_time_offset:={offset_ns * 1e-9!r}', *[a for p in params for a in ('-p', p)]]
     return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
@@ -189,6 +189,48 @@ def test_live_estimator_equals_offline_filter_and_reports_a_dead_imu():
     values = {kv.key: kv.value for kv in mid.values}
     assert int(values['fused']) == dead_from and int(values['missing']) >= rows.size - dead_from - 1
     assert level_int(latest['vbi_twin/estimator/quarter_span'].level) == 3   # silent now too (the stream ended)
+
+
+@pytest.mark.timeout(120)
+def test_a_node_joining_a_running_1khz_stream_fuses_every_sample_it_receives():
+    """The IMUs stream at 1 kHz before the node exists (as on a bridge): samples that reach it while it sets
+    up its filter must not come in one burst per topic, which fuses steps without the other sensor and
+    rejects its samples as late. Every step from the first received is fused with both sensors."""
+    rate, seconds = 1000.0, 1.5
+    domain = (domain_id_from_pid() + 41) % 101 + 1
+    namespace = f'/est_join{os.getpid()}'
+    t0_ns = time.time_ns() + 100 * 1_000_000_000          # stamps ahead of ROS time: only the samples pace the filter
+    driver = _Driver(domain, [namespace], t0_ns)
+    proc = None
+    try:
+        msg, pubs = driver.msg, driver.pubs[namespace]
+        start, k, joined = time.monotonic(), 0, None
+        proc = _node(namespace, domain, t0_ns, 'diagnostics_period:=0.2', rate=rate)
+        while joined is None or k < joined + seconds * rate:
+            assert time.monotonic() - start < 90 and proc.poll() is None, 'estimator_node did not come up'
+            msg.header.stamp = time_from_ns(t0_ns + k * 1_000_000)
+            for j, p in enumerate(pubs):
+                msg.linear_acceleration.z = G + 0.01 * j
+                p.publish(msg)
+            if joined is None and all(p.get_subscription_count() for p in pubs):
+                joined = k
+            k += 1
+            driver.executor.spin_once(timeout_sec=0.0)
+            while time.monotonic() < start + k / rate:
+                driver.executor.spin_once(timeout_sec=max(0.0, start + k / rate - time.monotonic()))
+        driver.diagnostics.clear()
+        driver.spin(1.0)
+    finally:
+        driver.close()
+        if proc is not None:
+            stop_processes({'estimator_node': proc}, signal.SIGINT, grace_s=10.0)
+    counts = {kv.key: int(kv.value) for d in driver.diagnostics for st in d.status
+              if st.name == 'vbi_twin/estimator' for kv in st.values if kv.key not in ('load_scale',)}
+    assert counts, 'no diagnostics'
+    assert counts['received'] >= seconds * rate               # both streams reached the node
+    assert counts['rejected_late'] == 0 and counts['rejected_duplicate'] == 0, counts
+    assert counts['predict_only_steps'] == 0, counts
+    assert counts['fused_steps'] >= counts['received'] // 2 - int(0.05 * rate), counts   # all but the last max_latency
 
 
 DAMPED = 'modes.damping={type: modal, ratios: 0.01}'     # ambient vibration needs damped modes

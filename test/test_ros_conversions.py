@@ -135,7 +135,44 @@ def test_virtual_imu_follows_rep_145():
     msg = cv.imu_msg(cv.time_from_ns(0), 'imu_midspan', -0.25, 9.80665)
     assert msg.linear_acceleration.z == pytest.approx(9.80665 - 0.25)
     assert msg.orientation_covariance[0] == -1.0 and msg.angular_velocity_covariance[0] == -1.0
-    assert cv.imu_vertical_acceleration(msg, 9.80665) == pytest.approx(-0.25)
+    from rclpy.serialization import serialize_message
+
+    assert cv.read_imu(serialize_message(msg)).vertical_acceleration(9.80665) == pytest.approx(-0.25)
+
+
+def test_imu_read_off_the_bytes_equals_the_deserialised_message_for_every_frame_length_and_byte_order():
+    import struct
+
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import Imu
+
+    rng = np.random.default_rng(7)
+    for n in range(0, 20):
+        msg = Imu()
+        msg.header.stamp = cv.time_from_ns(1_734_000_000_123_456_789 + n)
+        msg.header.frame_id = 'é' * (n // 2) + 'x' * (n % 2)          # multi-byte UTF-8 too
+        doubles = rng.normal(size=37)
+        msg.orientation.x, msg.orientation.y, msg.orientation.z, msg.orientation.w = doubles[:4]
+        msg.orientation_covariance = doubles[4:13]
+        msg.angular_velocity.x, msg.angular_velocity.y, msg.angular_velocity.z = doubles[13:16]
+        msg.angular_velocity_covariance = doubles[16:25]
+        msg.linear_acceleration.x, msg.linear_acceleration.y, msg.linear_acceleration.z = doubles[25:28]
+        msg.linear_acceleration_covariance = doubles[28:37]
+        little = serialize_message(msg)
+        expected = cv.ImuSample(cv.ns_from_time(msg.header.stamp), msg.header.frame_id, doubles[27], doubles[36])
+        assert cv.read_imu(little) == expected
+        name = msg.header.frame_id.encode() + b'\x00'               # big-endian CDR, built by hand
+        sec, nanosec = divmod(expected.stamp_ns, 1_000_000_000)
+        head = struct.pack('>iII', sec, nanosec, len(name)) + name
+        big = b'\x00\x00\x00\x00' + head + bytes(-len(head) % 8) + struct.pack('>37d', *doubles)
+        assert cv.read_imu(big) == expected
+        with pytest.raises(cv.RejectedMessageError) as err:
+            cv.read_imu(little[:-1])
+        assert err.value.reason == 'layout'
+    msg.linear_acceleration.z = float('nan')
+    with pytest.raises(cv.RejectedMessageError) as err:
+        cv.read_imu(serialize_message(msg)).vertical_acceleration(9.80665)
+    assert err.value.reason == 'non_finite'
 
 
 def test_params_file_errors_name_the_field(tmp_path):

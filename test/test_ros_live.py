@@ -28,6 +28,7 @@ import rclpy  # noqa: E402
 from rclpy.context import Context  # noqa: E402
 from rclpy.experimental.events_executor import EventsExecutor  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
+from rclpy.serialization import serialize_message  # noqa: E402
 from sensor_msgs.msg import Imu, JointState  # noqa: E402
 
 from vbi_twin import bags as bag_io  # noqa: E402
@@ -215,7 +216,8 @@ def _replayed_monitor(context, built, namespace: str) -> MonitorNode:
 def _replay_sample(monitor: MonitorNode, k: int) -> None:
     """Sample k of the replay (bag time 1.0 + k / 128 s) as it arrives."""
     stamp = time_from_ns(round((1.0 + k / BAG_RATE_HZ) * 1e9))
-    monitor._on_external('replay/bridge/imu/midspan', imu_msg(stamp, 'imu_midspan', 9.80665, 9.80665))
+    monitor._on_external('replay/bridge/imu/midspan',
+                         serialize_message(imu_msg(stamp, 'imu_midspan', 9.80665, 9.80665)))
 
 
 @pytest.mark.timeout(60)

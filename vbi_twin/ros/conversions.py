@@ -10,6 +10,7 @@ count them per reason in their diagnostics and leave their state untouched.
 from __future__ import annotations
 
 import array
+import math
 import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -367,12 +368,57 @@ def virtual_imu(frame_id: str, gravity: float, rates: bool = False) -> PatchedMe
     return PatchedMessage(msg, fields)
 
 
-def imu_vertical_acceleration(msg: Imu, gravity: float) -> float:
-    """Vertical acceleration a_z (m/s², z up, gravity removed) of a REP-145 IMU message."""
-    value = float(msg.linear_acceleration.z) - float(gravity)
-    if not np.isfinite(value):
-        raise RejectedMessageError('non_finite', 'linear_acceleration.z is NaN or inf')
-    return value
+@dataclass(frozen=True)
+class ImuSample:
+    """What the twin reads of an external sensor_msgs/Imu: stamp (ns), frame, ``linear_acceleration.z``
+    (m/s², gravity included as published) and its variance ``linear_acceleration_covariance[8]`` (m²/s⁴;
+    0 or negative: unknown)."""
+
+    stamp_ns: int
+    frame_id: str
+    accel_z: float
+    accel_z_var: float
+
+    def vertical_acceleration(self, gravity: float) -> float:
+        """a_z (m/s², z up, gravity removed, REP 145); RejectedMessageError (``non_finite``) on NaN or inf."""
+        value = self.accel_z - float(gravity)
+        if not math.isfinite(value):
+            raise RejectedMessageError('non_finite', 'linear_acceleration.z is NaN or inf')
+        return value
+
+
+# sensor_msgs/Imu after its Header: float64 only, orientation (4), orientation_covariance (9), angular_velocity
+# (3), angular_velocity_covariance (9), linear_acceleration (3), linear_acceleration_covariance (9)
+_IMU_ACCEL_Z, _IMU_ACCEL_Z_VAR, _IMU_DOUBLES = 27, 36, 37
+_U32_LE, _U32_BE = struct.Struct('<I'), struct.Struct('>I')
+_F64_LE, _F64_BE = struct.Struct('<d'), struct.Struct('>d')
+
+
+def read_imu(data: bytes) -> ImuSample:
+    """The :class:`ImuSample` of a serialised sensor_msgs/Imu, read off the bytes without building the message,
+    so that a malformed one is rejected and counted by the node, not raised in the executor. Plain CDR
+    (XCDR1) of either byte order: a 4-byte encapsulation, the stamp, the frame_id (uint32 length with its
+    NUL, the bytes), then the float64 fields aligned to 8 bytes from the payload's start. Another
+    encapsulation is deserialised. RejectedMessageError (``layout``) if the size disagrees."""
+    if data[:1] != b'\x00' or data[1:2] not in (b'\x00', b'\x01'):
+        from rclpy.serialization import deserialize_message
+
+        msg = deserialize_message(data, Imu)
+        return ImuSample(ns_from_time(msg.header.stamp), msg.header.frame_id, float(msg.linear_acceleration.z),
+                         float(msg.linear_acceleration_covariance[8]))
+    stamp_ns = header_stamp_ns(data)
+    little = data[1] == 1
+    if len(data) < 16:
+        raise RejectedMessageError('layout', f'{len(data)} bytes is too short for a sensor_msgs/Imu')
+    (n,) = (_U32_LE if little else _U32_BE).unpack_from(data, 12)
+    first = 4 + _align(12 + n, 8)                  # the first float64, 8-aligned in the payload (after 4 bytes)
+    if len(data) < first + 8 * _IMU_DOUBLES:
+        raise RejectedMessageError('layout', f'{len(data)} bytes is too short for a sensor_msgs/Imu with a '
+                                             f'{n}-byte frame_id')
+    f64 = _F64_LE if little else _F64_BE
+    frame_id = data[16:16 + n].rstrip(b'\x00').decode('utf-8', 'replace')
+    return ImuSample(stamp_ns, frame_id, f64.unpack_from(data, first + 8 * _IMU_ACCEL_Z)[0],
+                     f64.unpack_from(data, first + 8 * _IMU_ACCEL_Z_VAR)[0])
 
 
 def point_msg(stamp: Time, frame_id: str, x: float, y: float, z: float = 0.0) -> PointStamped:

@@ -42,7 +42,7 @@ from vbi_twin.errors import FieldError
 from vbi_twin.model import kalman
 
 from . import topics
-from .conversions import ns_from_time, time_from_ns
+from .conversions import RejectedMessageError, read_imu, time_from_ns
 from .node_support import OK, STALE, WARN, TwinNodeMixin, diagnostic_array, exit_now, run_node_main, status
 from .params import COMMON, NodeParameter, declare, parameter_table, string_list
 
@@ -132,11 +132,13 @@ class EstimatorNode(TwinNodeMixin, Node):
         self.r = np.full(ns, np.nan)                       # measurement variances, from the first message
         self.kf: kalman.ModalKalmanFilter | None = None
         self.pending: dict[int, np.ndarray] = {}           # step -> (ns,) samples, NaN = none yet
-        self.latest = np.full(ns, -(2**62), dtype=np.int64)   # newest step delivered per sensor
+        self.filled: dict[int, int] = {}                   # step -> how many sensors delivered it
+        self.newest = -(2**62)                             # newest step any sensor delivered
+        self._no_samples = np.full(ns, np.nan)
         self.last_wall = [None] * ns
         self.windows = [deque(maxlen=int(v['nis_window'])) for _ in range(ns)]
         self.counts = {'received': 0, 'fused_steps': 0, 'predict_only_steps': 0, 'rejected_non_finite': 0,
-                       'rejected_late': 0, 'rejected_duplicate': 0}
+                       'rejected_layout': 0, 'rejected_late': 0, 'rejected_duplicate': 0}
         self.out = {k: np.zeros(npts) for k in ('w', 'w_var', 'a', 'a_var')}
         self.pub_w = {p: self.create_publisher(PoseWithCovarianceStamped, f'estimator/{p}/deflection',
                                                topics.STATE_QOS) for p in self.point_names}
@@ -149,14 +151,17 @@ class EstimatorNode(TwinNodeMixin, Node):
                          for s in sensors]
         self._msg_bias = [self._accel_template() for _ in sensors]
         self.bias, self.bias_var = np.zeros(ns), np.zeros(ns)
-        for j, topic in enumerate(imu_topics):       # a deep queue: a busy moment does not drop samples
-            self.create_subscription(Imu, topic, lambda msg, j=j: self._on_imu(j, msg), topics.SENSOR_STREAM_QOS)
         self.create_timer(0.02, self._on_timer)              # on ROS time: fuses the steps of dead sensors
         from .node_support import wall_timer
         wall_timer(self, float(v['diagnostics_period']), self._publish_diagnostics)
         self.imu_topics = imu_topics
         if float(v['imu_rate']) > 0:
             self._configure(1.0 / float(v['imu_rate']))
+        # subscribed last: samples that arrive before the executor spins are handed over in one burst per topic,
+        # not interleaved, so a slow start-up (the filter set-up above: 0.4 s) would make them late
+        for j, topic in enumerate(imu_topics):       # a deep queue: a busy moment does not drop samples
+            self.create_subscription(Imu, topic, lambda data, j=j: self._on_imu(j, data), topics.SENSOR_STREAM_QOS,
+                                     raw=True)         # CDR bytes: read_imu takes what is fused off them
 
     def _configure(self, dt: float) -> None:
         """Build the filter for IMU period ``dt`` (s): the twin's crossing on a step dividing it."""
@@ -217,19 +222,24 @@ class EstimatorNode(TwinNodeMixin, Node):
     def _step_of(self, stamp_ns: int) -> int:
         return int(round((stamp_ns - self.offset_ns) * 1e-9 / self.dt))
 
-    def _on_imu(self, j: int, msg: Imu) -> None:
+    def _on_imu(self, j: int, data: bytes) -> None:
         self.counts['received'] += 1
-        value = float(msg.linear_acceleration.z) - self.gravity
+        try:
+            sample = read_imu(data)
+        except RejectedMessageError:
+            self.counts['rejected_layout'] += 1
+            return
+        value = sample.accel_z - self.gravity
         if not math.isfinite(value):
             self.counts['rejected_non_finite'] += 1
             return
         if not math.isfinite(self.r[j]):
-            self._msg_bias[j].header.frame_id = msg.header.frame_id
-            var = float(msg.linear_acceleration_covariance[8])
+            self._msg_bias[j].header.frame_id = sample.frame_id
+            var = sample.accel_z_var
             self.r[j] = var if math.isfinite(var) and var > 0 else float(self.values['noise_std'])**2
             if self.kf is not None:
                 self.kf.r[j] = self.r[j]
-        stamp = ns_from_time(msg.header.stamp)
+        stamp = sample.stamp_ns
         if self.setup is None:
             self.early.append((j, stamp, value))
             self._detect_rate()
@@ -244,12 +254,13 @@ class EstimatorNode(TwinNodeMixin, Node):
             return
         row = self.pending.get(k)
         if row is None:
-            row = self.pending[k] = np.full(len(self.sensors), np.nan)
+            row = self.pending[k] = self._no_samples.copy()
         if math.isfinite(row[j]):
             self.counts['rejected_duplicate'] += 1
             return
         row[j] = value
-        self.latest[j] = max(self.latest[j], k)
+        self.filled[k] = self.filled.get(k, 0) + 1
+        self.newest = max(self.newest, k)
         self.last_wall[j] = time.monotonic()
         self._advance()
 
@@ -274,9 +285,7 @@ class EstimatorNode(TwinNodeMixin, Node):
         (``horizon``) ROS time is max_latency past it."""
         if horizon is not None and k <= horizon:
             return True
-        row = self.pending.get(k)
-        complete = row is not None and bool(np.all(np.isfinite(row)))
-        return complete or bool(np.any(self.latest >= k + self.latency_steps))
+        return self.filled.get(k, 0) == len(self.sensors) or self.newest >= k + self.latency_steps
 
     def _advance(self, horizon: int | None = None) -> None:
         """Fuse every step that is ready, in order."""
@@ -290,7 +299,6 @@ class EstimatorNode(TwinNodeMixin, Node):
             self.kf = kalman.ModalKalmanFilter(self.setup.model, self.setup.load,
                                                np.where(np.isfinite(self.r), self.r, default), k_start=first)
         kf = self.kf
-        empty = np.full(len(self.sensors), np.nan)
         while True:
             k = kf.k + 1
             if not self._ready(k, horizon):
@@ -298,10 +306,11 @@ class EstimatorNode(TwinNodeMixin, Node):
             row = self.pending.pop(k, None)
             if row is None and horizon is None and not self.pending:
                 break
-            kf.step(row if row is not None else empty)
-            if row is None or not np.any(np.isfinite(row)):
+            kf.step(row if row is not None else self._no_samples)
+            if row is None:
                 self.counts['predict_only_steps'] += 1
             else:
+                del self.filled[k]
                 self.counts['fused_steps'] += 1
             for s in range(len(self.sensors)):
                 nu, S = kf.innovation[s], kf.innovation_var[s]

@@ -47,9 +47,9 @@ from .conversions import (
     RejectedMessageError,
     StepClock,
     header_stamp_ns,
-    imu_vertical_acceleration,
     ns_from_time,
     read_cloud,
+    read_imu,
     read_joint_state,
     time_from_ns,
 )
@@ -111,8 +111,8 @@ class LiveEventsNode(TwinNodeMixin, Node):
             x, y = b.sensors[sensor]
             self.external[topic] = {'sensor': sensor, 'phi': b.bridge.shapes.values(np.array([x]), np.array([y]))[0],
                                     'buffer': SampleBuffer(BUFFER_S), 'last_wall': None, 'count': 0}
-            self.create_subscription(Imu, topic, lambda msg, t=topic: self._on_external(t, msg),
-                                     topics.SENSOR_STREAM_QOS)
+            self.create_subscription(Imu, topic, lambda data, t=topic: self._on_external(t, data),
+                                     topics.SENSOR_STREAM_QOS, raw=True)
         self.ext_phi = np.array([e['phi'] for e in self.external.values()]).reshape(len(self.external),
                                                                                     b.bridge.n_modes)
         self.detector = None
@@ -210,14 +210,16 @@ class LiveEventsNode(TwinNodeMixin, Node):
                                                     'entry_guess_s': guess})
 
     # ------------------------------------------------------------------ inputs
-    def _on_external(self, topic: str, msg: Imu) -> None:
+    def _on_external(self, topic: str, data: bytes) -> None:
+        """One external IMU sample, as CDR bytes (``read_imu``)."""
         ext = self.external[topic]
         try:
-            a = imu_vertical_acceleration(msg, float(self.values['external_gravity']))
+            sample = read_imu(data)
+            a = sample.vertical_acceleration(float(self.values['external_gravity']))
         except RejectedMessageError as exc:
             self.reject(topic, exc)
             return
-        t = ns_from_time(msg.header.stamp) * 1e-9
+        t = sample.stamp_ns * 1e-9
         ext['last_wall'] = time.monotonic()
         ext['count'] += 1
         ext['buffer'].add(t, a)

@@ -43,10 +43,10 @@ from .conversions import (
     RejectedMessageError,
     StepClock,
     header_stamp_ns,
-    imu_vertical_acceleration,
     joint_state,
     ns_from_time,
     read_cloud,
+    read_imu,
 )
 from .node_support import (
     OK,
@@ -143,8 +143,8 @@ class MonitorNode(TwinNodeMixin, Node):
             self.external[topic] = ext = {'sensor': sensor, 'stats': PairStatistics(), 'pending': [],
                                           'phi': b.bridge.shapes.values(np.array([x]), np.array([y]))[0],
                                           'last_wall': None, 'count': 0, 'newest_s': -math.inf, 'spacing_s': 0.0}
-            ext['subscription'] = self.create_subscription(Imu, topic, lambda msg, t=topic: self._on_external(t, msg),
-                                                           topics.SENSOR_STREAM_QOS)
+            ext['subscription'] = self.create_subscription(
+                Imu, topic, lambda data, t=topic: self._on_external(t, data), topics.SENSOR_STREAM_QOS, raw=True)
 
         self.pub_daf = self.create_publisher(JointState, topics.DAF, topics.STATE_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS)
@@ -266,16 +266,18 @@ class MonitorNode(TwinNodeMixin, Node):
         start on ROS time."""
         return float(self.values['external_time_offset']) or self.clock.epoch_ns * 1e-9
 
-    def _on_external(self, topic: str, msg: Imu) -> None:
+    def _on_external(self, topic: str, data: bytes) -> None:
+        """One external IMU sample, as CDR bytes (``read_imu``)."""
         ext = self.external[topic]
         try:
-            a = imu_vertical_acceleration(msg, float(self.values['external_gravity']))
+            sample = read_imu(data)
+            a = sample.vertical_acceleration(float(self.values['external_gravity']))
         except RejectedMessageError as exc:
             self.reject(topic, exc)
             return
         ext['last_wall'] = time.monotonic()
         ext['count'] += 1
-        stamp_s = ns_from_time(msg.header.stamp) * 1e-9
+        stamp_s = sample.stamp_ns * 1e-9
         if stamp_s > ext['newest_s']:
             if math.isfinite(ext['newest_s']):
                 ext['spacing_s'] = stamp_s - ext['newest_s']
@@ -283,7 +285,7 @@ class MonitorNode(TwinNodeMixin, Node):
         ext['pending'].append((stamp_s, a))
         if self.recorder is not None:
             # on the time base of the twin's own outputs (k·dt, or t0 + k·dt on ROS time live)
-            self._record(topic, 'sensor_msgs/msg/Imu', msg, topics.SENSOR_QOS, external=True)
+            self._record(topic, 'sensor_msgs/msg/Imu', data, topics.SENSOR_QOS, external=True)
         self._drain_external()
         if self.last_step_wall is not None:
             self._finish_when_paired()
