@@ -23,6 +23,7 @@ from geometry_msgs.msg import AccelWithCovarianceStamped, PoseWithCovarianceStam
 from rclpy.context import Context  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
+from rclpy.serialization import serialize_message  # noqa: E402
 from sensor_msgs.msg import Imu  # noqa: E402
 
 from vbi_twin.bags.estimate import Crossing, EstimateOptions, filter_setup, twin_input  # noqa: E402
@@ -195,7 +196,8 @@ def test_live_estimator_equals_offline_filter_and_reports_a_dead_imu():
 def test_a_node_joining_a_running_1khz_stream_fuses_every_sample_it_receives():
     """The IMUs stream at 1 kHz before the node exists (as on a bridge): samples that reach it while it sets
     up its filter must not come in one burst per topic, which fuses steps without the other sensor and
-    rejects its samples as late. Every step from the first received is fused with both sensors."""
+    rejects its samples as late. Every step from the first received is fused with both sensors; a truncated
+    message is rejected and counted."""
     rate, seconds = 1000.0, 1.5
     domain = (domain_id_from_pid() + 41) % 101 + 1
     namespace = f'/est_join{os.getpid()}'
@@ -218,6 +220,7 @@ def test_a_node_joining_a_running_1khz_stream_fuses_every_sample_it_receives():
             driver.executor.spin_once(timeout_sec=0.0)
             while time.monotonic() < start + k / rate:
                 driver.executor.spin_once(timeout_sec=max(0.0, start + k / rate - time.monotonic()))
+        pubs[0].publish(serialize_message(msg)[:100])        # a truncated message: rejected and counted
         driver.diagnostics.clear()
         driver.spin(1.0)
     finally:
@@ -229,6 +232,7 @@ def test_a_node_joining_a_running_1khz_stream_fuses_every_sample_it_receives():
     assert counts, 'no diagnostics'
     assert counts['received'] >= seconds * rate               # both streams reached the node
     assert counts['rejected_late'] == 0 and counts['rejected_duplicate'] == 0, counts
+    assert counts['rejected_layout'] == 1, counts
     assert counts['predict_only_steps'] == 0, counts
     assert counts['fused_steps'] >= counts['received'] // 2 - int(0.05 * rate), counts   # all but the last max_latency
 
