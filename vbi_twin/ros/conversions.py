@@ -397,10 +397,9 @@ _F64_LE, _F64_BE = struct.Struct('<d'), struct.Struct('>d')
 def read_imu(data: bytes) -> ImuSample:
     """The :class:`ImuSample` of a serialised sensor_msgs/Imu, read off the bytes without building the message,
     so that a malformed one is rejected and counted by the node (a typed rclpy subscription drops it without a
-    word). Plain CDR
-    (XCDR1) of either byte order: a 4-byte encapsulation, the stamp, the frame_id (uint32 length with its
-    NUL, the bytes), then the float64 fields aligned to 8 bytes from the payload's start. Another
-    encapsulation is deserialised. RejectedMessageError (``layout``) if the size disagrees."""
+    word). Plain CDR (XCDR1) of either byte order: a 4-byte encapsulation, the stamp, the frame_id (uint32
+    length with its NUL, the bytes), then the float64 fields aligned to 8 bytes from the payload's start.
+    Another encapsulation is deserialised. RejectedMessageError (``layout``) if the size disagrees."""
     if data[:1] != b'\x00' or data[1:2] not in (b'\x00', b'\x01'):
         from rclpy.serialization import deserialize_message
 

@@ -132,7 +132,6 @@ class EstimatorNode(TwinNodeMixin, Node):
         self.r = np.full(ns, np.nan)                       # measurement variances, from the first message
         self.kf: kalman.ModalKalmanFilter | None = None
         self.pending: dict[int, np.ndarray] = {}           # step -> (ns,) samples, NaN = none yet
-        self.filled: dict[int, int] = {}                   # step -> how many sensors delivered it
         self.newest = -(2**62)                             # newest step any sensor delivered
         self._no_samples = np.full(ns, np.nan)
         self.last_wall = [None] * ns
@@ -226,12 +225,9 @@ class EstimatorNode(TwinNodeMixin, Node):
         self.counts['received'] += 1
         try:
             sample = read_imu(data)
-        except RejectedMessageError:
-            self.counts['rejected_layout'] += 1
-            return
-        value = sample.accel_z - self.gravity
-        if not math.isfinite(value):
-            self.counts['rejected_non_finite'] += 1
+            value = sample.vertical_acceleration(self.gravity)
+        except RejectedMessageError as exc:              # reason 'layout' or 'non_finite'
+            self.counts[f'rejected_{exc.reason}'] += 1
             return
         if not math.isfinite(self.r[j]):
             self._msg_bias[j].header.frame_id = sample.frame_id
@@ -259,7 +255,6 @@ class EstimatorNode(TwinNodeMixin, Node):
             self.counts['rejected_duplicate'] += 1
             return
         row[j] = value
-        self.filled[k] = self.filled.get(k, 0) + 1
         self.newest = max(self.newest, k)
         self.last_wall[j] = time.monotonic()
         self._advance()
@@ -285,7 +280,8 @@ class EstimatorNode(TwinNodeMixin, Node):
         (``horizon``) ROS time is max_latency past it."""
         if horizon is not None and k <= horizon:
             return True
-        return self.filled.get(k, 0) == len(self.sensors) or self.newest >= k + self.latency_steps
+        row = self.pending.get(k)
+        return (row is not None and not np.isnan(row).any()) or self.newest >= k + self.latency_steps
 
     def _advance(self, horizon: int | None = None) -> None:
         """Fuse every step that is ready, in order."""
@@ -310,7 +306,6 @@ class EstimatorNode(TwinNodeMixin, Node):
             if row is None:
                 self.counts['predict_only_steps'] += 1
             else:
-                del self.filled[k]
                 self.counts['fused_steps'] += 1
             for s in range(len(self.sensors)):
                 nu, S = kf.innovation[s], kf.innovation_var[s]
