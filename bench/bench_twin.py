@@ -69,10 +69,71 @@ def twin_case(name: str, tmp: Path, reference, repeats: int, **options) -> dict:
     return best
 
 
+CALLBACKS = {'bridge_node': ('_on_positions', '_on_loads', '_publish_outputs'),
+             'vehicle_node': ('_on_prediction', '_publish_block'),
+             'monitor_node': ('_on_batch',)}
+
+
+def callback_times(repeats: int) -> int:
+    """Where a round trip's time goes in one process: each node callback of the lock-step timed (perf_counter),
+    µs per 24-step block beside the block's whole wall time, from the run with the highest RTF. A callback's
+    longest call is left out (the monitor's last batch writes the summary and plot). Nested callbacks
+    (``_publish_outputs`` inside ``_on_loads``, ``_publish_block`` inside ``_on_prediction``) are parts."""
+    import functools
+
+    from vbi_twin.ros.bridge_node import BridgeNode
+    from vbi_twin.ros.monitor_node import MonitorNode
+    from vbi_twin.ros.vehicle_node import VehicleNode
+
+    classes = {'bridge_node': BridgeNode, 'vehicle_node': VehicleNode, 'monitor_node': MonitorNode}
+    calls: dict[str, list[float]] = {}
+
+    def timed(name: str, method):
+        @functools.wraps(method)
+        def wrapper(*a, **k):
+            t0 = time.perf_counter()
+            try:
+                return method(*a, **k)
+            finally:
+                calls.setdefault(name, []).append(time.perf_counter() - t0)
+        return wrapper
+
+    originals = [(cls, m, getattr(cls, m)) for node, cls in classes.items() for m in CALLBACKS[node]]
+    for cls, m, method in originals:
+        setattr(cls, m, timed(f'{cls.__name__}.{m}', method))
+    best = None
+    try:
+        with tempfile.TemporaryDirectory(prefix='bench_twin_') as d:
+            for i in range(repeats):
+                calls.clear()
+                outcome = run_twin(TwinOptions(scenario=LAB, out_dir=str(Path(d) / str(i))))
+                rtf = (outcome.summary or {}).get('real_time_factor') or 0.0
+                blocks = outcome.node_stats.get('bridge_node', {}).get('blocks') or 1
+                per_block = {k: (sum(v) - max(v)) / blocks * 1e6 for k, v in calls.items()}
+                if best is None or rtf > best[0]:
+                    block_s = outcome.node_stats['bridge_node']['block_steps'] / outcome.summary['steps_per_s']
+                    best = (rtf, blocks, per_block, block_s * 1e6)
+    finally:
+        for cls, m, method in originals:
+            setattr(cls, m, method)
+    rtf, blocks, per_block, block_wall = best
+    print(f'callback times, lab_beam in one process, best of {repeats} (RTF {rtf:.2f}, {blocks} blocks, '
+          f'{block_wall:.0f} µs of wall time per block; load {os.getloadavg()[0]:.2f})', file=sys.stderr)
+    for name, us in per_block.items():
+        print(f'  {name:36s} {us:8.1f} µs per block', file=sys.stderr)
+    print(json.dumps({'callbacks_us_per_block': per_block, 'block_wall_us': block_wall, 'real_time_factor': rtf,
+                      'blocks': blocks, 'load_average': os.getloadavg()}, default=float))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--repeats', type=int, default=3, help='runs per case, best kept (default 3)')
+    parser.add_argument('--callbacks', action='store_true',
+                        help='only time each lock-step callback in one process (µs per block), best RTF of the runs')
     args = parser.parse_args(argv)
+    if args.callbacks:
+        return callback_times(args.repeats)
     load_before = os.getloadavg()
     built = build(load_scenario(LAB))
     reference = run(built)                       # JIT warm-up and the reference history

@@ -4,7 +4,7 @@
 # Precedence is rcl's: within the wildcard sections (`/**`, `/**/name`) the later file or `-p` wins, so a
 # `-p name:=value` given after this file overrides it; a section with a node's fully qualified name
 # (`/lab/monitor_node:`) beats every wildcard section. This file keeps every tunable under `/**` and only
-# what must differ per node (use_sim_time) under `/**/<node>`, so it applies in any namespace
+# what is per node (use_sim_time) under `/**/<node>`, so it applies in any namespace
 # (`-r __ns:=/lab`) and any later `-p` overrides it. `vbi-twin twin --params-file` validates it first.
 /**:
   ros__parameters:
@@ -44,10 +44,13 @@
   ros__parameters:
     use_sim_time: false              # the bridge owns /clock
 
+# The vehicle and monitor read no ROS time in a co-simulation (their stamps are k·dt from the crossing
+# start, their timers wall timers): without use_sim_time they take no /clock, which would cost every
+# /clock message a delivery and a callback in each. Set it true to follow a replayed bag's /clock (live).
 /**/vehicle_node:
   ros__parameters:
-    use_sim_time: true
+    use_sim_time: false
 
 /**/monitor_node:
   ros__parameters:
-    use_sim_time: true
+    use_sim_time: false

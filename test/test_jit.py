@@ -96,3 +96,12 @@ def test_a_small_run_does_not_load_numba_and_a_large_one_does():
     out = subprocess.run([sys.executable, '-c', probe], env=env, capture_output=True, text=True, timeout=120,
                          check=True).stdout.split()
     assert out == ['False', 'False', 'True', 'True']   # small: Python; large: compiled, and it stays so
+
+
+def test_a_small_crossing_in_long_blocks_is_compiled():
+    """The block exchange's forward substitution is quadratic in the block: the half vehicle's 1843 steps are
+    Python-sized step by step, not in the 1501-step blocks of its 1e-5 s step within 20 ms (9 s interpreted)."""
+    from vbi_twin.model.block_exchange import exchange_work
+    step_by_step, one_step_blocks = jit.crossing_work(1843, 2, 10, 4), exchange_work(1843, 1, 2, 10, 4)
+    assert one_step_blocks == step_by_step < jit.PYTHON_WORK_LIMIT
+    assert exchange_work(1843, 1501, 2, 10, 4) == step_by_step + 1843 * 1500 * 10 > jit.PYTHON_WORK_LIMIT

@@ -252,6 +252,49 @@ def test_cloud_encoder_bytes_equal_serialising_the_cloud():
                           data_path='data').encode(0, data=np.zeros(3))
 
 
+def test_cloud_reader_reads_the_bytes_as_deserialising_them_and_refuses_what_read_cloud_refuses():
+    """The fixed-layout read of a session's cloud (every session length, so every padding) gives the rows and
+    stamp rclpy's deserialisation gives; another session, layout or truncation leaves the fast path and is
+    ignored or rejected with read_cloud's reason (a truncated one as ``layout``, where rclpy raises); NaN is
+    rejected on the fast path too."""
+    from rclpy.serialization import serialize_message
+
+    columns = ('step', 'x', 'y', 'vx')
+    fields = cv.cloud_fields(columns)
+    rng = np.random.default_rng(5)
+    for session in ('a', 'ab', 'abc', 'abcd', '1fd9b9ee'):
+        reader = cv.CloudReader(session, columns)
+        for n in (1, 4, 400):
+            rows = rng.normal(size=(n, 4))
+            ns = 1_797_000_000_123_456_789 + n
+            for data in (cv.CloudEncoder(session, fields).encode(ns, rows),
+                         serialize_message(cv.cloud_msg(cv.time_from_ns(ns), session, fields, rows))):
+                assert reader.fixed_layout_rows(data) is not None
+                got_ns, got = reader.read(data)
+                assert got_ns == ns and np.array_equal(got, rows) and got.flags.writeable
+        other = serialize_message(cv.cloud_msg(cv.time_from_ns(0), session + 'x', fields, rows))
+        assert reader.fixed_layout_rows(other) is None
+        with pytest.raises(cv.OtherSessionError):
+            reader.read(other)
+        wrong = serialize_message(cv.cloud_msg(cv.time_from_ns(0), session, cv.cloud_fields(('step', 'x', 'y', 'w')),
+                                               rows))
+        assert reader.fixed_layout_rows(wrong) is None
+        with pytest.raises(cv.RejectedMessageError) as err:
+            reader.read(wrong)
+        assert err.value.reason == 'layout'
+        bad = rows.copy()
+        bad[0, 1] = np.nan
+        with pytest.raises(cv.RejectedMessageError) as err:
+            reader.read(cv.CloudEncoder(session, fields).encode(0, bad))
+        assert err.value.reason == 'non_finite'
+        good = cv.CloudEncoder(session, fields).encode(0, rows)
+        assert reader.fixed_layout_rows(good[:-9]) is None        # truncated inside the data: rejected, not raised
+        with pytest.raises(cv.RejectedMessageError) as err:
+            reader.read(good[:-9])
+        assert err.value.reason == 'layout'
+    assert cv.CloudReader('', columns).fixed_layout_rows(good) is None     # no session: always deserialised
+
+
 def test_header_stamp_read_off_the_bytes_equals_the_deserialised_stamp_in_both_byte_orders():
     from rclpy.serialization import serialize_message
     from sensor_msgs.msg import Imu, JointState

@@ -80,6 +80,13 @@ def test_one_process_cosimulation_matches_in_process_run(reference, tmp_path):
     assert outcome.node_exit_codes == {'monitor_node': 0, 'bridge_node': 0, 'vehicle_node': 0}
     assert outcome.node_stats['bridge_node']['block_steps'] == 24          # the default: 20 ms live latency
     assert outcome.node_stats['bridge_node']['blocks'] == -(-built.n_steps // 24)
+    # the summary's pace is the bridge's (its commit clock), over the steps after the first batch: a part of
+    # the bridge's own crossing wall time, and its rate the steps over that part
+    s = outcome.summary
+    first_batch_last_step = 99                                             # batch_steps 100 from step 0
+    assert 0 < s['wall_time_s'] <= outcome.node_stats['bridge_node']['crossing_wall_s']
+    assert s['steps_per_s'] == pytest.approx((built.n_steps - first_batch_last_step) / s['wall_time_s'], rel=1e-12)
+    assert s['real_time_factor'] == pytest.approx(s['steps_per_s'] * built.dt, rel=1e-12)
 
 
 @pytest.mark.timeout(120)

@@ -34,6 +34,7 @@ from rclpy.context import Context  # noqa: E402
 from rclpy.experimental.events_executor import EventsExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
+from rclpy.serialization import serialize_message  # noqa: E402
 from sensor_msgs.msg import JointState, PointCloud2  # noqa: E402
 
 from vbi_twin.ros import topics  # noqa: E402
@@ -132,9 +133,9 @@ def test_vehicle_killed_mid_crossing_bridge_goes_free_and_launcher_fails(tmp_pat
 
 
 @pytest.mark.timeout(60)
-def test_monitor_reports_dead_vehicle_loads_without_any_position_seen():
-    """The vehicle's lag comes from the loads the bridge applied (state batches): a vehicle that died before its
-    vehicle/position reached the monitor (processes discover each other late under load) is still ERROR."""
+def test_monitor_judges_the_vehicle_on_the_loads_the_bridge_applied():
+    """The vehicle's input is the loads the bridge applied (state batches; the monitor takes no vehicle topic): a
+    vehicle whose loads stopped while the bridge runs on in free vibration is ERROR, the bridge fresh."""
     built = build(load_scenario(LAB))
     context = Context()
     rclpy.init(context=context)
@@ -149,15 +150,39 @@ def test_monitor_reports_dead_vehicle_loads_without_any_position_seen():
         rows[:, 0] = np.arange(loaded + free)
         rows[:loaded, 1] = 1.0
         fields = cloud_fields(layout.columns)
-        monitor._on_batch(cloud_msg(monitor.clock.stamp(0), 'dead_vehicle', fields, rows[:loaded]))
-        monitor._on_batch(cloud_msg(monitor.clock.stamp(loaded), 'dead_vehicle', fields, rows[loaded:]))
-        assert monitor.rejected.total == 0 and monitor.last_loads_wall is None     # no position ever
+        monitor._on_batch(serialize_message(cloud_msg(monitor.clock.stamp(0), 'dead_vehicle', fields, rows[:loaded])))
+        monitor._on_batch(serialize_message(cloud_msg(monitor.clock.stamp(loaded), 'dead_vehicle', fields,
+                                                      rows[loaded:])))
+        assert monitor.rejected.total == 0 and monitor.last_loads_step == loaded - 1
         levels = {name: (level, message) for name, level, message, *_ in monitor._levels()}
         level, message = levels['vbi_twin/monitor: vehicle input']
         assert level == 2, message                     # lag 2000·dt = 1.29 s ≥ stale_error (1 s)
+        assert levels['vbi_twin/monitor: bridge input'][0] == 0            # the bridge's batches are fresh
     finally:
         if monitor is not None:
             monitor.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
+@pytest.mark.timeout(60)
+def test_monitor_takes_vehicle_position_only_to_record_it(tmp_path):
+    """The monitor reads the vehicle's liveness off the state batches: it subscribes to vehicle/position (155 Hz
+    on the lab beam, a delivery and a callback each) only when it records a bag."""
+    built = build(load_scenario(LAB))
+    context = Context()
+    rclpy.init(context=context)
+    try:
+        for record_bag, takes_position in (('', False), (str(tmp_path / 'bag'), True)):
+            monitor = MonitorNode(built, parameter_overrides=[Parameter('scenario', value=LAB),
+                                                              Parameter('session', value='positions'),
+                                                              Parameter('record_bag', value=record_bag)],
+                                  cli_args=['--ros-args', '-r', '__ns:=/unit_positions'], context=context)
+            try:
+                taken = {sub.topic_name for sub in monitor.subscriptions}
+                assert ('/unit_positions/vehicle/position' in taken) is takes_position, taken
+            finally:
+                monitor.destroy_node()
+    finally:
         rclpy.try_shutdown(context=context)
 
 

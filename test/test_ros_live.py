@@ -29,11 +29,11 @@ from rclpy.context import Context  # noqa: E402
 from rclpy.experimental.events_executor import EventsExecutor  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.serialization import serialize_message  # noqa: E402
-from sensor_msgs.msg import Imu, JointState  # noqa: E402
+from sensor_msgs.msg import Imu  # noqa: E402
 
 from vbi_twin import bags as bag_io  # noqa: E402
 from vbi_twin.ros import topics  # noqa: E402
-from vbi_twin.ros.conversions import StepClock, imu_msg, point_msg, time_from_ns  # noqa: E402
+from vbi_twin.ros.conversions import imu_msg, time_from_ns  # noqa: E402
 from vbi_twin.ros.launcher import TwinOptions, run_twin  # noqa: E402
 from vbi_twin.ros.monitor_node import END_GRACE_S, MonitorNode  # noqa: E402
 from vbi_twin.ros.node_support import STALE, Phase  # noqa: E402
@@ -141,26 +141,6 @@ def _monitor(context, built, namespace: str, **params) -> MonitorNode:
     overrides += [Parameter(name, value=value) for name, value in params.items()]
     return MonitorNode(built, parameter_overrides=overrides, cli_args=['--ros-args', '-r', f'__ns:={namespace}'],
                        context=context)
-
-
-@pytest.mark.timeout(60)
-def test_monitor_holds_vehicle_positions_until_it_has_the_crossing_start(context, lab):
-    monitor = _monitor(context, lab, '/unit_positions')
-    try:
-        dt = monitor.built.dt
-        assert round(dt * 1e9) != dt * 1e9              # steps are not whole ns: a wrong epoch is a bad stamp
-        live = StepClock(dt, 1_797_000_000_123_456_789)  # a live crossing's t0 on ROS time
-        for k in (0, 10, 20):
-            monitor._on_vehicle_position(point_msg(live.stamp(k), 'deck', 0.01 * k, 0.0))
-        assert monitor.rejected.total == 0 and monitor.last_loads_wall is None     # held, not judged
-        start = JointState(name=['event', 'more'], position=[0.0, 0.0])
-        start.header.stamp, start.header.frame_id = live.stamp(0), 'unit'
-        monitor._on_crossing_start(start)
-        assert monitor.rejected.total == 0 and monitor.last_loads_wall is not None  # checked on t0: accepted
-        monitor._on_vehicle_position(point_msg(time_from_ns(live.ns(30) + 1), 'deck', 0.3, 0.0))
-        assert monitor.rejected.as_dict()['rejected[vehicle/position:bad_stamp]'] == 1   # a bad one still is
-    finally:
-        monitor.destroy_node()
 
 
 @pytest.mark.timeout(60)

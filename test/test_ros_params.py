@@ -3,8 +3,8 @@ rcl parameter services (ListParameters, GetParameters, DescribeParameters, SetPa
 
 - the three-node recipe of docs/ros.md, run as written (``python -m vbi_twin.ros.<node>`` for
   ``ros2 run vbi_twin <node>``), writes its summary and equals ``simulate``;
-- the shipped params file applies under ``-r __ns:=/lab`` (``use_sim_time`` reads back true) and a
-  later ``-p`` beats it;
+- the shipped params file and a second file's per-node section apply under ``-r __ns:=/lab``
+  (``use_sim_time`` reads back the second file's true) and a later ``-p`` beats them;
 - every parameter reads back through GetParameters (typed defaults, empty string arrays included);
   read-only ones are refused with a reason; dynamic ones are tracked (a DAF threshold changed
   mid-crossing changes the crossing's DAF level);
@@ -141,10 +141,13 @@ def test_docs_three_node_recipe_as_written_writes_its_summary(tmp_path):
 
 
 @pytest.mark.timeout(90)
-def test_parameters_read_back_and_refused_through_the_services(ros_node):
-    """A monitor_node under /lab with the shipped params file and a later -p: every parameter through the
-    rcl services, with rcl's precedence."""
+def test_parameters_read_back_and_refused_through_the_services(ros_node, tmp_path):
+    """A monitor_node under /lab with the shipped params file, a second file's ``/**/monitor_node`` section and a
+    later -p: every parameter through the rcl services, with rcl's precedence."""
+    follow_clock = tmp_path / 'follow_clock.yaml'
+    follow_clock.write_text('/**/monitor_node:\n  ros__parameters:\n    use_sim_time: true\n')
     proc = start_node('monitor_node', ['--ros-args', '-r', '__ns:=/lab', '--params-file', SHIPPED,
+                                       '--params-file', str(follow_clock),
                                        '-p', f'scenario:={LAB}', '-p', 'daf_warn:=1.2', '-p', 'peer_timeout:=60.0'])
     try:
         client = ParamClient(ros_node, '/lab/monitor_node')
@@ -154,7 +157,7 @@ def test_parameters_read_back_and_refused_through_the_services(ros_node):
         values = client.get(names)
         assert len(values) == len(names)                      # every parameter has a value (ros2 param dump)
         got = {n: _value(v) for n, v in zip(names, values, strict=True)}
-        assert got['use_sim_time'] is True                    # /**/monitor_node applies under /lab
+        assert got['use_sim_time'] is True                    # /**/monitor_node applies under /lab, later file wins
         assert got['daf_warn'] == 1.2                         # the later -p beats the file's /** entry
         assert got['daf_error'] == 1.6 and got['scenario'] == LAB
         assert got['overrides'] == [] and got['external_imu_topics'] == []     # typed empty string arrays
@@ -271,7 +274,7 @@ def test_params_file_check_names_the_section_and_field(tmp_path):
         assert str(err.value).startswith(expected), str(err.value)
     shipped = check_params_file(SHIPPED, '/lab')
     assert not shipped.not_applied
-    assert shipped.values['vehicle_node']['use_sim_time'] is True
+    assert shipped.values['vehicle_node']['use_sim_time'] is False      # reads no ROS time: takes no /clock
     assert shipped.values['bridge_node']['use_sim_time'] is False
     assert shipped.values['monitor_node']['diagnostics_period'] == 0.5
 
@@ -292,3 +295,18 @@ def test_written_params_file_keeps_number_like_strings_strings(tmp_path):
     finally:
         rclpy.try_shutdown(context=context)
     assert read == values
+
+
+def test_the_vehicle_and_monitor_follow_ros_time_only_on_a_replayed_bags_clock(tmp_path):
+    """In a co-simulation, and live on the wall clock, the vehicle and monitor read no ROS time, so the launcher
+    gives them no use_sim_time and they take no /clock (which cost each of them every /clock message's delivery
+    and Python callback); with --bag-clock they follow the replayed bag's /clock, on which events are stamped."""
+    from vbi_twin.ros.launcher import TwinOptions, node_values
+
+    cases = [(TwinOptions(scenario=LAB), False), (TwinOptions(scenario=LAB, realtime=True), False),
+             (TwinOptions(scenario=LAB, realtime=True, bag_clock=True), True)]
+    for options, follows_clock in cases:
+        values = node_values(options, tmp_path, 'sess')
+        assert values['vehicle_node']['use_sim_time'] is follows_clock
+        assert values['monitor_node']['use_sim_time'] is follows_clock
+        assert 'use_sim_time' not in values['bridge_node']          # the bridge's own default: it owns /clock

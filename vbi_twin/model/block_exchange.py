@@ -40,6 +40,7 @@ import numpy as np
 
 from vbi_twin.errors import FieldError
 
+from . import jit
 from . import step_kernels as kern
 from .jit import kernel
 from .steppers import BridgeStepper, VehicleStepper, modal_steps, solver_settings, vehicle_step_matrices
@@ -61,6 +62,15 @@ def block_steps_for_latency(dt: float, max_latency: float, allowance: float = EX
     if dt <= 0:
         raise FieldError('dt', f'must be > 0 s, got {dt!r}')
     return max(1, int(math.floor((max_latency - allowance) / dt + 1e-9)) + 1)
+
+
+def exchange_work(n_steps: int, block_steps: int, n_contacts: int, n_modes: int, n_states: int) -> float:
+    """Multiply-adds (as :func:`jit.crossing_work`) of a crossing of ``n_steps`` exchanged in blocks of
+    ``block_steps``: the coupled steps plus the forward substitution's sums over each block's earlier steps
+    (2·j·m at step j of a block: about (block − 1)·m a step). Quadratic in the block: a 1501-step block
+    (1e-5 s steps within 20 ms) of 10 modes is 15,000 a step, 25 times the coupled step of a half vehicle."""
+    return (jit.crossing_work(n_steps, n_contacts, n_modes, n_states)
+            + float(n_steps) * max(int(block_steps) - 1, 0) * int(n_modes))
 
 
 class LiveBlockSizer:

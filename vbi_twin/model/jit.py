@@ -13,9 +13,10 @@ with :func:`kernel`. It then runs in one of two ways, the same for every kernel 
 whose work (:func:`crossing_work`: steps × the multiply-adds of one coupled step) is below
 :data:`PYTHON_WORK_LIMIT` runs in Python while numba is not loaded; from the first larger run on, or
 once numba is loaded anyway (another kernel, another run), every kernel runs compiled for the rest
-of the process. ``simulate_batch`` plans each call; ``scenario.build`` plans the scenario's crossing,
-which is what the ROS nodes then step. So ``vbi-twin simulate`` of a small scenario and the nodes of
-the same scenario decide alike, from the same size, and neither imports numba.
+of the process. ``simulate_batch`` plans each call; ``scenario.build`` plans the scenario's crossing, and
+the ROS nodes plan again for their block exchange (``block_exchange.exchange_work``: its forward
+substitution is quadratic in the block, so the half vehicle's 1843 steps, Python-sized step by step, are
+compiled in its 1501-step default blocks). So ``vbi-twin simulate`` of a small scenario imports no numba.
 
 One kernel, the mode-shape interpolation (``modes._hermite_interpolate``, called for every point a
 crossing or a ROS step evaluates), declares an array form for the interpreted way

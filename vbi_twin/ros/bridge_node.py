@@ -34,6 +34,7 @@ from . import topics
 from .conversions import (
     BlockWire,
     CloudEncoder,
+    CloudReader,
     JointStateCodec,
     JointStateTemplate,
     OtherSessionError,
@@ -42,7 +43,6 @@ from .conversions import (
     StepClock,
     cloud_fields,
     ns_from_time,
-    read_cloud,
     read_joint_state,
     virtual_imu,
 )
@@ -74,11 +74,12 @@ class BridgeNode(TwinNodeMixin, Node):
         b = self.built
         self.stepper = BridgeStepper(b.bridge, b.dt)
         self.iterate = v['exchange'] == 'iterate'
-        self.block_steps = 1 if self.iterate else block_steps(v, b.dt)
+        self.block_steps = 1 if self.iterate else block_steps(v, b)
         self.blocks = BlockBridge(self.stepper, self.block_steps)
         self.blocks.warm_up()
         self.session = str(v['session'])
         self.wire = BlockWire(self.wheels, b.bridge.n_modes, self.session)
+        self.positions_reader = CloudReader(self.session, POSITION_COLUMNS)
         self.tpl_trial = JointStateTemplate(self.wheels, self.session)
         nc = self.n_wheels
         self.raw_contact = JointStateCodec(self.wheels, topics.DECK_FRAME, (nc, nc, nc))
@@ -165,7 +166,7 @@ class BridgeNode(TwinNodeMixin, Node):
             raw_sender(pub) for pub in (self.pub_prediction, self.pub_clock, self.pub_contact, self.pub_modal,
                                         self.pub_field, self.pub_batch))
         self.send_imu = [raw_sender(pub) for pub in self.pub_imu]
-        self.create_subscription(PointCloud2, topics.WHEEL_POSITIONS, self._on_positions, q)
+        self.create_subscription(PointCloud2, topics.WHEEL_POSITIONS, self._on_positions, q, raw=True)
         self.create_subscription(JointState, topics.WHEEL_LOADS, self._on_loads, q, raw=True)
         self.create_subscription(JointState, topics.TRIAL_LOADS, self._on_trial_loads, q)
         if self.triggered:
@@ -183,15 +184,11 @@ class BridgeNode(TwinNodeMixin, Node):
             f'{"realtime" if v["realtime"] else "co-simulation"}, session {self.session}')
 
     # ------------------------------------------------------------------ inputs
-    def _on_positions(self, msg: PointCloud2) -> None:
-        """Contact points for a horizon of steps: rows (step, x, y, vx), wheels in order within a step."""
+    def _on_positions(self, data: bytes) -> None:
+        """Contact points for a horizon of steps (received raw): rows (step, x, y, vx), wheels in order within a
+        step."""
         try:
-            self.wire.check_session(msg.header.frame_id)
-        except OtherSessionError as exc:
-            self.ignore(topics.WHEEL_POSITIONS, exc)
-            return
-        try:
-            rows = read_cloud(msg, POSITION_COLUMNS)
+            stamp_ns, rows = self.positions_reader.read(data)
             if rows.shape[0] == 0 or rows.shape[0] % self.n_wheels:
                 raise RejectedMessageError('wheel_count', f'{rows.shape[0]} points is not a whole number of steps '
                                                           f'of {self.n_wheels} wheels')
@@ -199,7 +196,7 @@ class BridgeNode(TwinNodeMixin, Node):
             steps = block[:, 0, 0].astype(np.int64)
             if np.any(block[:, :, 0] != steps[:, None]) or np.any(np.diff(steps) != 1):
                 raise RejectedMessageError('bad_stamp', 'steps of a horizon must be consecutive, one per wheel row')
-            first = self.clock.step_of(msg.header.stamp)
+            first = self.clock.step_of_ns(stamp_ns)
             if int(steps[0]) != first:
                 raise RejectedMessageError('bad_stamp', f'first row is step {steps[0]}, stamp says {first}')
             expected = self.positions_first + self.positions.shape[0]
@@ -211,6 +208,9 @@ class BridgeNode(TwinNodeMixin, Node):
                                                           f'{expected - 1}')
             if first > expected:
                 raise RejectedMessageError('future_stamp', f'horizon starts at step {first}, expected {expected}')
+        except OtherSessionError as exc:
+            self.ignore(topics.WHEEL_POSITIONS, exc)
+            return
         except RejectedMessageError as exc:
             self.reject(topics.WHEEL_POSITIONS, exc)
             return
@@ -491,37 +491,44 @@ class BridgeNode(TwinNodeMixin, Node):
         self.contact_x, self.contact_w, self.contact_wd, self.contact_q = (
             contact_x[-1], contact_w[-1], contact_wd[-1], contact_q[-1])
         done = 0
+        commit_wall_s = self.running_s()
         while done < n:
             take = min(n - done, self.batch.shape[0] - self.batch_rows)
             r, k = slice(self.batch_rows, self.batch_rows + take), slice(done, done + take)
-            self.batch_layout.fill(self.batch[r], np.arange(first + done, first + done + take), vehicle_loads, xi[k],
-                                   xid[k], xidd[k], contact_x[k], contact_q[k])
+            self.batch_layout.fill(self.batch[r], np.arange(first + done, first + done + take), vehicle_loads,
+                                   commit_wall_s, xi[k], xid[k], xidd[k], contact_x[k], contact_q[k])
             self.batch_rows += take
             done += take
             if self.batch_rows == self.batch.shape[0] or first + done - 1 >= self.output_last:
                 self._flush_batch()
         dec, last, ns_of = self.decimation, self.output_last, self.out_clock.ns
+        due: dict[int, tuple[list[int], list[int]]] = {}    # decimation → (rows, their output stamps)
+
+        def due_at(decimation: int) -> tuple[list[int], list[int]]:
+            if decimation not in due:
+                rows = due_rows(first, n, decimation, last)
+                due[decimation] = rows, [ns_of(first + j) for j in rows]
+            return due[decimation]
+
         if self.publish_clock:
-            for j in due_rows(first, n, dec['clock'], last):
+            for j in due_at(dec['clock'])[0]:
                 self.send_clock(self.raw_clock.encode(self.clock.ns(first + j)))
-        for j in due_rows(first, n, dec['state'], last):
-            ns = ns_of(first + j)
+        for j, ns in zip(*due_at(dec['state']), strict=True):
             self.send_contact(self.raw_contact.encode(ns, contact_w[j], contact_wd[j], contact_q[j]))
             self.send_modal(self.raw_modal.encode(ns, xi[j], xid[j], xidd[j]))
-        rows = due_rows(first, n, dec['field'], last)
+        rows, stamps = due_at(dec['field'])
         if rows:
             field = np.empty((len(rows),) + self.field_xy.shape[:1] + (len(FIELD_COLUMNS),))
             field[:, :, :2] = self.field_xy                     # (k, n_nodes, 5): x, y, then w, w', w''
             field[:, :, 2] = xi[rows] @ self.field_phi.T
             field[:, :, 3] = xid[rows] @ self.field_phi.T
             field[:, :, 4] = xidd[rows] @ self.field_phi.T
-            for i, j in enumerate(rows):
-                self.send_field(self.raw_field.encode(ns_of(first + j), field[i]))
-        rows = due_rows(first, n, dec['imu'], last) if self.sensor_names else []
+            for i, ns in enumerate(stamps):
+                self.send_field(self.raw_field.encode(ns, field[i]))
+        rows, stamps = due_at(dec['imu']) if self.sensor_names else ([], [])
         if rows:
             acc = (xidd[rows] @ self.sensor_phi.T + self.built.gravity).tolist()
-            for j, values in zip(rows, acc, strict=True):
-                ns = ns_of(first + j)
+            for ns, values in zip(stamps, acc, strict=True):
                 for send, raw, a in zip(self.send_imu, self.raw_imu, values, strict=True):
                     send(raw.encode(ns, a))
 
@@ -536,7 +543,7 @@ class BridgeNode(TwinNodeMixin, Node):
     def _complete(self) -> None:
         self.phase = Phase.DONE
         self._publish_diagnostics()
-        self.crossing_wall_s = wall = time.monotonic() - (self.run_start_wall or self.start_wall)
+        self.crossing_wall_s = wall = self.running_s()
         sim = self.clock.seconds(self.step)
         self.get_logger().info(f'crossing done: {self.step} steps in {wall:.3f} s wall '
                                f'({self.step / max(wall, 1e-9):.0f} steps/s, RTF {sim / max(wall, 1e-9):.2f})')

@@ -70,6 +70,18 @@ def header_stamp_ns(data: bytes) -> int:
     return sec * 1_000_000_000 + nanosec
 
 
+def deserialize_received(data: bytes, msg_type):
+    """The message of received raw bytes; RejectedMessageError (``layout``) if they do not deserialise as
+    ``msg_type`` (truncated, corrupt): a raw subscription gets what a typed one drops without a word."""
+    from rclpy.serialization import deserialize_message
+
+    try:
+        return deserialize_message(data, msg_type)
+    except RuntimeError as exc:
+        raise RejectedMessageError('layout', f'{len(data)} bytes do not deserialise as {msg_type.__name__}: '
+                                             f'{str(exc).splitlines()[0][:120]}') from None
+
+
 @dataclass(frozen=True)
 class StepClock:
     """Time of the twin's steps: step k ⇄ stamp ``epoch_ns + round(k·dt·1e9)`` integer nanoseconds.
@@ -241,6 +253,116 @@ def read_cloud(msg: PointCloud2, columns: Sequence[str], n_points: int | None = 
     return arr
 
 
+def _align(offset: int, n: int) -> int:
+    return (offset + n - 1) // n * n
+
+
+class _FixedCdr:
+    """A little-endian XCDR1 payload of fixed layout, built field by field, remembering which bytes another
+    message of the layout must share: what is ``put`` (strings, counts, constants) and the encapsulation, not
+    the padding (the rmw leaves it uninitialised) nor what ``skip`` reserves (stamps, values, data)."""
+
+    ENCAPSULATION = b'\x00\x01\x00\x00'                 # CDR little endian
+
+    def __init__(self) -> None:
+        self.body = bytearray()
+        self._meaningful: list[tuple[int, int]] = []       # payload byte ranges that must match
+
+    def pad(self, n: int) -> None:
+        self.body.extend(b'\0' * (_align(len(self.body), n) - len(self.body)))
+
+    def put(self, raw: bytes) -> None:
+        self._meaningful.append((len(self.body), len(self.body) + len(raw)))
+        self.body.extend(raw)
+
+    def string(self, text: str) -> None:
+        raw = text.encode() + b'\0'
+        self.pad(4)
+        self.put(struct.pack('<I', len(raw)) + raw)
+
+    def skip(self, n: int) -> int:
+        """Reserve ``n`` zero bytes that are not matched; their payload offset."""
+        at = len(self.body)
+        self.body.extend(b'\0' * n)
+        return at
+
+    @property
+    def template(self) -> bytes:
+        """The serialised message: encapsulation and payload (reserved bytes zero)."""
+        return self.ENCAPSULATION + bytes(self.body)
+
+    def matcher(self) -> tuple[np.ndarray, np.ndarray]:
+        """(message byte offsets, their bytes) that a message of this layout has: ``data[index] == expected``."""
+        index = np.concatenate([np.arange(4)] + [np.arange(a + 4, b + 4) for a, b in self._meaningful])
+        return index, np.frombuffer(self.template, dtype=np.uint8)[index].copy()
+
+
+class CloudReader:
+    """Reads the float64 clouds of :func:`cloud_msg`'s layout of one twin session (``header.frame_id``) off their
+    CDR bytes (little endian).
+
+    Such a cloud's bytes are fixed but for the stamp, the width, the row step and the data (XCDR1: stamp,
+    frame_id, height, width, the PointFields, is_bigendian, point_step, row_step, data, is_dense), so they are
+    matched against the layout (padding ignored: the rmw leaves it uninitialised) and the rows taken with one
+    ``frombuffer``, without deserialising the message and its PointField list (86 µs for a 25-column state
+    batch on a 2-core machine). Other bytes are deserialised: another session's raise OtherSessionError, and
+    the rest are checked by :func:`read_cloud`, so their rejections keep their reasons. An empty session
+    accepts any frame (always deserialised).
+    """
+
+    def __init__(self, session: str, columns: Sequence[str]) -> None:
+        self.session, self.columns = str(session), list(columns)
+        cdr = _FixedCdr()
+        cdr.skip(8)                                               # the stamp
+        cdr.string(self.session)
+        cdr.pad(4)
+        cdr.put(struct.pack('<I', 1))                             # height
+        self._width_at = 4 + cdr.skip(4)
+        cdr.put(struct.pack('<I', len(self.columns)))
+        for i, name in enumerate(self.columns):
+            cdr.string(name)
+            cdr.pad(4)
+            cdr.put(struct.pack('<IB', 8 * i, PointField.FLOAT64))
+            cdr.pad(4)
+            cdr.put(struct.pack('<I', 1))
+        cdr.put(b'\0')                                            # is_bigendian: false
+        cdr.pad(4)
+        self._point_step = 8 * len(self.columns)
+        cdr.put(struct.pack('<I', self._point_step))
+        self._row_step_at = len(cdr.template)                     # row_step, then the data's length
+        self._data_at = self._row_step_at + 8
+        self._index, self._expected = cdr.matcher()
+
+    def fixed_layout_rows(self, data: bytes) -> np.ndarray | None:
+        """The rows of bytes in this reader's layout (a read-only view), or None for any other bytes."""
+        if len(data) <= self._data_at:
+            return None
+        if not np.array_equal(np.frombuffer(data, dtype=np.uint8, count=self._row_step_at)[self._index],
+                              self._expected):
+            return None
+        (width,) = struct.unpack_from('<I', data, self._width_at)
+        row_step, size = struct.unpack_from('<II', data, self._row_step_at)
+        end = self._data_at + size
+        if not (row_step == size == width * self._point_step and len(data) > end and data[end] == 1):
+            return None
+        return np.frombuffer(data, dtype='<f8', count=width * len(self.columns),
+                             offset=self._data_at).reshape(width, len(self.columns))
+
+    def read(self, data: bytes) -> tuple[int, np.ndarray]:
+        """(stamp ns, rows (n_points, n_columns) float64) of a serialised cloud of this session;
+        OtherSessionError, or RejectedMessageError (``layout``, ``non_finite``) as :func:`read_cloud`."""
+        rows = self.fixed_layout_rows(data) if self.session else None
+        if rows is None:
+            msg = deserialize_received(data, PointCloud2)
+            if self.session and msg.header.frame_id != self.session:
+                raise OtherSessionError(msg.header.frame_id)
+            return ns_from_time(msg.header.stamp), read_cloud(msg, self.columns)
+        rows = rows.astype(np.float64)
+        if not np.isfinite(rows).all():
+            raise RejectedMessageError('non_finite', 'point data contains NaN or inf')
+        return header_stamp_ns(data), rows
+
+
 class CloudEncoder:
     """Raw PointCloud2s of float64 columns (:func:`cloud_msg`'s layout) in one frame: serialised once per
     point count (``PatchedMessage``), then only the stamp and the data are written per message."""
@@ -401,9 +523,7 @@ def read_imu(data: bytes) -> ImuSample:
     length with its NUL, the bytes), then the float64 fields aligned to 8 bytes from the payload's start.
     Another encapsulation is deserialised. RejectedMessageError (``layout``) if the size disagrees."""
     if data[:1] != b'\x00' or data[1:2] not in (b'\x00', b'\x01'):
-        from rclpy.serialization import deserialize_message
-
-        msg = deserialize_message(data, Imu)
+        msg = deserialize_received(data, Imu)
         return ImuSample(ns_from_time(msg.header.stamp), msg.header.frame_id, float(msg.linear_acceleration.z),
                          float(msg.linear_acceleration_covariance[8]))
     stamp_ns = header_stamp_ns(data)
@@ -432,10 +552,6 @@ def point_msg(stamp: Time, frame_id: str, x: float, y: float, z: float = 0.0) ->
 
 # --- raw CDR fast path for the two lock-step JointState topics ------------------------------------
 
-def _align(offset: int, n: int) -> int:
-    return (offset + n - 1) // n * n
-
-
 class JointStateCodec:
     """Fixed-layout CDR (little endian) of a JointState with fixed names, frame and array lengths.
 
@@ -448,44 +564,25 @@ class JointStateCodec:
     """
 
     def __init__(self, names: Sequence[str], frame_id: str, lengths: tuple[int, int, int]) -> None:
-        import struct
-
         self.lengths = lengths
-        body = bytearray()
-        meaningful: list[tuple[int, int]] = []          # payload byte ranges that must match
-
-        def pad(n: int) -> None:
-            body.extend(b'\0' * (_align(len(body), n) - len(body)))
-
-        def put(raw: bytes) -> None:
-            meaningful.append((len(body), len(body) + len(raw)))
-            body.extend(raw)
-
-        body.extend(b'\0' * 8)                        # stamp, written per message
-        for text in [frame_id]:
-            raw = text.encode() + b'\0'
-            pad(4)
-            put(struct.pack('<I', len(raw)) + raw)
-        pad(4)
-        put(struct.pack('<I', len(names)))
+        cdr = _FixedCdr()
+        cdr.skip(8)                                   # stamp, written per message
+        cdr.string(frame_id)
+        cdr.pad(4)
+        cdr.put(struct.pack('<I', len(names)))
         for name in names:
-            raw = name.encode() + b'\0'
-            pad(4)
-            put(struct.pack('<I', len(raw)) + raw)
+            cdr.string(name)
         self.array_offsets: list[int] = []
         for n in lengths:
-            pad(4)
-            put(struct.pack('<I', n))
+            cdr.pad(4)
+            cdr.put(struct.pack('<I', n))
             if n:
-                pad(8)
-            self.array_offsets.append(len(body))
-            body.extend(b'\0' * (8 * n))
-        self.template = bytes(b'\x00\x01\x00\x00' + body)      # CDR_LE encapsulation + payload
+                cdr.pad(8)
+            self.array_offsets.append(cdr.skip(8 * n))
+        self.template = cdr.template
         self.buffer = bytearray(self.template)
         self._struct = struct.Struct('<iI')
-        index = np.concatenate([np.arange(4)] + [np.arange(a + 4, b + 4) for a, b in meaningful])
-        self._index = index
-        self._expected = np.frombuffer(self.template, dtype=np.uint8)[index].copy()
+        self._index, self._expected = cdr.matcher()
         self._views = [np.frombuffer(self.buffer, dtype='<f8', count=n, offset=4 + off)
                        for n, off in zip(lengths, self.array_offsets, strict=True)]
         # the bytes between the stamp and the arrays' values (padding included, zero as encode writes it)
@@ -540,14 +637,15 @@ def block_row_names(wheel_names: Sequence[str], n_modes: int) -> list[str]:
 class BlockWire:
     """Wire layout of the block exchange of one twin session (``header.frame_id`` = the session id).
 
-    ``bridge/contact_prediction`` (JointState, stamp = first step of the block, names = one row): position
-    holds n rows ``[w_free (nc), A_w (nc², row-major), Φ (nc·m), lag_w (m)]``, velocity n rows
-    ``[wd_free, A_v, Φv, lag_v]`` (see :class:`vbi_twin.model.block_exchange.BlockPrediction`; row j's lag
-    entries are the kernel of lag j). ``vehicle/wheel_loads`` (JointState, stamp = first step, names = the
-    wheels): position = contact x (m), velocity = contact speed (m/s), effort = load Q (N, down on the deck),
-    n·nc values each, step-major. Both go through fixed-layout CDR codecs (one per block length); bytes that
-    do not match (another session, other names or lengths) are deserialised and validated. A wire with an
-    empty session accepts messages of any session.
+    ``bridge/contact_prediction`` (JointState, stamp = first step of the block, names = the entries of one
+    step): position holds, part after part, ``w_free`` (n·nc), ``A_w`` (n·nc², row-major per step), ``Φ``
+    (n·nc·m) and ``lag_w`` (n·m), velocity likewise ``wd_free, A_v, Φv, lag_v`` (see
+    :class:`vbi_twin.model.block_exchange.BlockPrediction`; step j's lag entries are the kernel of lag j),
+    so that each part is read back as a view of one contiguous array. ``vehicle/wheel_loads`` (JointState,
+    stamp = first step, names = the wheels): position = contact x (m), velocity = contact speed (m/s),
+    effort = load Q (N, down on the deck), n·nc values each, step-major. Both go through fixed-layout CDR
+    codecs (one per block length); bytes that do not match (another session, other names or lengths) are
+    deserialised and validated. A wire with an empty session accepts messages of any session.
     """
 
     def __init__(self, wheels: Sequence[str], n_modes: int, session: str) -> None:
@@ -560,6 +658,7 @@ class BlockWire:
         self._deck_frame = topics.DECK_FRAME
         self._prediction: dict[int, JointStateCodec] = {}
         self._loads: dict[int, JointStateCodec] = {}
+        self._no_values = np.zeros(0)
 
     def check_session(self, frame_id: str) -> None:
         """Raise OtherSessionError for a message of another session (an empty session accepts any)."""
@@ -581,12 +680,9 @@ class BlockWire:
 
     def encode_prediction(self, ns: int, pred: BlockPrediction) -> bytes:
         """Serialised block prediction stamped ``ns`` (the first step's stamp)."""
-        n, nc, m = pred.phi.shape
-        pos = np.concatenate([pred.w_free, pred.A_w.reshape(n, nc * nc), pred.phi.reshape(n, nc * m), pred.lag_w],
-                             axis=1)
-        vel = np.concatenate([pred.wd_free, pred.A_v.reshape(n, nc * nc), pred.phi_v.reshape(n, nc * m),
-                              pred.lag_v], axis=1)
-        return self.prediction_codec(n).encode(ns, pos.ravel(), vel.ravel(), np.zeros(0))
+        pos = np.concatenate([pred.w_free.ravel(), pred.A_w.ravel(), pred.phi.ravel(), pred.lag_w.ravel()])
+        vel = np.concatenate([pred.wd_free.ravel(), pred.A_v.ravel(), pred.phi_v.ravel(), pred.lag_v.ravel()])
+        return self.prediction_codec(pred.phi.shape[0]).encode(ns, pos, vel, self._no_values)
 
     def encode_loads(self, ns: int, x: np.ndarray, speed: np.ndarray, Q: np.ndarray) -> bytes:
         """Serialised loads of a block (x, speed, Q: (n, nc)) stamped ``ns`` (the first step's stamp)."""
@@ -594,9 +690,7 @@ class BlockWire:
 
     def _slow(self, data: bytes, names: Sequence[str], fields: Sequence[str], row: int
               ) -> tuple[int, list[np.ndarray]]:
-        from rclpy.serialization import deserialize_message
-
-        msg = deserialize_message(data, JointState)
+        msg = deserialize_received(data, JointState)
         self.check_session(msg.header.frame_id)
         if len(msg.name) != len(names):
             raise RejectedMessageError('wheel_count', f'{len(msg.name)} names, expected {len(names)}')
@@ -619,16 +713,15 @@ class BlockWire:
             ns, (pos, vel) = self._slow(data, self.row_names, ('position', 'velocity'), self.row)
         finite_arrays((pos, vel), 'prediction')
         nc, m = self.nc, self.m
-        pos, vel = pos.reshape(-1, self.row), vel.reshape(-1, self.row)
-        n = pos.shape[0]
-        a, b, c = nc, nc + nc * nc, nc + nc * nc + nc * m
+        n = pos.size // self.row
+        a, b, c = n * nc, n * (nc + nc * nc), n * (nc + nc * nc + nc * m)     # where each part ends
 
-        def part(arr: np.ndarray, lo: int, hi: int, shape: tuple[int, ...]) -> np.ndarray:
-            return np.ascontiguousarray(arr[:, lo:hi]).reshape((n,) + shape)
+        def parts(arr: np.ndarray) -> tuple[np.ndarray, ...]:
+            return (arr[:a].reshape(n, nc), arr[a:b].reshape(n, nc, nc), arr[b:c].reshape(n, nc, m),
+                    arr[c:].reshape(n, m))
 
-        return ns, BlockPrediction(-1, part(pos, 0, a, (nc,)), part(vel, 0, a, (nc,)), part(pos, a, b, (nc, nc)),
-                                   part(vel, a, b, (nc, nc)), part(pos, b, c, (nc, m)), part(vel, b, c, (nc, m)),
-                                   part(pos, c, self.row, (m,)), part(vel, c, self.row, (m,)))
+        (w, A_w, phi, lag_w), (wd, A_v, phi_v, lag_v) = parts(pos), parts(vel)
+        return ns, BlockPrediction(-1, w, wd, A_w, A_v, phi, phi_v, lag_w, lag_v)
 
     def decode_loads(self, data: bytes, expected_n: int) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
         """(stamp ns, x, speed, Q each (n, nc)) of received bytes; RejectedMessageError or OtherSessionError."""

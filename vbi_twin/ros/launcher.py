@@ -133,9 +133,11 @@ def node_values(options: TwinOptions, out_dir: Path, session: str) -> dict[str, 
         bridge['realtime'] = True
     if options.realtime_factor is not None:
         bridge['realtime_factor'] = float(options.realtime_factor)
-    # co-simulation: the bridge's /clock; live: ROS time (the wall clock; with --bag-clock the vehicle and monitor
-    # follow the replayed bag's /clock, the bridge paces on the wall clock beside it)
-    sim_time = not options.realtime or options.bag_clock
+    # co-simulation: the vehicle and monitor read no ROS time (stamps k·dt, wall timers), so they take no /clock
+    # (each subscriber costs every /clock message a delivery and a callback); live: ROS time (the wall clock;
+    # with --bag-clock the vehicle and monitor follow the replayed bag's /clock, on which vehicle events are
+    # stamped; the bridge paces on the wall clock beside it)
+    sim_time = bool(options.realtime and options.bag_clock)
     values = {
         'bridge_node': {**common, **bridge},
         'vehicle_node': {**common, 'use_sim_time': sim_time},

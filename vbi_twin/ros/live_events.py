@@ -44,11 +44,12 @@ from vbi_twin.scenario import BuiltScenario
 
 from . import topics
 from .conversions import (
+    CloudReader,
+    OtherSessionError,
     RejectedMessageError,
     StepClock,
     header_stamp_ns,
     ns_from_time,
-    read_cloud,
     read_imu,
     read_joint_state,
     time_from_ns,
@@ -132,7 +133,8 @@ class LiveEventsNode(TwinNodeMixin, Node):
         self.pub_trigger = self.create_publisher(Header, topics.TRIGGER, topics.EXCHANGE_QOS)
         self.pub_events = self.create_publisher(DiagnosticArray, topics.EVENTS, topics.DIAGNOSTICS_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS)
-        self.create_subscription(PointCloud2, topics.STATE_BATCH, self._on_batch, topics.STATE_QOS)
+        self.batch_reader = CloudReader(self.session, self.batch_layout.columns)
+        self.create_subscription(PointCloud2, topics.STATE_BATCH, self._on_batch, topics.STATE_QOS, raw=True)
         self.create_subscription(JointState, topics.CROSSING_START, self._on_crossing_start, topics.START_QOS)
         wall_timer(self, float(v['diagnostics_period']), self._publish_diagnostics)
         wall_timer(self, 0.1, self._watchdog)
@@ -242,17 +244,21 @@ class LiveEventsNode(TwinNodeMixin, Node):
         self.current = {'index': int(index), 'epoch_ns': ns_from_time(msg.header.stamp), 'source': source,
                         'acc': np.zeros((n, len(self.external))), 'have': np.zeros(n, bool), 'twin_done': None}
 
-    def _on_batch(self, msg: PointCloud2) -> None:
-        """The twin's modal state per step: its acceleration at each external sensor, for the event."""
+    def _on_batch(self, data: bytes) -> None:
+        """The twin's modal state per step (received raw): its acceleration at each external sensor, for the
+        event."""
         ev = self.current
-        if ev is None or (self.session and msg.header.frame_id != self.session):
+        if ev is None:
             return
         try:
-            rows = self.batch_layout.split(read_cloud(msg, self.batch_layout.columns))
+            stamp_ns, cloud = self.batch_reader.read(data)
+            rows = self.batch_layout.split(cloud)
+        except OtherSessionError:
+            return
         except RejectedMessageError as exc:
             self.reject(topics.STATE_BATCH, exc)
             return
-        if ns_from_time(msg.header.stamp) != StepClock(self.clock.dt, ev['epoch_ns']).ns(int(rows.step[0])):
+        if stamp_ns != StepClock(self.clock.dt, ev['epoch_ns']).ns(int(rows.step[0])):
             return                                  # a batch of an earlier crossing
         steps = rows.step
         ok = (steps >= 0) & (steps < ev['have'].size)

@@ -39,13 +39,13 @@ from vbi_twin.scenario import BuiltScenario
 
 from . import topics
 from .conversions import (
+    CloudReader,
+    JointStateCodec,
     OtherSessionError,
     RejectedMessageError,
     StepClock,
     header_stamp_ns,
-    joint_state,
     ns_from_time,
-    read_cloud,
     read_imu,
 )
 from .node_support import (
@@ -58,6 +58,7 @@ from .node_support import (
     diagnostic_array,
     exit_now,
     level_for,
+    raw_sender,
     run_node_main,
     signal_name,
     status,
@@ -69,7 +70,6 @@ from .twin_model import load_built, static_flexibility, wheel_names
 
 DAF_LEVEL_MIN_STATIC = 0.2    # DAF levels apply once the static peak so far is 20 % of the crossing's
 END_GRACE_S = 1.0             # wall s the summary waits at most after the last step for external samples in flight
-EARLY_POSITIONS = 1000        # vehicle positions held until the monitor has the crossing start (6 s, lab beam)
 REFERENCE_POINT = 'reference'  # DAF point name of the scenario's reference point (``built.daf_point``)
 
 
@@ -132,6 +132,7 @@ class MonitorNode(TwinNodeMixin, Node):
         self.other_session = 0                   # state batches of another twin session, ignored
         self.first_wall: float | None = None     # wall time the first batch arrived ...
         self.first_batch_step = 0                # ... and the last step it held (rates are measured from there)
+        self.commit_wall_s = (0.0, 0.0)          # the bridge's commit clock at that step and at the last step received
         self.last_step_wall: float | None = None  # wall time the crossing's last step arrived
         self.summary: dict[str, Any] | None = None
         self.point_history: np.ndarray | None = None
@@ -147,15 +148,17 @@ class MonitorNode(TwinNodeMixin, Node):
                 Imu, topic, lambda data, t=topic: self._on_external(t, data), topics.SENSOR_STREAM_QOS, raw=True)
 
         self.pub_daf = self.create_publisher(JointState, topics.DAF, topics.STATE_QOS)
+        self.send_daf = raw_sender(self.pub_daf)
+        self.raw_daf = JointStateCodec(self.point_names, '', (len(self.point_names), 0, 0))
+        self._no_values = np.zeros(0)
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS)
-        self.create_subscription(PointStamped, topics.VEHICLE_POSITION, self._on_vehicle_position, topics.STATE_QOS)
         self.create_subscription(JointState, topics.CROSSING_START, self._on_crossing_start, topics.START_QOS)
         self.recorder = self._make_recorder()
         self.recorded_before_start = 0            # messages before the twin's step 0 (or its time base), not recorded
         self.time_base_known = False              # the crossing start (or the first state batch) has arrived
         self._unplaced: deque = deque(maxlen=100_000)   # messages to record once the time base is known
-        self._early_positions: deque = deque(maxlen=EARLY_POSITIONS)   # to check once the time base is known
         self.batch_subscription = None            # bridge/state_batch, which the bridge's step 0 waits for
+        self.batch_reader = CloudReader(self.session, self.batch_layout.columns)
         self._connect_inputs()
         wall_timer(self, float(v['diagnostics_period']), self._publish_diagnostics)
         wall_timer(self, 0.1, self._watchdog)
@@ -165,20 +168,18 @@ class MonitorNode(TwinNodeMixin, Node):
         self.get_logger().info(f'monitor: DAF at {names}, external IMUs {ext_names}')
 
     # ------------------------------------------------------------------ inputs
-    def _on_batch(self, msg: PointCloud2) -> None:
-        """A block of consecutive steps from the bridge: modal state, wheel positions and applied loads."""
+    def _on_batch(self, data: bytes) -> None:
+        """A block of consecutive steps from the bridge (received raw): modal state, wheel positions and applied
+        loads."""
         if self.summary is not None:
             return
-        if self.session and msg.header.frame_id != self.session:
-            self.ignore(topics.STATE_BATCH, OtherSessionError(msg.header.frame_id))
-            return
         try:
-            rows = self.batch_layout.split(read_cloud(msg, self.batch_layout.columns))
+            stamp_ns, cloud = self.batch_reader.read(data)
+            rows = self.batch_layout.split(cloud)
             steps = rows.step
             if self.last_modal_step < 0 and rows.step.size:     # the time base, if its crossing start is late
-                self.clock = StepClock(self.built.dt, ns_from_time(msg.header.stamp)
-                                       - StepClock(self.built.dt).ns(int(rows.step[0])))
-            if steps.size == 0 or np.any(np.diff(steps) != 1) or self.clock.step_of(msg.header.stamp) != steps[0]:
+                self.clock = StepClock(self.built.dt, stamp_ns - StepClock(self.built.dt).ns(int(rows.step[0])))
+            if steps.size == 0 or np.any(np.diff(steps) != 1) or self.clock.step_of_ns(stamp_ns) != steps[0]:
                 raise RejectedMessageError('bad_stamp', 'rows must be consecutive steps starting at the stamp')
             if steps[0] != self.last_modal_step + 1:
                 reason = 'stale_stamp' if steps[0] <= self.last_modal_step else 'future_stamp'
@@ -186,6 +187,9 @@ class MonitorNode(TwinNodeMixin, Node):
                                                    f'{self.last_modal_step + 1}')
             if steps[-1] > self.last_step:
                 raise RejectedMessageError('future_stamp', f'step {steps[-1]} beyond the crossing ({self.last_step})')
+        except OtherSessionError as exc:
+            self.ignore(topics.STATE_BATCH, exc)
+            return
         except RejectedMessageError as exc:
             self.reject(topics.STATE_BATCH, exc)
             return
@@ -193,6 +197,8 @@ class MonitorNode(TwinNodeMixin, Node):
         self._time_base_known()
         if self.first_wall is None:
             self.first_wall, self.first_batch_step = now, int(steps[-1])
+            self.commit_wall_s = (float(rows.commit_wall_s[-1]),) * 2
+        self.commit_wall_s = (self.commit_wall_s[0], float(rows.commit_wall_s[-1]))
         self.last_modal_wall = now
         sl = slice(int(steps[0]), int(steps[-1]) + 1)
         self.xi[sl] = rows.xi
@@ -203,37 +209,22 @@ class MonitorNode(TwinNodeMixin, Node):
         loaded = rows.vehicle_loads
         self.have_modal[sl] = True
         self.have_loads[sl] = loaded
-        if np.any(loaded):
+        if np.any(loaded):                        # the vehicle's input: the loads the bridge applied
             self.last_loads_step = max(self.last_loads_step, int(steps[loaded][-1]))
+            self.last_loads_wall = now
         prev = self.last_modal_step
         self.last_modal_step = int(steps[-1])
         self._update_daf(prev, self.last_modal_step)
         self._drain_external()
-        daf = joint_state(self.clock.stamp(self.last_modal_step), self.point_names, self.running_daf)
-        self.pub_daf.publish(daf)
+        daf = self.raw_daf.encode(self.clock.ns(self.last_modal_step), self.running_daf, self._no_values,
+                                  self._no_values)
+        self.send_daf(daf)
         if self.recorder is not None:
-            self._record(topics.STATE_BATCH, 'sensor_msgs/msg/PointCloud2', msg, topics.STATE_QOS)
+            self._record(topics.STATE_BATCH, 'sensor_msgs/msg/PointCloud2', data, topics.STATE_QOS)
             self._record(topics.DAF, 'sensor_msgs/msg/JointState', daf, topics.STATE_QOS)
         if self.last_modal_step >= self.last_step:
             self.last_step_wall = now
             self._finish_when_paired()
-
-    def _on_vehicle_position(self, msg: PointStamped) -> None:
-        """Wall-time liveness of the vehicle node (its position topic); the simulation-time lag is measured on
-        the loads the bridge applied, since positions are announced ahead of their steps. A position that
-        arrives before the monitor has the crossing start (live: stamped t₀ + k·dt, t₀ not known here yet) is
-        held and checked once it is known, not rejected as a bad stamp."""
-        if not self.time_base_known:
-            self._early_positions.append(msg)
-            return
-        try:
-            self.clock.step_of(msg.header.stamp)
-        except RejectedMessageError as exc:
-            self.reject(topics.VEHICLE_POSITION, exc)
-            return
-        self.last_loads_wall = time.monotonic()
-        if self.recorder is not None:
-            self._record(topics.VEHICLE_POSITION, 'geometry_msgs/msg/PointStamped', msg, topics.STATE_QOS)
 
     def _update_daf(self, prev: int, last: int) -> None:
         """Running peaks at the DAF points over the new steps prev+1..last (prev = -1 at the start)."""
@@ -350,7 +341,8 @@ class MonitorNode(TwinNodeMixin, Node):
         text = f'max running DAF {worst:.4f}' if math.isfinite(worst) else 'no DAF yet'
         values = {n: f'{d:.6f}' for n, d in zip(self.point_names, self.running_daf, strict=True)}
         out.append(('vbi_twin/monitor: DAF', level, text, values, True))
-        # stale inputs: simulation-time lag behind the bridge, or wall time without any message
+        # stale inputs: simulation-time lag behind the bridge, or wall time without any message; the vehicle's input
+        # is the loads the bridge applied (state batches), so no vehicle topic is taken at its output rate
         done = self.summary is not None
         for name, last_step, last_wall in (('bridge', self.last_modal_step, self.last_modal_wall),
                                            ('vehicle', self.last_loads_step, self.last_loads_wall)):
@@ -360,7 +352,7 @@ class MonitorNode(TwinNodeMixin, Node):
                 gap = 0.0
             lag = max(lag_sim, gap)
             level = level_for(lag, v['stale_warn'], v['stale_error'])
-            if last_wall is None and last_step < 0:    # (the vehicle's loads count without any position seen)
+            if last_wall is None:
                 level, msg = OK, 'waiting for the first message'
             else:
                 msg = f'{name} input {level.name.lower() if level else "fresh"}: lag {lag:.3f} s'
@@ -422,7 +414,7 @@ class MonitorNode(TwinNodeMixin, Node):
                 self.get_logger().warning(f'no publisher on {", ".join(missing)} after {limit:g} s; starting the '
                                           f'twin without it')
         self.batch_subscription = self.create_subscription(PointCloud2, topics.STATE_BATCH, self._on_batch,
-                                                           topics.STATE_QOS)
+                                                           topics.STATE_QOS, raw=True)
 
     def _watchdog(self) -> None:
         """Connect the inputs at start-up; give up (summary of what arrived, fault) when the bridge never
@@ -493,7 +485,9 @@ class MonitorNode(TwinNodeMixin, Node):
         self.point_history = point.history
         dyn, sta, dafs = point.max_dynamic, point.max_static, point.daf
         ref = self.point_names.index(REFERENCE_POINT) if REFERENCE_POINT in self.point_names else 0
-        wall = (self.last_step_wall or time.monotonic()) - (self.first_wall or self.start_wall)
+        # the twin's pace on the bridge's clock (the batches' commit times), not on this node's: across processes
+        # the monitor may take the batches in bursts (one quiet run's arrivals gave RTF 169 for a bridge at 17)
+        wall = self.commit_wall_s[1] - self.commit_wall_s[0]
         timed_steps = self.last_modal_step - self.first_batch_step
         levels = {name: Level(level).name for name, level in self.worst_levels.items()}
         worst = Level(max(self.worst_levels.values(), default=OK))
@@ -604,9 +598,8 @@ class MonitorNode(TwinNodeMixin, Node):
                    topics.STATE_QOS), (topics.DECK_FIELD, PointCloud2, topics.STATE_QOS),
                    (topics.DIAGNOSTICS, DiagnosticArray, topics.DIAGNOSTICS_QOS)]
         for i, vehicle in enumerate(self.built.traffic.vehicles):
-            if i:
-                wanted.append((topics.vehicle_topic(topics.VEHICLE_POSITION, i, vehicle.name), PointStamped,
-                               topics.STATE_QOS))
+            wanted.append((topics.vehicle_topic(topics.VEHICLE_POSITION, i, vehicle.name), PointStamped,
+                           topics.STATE_QOS))
             wanted.append((topics.vehicle_topic(topics.VEHICLE_IMU, i, vehicle.name), Imu, topics.STATE_QOS))
         for topic, msg_type, qos in wanted:
             msgtype = f'{msg_type.__module__.split(".")[0]}/msg/{msg_type.__name__}'
@@ -640,8 +633,6 @@ class MonitorNode(TwinNodeMixin, Node):
         self.time_base_known = True
         while self._unplaced:
             self._record(*self._unplaced.popleft())
-        while self._early_positions:
-            self._on_vehicle_position(self._early_positions.popleft())
 
 
 def _pair_summary(topic: str, stats: PairStatistics) -> dict[str, Any]:

@@ -156,6 +156,10 @@ class TwinNodeMixin:
         self.start_wall = time.monotonic()
         self.run_start_wall = None
 
+    def running_s(self) -> float:
+        """Steady-clock seconds since the node began running (its peers present), or since it started."""
+        return time.monotonic() - (self.run_start_wall or self.start_wall)
+
     def _init_exchange(self, built) -> None:
         """Step clock and wheel names shared by the bridge and vehicle nodes (their wire: ``BlockWire``)."""
         from .conversions import StepClock

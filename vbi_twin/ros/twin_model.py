@@ -12,7 +12,8 @@ from pathlib import Path
 import numpy as np
 
 from vbi_twin.errors import FieldError
-from vbi_twin.model.block_exchange import block_steps_for_latency
+from vbi_twin.model import jit
+from vbi_twin.model.block_exchange import block_steps_for_latency, exchange_work
 from vbi_twin.model.coupling import Traffic
 from vbi_twin.scenario import BuiltScenario, build, load_scenario, speed_override
 
@@ -81,10 +82,17 @@ def vehicle_dof_offsets(traffic: Traffic) -> list[int]:
     return offsets
 
 
-def block_steps(values: dict, dt: float) -> int:
-    """Steps per bridge ⇄ vehicle round trip: ``block_steps``, or (0) the largest within ``max_latency`` (s)."""
+def block_steps(values: dict, built: BuiltScenario) -> int:
+    """Steps per bridge ⇄ vehicle round trip: ``block_steps``, or (0) the largest within ``max_latency`` (s).
+
+    Also plans how the kernels run (``model/jit.py``) for the crossing exchanged in such blocks: the forward
+    substitution is quadratic in the block, so a crossing small enough for Python step by step (the half
+    vehicle: 1843 steps) took 9 s interpreted in 1501-step blocks, and its vehicle was declared lost."""
     n = int(values['block_steps'])
-    return n if n > 0 else block_steps_for_latency(dt, float(values['max_latency']))
+    n = n if n > 0 else block_steps_for_latency(built.dt, float(values['max_latency']))
+    vehicle = built.traffic.combined
+    jit.plan(exchange_work(built.n_steps, n, vehicle.n_contacts, built.bridge.n_modes, 2 * vehicle.n_dof))
+    return n
 
 
 def due_rows(first: int, n: int, decimation: int, last: int) -> list[int]:

@@ -102,7 +102,7 @@ class VehicleNode(TwinNodeMixin, Node):
         self.stepper = VehicleStepper(self.vehicle, b.dt, method=sim.method, tol=sim.tol, max_iter=sim.max_iter,
                                       relax=sim.relax)
         self.iterate = v['exchange'] == 'iterate'
-        self.block_steps = 1 if self.iterate else block_steps(v, b.dt)
+        self.block_steps = 1 if self.iterate else block_steps(v, b)
         self.blocks = BlockVehicle(self.stepper, b.dt, method=sim.method, tol=sim.tol, max_iter=sim.max_iter,
                                    relax=sim.relax)
         self.blocks.warm_up(b.bridge.n_modes)
@@ -209,10 +209,11 @@ class VehicleNode(TwinNodeMixin, Node):
         (their values computed for all their steps at once, written into messages serialised once)."""
         n = sol.Q.shape[0]
         track = self._track(first, n)
-        self._announce_positions(first + n - 1)
         self.last_loads = (first, self.wire.encode_loads(self.clock.ns(first), track[0], track[2], sol.Q))
         self.send_loads(self.last_loads[1])
         self.last_send_wall = time.monotonic()
+        # after the loads, off the round trip: more than a block of positions is still announced beyond this one
+        self._announce_positions(first + n - 1)
         rows = due_rows(first, n, self.output_decimation, self.last_step)
         if not rows:
             return
