@@ -12,6 +12,12 @@ the same scenario at its own step (dt = T_min/20 ≈ 0.646 ms, 1.55 kHz):
   its blocks from the measured overhead, and the shortest block and the overhead budget are printed): median, 99th
   percentile and largest over the crossing's blocks (bound: ``max_latency`` = 20 ms).
 
+The nodes compute and send a streamed output only while someone subscribes to it (``OutputStream``): in the
+plain cases only the monitor's ``bridge/state_batch`` is subscribed. The cases "every output subscribed" run
+the twin beside a listener process that subscribes to every output topic (``--listen``: ``/clock``, modal
+and contact state, deck field, virtual IMUs, state batch, vehicle position and IMU, DAF, diagnostics), as a
+monitoring stack or ``ros2 bag record -a`` would, and print the share of the expected messages it received.
+
 RTF is the monitor's (first state batch to the end of the crossing: node start-up excluded), best of
 ``--repeats``; accuracy is the largest modal-coordinate difference to the in-process run, relative to the
 largest coordinate. Goals: RTF ≥ 20 in one process and ≥ 10 across processes at the default block. The
@@ -22,11 +28,15 @@ Prints a table on stderr and one JSON object on stdout.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
+import signal
+import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -45,15 +55,103 @@ from vbi_twin.scenario import build, load_scenario, run  # noqa: E402
 LAB = str(ROOT / 'config' / 'lab_beam.yaml')
 
 
-def twin_case(name: str, tmp: Path, reference, repeats: int, **options) -> dict:
-    """Best-of-``repeats`` RTF of one twin configuration and its accuracy against the in-process run."""
+def output_topics(built) -> dict[str, str]:
+    """Every streamed output of the lab-beam twin under its namespace: absolute topic → message type."""
+    from vbi_twin.ros import topics
+
+    ns = topics.twin_namespace(built.scenario.name)
+    relative = {topics.MODAL_STATE: 'sensor_msgs/msg/JointState', topics.CONTACT_STATE: 'sensor_msgs/msg/JointState',
+                topics.DECK_FIELD: 'sensor_msgs/msg/PointCloud2', topics.STATE_BATCH: 'sensor_msgs/msg/PointCloud2',
+                topics.VEHICLE_POSITION: 'geometry_msgs/msg/PointStamped', topics.VEHICLE_IMU: 'sensor_msgs/msg/Imu',
+                topics.DAF: 'sensor_msgs/msg/JointState',
+                **{topics.virtual_imu_topic(s): 'sensor_msgs/msg/Imu' for s in built.sensors}}
+    return {topics.CLOCK: 'rosgraph_msgs/msg/Clock', topics.DIAGNOSTICS: 'diagnostic_msgs/msg/DiagnosticArray',
+            **{f'{ns}/{t}': ty for t, ty in relative.items()}}
+
+
+def listen(topic_types: dict[str, str]) -> int:
+    """``--listen``: subscribe (raw) to every topic of ``topic_types``, print ``ready``, count messages until
+    SIGINT, then print the counts as one JSON object."""
+    import importlib
+
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    from vbi_twin.ros import topics
+
+    rclpy.init()
+    node = rclpy.create_node('bench_output_listener')
+    counts = dict.fromkeys(topic_types, 0)
+    for topic, msgtype in topic_types.items():
+        package, _, name = msgtype.split('/')
+        cls = getattr(importlib.import_module(f'{package}.msg'), name)
+        qos = {topics.CLOCK: topics.CLOCK_QOS, topics.DIAGNOSTICS: topics.DIAGNOSTICS_QOS}.get(topic, topics.STATE_QOS)
+
+        def count(_data: bytes, t: str = topic) -> None:
+            counts[t] += 1
+
+        node.create_subscription(cls, topic, count, qos, raw=True)
+    print('ready', flush=True)
+    with contextlib.suppress(KeyboardInterrupt, ExternalShutdownException):
+        rclpy.spin(node)
+    print(json.dumps(counts), flush=True)
+    return 0
+
+
+@contextlib.contextmanager
+def output_listener(built, counts: dict[str, int]) -> Iterator[None]:
+    """A ``--listen`` process subscribed to every output of the twin while the block runs; its message counts
+    land in ``counts``. Waits a second after it is ready, for discovery."""
+    proc = subprocess.Popen([sys.executable, __file__, '--listen', json.dumps(output_topics(built))],
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        if proc.stdout.readline().strip() != 'ready':
+            raise RuntimeError('the output listener did not start')
+        time.sleep(1.0)
+        yield
+    finally:
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=30)
+        counts.update(json.loads(out.strip().splitlines()[-1]))
+
+
+def expected_outputs(built) -> dict[str, int]:
+    """Messages per crossing of the decimated outputs at their default decimation (every N-th step and the
+    last): what a listener should count once per run. Not /clock: its QoS keeps the last 10 (ROS's clock
+    profile), so a reader slower than the bridge gets the latest time, not every one."""
+    from vbi_twin.ros import topics
+    from vbi_twin.ros.params import BRIDGE, VEHICLE
+
+    defaults = {name: p.default for name, p in {**BRIDGE, **VEHICLE}.items()}
+    ns = topics.twin_namespace(built.scenario.name)
+
+    def every(n: int) -> int:
+        return len(np.union1d(np.arange(0, built.n_steps + 1, n), [built.n_steps]))
+
+    state = every(defaults['state_decimation'])
+    out = {f'{ns}/{topics.MODAL_STATE}': state,
+           f'{ns}/{topics.CONTACT_STATE}': state, f'{ns}/{topics.DECK_FIELD}': every(defaults['field_decimation']),
+           f'{ns}/{topics.VEHICLE_POSITION}': every(defaults['output_decimation']),
+           f'{ns}/{topics.VEHICLE_IMU}': every(defaults['output_decimation'])}
+    out.update({f'{ns}/{topics.virtual_imu_topic(s)}': every(defaults['imu_decimation']) for s in built.sensors})
+    return out
+
+
+def twin_case(name: str, tmp: Path, reference, repeats: int, listener=None, **options) -> dict:
+    """Best-of-``repeats`` RTF of one twin configuration and its accuracy against the in-process run; with
+    ``listener`` (the built scenario) every output subscribed by a listener process, and the smallest share
+    of the expected messages it got (``outputs_received``: 1 = all)."""
     best: dict | None = None
     for i in range(repeats):
         out = tmp / f'{name.replace(" ", "_")}_{i}'
-        outcome = run_twin(TwinOptions(scenario=LAB, out_dir=str(out), **options))
+        counts: dict[str, int] = {}
+        with output_listener(listener, counts) if listener is not None else contextlib.nullcontext():
+            outcome = run_twin(TwinOptions(scenario=LAB, out_dir=str(out), **options))
         s = outcome.summary or {}
         row = {'case': name, 'exit_code': outcome.exit_code, 'real_time_factor': s.get('real_time_factor'),
                'steps_per_s': s.get('steps_per_s'), 'wall_s': outcome.wall_time_s, 'runs': repeats}
+        if listener is not None:
+            row['outputs_received'] = min(counts.get(t, 0) / n for t, n in expected_outputs(listener).items())
         keys = ('block_steps', 'blocks') + (('latency_median_s', 'latency_p99_s', 'latency_max_s',
                                              'block_steps_shortest', 'overhead_budget_s')
                                             if options.get('realtime') else ())
@@ -131,7 +229,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--repeats', type=int, default=3, help='runs per case, best kept (default 3)')
     parser.add_argument('--callbacks', action='store_true',
                         help='only time each lock-step callback in one process (µs per block), best RTF of the runs')
+    parser.add_argument('--listen', metavar='JSON', help=argparse.SUPPRESS)   # the output listener process
     args = parser.parse_args(argv)
+    if args.listen:
+        return listen(json.loads(args.listen))
     if args.callbacks:
         return callback_times(args.repeats)
     load_before = os.getloadavg()
@@ -144,9 +245,13 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix='bench_twin_') as d:
         tmp = Path(d)
         rows.append(twin_case('one process, default block', tmp, reference, r))
+        rows.append(twin_case('one process, default block, every output subscribed', tmp, reference, r,
+                              listener=built))
         rows.append(twin_case('one process, 1 step per round trip', tmp, reference, 1, block_steps=1))
         rows.append(twin_case('one process, 100 steps per round trip', tmp, reference, r, block_steps=100))
         rows.append(twin_case('one process per node, default block', tmp, reference, r, processes=True))
+        rows.append(twin_case('one process per node, default block, every output subscribed', tmp, reference, r,
+                              listener=built, processes=True))
         rows.append(twin_case('one process per node, 1 step per round trip', tmp, reference, 1, processes=True,
                               block_steps=1))
         rows.append(twin_case('one process per node, 100 steps per round trip', tmp, reference, r, processes=True,

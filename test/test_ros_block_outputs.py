@@ -10,6 +10,7 @@ messages serialised once; this checks what a subscriber receives, topic by topic
 from __future__ import annotations
 
 import os
+import time
 from pathlib import Path
 
 import numpy as np
@@ -147,6 +148,61 @@ def test_every_decimated_output_carries_the_in_process_values_at_its_rate():
         assert np.max(np.abs(p.values(topics.VEHICLE_IMU, 0) - a_z)) <= 1e-9 * np.max(np.abs(ref.vehicle_a))
         assert np.max(np.abs(p.values(topics.VEHICLE_IMU, 1) - ref.vehicle_v[k_veh, dofs['roll']])) <= 1e-9
         assert np.max(np.abs(p.values(topics.VEHICLE_IMU, 2) + ref.vehicle_v[k_veh, dofs['pitch']])) <= 1e-9
+    finally:
+        for n in nodes:
+            n.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
+@pytest.mark.timeout(180)
+def test_an_output_is_sent_only_while_subscribed_and_a_late_subscriber_gets_the_rest():
+    """Nobody subscribes to the deck field, the virtual IMUs, /clock or the vehicle outputs: none is sent.
+    ``bridge/modal_state`` gains a subscriber halfway through the crossing: from then on every decimated
+    step reaches it (a contiguous run up to the last step, the in-process values), and the bridge sent
+    exactly what it received."""
+    built = build(load_scenario(LAB))
+    outcome = run(built)
+    ref = outcome.result
+    context = Context()
+    rclpy.init(context=context)
+    common = [Parameter('scenario', value=LAB), Parameter('session', value='gate_test')]
+    nodes = []
+    try:
+        monitor = MonitorNode(built, parameter_overrides=common, context=context)
+        bridge = BridgeNode(built, parameter_overrides=common, context=context)
+        vehicle = VehicleNode(built, parameter_overrides=common, context=context)
+        nodes = [monitor, bridge, vehicle]
+        executor = EventsExecutor(context=context)
+        for n in nodes:
+            executor.add_node(n)
+        last = built.n_steps
+        deadline = time.monotonic() + 90
+        while bridge.step < last // 2 and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+        assert bridge.step < last, 'the crossing ended before the late subscriber joined'
+        got: list[tuple[int, np.ndarray]] = []
+        late = Node('late_probe', context=context)
+        nodes.append(late)
+        late.create_subscription(JointState, topics.MODAL_STATE, lambda m: got.append(
+            (round(ns_from_time(m.header.stamp) / (built.dt * 1e9)), np.array(m.position))), topics.STATE_QOS)
+        executor.add_node(late)
+        executor.spin_until_future_complete(monitor.done, timeout_sec=90)
+        for _ in range(20):                                  # the last messages to the probe
+            executor.spin_once(timeout_sec=0.05)
+        executor.shutdown()
+        assert monitor.summary['complete']
+        assert monitor.summary['daf'] == pytest.approx(outcome.daf, rel=1e-9)
+        for stream in (bridge.stream_field, bridge.stream_clock, bridge.stream_contact, *bridge.stream_imu,
+                       *(s for out in vehicle.outputs for s in (out.position, out.imu))):
+            assert stream.sent == 0, stream.topic
+        steps = np.array([k for k, _ in got])
+        decimation = bridge.values['state_decimation']
+        expected = np.union1d(np.arange(0, last + 1, decimation), [last])
+        assert steps.size > 0 and steps[0] > 0
+        assert np.array_equal(steps, expected[expected >= steps[0]])
+        assert bridge.stream_modal.sent == steps.size
+        xi = np.array([v for _, v in got])
+        assert np.max(np.abs(xi - ref.xi[steps])) <= 1e-9 * np.max(np.abs(ref.xi))
     finally:
         for n in nodes:
             n.destroy_node()

@@ -4,7 +4,8 @@
   the monitor reports the stale input at ERROR, the launcher exits non-zero naming the node;
 - NaN/inf, a wrong number of wheels, a stamp from the past: rejected, counted in /diagnostics, and the
   crossing is still exactly the reference one (state not corrupted);
-- a late-starting node: the others wait for it; a peer that never comes: a clear message and exit 1;
+- a late-starting node: the others wait for it, by name (a foreign subscriber is no peer); a peer that never
+  comes: a clear message and exit 1;
 - a bad params file or scenario: one line naming the field, exit code 2.
 """
 
@@ -307,6 +308,47 @@ def test_late_vehicle_node_is_waited_for(tmp_path):
     s = json.loads(summary.read_text())
     assert s['complete'] and not s['vehicle_lost']
     assert s['daf'] == pytest.approx(run(build(load_scenario(LAB))).daf, rel=1e-12)
+
+
+@pytest.mark.timeout(120)
+def test_a_foreign_subscriber_is_not_taken_for_the_monitor_or_the_vehicle():
+    """A dashboard (or ``ros2 bag record -a``) subscribed to every twin topic before the monitor starts: the
+    bridge waits for the monitor by name, so the monitor still sees the whole crossing."""
+    built = build(load_scenario(LAB))
+    context = Context()
+    rclpy.init(context=context)
+    common = [Parameter('scenario', value=LAB), Parameter('session', value='foreign_test')]
+    nodes = []
+    try:
+        bridge = BridgeNode(built, parameter_overrides=common, context=context)
+        vehicle = VehicleNode(built, parameter_overrides=common, context=context)
+        dashboard = Node('dashboard', context=context)
+        batches: list[bytes] = []
+        for msg_type, topic, qos in ((PointCloud2, topics.STATE_BATCH, topics.STATE_QOS),
+                                     (JointState, topics.CONTACT_PREDICTION, topics.EXCHANGE_QOS),
+                                     (JointState, topics.CROSSING_START, topics.START_QOS)):
+            dashboard.create_subscription(msg_type, topic, batches.append if topic == topics.STATE_BATCH
+                                          else (lambda _m: None), qos, raw=True)
+        nodes = [bridge, vehicle, dashboard]
+        executor = EventsExecutor(context=context)
+        for n in nodes:
+            executor.add_node(n)
+        t_end = time.monotonic() + 2.0
+        while time.monotonic() < t_end:
+            executor.spin_once(timeout_sec=0.05)
+        assert bridge.phase == 'waiting_peers' and bridge.step == -1 and not batches
+        monitor = MonitorNode(built, parameter_overrides=common, context=context)
+        nodes.append(monitor)
+        executor.add_node(monitor)
+        executor.spin_until_future_complete(monitor.done, timeout_sec=90)
+        executor.shutdown()
+        assert monitor.summary['complete'] and monitor.summary['missing_steps'] == 0
+        assert monitor.summary['daf'] == pytest.approx(run(built).daf, rel=1e-9)
+        assert batches
+    finally:
+        for n in nodes:
+            n.destroy_node()
+        rclpy.try_shutdown(context=context)
 
 
 @pytest.mark.timeout(60)

@@ -46,7 +46,17 @@ from .conversions import (
     read_joint_state,
     virtual_imu,
 )
-from .node_support import Phase, TwinNodeMixin, exit_now, missing_peers, raw_sender, run_node_main, wall_timer
+from .node_support import (
+    OutputStream,
+    Phase,
+    TwinNodeMixin,
+    exit_now,
+    missing_peers,
+    raw_sender,
+    run_node_main,
+    sent_counts,
+    wall_timer,
+)
 from .params import BRIDGE, declare
 from .state_batch import StateBatchLayout
 from .twin_model import block_steps, due_rows, load_built
@@ -162,10 +172,14 @@ class BridgeNode(TwinNodeMixin, Node):
         self.raw_clock = PatchedMessage(Clock(), stamp_path='clock')
         self.raw_imu = [virtual_imu(f'imu_{s}', b.gravity) for s in self.sensor_names]
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS)
-        self.send_prediction, self.send_clock, self.send_contact, self.send_modal, self.send_field, self.send_batch = (
-            raw_sender(pub) for pub in (self.pub_prediction, self.pub_clock, self.pub_contact, self.pub_modal,
-                                        self.pub_field, self.pub_batch))
-        self.send_imu = [raw_sender(pub) for pub in self.pub_imu]
+        self.send_prediction = raw_sender(self.pub_prediction)
+        # streamed outputs: each computed and sent only while subscribed (state_batch always: the monitor's)
+        self.stream_clock, self.stream_contact, self.stream_modal, self.stream_field, self.stream_batch = (
+            OutputStream(pub) for pub in (self.pub_clock, self.pub_contact, self.pub_modal, self.pub_field,
+                                          self.pub_batch))
+        self.stream_imu = [OutputStream(pub) for pub in self.pub_imu]
+        self.streams = [self.stream_clock, self.stream_contact, self.stream_modal, self.stream_field, self.stream_batch,
+                        *self.stream_imu]
         self.create_subscription(PointCloud2, topics.WHEEL_POSITIONS, self._on_positions, q, raw=True)
         self.create_subscription(JointState, topics.WHEEL_LOADS, self._on_loads, q, raw=True)
         self.create_subscription(JointState, topics.TRIAL_LOADS, self._on_trial_loads, q)
@@ -368,7 +382,6 @@ class BridgeNode(TwinNodeMixin, Node):
         self._flush_batch()
         limit = int(self.values['max_events'])
         if limit and self.event_index >= limit:
-            self.pub_start.publish(self.tpl_start.fill(self.deck_ns, np.array([-1.0, 0.0])))
             self._complete()
             return
         self._next_event()
@@ -510,13 +523,17 @@ class BridgeNode(TwinNodeMixin, Node):
                 due[decimation] = rows, [ns_of(first + j) for j in rows]
             return due[decimation]
 
-        if self.publish_clock:
+        if self.publish_clock and self.stream_clock.wanted():
             for j in due_at(dec['clock'])[0]:
-                self.send_clock(self.raw_clock.encode(self.clock.ns(first + j)))
-        for j, ns in zip(*due_at(dec['state']), strict=True):
-            self.send_contact(self.raw_contact.encode(ns, contact_w[j], contact_wd[j], contact_q[j]))
-            self.send_modal(self.raw_modal.encode(ns, xi[j], xid[j], xidd[j]))
-        rows, stamps = due_at(dec['field'])
+                self.stream_clock.send(self.raw_clock.encode(self.clock.ns(first + j)))
+        contact, modal = self.stream_contact.wanted(), self.stream_modal.wanted()
+        if contact or modal:
+            for j, ns in zip(*due_at(dec['state']), strict=True):
+                if contact:
+                    self.stream_contact.send(self.raw_contact.encode(ns, contact_w[j], contact_wd[j], contact_q[j]))
+                if modal:
+                    self.stream_modal.send(self.raw_modal.encode(ns, xi[j], xid[j], xidd[j]))
+        rows, stamps = due_at(dec['field']) if self.stream_field.wanted() else ([], [])
         if rows:
             field = np.empty((len(rows),) + self.field_xy.shape[:1] + (len(FIELD_COLUMNS),))
             field[:, :, :2] = self.field_xy                     # (k, n_nodes, 5): x, y, then w, w', w''
@@ -524,30 +541,35 @@ class BridgeNode(TwinNodeMixin, Node):
             field[:, :, 3] = xid[rows] @ self.field_phi.T
             field[:, :, 4] = xidd[rows] @ self.field_phi.T
             for i, ns in enumerate(stamps):
-                self.send_field(self.raw_field.encode(ns, field[i]))
-        rows, stamps = due_at(dec['imu']) if self.sensor_names else ([], [])
+                self.stream_field.send(self.raw_field.encode(ns, field[i]))
+        imu = [i for i, out in enumerate(self.stream_imu) if out.wanted()]
+        rows, stamps = due_at(dec['imu']) if imu else ([], [])
         if rows:
-            acc = (xidd[rows] @ self.sensor_phi.T + self.built.gravity).tolist()
+            acc = (xidd[rows] @ self.sensor_phi[imu].T + self.built.gravity).tolist()
             for ns, values in zip(stamps, acc, strict=True):
-                for send, raw, a in zip(self.send_imu, self.raw_imu, values, strict=True):
-                    send(raw.encode(ns, a))
+                for i, a in zip(imu, values, strict=True):
+                    self.stream_imu[i].send(self.raw_imu[i].encode(ns, a))
 
     def _flush_batch(self) -> None:
         """Publish the buffered rows (one per step) on bridge/state_batch, stamped with the first step."""
         if self.batch_rows == 0:
             return
         rows = self.batch[:self.batch_rows]
-        self.send_batch(self.raw_batch.encode(self.out_clock.ns(int(rows[0, 0])), rows))
+        self.stream_batch.send(self.raw_batch.encode(self.out_clock.ns(int(rows[0, 0])), rows))
         self.batch_rows = 0
 
     def _complete(self) -> None:
+        """The run is over: say so on crossing_start (event −1; the vehicle ends its crossing on it: every load
+        it sent is committed), report, and wait for the outputs to be delivered before the node goes."""
         self.phase = Phase.DONE
+        self.pub_start.publish(self.tpl_start.fill(self.out_clock.ns(max(self.step, 0)), np.array([-1.0, 0.0])))
         self._publish_diagnostics()
         self.crossing_wall_s = wall = self.running_s()
         sim = self.clock.seconds(self.step)
         self.get_logger().info(f'crossing done: {self.step} steps in {wall:.3f} s wall '
                                f'({self.step / max(wall, 1e-9):.0f} steps/s, RTF {sim / max(wall, 1e-9):.2f})')
-        for pub in (self.pub_batch, self.pub_modal, self.pub_contact, self.pub_clock, self.pub_field, *self.pub_imu):
+        for pub in (self.pub_start, self.pub_batch, self.pub_modal, self.pub_contact, self.pub_clock, self.pub_field,
+                    *self.pub_imu):
             pub.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT_S))
         self.finish(self.fault)
 
@@ -557,11 +579,9 @@ class BridgeNode(TwinNodeMixin, Node):
         v = self.values
         if self.phase == Phase.WAITING_PEERS:
             missing = missing_peers(
-                self, publishers_on=[topics.WHEEL_POSITIONS, topics.WHEEL_LOADS],
-                subscribers_of=[self.pub_prediction, self.pub_start]
-                + ([self.pub_batch] if v['wait_for_monitor'] else []),
-                labels=[topics.CONTACT_PREDICTION + ' (vehicle_node)', topics.CROSSING_START + ' (vehicle_node)',
-                        topics.STATE_BATCH + ' (monitor_node)'])
+                self, publishers=[(topics.WHEEL_POSITIONS, 'vehicle_node'), (topics.WHEEL_LOADS, 'vehicle_node')],
+                subscribers=[(self.pub_prediction, 'vehicle_node'), (self.pub_start, 'vehicle_node')]
+                + ([(self.pub_batch, 'monitor_node')] if v['wait_for_monitor'] else []))
             self.await_peers(missing, 'the co-simulation peers', 'start vehicle_node/monitor_node', self._on_peers)
             return
         if self.start_on_clock and self._ros_now_ns() > 0:
@@ -613,7 +633,7 @@ class BridgeNode(TwinNodeMixin, Node):
         values = {'sim_time_s': f'{self.clock.seconds(step):.9f}', 'last_step': self.last_step,
                   'free_vibration_steps': self.free_steps, 'trial_replies': self.trial_replies,
                   'session': self.session, 'block_steps': self.block_steps, 'blocks': self.blocks_done,
-                  'resent': self.resent, 'duplicates_ignored': self.duplicates}
+                  'resent': self.resent, 'duplicates_ignored': self.duplicates, **sent_counts(self.streams)}
         if self.live:
             values.update({k: f'{v:.6f}' for k, v in self.latency_stats().items()})
         self.publish_node_status(step, values)

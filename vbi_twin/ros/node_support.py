@@ -70,7 +70,7 @@ def level_int(level: bytes | int) -> int:
 
 class Phase(enum.StrEnum):
     """Life of a twin node: wait for its peers, run the lock-step, (bridge: free vibration after the
-    vehicle is lost; vehicle: wait for the end-of-crossing handshake), done."""
+    vehicle is lost; vehicle: wait until the bridge has acknowledged the last loads), done."""
 
     WAITING_PEERS = 'waiting_peers'
     RUNNING = 'running'
@@ -118,17 +118,28 @@ class RejectionCounter:
         return out
 
 
-def missing_peers(node: Node, publishers_on: Sequence[str] = (), subscribers_of: Sequence[object] = (),
-                  labels: Sequence[str] = ()) -> list[str]:
-    """Human-readable list of what is still missing: no publisher on a topic, no subscriber to a publisher."""
+def missing_peers(node: Node, publishers: Sequence[tuple[str, str]] = (),
+                  subscribers: Sequence[tuple[object, str]] = ()) -> list[str]:
+    """What is still missing of a twin node's peers, one line each: ``publishers`` are (topic, peer node name)
+    pairs, the peer node of this node's namespace publishing on the topic; ``subscribers`` are (publisher,
+    peer node name) pairs, the peer subscribed to this node's publisher and matched, as every subscription of
+    the topic the graph shows is (so step 0 reaches it).
+
+    By node name, not by count: a bag recorder or a monitoring stack subscribed to ``bridge/state_batch``
+    made a bridge across processes start without its monitor, which then missed the whole crossing."""
+    ns = node.get_namespace()
+
+    def present(endpoints, peer: str) -> bool:
+        return any(e.node_name == peer and e.node_namespace == ns for e in endpoints)
+
     missing = []
-    for topic in publishers_on:
-        if node.count_publishers(topic) == 0:
-            missing.append(f'no publisher on {topic}')
-    for i, pub in enumerate(subscribers_of):
-        if pub.get_subscription_count() == 0:
-            label = labels[i] if i < len(labels) else pub.topic_name
-            missing.append(f'no subscriber on {label}')
+    for topic, peer in publishers:
+        if not present(node.get_publishers_info_by_topic(topic), peer):
+            missing.append(f'no {peer} publishing on {topic}')
+    for pub, peer in subscribers:
+        endpoints = node.get_subscriptions_info_by_topic(pub.topic_name)
+        if not present(endpoints, peer) or pub.get_subscription_count() < len(endpoints):
+            missing.append(f'no {peer} subscribed to {pub.topic_name}')
     return missing
 
 
@@ -387,6 +398,37 @@ def _shutdown(node: Node | None) -> None:
 def wall_timer(node: Node, period_s: float, callback: Callable[[], None]):
     """A timer on the steady (wall) clock: it fires even while simulation time is frozen (use_sim_time)."""
     return node.create_timer(period_s, callback, clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+
+class OutputStream:
+    """A streamed output of a twin node (a volatile topic): raw sends (:func:`raw_sender`), the count of
+    messages sent, and whether anyone takes them now (:meth:`wanted`).
+
+    A message published on a volatile topic with no subscription matched reaches no one, so the nodes skip
+    computing, serialising and sending an output nobody subscribes to: here the check costs 1.1 µs, one
+    message to one subscriber 14.6 µs to send, plus its encoding. A subscriber that matches during a run
+    gets the output from the next block on, as DDS gives a late subscriber of a volatile topic only what is
+    written after it matched.
+    """
+
+    def __init__(self, publisher) -> None:
+        self.publisher = publisher
+        self.topic = publisher.topic_name
+        self._send = raw_sender(publisher)
+        self.sent = 0
+
+    def wanted(self) -> bool:
+        """Whether a subscription is matched now."""
+        return self.publisher.get_subscription_count() > 0
+
+    def send(self, data: bytes) -> None:
+        self._send(data)
+        self.sent += 1
+
+
+def sent_counts(streams: Sequence[OutputStream]) -> dict[str, int]:
+    """Diagnostics key-values ``sent[<topic>]``: messages each output stream sent (0: nobody subscribed)."""
+    return {f'sent[{s.topic}]': s.sent for s in streams}
 
 
 def raw_sender(publisher) -> Callable[[bytes], None]:

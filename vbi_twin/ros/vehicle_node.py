@@ -38,13 +38,22 @@ from .conversions import (
     RejectedMessageError,
     StepClock,
     cloud_fields,
-    header_stamp_ns,
     ns_from_time,
     point_msg,
     read_joint_state,
     virtual_imu,
 )
-from .node_support import Phase, TwinNodeMixin, exit_now, missing_peers, raw_sender, run_node_main, wall_timer
+from .node_support import (
+    OutputStream,
+    Phase,
+    TwinNodeMixin,
+    exit_now,
+    missing_peers,
+    raw_sender,
+    run_node_main,
+    sent_counts,
+    wall_timer,
+)
 from .params import VEHICLE, declare
 from .twin_model import (
     block_steps,
@@ -76,11 +85,10 @@ class _VehicleOutputs:
         self.x_ref = np.asarray(path.position(t), float)
         self.raw_position = PatchedMessage(point_msg(Time(), topics.DECK_FRAME, 0.0, path.y), ['point.x', 'point.z'])
         self.raw_imu = virtual_imu(f'{vehicle.name}_imu', g, rates=self.rates)
-        self.pub_position = node.create_publisher(
-            PointStamped, topics.vehicle_topic(topics.VEHICLE_POSITION, i, vehicle.name), topics.STATE_QOS)
-        self.pub_imu = node.create_publisher(
-            Imu, topics.vehicle_topic(topics.VEHICLE_IMU, i, vehicle.name), topics.STATE_QOS)
-        self.send_position, self.send_imu = raw_sender(self.pub_position), raw_sender(self.pub_imu)
+        self.position = OutputStream(node.create_publisher(
+            PointStamped, topics.vehicle_topic(topics.VEHICLE_POSITION, i, vehicle.name), topics.STATE_QOS))
+        self.imu = OutputStream(node.create_publisher(
+            Imu, topics.vehicle_topic(topics.VEHICLE_IMU, i, vehicle.name), topics.STATE_QOS))
 
 
 class VehicleNode(TwinNodeMixin, Node):
@@ -144,7 +152,6 @@ class VehicleNode(TwinNodeMixin, Node):
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS)
         self.create_subscription(JointState, topics.CONTACT_PREDICTION, self._on_prediction, q, raw=True)
         self.create_subscription(JointState, topics.TRIAL_CONTACT_STATE, self._on_trial_state, q)
-        self.create_subscription(JointState, topics.CONTACT_STATE, self._on_contact_state, topics.STATE_QOS, raw=True)
         self.create_subscription(JointState, topics.CROSSING_START, self._on_crossing_start, topics.START_QOS)
         wall_timer(self, 0.05, self._watchdog)
         wall_timer(self, float(v['diagnostics_period']), self._publish_diagnostics)
@@ -172,7 +179,9 @@ class VehicleNode(TwinNodeMixin, Node):
 
     def _on_crossing_start(self, msg: JointState) -> None:
         """The bridge starts a crossing (event index, more to follow) at the stamp (the outputs' time base),
-        or ends a live run (event index < 0)."""
+        or ends the run (event index < 0), which it does only once every load it was sent is committed."""
+        if self.phase == Phase.DONE:
+            return
         try:
             self.wire.check_session(msg.header.frame_id)
             event, more = read_joint_state(msg, ['event', 'more'], ('position',))[0]
@@ -182,14 +191,20 @@ class VehicleNode(TwinNodeMixin, Node):
         except RejectedMessageError as exc:
             self.reject(topics.CROSSING_START, exc)
             return
+        if event < 0:
+            if self.in_crossing and self.phase == Phase.RUNNING:
+                self.fault = self.fault or f'bridge_node ended the run with this crossing at step {self.step} ' \
+                                           f'of {self.last_step}'
+                self.get_logger().error(self.fault)
+            self._complete(final=True)
+            return
+        if self.phase == Phase.FINISHING:         # the next crossing: the bridge has committed this one
+            self._complete()
         if self.phase not in (Phase.WAITING_PEERS, Phase.RUNNING) or self.in_crossing:
             self.reject(topics.CROSSING_START, RejectedMessageError('stale_stamp', 'a crossing is under way'))
             return
         if self.phase == Phase.WAITING_PEERS:     # the bridge sees this node before its own peer check ran
             self.phase, self.run_start_wall = Phase.RUNNING, time.monotonic()
-        if event < 0:
-            self._complete(final=True)
-            return
         self.out_clock = StepClock(self.clock.dt, ns_from_time(msg.header.stamp))
         self.more_crossings = bool(more)
         self.step, self.sent_until = -1, -1
@@ -214,19 +229,23 @@ class VehicleNode(TwinNodeMixin, Node):
         self.last_send_wall = time.monotonic()
         # after the loads, off the round trip: more than a block of positions is still announced beyond this one
         self._announce_positions(first + n - 1)
-        rows = due_rows(first, n, self.output_decimation, self.last_step)
+        wanted = [(out, out.position.wanted(), out.bounce is not None and out.imu.wanted()) for out in self.outputs]
+        wanted = [w for w in wanted if w[1] or w[2]]
+        rows = due_rows(first, n, self.output_decimation, self.last_step) if wanted else []
         if not rows:
             return
         steps = [first + j for j in rows]
         stamps = [self.out_clock.ns(k) for k in steps]
         y = sol.y[rows]
-        acc = self.blocks.accelerations(BlockSolution(sol.Q[rows], y, sol.F[rows], sol.iterations[rows]))
-        for out in self.outputs:
-            x_ref = out.x_ref[steps].tolist()
-            z = y[:, out.bounce].tolist() if out.bounce is not None else [0.0] * len(rows)
-            for ns, x, zk in zip(stamps, x_ref, z, strict=True):
-                out.send_position(out.raw_position.encode(ns, x, zk))
-            if out.bounce is None:
+        acc = self.blocks.accelerations(BlockSolution(sol.Q[rows], y, sol.F[rows], sol.iterations[rows])) \
+            if any(w[2] for w in wanted) else None
+        for out, position, imu_wanted in wanted:
+            if position:
+                x_ref = out.x_ref[steps].tolist()
+                z = y[:, out.bounce].tolist() if out.bounce is not None else [0.0] * len(rows)
+                for ns, x, zk in zip(stamps, x_ref, z, strict=True):
+                    out.position.send(out.raw_position.encode(ns, x, zk))
+            if not imu_wanted:
                 continue
             imu = [acc[:, out.bounce] + self.built.gravity]
             if out.rates:
@@ -234,7 +253,7 @@ class VehicleNode(TwinNodeMixin, Node):
                 imu.append(y[:, out.roll] if out.roll is not None else np.zeros(len(rows)))
                 imu.append(-y[:, out.pitch] if out.pitch is not None else np.zeros(len(rows)))
             for ns, values in zip(stamps, np.column_stack(imu).tolist(), strict=True):
-                out.send_imu(out.raw_imu.encode(ns, *values))
+                out.imu.send(out.raw_imu.encode(ns, *values))
 
     def _on_prediction(self, data: bytes) -> None:
         """The bridge's block prediction, received raw: fixed-layout fast path, full deserialisation otherwise."""
@@ -266,7 +285,7 @@ class VehicleNode(TwinNodeMixin, Node):
         self.step = first + sol.Q.shape[0] - 1
         self._publish_block(first, sol)
         if self.step >= self.last_step:
-            self.phase = Phase.FINISHING
+            self.phase = Phase.FINISHING         # until the bridge's next crossing_start (or end of the run)
 
     def _count_iterations(self, iterations: np.ndarray) -> None:
         """Tally the contact iterations of solved steps (one count per step, negative: not converged)."""
@@ -338,17 +357,6 @@ class VehicleNode(TwinNodeMixin, Node):
         return omega
 
     # ------------------------------------------------------------------ completion, faults
-    def _on_contact_state(self, data: bytes) -> None:
-        """The bridge's contact state, received raw (only its stamp is read): after the last step, the end of
-        the crossing."""
-        try:
-            step = self.out_clock.step_of_ns(header_stamp_ns(data))
-        except RejectedMessageError as exc:
-            self.reject(topics.CONTACT_STATE, exc)
-            return
-        if self.phase == Phase.FINISHING and step >= self.last_step:
-            self._complete()
-
     def _complete(self, final: bool = False) -> None:
         """The crossing is over: finish, or (live with a trigger) wait for the next crossing."""
         self.in_crossing = False
@@ -365,10 +373,9 @@ class VehicleNode(TwinNodeMixin, Node):
         now = time.monotonic()
         v = self.values
         if self.phase == Phase.WAITING_PEERS:
-            missing = missing_peers(self, publishers_on=[topics.CONTACT_PREDICTION],
-                                    subscribers_of=[self.pub_positions],
-                                    labels=[topics.WHEEL_POSITIONS + ' (bridge_node)'])
-            missing += missing_peers(self, publishers_on=[topics.CROSSING_START])
+            missing = missing_peers(self, publishers=[(topics.CONTACT_PREDICTION, 'bridge_node'),
+                                                      (topics.CROSSING_START, 'bridge_node')],
+                                    subscribers=[(self.pub_positions, 'bridge_node')])
             self.await_peers(missing, 'bridge_node', 'start bridge_node', lambda: None)
             return
         if not self.in_crossing:                   # waiting for the bridge to start a crossing
@@ -376,10 +383,12 @@ class VehicleNode(TwinNodeMixin, Node):
             return
         if self.phase == Phase.RUNNING and now - max(self.last_send_wall, self.last_resend_wall) > topics.RESEND_S:
             self._resend()
-        # before the bridge's first reply it may still be waiting for the monitor: allow peer_timeout
+        # before the bridge's first reply it may still be waiting for the monitor: allow peer_timeout; after the
+        # last step, the end of the run comes at once, the next crossing whenever the next vehicle arrives
         timeout = float(v['step_timeout']) if self.step > 0 else float(v['peer_timeout'])
-        if self.phase in (Phase.RUNNING, Phase.FINISHING) and now - self.last_send_wall > timeout:
-            what = 'end-of-crossing contact state' if self.phase == Phase.FINISHING else \
+        waits = self.phase == Phase.RUNNING or (self.phase == Phase.FINISHING and not self.more_crossings)
+        if waits and now - self.last_send_wall > timeout:
+            what = 'end of the run (crossing_start)' if self.phase == Phase.FINISHING else \
                 f'reply for step {self.step + 1}'
             msg = f'bridge_node lost: no {what} within {timeout:g} s'
             self.get_logger().error(msg)
@@ -402,7 +411,8 @@ class VehicleNode(TwinNodeMixin, Node):
                                         'block_steps': self.block_steps, 'resent': self.resent,
                                         'iterations_mean': f'{self.iterations_total / max(step, 1):.3f}',
                                         'iterations_max': self.iterations_max,
-                                        'not_converged_steps': self.not_converged})
+                                        'not_converged_steps': self.not_converged,
+                                        **sent_counts([s for out in self.outputs for s in (out.position, out.imu)])})
 
 
 def main(args: Sequence[str] | None = None) -> int:
