@@ -16,7 +16,9 @@ The nodes compute and send a streamed output only while someone subscribes to it
 plain cases only the monitor's ``bridge/state_batch`` is subscribed. The cases "every output subscribed" run
 the twin beside a listener process that subscribes to every output topic (``--listen``: ``/clock``, modal
 and contact state, deck field, virtual IMUs, state batch, vehicle position and IMU, DAF, diagnostics), as a
-monitoring stack or ``ros2 bag record -a`` would, and print the share of the expected messages it received.
+monitoring stack or ``ros2 bag record -a`` would; the bridge holds step 0 until each of them has a
+subscriber (``wait_for_subscribers``), and the table gives the share of the expected messages the listener
+received (the least over the topics but /clock, whose QoS keeps only the latest 10).
 
 RTF is the monitor's (first state batch to the end of the crossing: node start-up excluded), best of
 ``--repeats``; accuracy is the largest modal-coordinate difference to the in-process run, relative to the
@@ -49,6 +51,7 @@ from vbi_twin.ros.node_support import domain_id_from_pid  # noqa: E402
 os.environ.setdefault('ROS_DOMAIN_ID', str(domain_id_from_pid()))
 
 from bench.timing import best_of  # noqa: E402
+from vbi_twin.ros import topics  # noqa: E402
 from vbi_twin.ros.launcher import TwinOptions, run_twin  # noqa: E402
 from vbi_twin.scenario import build, load_scenario, run  # noqa: E402
 
@@ -57,8 +60,6 @@ LAB = str(ROOT / 'config' / 'lab_beam.yaml')
 
 def output_topics(built) -> dict[str, str]:
     """Every streamed output of the lab-beam twin under its namespace: absolute topic → message type."""
-    from vbi_twin.ros import topics
-
     ns = topics.twin_namespace(built.scenario.name)
     relative = {topics.MODAL_STATE: 'sensor_msgs/msg/JointState', topics.CONTACT_STATE: 'sensor_msgs/msg/JointState',
                 topics.DECK_FIELD: 'sensor_msgs/msg/PointCloud2', topics.STATE_BATCH: 'sensor_msgs/msg/PointCloud2',
@@ -76,8 +77,6 @@ def listen(topic_types: dict[str, str]) -> int:
 
     import rclpy
     from rclpy.executors import ExternalShutdownException
-
-    from vbi_twin.ros import topics
 
     rclpy.init()
     node = rclpy.create_node('bench_output_listener')
@@ -145,6 +144,10 @@ def twin_case(name: str, tmp: Path, reference, repeats: int, listener=None, **op
     for i in range(repeats):
         out = tmp / f'{name.replace(" ", "_")}_{i}'
         counts: dict[str, int] = {}
+        if listener is not None:        # step 0 waits for the listener: it gets the whole crossing
+            ns = topics.twin_namespace(listener.scenario.name)
+            options['node_params'] = {'bridge_node': {'wait_for_subscribers': [
+                t.removeprefix(f'{ns}/') for t in expected_outputs(listener)]}}
         with output_listener(listener, counts) if listener is not None else contextlib.nullcontext():
             outcome = run_twin(TwinOptions(scenario=LAB, out_dir=str(out), **options))
         s = outcome.summary or {}
@@ -273,6 +276,7 @@ def main(argv: list[str] | None = None) -> int:
               f'{_f(row.get("bridge.block_steps"), 5, 0)} {lat:>26s} '
               f'{_f(row.get("xi_max_rel_diff"), 12, 1, True)} '
               f'{"yes" if row.get("bit_identical") else "-":>4s}'
+              + (f'  listener got {row["outputs_received"]:.0%} of the outputs' if 'outputs_received' in row else '')
               + (f'  shortest live block {row["bridge.block_steps_shortest"]:.0f}, overhead budget '
                  f'{row["bridge.overhead_budget_s"] * 1e3:.1f} ms' if 'bridge.block_steps_shortest' in row else ''),
               file=sys.stderr)

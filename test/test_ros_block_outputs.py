@@ -31,6 +31,7 @@ from rclpy.parameter import Parameter  # noqa: E402
 from rosgraph_msgs.msg import Clock  # noqa: E402
 from sensor_msgs.msg import Imu, JointState, PointCloud2  # noqa: E402
 
+from vbi_twin.errors import FieldError  # noqa: E402
 from vbi_twin.ros import topics  # noqa: E402
 from vbi_twin.ros.bridge_node import FIELD_COLUMNS, BridgeNode  # noqa: E402
 from vbi_twin.ros.conversions import ns_from_time, read_cloud  # noqa: E402
@@ -201,6 +202,53 @@ def test_an_output_is_sent_only_while_subscribed_and_a_late_subscriber_gets_the_
         assert steps.size > 0 and steps[0] > 0
         assert np.array_equal(steps, expected[expected >= steps[0]])
         assert bridge.stream_modal.sent == steps.size
+        xi = np.array([v for _, v in got])
+        assert np.max(np.abs(xi - ref.xi[steps])) <= 1e-9 * np.max(np.abs(ref.xi))
+    finally:
+        for n in nodes:
+            n.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
+@pytest.mark.timeout(180)
+def test_wait_for_subscribers_holds_step_0_until_the_subscriber_comes_and_it_gets_every_step():
+    built = build(load_scenario(LAB))
+    ref = run(built).result
+    context = Context()
+    rclpy.init(context=context)
+    common = [Parameter('scenario', value=LAB), Parameter('session', value='wait_test')]
+    nodes = []
+    try:
+        with pytest.raises(FieldError, match='wait_for_subscribers'):
+            BridgeNode(built, parameter_overrides=common + [
+                Parameter('wait_for_subscribers', value=['bridge/modal state'])], context=context)
+        monitor = MonitorNode(built, parameter_overrides=common, context=context)
+        bridge = BridgeNode(built, parameter_overrides=common + [
+            Parameter('wait_for_subscribers', value=[topics.MODAL_STATE])], context=context)
+        vehicle = VehicleNode(built, parameter_overrides=common, context=context)
+        nodes = [monitor, bridge, vehicle]
+        executor = EventsExecutor(context=context)
+        for n in nodes:
+            executor.add_node(n)
+        t_end = time.monotonic() + 2.0
+        while time.monotonic() < t_end:
+            executor.spin_once(timeout_sec=0.05)
+        assert bridge.step == -1 and bridge.stream_modal.sent == 0
+        got: list[tuple[int, np.ndarray]] = []
+        probe = Node('dashboard', context=context)
+        nodes.append(probe)
+        probe.create_subscription(JointState, topics.MODAL_STATE, lambda m: got.append(
+            (round(ns_from_time(m.header.stamp) / (built.dt * 1e9)), np.array(m.position))), topics.STATE_QOS)
+        executor.add_node(probe)
+        executor.spin_until_future_complete(monitor.done, timeout_sec=90)
+        for _ in range(20):
+            executor.spin_once(timeout_sec=0.05)
+        executor.shutdown()
+        assert monitor.summary['complete']
+        last = built.n_steps
+        expected = np.union1d(np.arange(0, last + 1, bridge.values['state_decimation']), [last])
+        steps = np.array([k for k, _ in got])
+        assert np.array_equal(steps, expected)
         xi = np.array([v for _, v in got])
         assert np.max(np.abs(xi - ref.xi[steps])) <= 1e-9 * np.max(np.abs(ref.xi))
     finally:
