@@ -283,6 +283,39 @@ def test_bad_messages_rejected_counted_and_state_not_corrupted(tmp_path):
         rclpy.try_shutdown(context=context)
 
 
+@pytest.mark.timeout(60)
+def test_the_end_of_the_run_leaves_the_monitors_time_base_alone():
+    """``bridge/crossing_start`` carries the crossing's t₀ (event ≥ 0) and, at the end, event −1 stamped at the
+    last step: the monitor's time base stays the crossing's, whichever arrives last of it and the final batch."""
+    built = build(load_scenario(LAB))
+    context = Context()
+    rclpy.init(context=context)
+    nodes = []
+    try:
+        monitor = MonitorNode(built, parameter_overrides=[Parameter('scenario', value=LAB),
+                                                          Parameter('session', value='end_test')], context=context)
+        sender = Node('bridge_node', context=context)
+        nodes = [monitor, sender]
+        pub = sender.create_publisher(JointState, topics.CROSSING_START, topics.START_QOS)
+        executor = EventsExecutor(context=context)
+        for n in nodes:
+            executor.add_node(n)
+        for event, stamp_ns in ((0, 2_000_000_000), (-1, 2_000_000_000 + round(built.duration * 1e9))):
+            msg = JointState(name=['event', 'more'], position=[float(event), 0.0])
+            msg.header.frame_id = 'end_test'
+            msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+            pub.publish(msg)
+            t_end = time.monotonic() + 1.0
+            while time.monotonic() < t_end:
+                executor.spin_once(timeout_sec=0.05)
+            assert monitor.clock.epoch_ns == 2_000_000_000, event
+        executor.shutdown()
+    finally:
+        for n in nodes:
+            n.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
 def _node_args(**extra) -> list[str]:
     """``--ros-args -p name:=value ...`` for a node started by hand."""
     values = {'scenario': LAB, 'peer_timeout': '30.0', **extra}

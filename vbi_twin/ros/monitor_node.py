@@ -47,6 +47,7 @@ from .conversions import (
     header_stamp_ns,
     ns_from_time,
     read_imu,
+    read_joint_state,
 )
 from .node_support import (
     OK,
@@ -245,9 +246,17 @@ class MonitorNode(TwinNodeMixin, Node):
 
     # ------------------------------------------------------------------ external sensors (live twin)
     def _on_crossing_start(self, msg: JointState) -> None:
-        """The bridge's crossing start: its stamp is the time base of the twin's outputs (ROS time live)."""
+        """The bridge's crossing start: its stamp is the time base of the twin's outputs (ROS time live); the
+        end of the run (event index < 0) changes nothing."""
         session = str(self.values['session'])
         if session and msg.header.frame_id != session:
+            return
+        try:
+            event, _ = read_joint_state(msg, ['event', 'more'], ('position',))[0]
+        except RejectedMessageError as exc:
+            self.reject(topics.CROSSING_START, exc)
+            return
+        if event < 0:
             return
         self.clock = StepClock(self.built.dt, ns_from_time(msg.header.stamp))
         self._time_base_known()

@@ -84,9 +84,11 @@ class BagReplayNode(TwinNodeMixin, Node):
         return pub
 
     def _on_crossing_start(self, msg: JointState) -> None:
-        """The twin's crossing start: the replay's own start (the first one of this session)."""
+        """The twin's crossing start: the replay's own start (the first one of this session; not the end of a
+        run, event index < 0, which a replay started late would find latched)."""
         session = str(self.values['session'])
-        if self.twin_start_ns is None and (not session or msg.header.frame_id == session):
+        ending = len(msg.position) > 0 and msg.position[0] < 0
+        if self.twin_start_ns is None and not ending and (not session or msg.header.frame_id == session):
             self.twin_start_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
 
     def _unmatched(self) -> list[str]:
