@@ -9,7 +9,10 @@ messages serialised once; this checks what a subscriber receives, topic by topic
 
 from __future__ import annotations
 
+import json
 import os
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -211,7 +214,7 @@ def test_an_output_is_sent_only_while_subscribed_and_a_late_subscriber_gets_the_
 
 
 @pytest.mark.timeout(180)
-def test_wait_for_subscribers_holds_step_0_until_the_subscriber_comes_and_it_gets_every_step():
+def test_await_subscribers_holds_step_0_until_the_subscriber_comes_and_it_gets_every_step():
     built = build(load_scenario(LAB))
     ref = run(built).result
     context = Context()
@@ -219,12 +222,12 @@ def test_wait_for_subscribers_holds_step_0_until_the_subscriber_comes_and_it_get
     common = [Parameter('scenario', value=LAB), Parameter('session', value='wait_test')]
     nodes = []
     try:
-        with pytest.raises(FieldError, match='wait_for_subscribers'):
+        with pytest.raises(FieldError, match='await_subscribers'):
             BridgeNode(built, parameter_overrides=common + [
-                Parameter('wait_for_subscribers', value=['bridge/modal state'])], context=context)
+                Parameter('await_subscribers', value=['bridge/modal state'])], context=context)
         monitor = MonitorNode(built, parameter_overrides=common, context=context)
         bridge = BridgeNode(built, parameter_overrides=common + [
-            Parameter('wait_for_subscribers', value=[topics.MODAL_STATE])], context=context)
+            Parameter('await_subscribers', value=[topics.MODAL_STATE])], context=context)
         vehicle = VehicleNode(built, parameter_overrides=common, context=context)
         nodes = [monitor, bridge, vehicle]
         executor = EventsExecutor(context=context)
@@ -255,3 +258,57 @@ def test_wait_for_subscribers_holds_step_0_until_the_subscriber_comes_and_it_get
         for n in nodes:
             n.destroy_node()
         rclpy.try_shutdown(context=context)
+
+
+@pytest.mark.timeout(240)
+def test_a_dashboard_in_another_process_gets_every_output_of_a_whole_crossing(tmp_path):
+    """A dashboard subscribed to every streamed output first, ``vbi-twin twin`` (one process) started after it
+    with those topics in ``await_subscribers``: the twin completes, and the dashboard counts every
+    decimated message of the crossing on every topic."""
+    from vbi_twin.ros.params import BRIDGE, VEHICLE
+
+    built = build(load_scenario(LAB))
+    defaults = {name: p.default for name, p in {**BRIDGE, **VEHICLE}.items()}
+
+    def every(n: int) -> int:
+        return len(np.union1d(np.arange(0, built.n_steps + 1, n), [built.n_steps]))
+
+    outputs = {topics.MODAL_STATE: (JointState, every(defaults['state_decimation'])),
+               topics.CONTACT_STATE: (JointState, every(defaults['state_decimation'])),
+               topics.DECK_FIELD: (PointCloud2, every(defaults['field_decimation'])),
+               topics.VEHICLE_POSITION: (PointStamped, every(defaults['output_decimation'])),
+               topics.VEHICLE_IMU: (Imu, every(defaults['output_decimation'])),
+               **{topics.virtual_imu_topic(s): (Imu, every(defaults['imu_decimation'])) for s in built.sensors}}
+    ns = topics.twin_namespace(built.scenario.name)
+    params = tmp_path / 'dashboard.params.yaml'
+    params.write_text('/**/bridge_node:\n  ros__parameters:\n    await_subscribers: ['
+                      + ', '.join(outputs) + ']\n')
+    context = Context()
+    rclpy.init(context=context)
+    dashboard = Node('dashboard', context=context)
+    counts = dict.fromkeys(outputs, 0)
+    for topic, (msg_type, _) in outputs.items():
+        dashboard.create_subscription(msg_type, f'{ns}/{topic}', lambda _d, t=topic: counts.__setitem__(
+            t, counts[t] + 1), topics.STATE_QOS, raw=True)
+    executor = EventsExecutor(context=context)
+    executor.add_node(dashboard)
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    twin = subprocess.Popen([sys.executable, '-m', 'vbi_twin.cli', 'twin', LAB, '--params-file', str(params),
+                             '--json', '--out', str(tmp_path / 'out'), '--timeout', '120'],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        deadline = time.monotonic() + 150
+        while twin.poll() is None and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.01)
+        for _ in range(20):
+            executor.spin_once(timeout_sec=0.05)
+        out, err = twin.communicate(timeout=30)
+    finally:
+        if twin.poll() is None:
+            twin.kill()
+        executor.shutdown()
+        dashboard.destroy_node()
+        rclpy.try_shutdown(context=context)
+    assert twin.returncode == 0, err[-2000:]
+    assert json.loads(out)['complete']
+    assert counts == {t: n for t, (_, n) in outputs.items()}

@@ -19,7 +19,6 @@ from collections.abc import Sequence
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
@@ -64,7 +63,6 @@ from .twin_model import block_steps, due_rows, load_built
 
 POSITION_COLUMNS = ('step', 'x', 'y', 'vx')
 FIELD_COLUMNS = ('x', 'y', 'z', 'vz', 'az')
-ACK_TIMEOUT_S = 1.0           # wall time to wait for subscribers to acknowledge the last step
 CLOCK_STOPPED_S = 1.0         # wall s without /clock progress after which a live run stops waiting for it
 FREE_RUN_CHUNK = 200          # free-vibration steps per timer callback (keeps the executor responsive)
 LATENCY_WINDOW = 4096         # live: blocks whose latency the median and 99th percentile are taken over
@@ -81,7 +79,7 @@ class BridgeNode(TwinNodeMixin, Node):
         self.values = declare(self, BRIDGE)
         v = self.values
         self.exit_when_done = bool(v['exit_when_done'])
-        self.wait_for_subscribers = [self._topic_to_wait_for(str(t)) for t in v['wait_for_subscribers']]
+        self.await_subscribers = [self._awaited_topic(str(t)) for t in v['await_subscribers']]
         self._init_exchange(built or load_built(str(v['scenario']), float(v['speed']), list(v['overrides'])))
         b = self.built
         self.stepper = BridgeStepper(b.bridge, b.dt)
@@ -180,6 +178,8 @@ class BridgeNode(TwinNodeMixin, Node):
             OutputStream(pub) for pub in (self.pub_clock, self.pub_contact, self.pub_modal, self.pub_field,
                                           self.pub_batch))
         self.stream_imu = [OutputStream(pub) for pub in self.pub_imu]
+        self.final_publishers = [self.pub_start, self.pub_batch, self.pub_modal, self.pub_contact, self.pub_clock,
+                                 self.pub_field, *self.pub_imu]
         self.streams = [self.stream_clock, self.stream_contact, self.stream_modal, self.stream_field, self.stream_batch,
                         *self.stream_imu]
         self.create_subscription(PointCloud2, topics.WHEEL_POSITIONS, self._on_positions, q, raw=True)
@@ -562,7 +562,8 @@ class BridgeNode(TwinNodeMixin, Node):
 
     def _complete(self) -> None:
         """The run is over: say so on crossing_start (event −1; the vehicle ends its crossing on it: every load
-        it sent is committed), report, and wait for the outputs to be delivered before the node goes."""
+        it sent is committed) and report; the outputs are delivered before the node goes
+        (``final_publishers``, :meth:`TwinNodeMixin.deliver_last_messages`)."""
         self.phase = Phase.DONE
         self.pub_start.publish(self.tpl_start.fill(self.out_clock.ns(max(self.step, 0)), np.array([-1.0, 0.0])))
         self._publish_diagnostics()
@@ -570,9 +571,6 @@ class BridgeNode(TwinNodeMixin, Node):
         sim = self.clock.seconds(self.step)
         self.get_logger().info(f'crossing done: {self.step} steps in {wall:.3f} s wall '
                                f'({self.step / max(wall, 1e-9):.0f} steps/s, RTF {sim / max(wall, 1e-9):.2f})')
-        for pub in (self.pub_start, self.pub_batch, self.pub_modal, self.pub_contact, self.pub_clock, self.pub_field,
-                    *self.pub_imu):
-            pub.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT_S))
         self.finish(self.fault)
 
     # ------------------------------------------------------------------ faults and timers
@@ -584,9 +582,9 @@ class BridgeNode(TwinNodeMixin, Node):
                 self, publishers=[(topics.WHEEL_POSITIONS, 'vehicle_node'), (topics.WHEEL_LOADS, 'vehicle_node')],
                 subscribers=[(self.pub_prediction, 'vehicle_node'), (self.pub_start, 'vehicle_node')]
                 + ([(self.pub_batch, 'monitor_node')] if v['wait_for_monitor'] else []))
-            missing += [f'no subscriber on {t}' for t in self.wait_for_subscribers if self.count_subscribers(t) == 0]
-            hint = 'start vehicle_node/monitor_node' + (' and the subscribers of wait_for_subscribers'
-                                                        if self.wait_for_subscribers else '')
+            missing += [f'no subscriber on {t}' for t in self.await_subscribers if self.count_subscribers(t) == 0]
+            hint = 'start vehicle_node/monitor_node' + (' and the subscribers of await_subscribers'
+                                                        if self.await_subscribers else '')
             self.await_peers(missing, 'the co-simulation peers', hint, self._on_peers)
             return
         if self.start_on_clock and self._ros_now_ns() > 0:
@@ -611,12 +609,12 @@ class BridgeNode(TwinNodeMixin, Node):
             self.free_until = self.output_last = self.last_step
             self.free_timer = wall_timer(self, 0.001, self._free_run)
 
-    def _topic_to_wait_for(self, topic: str) -> str:
-        """A ``wait_for_subscribers`` entry as a fully qualified topic name; FieldError if it is not a topic name."""
+    def _awaited_topic(self, topic: str) -> str:
+        """An ``await_subscribers`` entry as a fully qualified topic name; FieldError if it is not a topic name."""
         try:
             return self.resolve_topic_name(topic)
         except Exception as exc:  # noqa: BLE001 - rcl says why in its own exception types
-            raise FieldError('bridge_node.wait_for_subscribers', f'{topic!r} is not a valid ROS topic name: '
+            raise FieldError('bridge_node.await_subscribers', f'{topic!r} is not a valid ROS topic name: '
                                                                  f'{str(exc).splitlines()[0]}') from None
 
     def _free_run(self) -> None:

@@ -34,6 +34,7 @@ from typing import Any
 from vbi_twin.errors import FieldError
 
 from .node_support import (
+    ACK_TIMEOUT_S,
     EXIT_BAD_INPUT,
     EXIT_FAILURE,
     EXIT_OK,
@@ -398,6 +399,10 @@ def run_in_process(options: TwinOptions, run: TwinRun, built=None) -> TwinOutcom
                 for node in nodes.values():
                     if not node.done.done():
                         node.interrupt(stopped_by)
+            else:
+                acked_by = time.monotonic() + ACK_TIMEOUT_S      # the last outputs reach external subscribers
+                for node in nodes.values():
+                    node.deliver_last_messages(acked_by)
             executor.shutdown()
             for name, node in nodes.items():
                 if node.fault and name != 'replay_node':

@@ -20,6 +20,7 @@ from types import FrameType
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.clock import Clock, ClockType
+from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
@@ -38,6 +39,7 @@ from .exit_codes import (  # noqa: F401  (re-exported)
 )
 
 SPIN_SLICE_S = 0.2            # longest wall time between two checks for a stop signal, s
+ACK_TIMEOUT_S = 1.0           # wall s a finished twin waits, in all, for its last messages to be acknowledged
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
@@ -230,6 +232,18 @@ class TwinNodeMixin:
         namespace = self.get_namespace()
         return namespace if namespace != '/' else self.built.scenario.name
 
+    def deliver_last_messages(self, deadline: float) -> bool:
+        """Wait until every subscriber of ``final_publishers`` (an attribute, default none) has acknowledged the
+        node's last messages, or the steady clock reaches ``deadline`` (``time.monotonic()``); true if all were.
+        Called once the node is done, outside any callback: a wait inside one would stall every node of a
+        one-process twin (the vehicle, waiting there for the bridge's end-of-run message, was declared lost
+        once while the bridge waited for an external subscriber's acknowledgements)."""
+        delivered = True
+        for pub in getattr(self, 'final_publishers', ()):
+            left = max(deadline - time.monotonic(), 0.0)
+            delivered = pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))) and delivered
+        return delivered
+
     def finish(self, fault: str | None = None) -> None:
         """Mark the node finished (optionally with a fault that makes its exit code 1)."""
         if fault and self.fault is None:
@@ -368,6 +382,8 @@ def run_node_main(make_node: Callable[[], Node], args: Sequence[str] | None = No
                 executor.shutdown()
             if stop.received is not None and node.stop_signal is None:
                 node.interrupt(stop.received)
+            if stop.received is None:
+                node.deliver_last_messages(time.monotonic() + ACK_TIMEOUT_S)
             code = node.exit_code
             if node.fault and node.stop_signal is None:
                 print(f'error: {node.get_name()}: {node.fault}', file=sys.stderr)

@@ -142,7 +142,7 @@ BRIDGE = parameter_table(
     NodeParameter('realtime_factor', 1.0, 'simulated seconds per wall second when realtime', 0.01, 1000.0),
     NodeParameter('publish_clock', True, 'publish /clock (false when a replayed bag owns /clock)'),
     NodeParameter('wait_for_monitor', True, 'hold step 0 until monitor_node subscribes to bridge/state_batch'),
-    NodeParameter('wait_for_subscribers', [], 'hold step 0 until each of these topics (relative: under the '
+    NodeParameter('await_subscribers', [], 'hold step 0 until each of these topics (relative: under the '
                   "twin's namespace) has a subscriber, so a recorder or dashboard started first gets the "
                   'whole crossing (outputs nobody subscribes to are not sent)'),
     NodeParameter('clock_decimation', 10, 'publish /clock every N steps (and at the last step)', 1, 1_000_000),

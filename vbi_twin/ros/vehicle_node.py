@@ -18,7 +18,6 @@ import numpy as np
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped
-from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Imu, JointState, PointCloud2
@@ -64,7 +63,6 @@ from .twin_model import (
 )
 
 POSITION_COLUMNS = ('step', 'x', 'y', 'vx')
-ACK_TIMEOUT_S = 1.0
 
 
 class _VehicleOutputs:
@@ -145,6 +143,7 @@ class VehicleNode(TwinNodeMixin, Node):
         self.pub_positions = self.create_publisher(PointCloud2, topics.WHEEL_POSITIONS, q)
         self.pub_loads = self.create_publisher(JointState, topics.WHEEL_LOADS, q)
         self.send_positions, self.send_loads = raw_sender(self.pub_positions), raw_sender(self.pub_loads)
+        self.final_publishers = [self.pub_loads]
         self.pub_trial = self.create_publisher(JointState, topics.TRIAL_LOADS, q)
         steps_t = np.arange(self.last_step + 1) * self.clock.dt
         self.outputs = [_VehicleOutputs(self, i, vehicle, path, self.dof_offsets[i], steps_t)
@@ -365,7 +364,6 @@ class VehicleNode(TwinNodeMixin, Node):
             self._publish_diagnostics()
             return
         self.phase = Phase.DONE
-        self.pub_loads.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT_S))
         self._publish_diagnostics()
         self.finish(self.fault)
 
