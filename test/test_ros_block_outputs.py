@@ -32,6 +32,7 @@ from rclpy.experimental.events_executor import EventsExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from rosgraph_msgs.msg import Clock  # noqa: E402
+from rostools import modal_state_probe, ros_nodes  # noqa: E402
 from sensor_msgs.msg import Imu, JointState, PointCloud2  # noqa: E402
 
 from vbi_twin.errors import FieldError  # noqa: E402
@@ -158,6 +159,21 @@ def test_every_decimated_output_carries_the_in_process_values_at_its_rate():
         rclpy.try_shutdown(context=context)
 
 
+def _twin(nodes, built, session: str, **bridge_params) -> tuple[MonitorNode, BridgeNode, VehicleNode]:
+    """Monitor, bridge (with ``bridge_params``) and vehicle of the lab beam, added to ``nodes``."""
+    common = [Parameter('scenario', value=LAB), Parameter('session', value=session)]
+    extra = [Parameter(k, value=v) for k, v in bridge_params.items()]
+    monitor = nodes.add(MonitorNode(built, parameter_overrides=common, context=nodes.context))
+    bridge = nodes.add(BridgeNode(built, parameter_overrides=common + extra, context=nodes.context))
+    vehicle = nodes.add(VehicleNode(built, parameter_overrides=common, context=nodes.context))
+    return monitor, bridge, vehicle
+
+
+def _state_steps(built, decimation: int) -> np.ndarray:
+    """Steps of a decimated output: every ``decimation``-th and the last."""
+    return np.union1d(np.arange(0, built.n_steps + 1, decimation), [built.n_steps])
+
+
 @pytest.mark.timeout(180)
 def test_an_output_is_sent_only_while_subscribed_and_a_late_subscriber_gets_the_rest():
     """Nobody subscribes to the deck field, the virtual IMUs, /clock or the vehicle outputs: none is sent.
@@ -167,97 +183,46 @@ def test_an_output_is_sent_only_while_subscribed_and_a_late_subscriber_gets_the_
     built = build(load_scenario(LAB))
     outcome = run(built)
     ref = outcome.result
-    context = Context()
-    rclpy.init(context=context)
-    common = [Parameter('scenario', value=LAB), Parameter('session', value='gate_test')]
-    nodes = []
-    try:
-        monitor = MonitorNode(built, parameter_overrides=common, context=context)
-        bridge = BridgeNode(built, parameter_overrides=common, context=context)
-        vehicle = VehicleNode(built, parameter_overrides=common, context=context)
-        nodes = [monitor, bridge, vehicle]
-        executor = EventsExecutor(context=context)
-        for n in nodes:
-            executor.add_node(n)
-        last = built.n_steps
+    with ros_nodes() as nodes:
+        monitor, bridge, vehicle = _twin(nodes, built, 'gate_test')
         deadline = time.monotonic() + 90
-        while bridge.step < last // 2 and time.monotonic() < deadline:
-            executor.spin_once(timeout_sec=0.05)
-        assert bridge.step < last, 'the crossing ended before the late subscriber joined'
-        got: list[tuple[int, np.ndarray]] = []
-        late = Node('late_probe', context=context)
-        nodes.append(late)
-        late.create_subscription(JointState, topics.MODAL_STATE, lambda m: got.append(
-            (round(ns_from_time(m.header.stamp) / (built.dt * 1e9)), np.array(m.position))), topics.STATE_QOS)
-        executor.add_node(late)
-        executor.spin_until_future_complete(monitor.done, timeout_sec=90)
-        for _ in range(20):                                  # the last messages to the probe
-            executor.spin_once(timeout_sec=0.05)
-        executor.shutdown()
+        while bridge.step < built.n_steps // 2 and time.monotonic() < deadline:
+            nodes.executor.spin_once(timeout_sec=0.05)
+        assert bridge.step < built.n_steps, 'the crossing ended before the late subscriber joined'
+        got = modal_state_probe(nodes, built.dt, 'late_probe')
+        nodes.spin_until_done(monitor)
         assert monitor.summary['complete']
         assert monitor.summary['daf'] == pytest.approx(outcome.daf, rel=1e-9)
         for stream in (bridge.stream_field, bridge.stream_clock, bridge.stream_contact, *bridge.stream_imu,
                        *(s for out in vehicle.outputs for s in (out.position, out.imu))):
             assert stream.sent == 0, stream.topic
         steps = np.array([k for k, _ in got])
-        decimation = bridge.values['state_decimation']
-        expected = np.union1d(np.arange(0, last + 1, decimation), [last])
+        expected = _state_steps(built, bridge.values['state_decimation'])
         assert steps.size > 0 and steps[0] > 0
         assert np.array_equal(steps, expected[expected >= steps[0]])
         assert bridge.stream_modal.sent == steps.size
         xi = np.array([v for _, v in got])
         assert np.max(np.abs(xi - ref.xi[steps])) <= 1e-9 * np.max(np.abs(ref.xi))
-    finally:
-        for n in nodes:
-            n.destroy_node()
-        rclpy.try_shutdown(context=context)
 
 
 @pytest.mark.timeout(180)
 def test_await_subscribers_holds_step_0_until_the_subscriber_comes_and_it_gets_every_step():
     built = build(load_scenario(LAB))
     ref = run(built).result
-    context = Context()
-    rclpy.init(context=context)
-    common = [Parameter('scenario', value=LAB), Parameter('session', value='wait_test')]
-    nodes = []
-    try:
+    with ros_nodes() as nodes:
         with pytest.raises(FieldError, match='await_subscribers'):
-            BridgeNode(built, parameter_overrides=common + [
-                Parameter('await_subscribers', value=['bridge/modal state'])], context=context)
-        monitor = MonitorNode(built, parameter_overrides=common, context=context)
-        bridge = BridgeNode(built, parameter_overrides=common + [
-            Parameter('await_subscribers', value=[topics.MODAL_STATE])], context=context)
-        vehicle = VehicleNode(built, parameter_overrides=common, context=context)
-        nodes = [monitor, bridge, vehicle]
-        executor = EventsExecutor(context=context)
-        for n in nodes:
-            executor.add_node(n)
-        t_end = time.monotonic() + 2.0
-        while time.monotonic() < t_end:
-            executor.spin_once(timeout_sec=0.05)
+            BridgeNode(built, parameter_overrides=[Parameter('scenario', value=LAB), Parameter(
+                'await_subscribers', value=['bridge/modal state'])], context=nodes.context)
+        monitor, bridge, _ = _twin(nodes, built, 'wait_test', await_subscribers=[topics.MODAL_STATE])
+        nodes.spin_for(2.0)
         assert bridge.step == -1 and bridge.stream_modal.sent == 0
-        got: list[tuple[int, np.ndarray]] = []
-        probe = Node('dashboard', context=context)
-        nodes.append(probe)
-        probe.create_subscription(JointState, topics.MODAL_STATE, lambda m: got.append(
-            (round(ns_from_time(m.header.stamp) / (built.dt * 1e9)), np.array(m.position))), topics.STATE_QOS)
-        executor.add_node(probe)
-        executor.spin_until_future_complete(monitor.done, timeout_sec=90)
-        for _ in range(20):
-            executor.spin_once(timeout_sec=0.05)
-        executor.shutdown()
+        got = modal_state_probe(nodes, built.dt)
+        nodes.spin_until_done(monitor)
         assert monitor.summary['complete']
-        last = built.n_steps
-        expected = np.union1d(np.arange(0, last + 1, bridge.values['state_decimation']), [last])
         steps = np.array([k for k, _ in got])
-        assert np.array_equal(steps, expected)
+        assert np.array_equal(steps, _state_steps(built, bridge.values['state_decimation']))
         xi = np.array([v for _, v in got])
         assert np.max(np.abs(xi - ref.xi[steps])) <= 1e-9 * np.max(np.abs(ref.xi))
-    finally:
-        for n in nodes:
-            n.destroy_node()
-        rclpy.try_shutdown(context=context)
 
 
 @pytest.mark.timeout(240)

@@ -36,6 +36,7 @@ from rclpy.experimental.events_executor import EventsExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.serialization import serialize_message  # noqa: E402
+from rostools import ros_nodes  # noqa: E402
 from sensor_msgs.msg import JointState, PointCloud2  # noqa: E402
 
 from vbi_twin.ros import topics  # noqa: E402
@@ -283,39 +284,6 @@ def test_bad_messages_rejected_counted_and_state_not_corrupted(tmp_path):
         rclpy.try_shutdown(context=context)
 
 
-@pytest.mark.timeout(60)
-def test_the_end_of_the_run_leaves_the_monitors_time_base_alone():
-    """``bridge/crossing_start`` carries the crossing's t₀ (event ≥ 0) and, at the end, event −1 stamped at the
-    last step: the monitor's time base stays the crossing's, whichever arrives last of it and the final batch."""
-    built = build(load_scenario(LAB))
-    context = Context()
-    rclpy.init(context=context)
-    nodes = []
-    try:
-        monitor = MonitorNode(built, parameter_overrides=[Parameter('scenario', value=LAB),
-                                                          Parameter('session', value='end_test')], context=context)
-        sender = Node('bridge_node', context=context)
-        nodes = [monitor, sender]
-        pub = sender.create_publisher(JointState, topics.CROSSING_START, topics.START_QOS)
-        executor = EventsExecutor(context=context)
-        for n in nodes:
-            executor.add_node(n)
-        for event, stamp_ns in ((0, 2_000_000_000), (-1, 2_000_000_000 + round(built.duration * 1e9))):
-            msg = JointState(name=['event', 'more'], position=[float(event), 0.0])
-            msg.header.frame_id = 'end_test'
-            msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
-            pub.publish(msg)
-            t_end = time.monotonic() + 1.0
-            while time.monotonic() < t_end:
-                executor.spin_once(timeout_sec=0.05)
-            assert monitor.clock.epoch_ns == 2_000_000_000, event
-        executor.shutdown()
-    finally:
-        for n in nodes:
-            n.destroy_node()
-        rclpy.try_shutdown(context=context)
-
-
 def _node_args(**extra) -> list[str]:
     """``--ros-args -p name:=value ...`` for a node started by hand."""
     values = {'scenario': LAB, 'peer_timeout': '30.0', **extra}
@@ -348,40 +316,44 @@ def test_a_foreign_subscriber_is_not_taken_for_the_monitor_or_the_vehicle():
     """A dashboard (or ``ros2 bag record -a``) subscribed to every twin topic before the monitor starts: the
     bridge waits for the monitor by name, so the monitor still sees the whole crossing."""
     built = build(load_scenario(LAB))
-    context = Context()
-    rclpy.init(context=context)
     common = [Parameter('scenario', value=LAB), Parameter('session', value='foreign_test')]
-    nodes = []
-    try:
-        bridge = BridgeNode(built, parameter_overrides=common, context=context)
-        vehicle = VehicleNode(built, parameter_overrides=common, context=context)
-        dashboard = Node('dashboard', context=context)
+    with ros_nodes() as nodes:
+        bridge = nodes.add(BridgeNode(built, parameter_overrides=common, context=nodes.context))
+        nodes.add(VehicleNode(built, parameter_overrides=common, context=nodes.context))
+        dashboard = Node('dashboard', context=nodes.context)
         batches: list[bytes] = []
         for msg_type, topic, qos in ((PointCloud2, topics.STATE_BATCH, topics.STATE_QOS),
                                      (JointState, topics.CONTACT_PREDICTION, topics.EXCHANGE_QOS),
                                      (JointState, topics.CROSSING_START, topics.START_QOS)):
             dashboard.create_subscription(msg_type, topic, batches.append if topic == topics.STATE_BATCH
                                           else (lambda _m: None), qos, raw=True)
-        nodes = [bridge, vehicle, dashboard]
-        executor = EventsExecutor(context=context)
-        for n in nodes:
-            executor.add_node(n)
-        t_end = time.monotonic() + 2.0
-        while time.monotonic() < t_end:
-            executor.spin_once(timeout_sec=0.05)
+        nodes.add(dashboard)
+        nodes.spin_for(2.0)
         assert bridge.phase == 'waiting_peers' and bridge.step == -1 and not batches
-        monitor = MonitorNode(built, parameter_overrides=common, context=context)
-        nodes.append(monitor)
-        executor.add_node(monitor)
-        executor.spin_until_future_complete(monitor.done, timeout_sec=90)
-        executor.shutdown()
+        monitor = nodes.add(MonitorNode(built, parameter_overrides=common, context=nodes.context))
+        nodes.spin_until_done(monitor, then_s=0.0)
         assert monitor.summary['complete'] and monitor.summary['missing_steps'] == 0
         assert monitor.summary['daf'] == pytest.approx(run(built).daf, rel=1e-9)
         assert batches
-    finally:
-        for n in nodes:
-            n.destroy_node()
-        rclpy.try_shutdown(context=context)
+
+
+@pytest.mark.timeout(60)
+def test_the_end_of_the_run_leaves_the_monitors_time_base_alone():
+    """``bridge/crossing_start`` carries the crossing's t₀ (event ≥ 0) and, at the end, event −1 stamped at the
+    last step: the monitor's time base stays the crossing's, whichever arrives last of it and the final batch."""
+    built = build(load_scenario(LAB))
+    with ros_nodes() as nodes:
+        monitor = nodes.add(MonitorNode(built, parameter_overrides=[
+            Parameter('scenario', value=LAB), Parameter('session', value='end_test')], context=nodes.context))
+        sender = nodes.add(Node('bridge_node', context=nodes.context))
+        pub = sender.create_publisher(JointState, topics.CROSSING_START, topics.START_QOS)
+        for event, stamp_ns in ((0, 2_000_000_000), (-1, 2_000_000_000 + round(built.duration * 1e9))):
+            msg = JointState(name=['event', 'more'], position=[float(event), 0.0])
+            msg.header.frame_id = 'end_test'
+            msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+            pub.publish(msg)
+            nodes.spin_for(1.0)
+            assert monitor.clock.epoch_ns == 2_000_000_000, event
 
 
 @pytest.mark.timeout(60)

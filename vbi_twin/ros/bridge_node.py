@@ -32,6 +32,7 @@ from vbi_twin.scenario import BuiltScenario
 
 from . import topics
 from .conversions import (
+    CROSSING_START_NAMES,
     BlockWire,
     CloudEncoder,
     CloudReader,
@@ -160,7 +161,7 @@ class BridgeNode(TwinNodeMixin, Node):
         q = topics.EXCHANGE_QOS
         self.pub_prediction = self.create_publisher(JointState, topics.CONTACT_PREDICTION, q)
         self.pub_start = self.create_publisher(JointState, topics.CROSSING_START, topics.START_QOS)
-        self.tpl_start = JointStateTemplate(['event', 'more'], self.session)
+        self.tpl_start = JointStateTemplate(list(CROSSING_START_NAMES), self.session)
         self.pub_trial = self.create_publisher(JointState, topics.TRIAL_CONTACT_STATE, q)
         self.pub_contact = self.create_publisher(JointState, topics.CONTACT_STATE, topics.STATE_QOS)
         self.pub_modal = self.create_publisher(JointState, topics.MODAL_STATE, topics.STATE_QOS)

@@ -188,6 +188,17 @@ def joint_state(stamp: Time, names: Sequence[str], position: np.ndarray | None =
     return msg
 
 
+#: ``bridge/crossing_start`` names: position = [event index (−1: the run is over), 1 if more crossings follow]
+CROSSING_START_NAMES = ('event', 'more')
+
+
+def read_crossing_start(msg: JointState) -> tuple[int, bool]:
+    """Event index (−1: the run is over, every load committed) and whether more crossings follow, of a
+    ``bridge/crossing_start`` message; RejectedMessageError as :func:`read_joint_state`."""
+    event, more = read_joint_state(msg, CROSSING_START_NAMES, ('position',))[0]
+    return int(event), bool(more)
+
+
 def read_joint_state(msg: JointState, names: Sequence[str], fields: Sequence[str]
                      ) -> tuple[np.ndarray, ...]:
     """The requested arrays of a JointState, checked against the expected names and for finiteness.

@@ -50,8 +50,8 @@ from .conversions import (
     StepClock,
     header_stamp_ns,
     ns_from_time,
+    read_crossing_start,
     read_imu,
-    read_joint_state,
     time_from_ns,
 )
 from .live_compare import SampleBuffer, TwinSeries, compare_window, refine_entry
@@ -233,7 +233,7 @@ class LiveEventsNode(TwinNodeMixin, Node):
         if self.session and msg.header.frame_id != self.session:
             return
         try:
-            index, _ = read_joint_state(msg, ['event', 'more'], ('position',))[0]
+            index, _ = read_crossing_start(msg)
         except RejectedMessageError as exc:
             self.reject(topics.CROSSING_START, exc)
             return

@@ -46,8 +46,8 @@ from .conversions import (
     StepClock,
     header_stamp_ns,
     ns_from_time,
+    read_crossing_start,
     read_imu,
-    read_joint_state,
 )
 from .node_support import (
     OK,
@@ -252,7 +252,7 @@ class MonitorNode(TwinNodeMixin, Node):
         if session and msg.header.frame_id != session:
             return
         try:
-            event, _ = read_joint_state(msg, ['event', 'more'], ('position',))[0]
+            event, _ = read_crossing_start(msg)
         except RejectedMessageError as exc:
             self.reject(topics.CROSSING_START, exc)
             return

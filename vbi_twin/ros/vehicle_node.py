@@ -39,6 +39,7 @@ from .conversions import (
     cloud_fields,
     ns_from_time,
     point_msg,
+    read_crossing_start,
     read_joint_state,
     virtual_imu,
 )
@@ -183,7 +184,7 @@ class VehicleNode(TwinNodeMixin, Node):
             return
         try:
             self.wire.check_session(msg.header.frame_id)
-            event, more = read_joint_state(msg, ['event', 'more'], ('position',))[0]
+            event, more = read_crossing_start(msg)
         except OtherSessionError as exc:
             self.ignore(topics.CROSSING_START, exc)
             return
