@@ -50,7 +50,6 @@ from .conversions import (
     StepClock,
     header_stamp_ns,
     ns_from_time,
-    read_crossing_start,
     read_imu,
     time_from_ns,
 )
@@ -230,14 +229,8 @@ class LiveEventsNode(TwinNodeMixin, Node):
 
     def _on_crossing_start(self, msg: JointState) -> None:
         """The bridge starts event ``index``'s crossing at the stamp (ROS time), or ends the run (< 0)."""
-        if self.session and msg.header.frame_id != self.session:
-            return
-        try:
-            index, _ = read_crossing_start(msg)
-        except RejectedMessageError as exc:
-            self.reject(topics.CROSSING_START, exc)
-            return
-        if index < 0:
+        index = self.crossing_started(msg)
+        if index is None:
             return
         n = self.last_step + self.tail_steps + 1
         source = self.triggers[int(index)] if int(index) < len(self.triggers) else {'trigger': self.trigger}

@@ -46,7 +46,6 @@ from .conversions import (
     StepClock,
     header_stamp_ns,
     ns_from_time,
-    read_crossing_start,
     read_imu,
 )
 from .node_support import (
@@ -248,15 +247,7 @@ class MonitorNode(TwinNodeMixin, Node):
     def _on_crossing_start(self, msg: JointState) -> None:
         """The bridge's crossing start: its stamp is the time base of the twin's outputs (ROS time live); the
         end of the run (event index < 0) changes nothing."""
-        session = str(self.values['session'])
-        if session and msg.header.frame_id != session:
-            return
-        try:
-            event, _ = read_crossing_start(msg)
-        except RejectedMessageError as exc:
-            self.reject(topics.CROSSING_START, exc)
-            return
-        if event < 0:
+        if self.crossing_started(msg) is None:
             return
         self.clock = StepClock(self.built.dt, ns_from_time(msg.header.stamp))
         self._time_base_known()

@@ -28,7 +28,8 @@ from rclpy.task import Future
 
 from vbi_twin.errors import FieldError
 
-from .conversions import REJECT_REASONS, OtherSessionError, RejectedMessageError
+from . import topics
+from .conversions import REJECT_REASONS, OtherSessionError, RejectedMessageError, read_crossing_start
 from .exit_codes import (  # noqa: F401  (re-exported)
     EXIT_BAD_INPUT,
     EXIT_FAILURE,
@@ -189,6 +190,20 @@ class TwinNodeMixin:
         """Count a rejected message (per topic and reason) and log it, throttled; the state is untouched."""
         self.rejected.add(topic, exc.reason)
         self.get_logger().warning(f'rejected {topic}: {exc}', throttle_duration_sec=1.0)
+
+    def crossing_started(self, msg) -> int | None:
+        """The event index of a ``bridge/crossing_start`` that starts a crossing of this twin's session (any,
+        with ``session`` empty); None for another session's, the end of the run (event < 0) or a malformed
+        message (rejected and counted)."""
+        session = str(self.values['session'])
+        if session and msg.header.frame_id != session:
+            return None
+        try:
+            event, _ = read_crossing_start(msg)
+        except RejectedMessageError as exc:
+            self.reject(topics.CROSSING_START, exc)
+            return None
+        return event if event >= 0 else None
 
     def ignore(self, topic: str, exc: OtherSessionError) -> None:
         """Count a lock-step message of another twin session (never taken) and log it, throttled."""

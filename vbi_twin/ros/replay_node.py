@@ -21,7 +21,7 @@ from sensor_msgs.msg import JointState
 from vbi_twin.errors import FieldError
 
 from . import topics
-from .conversions import RejectedMessageError, clock_msg, read_crossing_start, time_from_ns
+from .conversions import clock_msg, time_from_ns
 from .node_support import TwinNodeMixin, exit_now, run_node_main, wall_timer
 from .params import REPLAY, declare, string_list
 
@@ -86,13 +86,7 @@ class BagReplayNode(TwinNodeMixin, Node):
     def _on_crossing_start(self, msg: JointState) -> None:
         """The twin's crossing start: the replay's own start (the first one of this session; not the end of a
         run, event index < 0, which a replay started late would find latched)."""
-        session = str(self.values['session'])
-        try:
-            ending = read_crossing_start(msg)[0] < 0
-        except RejectedMessageError as exc:
-            self.reject(topics.CROSSING_START, exc)
-            return
-        if self.twin_start_ns is None and not ending and (not session or msg.header.frame_id == session):
+        if self.twin_start_ns is None and self.crossing_started(msg) is not None:
             self.twin_start_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
 
     def _unmatched(self) -> list[str]:
