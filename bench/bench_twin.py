@@ -16,8 +16,8 @@ The nodes compute and send a streamed output only while someone subscribes to it
 plain cases only the monitor's ``bridge/state_batch`` is subscribed. The cases "every output subscribed" run
 the twin beside a listener process that subscribes to every output topic (``--listen``: ``/clock``, modal
 and contact state, deck field, virtual IMUs, state batch, vehicle position and IMU, DAF, diagnostics), as a
-monitoring stack or ``ros2 bag record -a`` would; the bridge holds step 0 until each of them has a
-subscriber (``await_subscribers``), and the table gives the share of the expected messages the listener
+monitoring stack or ``ros2 bag record -a`` would; the bridge and vehicle hold step 0 until each of them
+has a subscriber (``await_subscribers``), and the table gives the share of the expected messages the listener
 received (the least over the topics but /clock, whose QoS keeps only the latest 10).
 
 RTF is the monitor's (first state batch to the end of the crossing: node start-up excluded), best of
@@ -146,8 +146,8 @@ def twin_case(name: str, tmp: Path, reference, repeats: int, listener=None, **op
         counts: dict[str, int] = {}
         if listener is not None:        # step 0 waits for the listener: it gets the whole crossing
             ns = topics.twin_namespace(listener.scenario.name)
-            options['node_params'] = {'bridge_node': {'await_subscribers': [
-                t.removeprefix(f'{ns}/') for t in expected_outputs(listener)]}}
+            awaited = {'await_subscribers': [t.removeprefix(f'{ns}/') for t in expected_outputs(listener)]}
+            options['node_params'] = {'bridge_node': awaited, 'vehicle_node': awaited}
         with output_listener(listener, counts) if listener is not None else contextlib.nullcontext():
             outcome = run_twin(TwinOptions(scenario=LAB, out_dir=str(out), **options))
         s = outcome.summary or {}

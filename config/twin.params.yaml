@@ -15,11 +15,11 @@
     step_timeout: 2.0                # s wall: a peer silent this long within a step is lost
     exit_when_done: true             # leave after the crossing (co-simulation)
     diagnostics_period: 0.5          # s wall, every node
+    await_subscribers: []            # bridge_node, vehicle_node: hold step 0 until each topic has a subscriber
     # bridge_node
     realtime: false                  # pace to the wall clock (live twin)
     realtime_factor: 1.0             # simulated s per wall s when realtime
     wait_for_monitor: true           # hold step 0 until monitor_node subscribes
-    await_subscribers: []            # and until each of these topics has a subscriber (e.g. [bridge/modal_state])
     batch_steps: 100                 # steps per bridge/state_batch message
     clock_decimation: 10             # /clock every N steps
     state_decimation: 10             # bridge/contact_state, bridge/modal_state every N steps

@@ -226,10 +226,12 @@ def test_await_subscribers_holds_step_0_until_the_subscriber_comes_and_it_gets_e
 
 
 @pytest.mark.timeout(240)
-def test_a_dashboard_in_another_process_gets_every_output_of_a_whole_crossing(tmp_path):
-    """A dashboard subscribed to every streamed output first, ``vbi-twin twin`` (one process) started after it
-    with those topics in ``await_subscribers``: the twin completes, and the dashboard counts every
-    decimated message of the crossing on every topic."""
+@pytest.mark.parametrize('processes', [False, True], ids=['one_process', 'processes'])
+def test_a_dashboard_in_another_process_gets_every_output_of_a_whole_crossing(tmp_path, processes):
+    """A dashboard subscribed to every streamed output first, ``vbi-twin twin`` (in one process, and one
+    process per node) started after it with those topics in ``await_subscribers``: the twin completes, and the
+    dashboard counts every decimated message of the crossing on every topic (the vehicle's too: the vehicle
+    holds the start until its own publishers have matched the dashboard)."""
     from vbi_twin.ros.params import BRIDGE, VEHICLE
 
     built = build(load_scenario(LAB))
@@ -259,7 +261,8 @@ def test_a_dashboard_in_another_process_gets_every_output_of_a_whole_crossing(tm
     executor.add_node(dashboard)
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     twin = subprocess.Popen([sys.executable, '-m', 'vbi_twin.cli', 'twin', LAB, '--params-file', str(params),
-                             '--json', '--out', str(tmp_path / 'out'), '--timeout', '120'],
+                             '--json', '--out', str(tmp_path / 'out'), '--timeout', '120']
+                            + (['--processes'] if processes else []),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
         deadline = time.monotonic() + 150

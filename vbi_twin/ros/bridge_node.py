@@ -25,7 +25,6 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Imu, JointState, PointCloud2
 from std_msgs.msg import Header
 
-from vbi_twin.errors import FieldError
 from vbi_twin.model.block_exchange import BlockBridge, BlockPrediction, LiveBlockSizer, advance_free
 from vbi_twin.model.coupling import BridgeStepper
 from vbi_twin.scenario import BuiltScenario
@@ -51,8 +50,10 @@ from .node_support import (
     OutputStream,
     Phase,
     TwinNodeMixin,
+    awaited_topics,
     exit_now,
     missing_peers,
+    missing_subscribers,
     raw_sender,
     run_node_main,
     sent_counts,
@@ -80,7 +81,7 @@ class BridgeNode(TwinNodeMixin, Node):
         self.values = declare(self, BRIDGE)
         v = self.values
         self.exit_when_done = bool(v['exit_when_done'])
-        self.await_subscribers = [self._awaited_topic(str(t)) for t in v['await_subscribers']]
+        self.await_subscribers = awaited_topics(self, v['await_subscribers'])
         self._init_exchange(built or load_built(str(v['scenario']), float(v['speed']), list(v['overrides'])))
         b = self.built
         self.stepper = BridgeStepper(b.bridge, b.dt)
@@ -583,7 +584,7 @@ class BridgeNode(TwinNodeMixin, Node):
                 self, publishers=[(topics.WHEEL_POSITIONS, 'vehicle_node'), (topics.WHEEL_LOADS, 'vehicle_node')],
                 subscribers=[(self.pub_prediction, 'vehicle_node'), (self.pub_start, 'vehicle_node')]
                 + ([(self.pub_batch, 'monitor_node')] if v['wait_for_monitor'] else []))
-            missing += [f'no subscriber on {t}' for t in self.await_subscribers if self.count_subscribers(t) == 0]
+            missing += missing_subscribers(self, self.await_subscribers, others=True)
             hint = 'start vehicle_node/monitor_node' + (' and the subscribers of await_subscribers'
                                                         if self.await_subscribers else '')
             self.await_peers(missing, 'the co-simulation peers', hint, self._on_peers)
@@ -609,14 +610,6 @@ class BridgeNode(TwinNodeMixin, Node):
             self.positions = self.positions[:0]
             self.free_until = self.output_last = self.last_step
             self.free_timer = wall_timer(self, 0.001, self._free_run)
-
-    def _awaited_topic(self, topic: str) -> str:
-        """An ``await_subscribers`` entry as a fully qualified topic name; FieldError if it is not a topic name."""
-        try:
-            return self.resolve_topic_name(topic)
-        except Exception as exc:  # noqa: BLE001 - rcl says why in its own exception types
-            raise FieldError('bridge_node.await_subscribers', f'{topic!r} is not a valid ROS topic name: '
-                                                                 f'{str(exc).splitlines()[0]}') from None
 
     def _free_run(self) -> None:
         """Free vibration up to ``free_until``, paced like the crossing: after the vehicle is lost, or the

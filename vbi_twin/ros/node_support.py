@@ -121,6 +121,32 @@ class RejectionCounter:
         return out
 
 
+def awaited_topics(node: Node, names: Sequence[str]) -> list[str]:
+    """The ``await_subscribers`` entries as fully qualified topic names; FieldError naming the node's parameter
+    if one is not a topic name."""
+    out = []
+    for name in names:
+        try:
+            out.append(node.resolve_topic_name(str(name)))
+        except Exception as exc:  # noqa: BLE001 - rcl says why in its own exception types
+            raise FieldError(f'{node.get_name()}.await_subscribers', f'{str(name)!r} is not a valid ROS topic '
+                             f'name: {str(exc).splitlines()[0]}') from None
+    return out
+
+
+def missing_subscribers(node: Node, awaited: Sequence[str], others: bool) -> list[str]:
+    """The ``awaited`` topics (fully qualified) without a subscriber yet: on one of the node's own publishers,
+    without a matched subscription (only a matched one is sent to); with ``others``, the rest without one in the
+    graph."""
+    own = {pub.topic_name: pub for pub in node.publishers}
+    missing = []
+    for topic in awaited:
+        pub = own.get(topic)
+        if (pub.get_subscription_count() == 0) if pub is not None else (others and node.count_subscribers(topic) == 0):
+            missing.append(f'no subscriber on {topic}')
+    return missing
+
+
 def missing_peers(node: Node, publishers: Sequence[tuple[str, str]] = (),
                   subscribers: Sequence[tuple[object, str]] = ()) -> list[str]:
     """What is still missing of a twin node's peers, one line each: ``publishers`` are (topic, peer node name)

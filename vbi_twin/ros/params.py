@@ -135,6 +135,13 @@ COMMON = (
                   0.0, 3600.0),
 )
 
+#: Bridge and vehicle: each holds the start for the listed topics it publishes (the vehicle by subscribing to
+#: bridge/crossing_start only then), the bridge for the others too.
+AWAIT_SUBSCRIBERS = NodeParameter(
+    'await_subscribers', [], "hold step 0 until each of these topics (relative: under the twin's namespace) has "
+    'a subscriber, so a recorder or dashboard started first gets the whole crossing (outputs nobody '
+    'subscribes to are not sent)')
+
 BRIDGE = parameter_table(
     *COMMON,
     NodeParameter('realtime', False, 'live twin: run on ROS time (the wall clock, or /clock with use_sim_time), '
@@ -142,9 +149,7 @@ BRIDGE = parameter_table(
     NodeParameter('realtime_factor', 1.0, 'simulated seconds per wall second when realtime', 0.01, 1000.0),
     NodeParameter('publish_clock', True, 'publish /clock (false when a replayed bag owns /clock)'),
     NodeParameter('wait_for_monitor', True, 'hold step 0 until monitor_node subscribes to bridge/state_batch'),
-    NodeParameter('await_subscribers', [], 'hold step 0 until each of these topics (relative: under the '
-                  "twin's namespace) has a subscriber, so a recorder or dashboard started first gets the "
-                  'whole crossing (outputs nobody subscribes to are not sent)'),
+    AWAIT_SUBSCRIBERS,
     NodeParameter('clock_decimation', 10, 'publish /clock every N steps (and at the last step)', 1, 1_000_000),
     NodeParameter('state_decimation', 10, 'publish contact_state and modal_state every N steps', 1, 1_000_000),
     NodeParameter('field_decimation', 50, 'publish the deck field every N steps', 1, 1_000_000),
@@ -155,6 +160,7 @@ BRIDGE = parameter_table(
 
 VEHICLE = parameter_table(
     *COMMON,
+    AWAIT_SUBSCRIBERS,
     NodeParameter('position_horizon', 100, 'steps of contact points announced per vehicle/wheel_positions message',
                   1, 100_000),
     NodeParameter('output_decimation', 10, 'publish vehicle/position and vehicle/imu every N steps', 1, 1_000_000),

@@ -47,8 +47,10 @@ from .node_support import (
     OutputStream,
     Phase,
     TwinNodeMixin,
+    awaited_topics,
     exit_now,
     missing_peers,
+    missing_subscribers,
     raw_sender,
     run_node_main,
     sent_counts,
@@ -101,6 +103,7 @@ class VehicleNode(TwinNodeMixin, Node):
         self.values = declare(self, VEHICLE)
         v = self.values
         self.exit_when_done = bool(v['exit_when_done'])
+        self.await_subscribers = awaited_topics(self, v['await_subscribers'])
         self._init_exchange(built or load_built(str(v['scenario']), float(v['speed']), list(v['overrides'])))
         b = self.built
         sim = b.scenario.simulation
@@ -152,7 +155,8 @@ class VehicleNode(TwinNodeMixin, Node):
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS)
         self.create_subscription(JointState, topics.CONTACT_PREDICTION, self._on_prediction, q, raw=True)
         self.create_subscription(JointState, topics.TRIAL_CONTACT_STATE, self._on_trial_state, q)
-        self.create_subscription(JointState, topics.CROSSING_START, self._on_crossing_start, topics.START_QOS)
+        self.start_subscription = None         # bridge/crossing_start, once the awaited outputs are subscribed
+        self._subscribe_to_starts()
         wall_timer(self, 0.05, self._watchdog)
         wall_timer(self, float(v['diagnostics_period']), self._publish_diagnostics)
         self.get_logger().info(f'vehicles: {[veh.name for veh in b.traffic.vehicles]}, {self.n_wheels} wheels, '
@@ -176,6 +180,19 @@ class VehicleNode(TwinNodeMixin, Node):
             self.last_horizon = self.raw_positions.encode(self.clock.ns(first), rows)
             self.send_positions(self.last_horizon)
             self.sent_until = last
+
+    def _subscribe_to_starts(self) -> None:
+        """Take crossing starts (the bridge holds step 0 until this subscription is there) once every
+        ``await_subscribers`` topic this node publishes has a matched subscriber, or, with a warning, after
+        ``peer_timeout``/2."""
+        missing = missing_subscribers(self, self.await_subscribers, others=False)
+        waited_s = time.monotonic() - self.start_wall
+        if missing and waited_s < 0.5 * float(self.values['peer_timeout']):
+            return
+        if missing:
+            self.get_logger().warning(f'{", ".join(missing)} after {waited_s:.1f} s; starting without')
+        self.start_subscription = self.create_subscription(JointState, topics.CROSSING_START,
+                                                           self._on_crossing_start, topics.START_QOS)
 
     def _on_crossing_start(self, msg: JointState) -> None:
         """The bridge starts a crossing (event index, more to follow) at the stamp (the outputs' time base),
@@ -371,6 +388,8 @@ class VehicleNode(TwinNodeMixin, Node):
     def _watchdog(self) -> None:
         now = time.monotonic()
         v = self.values
+        if self.start_subscription is None:
+            self._subscribe_to_starts()
         if self.phase == Phase.WAITING_PEERS:
             missing = missing_peers(self, publishers=[(topics.CONTACT_PREDICTION, 'bridge_node'),
                                                       (topics.CROSSING_START, 'bridge_node')],
