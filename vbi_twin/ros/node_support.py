@@ -462,10 +462,10 @@ class OutputStream:
     messages sent, and whether anyone takes them now (:meth:`wanted`).
 
     A message published on a volatile topic with no subscription matched reaches no one, so the nodes skip
-    computing, serialising and sending an output nobody subscribes to: here the check costs 1.1 µs, one
-    message to one subscriber 14.6 µs to send, plus its encoding. A subscriber that matches during a run
-    gets the output from the next block on, as DDS gives a late subscriber of a volatile topic only what is
-    written after it matched.
+    computing, serialising and sending an output nobody subscribes to: the check costs about what sending to
+    no one does (2 µs), sending to a subscriber 5–20 times that, plus the encoding (``bench/bench_publish.py``,
+    docs/ros.md). A subscriber that matches during a run gets the output from the next block on, as DDS gives
+    a late subscriber of a volatile topic only what is written after it matched.
     """
 
     def __init__(self, publisher) -> None:
