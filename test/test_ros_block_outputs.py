@@ -83,6 +83,11 @@ class _Probe(Node):
         return np.array([v[i] for _, v in self.got[topic]])
 
 
+def _decimated_steps(built, decimation: int) -> np.ndarray:
+    """Steps of a decimated output: every ``decimation``-th and the last."""
+    return np.union1d(np.arange(0, built.n_steps + 1, decimation), [built.n_steps])
+
+
 @pytest.mark.timeout(180)
 def test_every_decimated_output_carries_the_in_process_values_at_its_rate():
     built = build(load_scenario(LAB))
@@ -106,15 +111,10 @@ def test_every_decimated_output_carries_the_in_process_values_at_its_rate():
             executor.spin_once(timeout_sec=0.05)
         executor.shutdown()
         assert monitor.summary['complete']
-        last = built.n_steps
-
-        def expected_steps(decimation: int) -> np.ndarray:
-            return np.union1d(np.arange(0, last + 1, decimation), [last])
-
         v = bridge.values
         p = probe
-        assert np.array_equal(p.steps(topics.CLOCK), expected_steps(v['clock_decimation']))
-        k = expected_steps(v['state_decimation'])
+        assert np.array_equal(p.steps(topics.CLOCK), _decimated_steps(built, v['clock_decimation']))
+        k = _decimated_steps(built, v['state_decimation'])
         for topic in (topics.MODAL_STATE, topics.CONTACT_STATE):
             assert np.array_equal(p.steps(topic), k), topic
         for i, want in enumerate((ref.xi, ref.xi_dot, ref.xi_ddot)):
@@ -124,14 +124,14 @@ def test_every_decimated_output_carries_the_in_process_values_at_its_rate():
         assert np.max(np.abs(w[1:] - ref.contact_deck_w[k][1:])) <= 1e-9 * np.max(np.abs(ref.contact_deck_w))
         q = p.values(topics.CONTACT_STATE, 2)
         assert np.max(np.abs(q - ref.contact_force[k])) <= 1e-9 * np.max(ref.contact_force)
-        k_imu = expected_steps(v['imu_decimation'])
+        k_imu = _decimated_steps(built, v['imu_decimation'])
         for name, (x, y) in built.sensors.items():
             topic = topics.virtual_imu_topic(name)
             assert np.array_equal(p.steps(topic), k_imu), topic
             phi = built.bridge.shapes.values(np.array([x]), np.array([y]))[0]
             want = ref.xi_ddot[k_imu] @ phi + built.gravity
             assert np.max(np.abs(p.values(topic, 0) - want)) <= 1e-9 * np.max(np.abs(ref.xi_ddot[k_imu] @ phi))
-        k_field = expected_steps(v['field_decimation'])
+        k_field = _decimated_steps(built, v['field_decimation'])
         assert np.array_equal(p.steps(topics.DECK_FIELD), k_field)
         field = p.values(topics.DECK_FIELD, 0)                        # (steps, nodes, 5)
         node_x = built.bridge.shapes.node_x
@@ -139,7 +139,7 @@ def test_every_decimated_output_carries_the_in_process_values_at_its_rate():
         assert np.array_equal(field[:, :, 0], np.broadcast_to(node_x, field.shape[:2])) and not field[:, :, 1].any()
         for c, want in zip((2, 3, 4), (ref.xi, ref.xi_dot, ref.xi_ddot), strict=True):
             assert np.max(np.abs(field[:, :, c] - want[k_field] @ phi.T)) <= 1e-9 * np.max(np.abs(want @ phi.T)) * 10
-        k_veh = expected_steps(vehicle.values['output_decimation'])
+        k_veh = _decimated_steps(built, vehicle.values['output_decimation'])
         for topic in (topics.VEHICLE_POSITION, topics.VEHICLE_IMU):
             assert np.array_equal(p.steps(topic), k_veh), topic
         path = built.traffic.paths[0]
@@ -169,11 +169,6 @@ def _twin(nodes, built, session: str, **bridge_params) -> tuple[MonitorNode, Bri
     return monitor, bridge, vehicle
 
 
-def _state_steps(built, decimation: int) -> np.ndarray:
-    """Steps of a decimated output: every ``decimation``-th and the last."""
-    return np.union1d(np.arange(0, built.n_steps + 1, decimation), [built.n_steps])
-
-
 @pytest.mark.timeout(180)
 def test_an_output_is_sent_only_while_subscribed_and_a_late_subscriber_gets_the_rest():
     """Nobody subscribes to the deck field, the virtual IMUs, /clock or the vehicle outputs: none is sent.
@@ -197,7 +192,7 @@ def test_an_output_is_sent_only_while_subscribed_and_a_late_subscriber_gets_the_
                        *(s for out in vehicle.outputs for s in (out.position, out.imu))):
             assert stream.sent == 0, stream.topic
         steps = np.array([k for k, _ in got])
-        expected = _state_steps(built, bridge.values['state_decimation'])
+        expected = _decimated_steps(built, bridge.values['state_decimation'])
         assert steps.size > 0 and steps[0] > 0
         assert np.array_equal(steps, expected[expected >= steps[0]])
         assert bridge.stream_modal.sent == steps.size
@@ -220,7 +215,7 @@ def test_await_subscribers_holds_step_0_until_the_subscriber_comes_and_it_gets_e
         nodes.spin_until_done(monitor)
         assert monitor.summary['complete']
         steps = np.array([k for k, _ in got])
-        assert np.array_equal(steps, _state_steps(built, bridge.values['state_decimation']))
+        assert np.array_equal(steps, _decimated_steps(built, bridge.values['state_decimation']))
         xi = np.array([v for _, v in got])
         assert np.max(np.abs(xi - ref.xi[steps])) <= 1e-9 * np.max(np.abs(ref.xi))
 
@@ -237,8 +232,8 @@ def test_a_dashboard_in_another_process_gets_every_output_of_a_whole_crossing(tm
     built = build(load_scenario(LAB))
     defaults = {name: p.default for name, p in {**BRIDGE, **VEHICLE}.items()}
 
-    def every(n: int) -> int:
-        return len(np.union1d(np.arange(0, built.n_steps + 1, n), [built.n_steps]))
+    def every(decimation: int) -> int:
+        return len(_decimated_steps(built, decimation))
 
     outputs = {topics.MODAL_STATE: (JointState, every(defaults['state_decimation'])),
                topics.CONTACT_STATE: (JointState, every(defaults['state_decimation'])),

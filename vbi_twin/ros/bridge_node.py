@@ -180,10 +180,9 @@ class BridgeNode(TwinNodeMixin, Node):
             OutputStream(pub) for pub in (self.pub_clock, self.pub_contact, self.pub_modal, self.pub_field,
                                           self.pub_batch))
         self.stream_imu = [OutputStream(pub) for pub in self.pub_imu]
-        self.final_publishers = [self.pub_start, self.pub_batch, self.pub_modal, self.pub_contact, self.pub_clock,
-                                 self.pub_field, *self.pub_imu]
         self.streams = [self.stream_clock, self.stream_contact, self.stream_modal, self.stream_field, self.stream_batch,
                         *self.stream_imu]
+        self.final_publishers = [self.pub_start, *(s.publisher for s in self.streams)]
         self.create_subscription(PointCloud2, topics.WHEEL_POSITIONS, self._on_positions, q, raw=True)
         self.create_subscription(JointState, topics.WHEEL_LOADS, self._on_loads, q, raw=True)
         self.create_subscription(JointState, topics.TRIAL_LOADS, self._on_trial_loads, q)

@@ -73,7 +73,8 @@ def level_int(level: bytes | int) -> int:
 
 class Phase(enum.StrEnum):
     """Life of a twin node: wait for its peers, run the lock-step, (bridge: free vibration after the
-    vehicle is lost; vehicle: wait until the bridge has acknowledged the last loads), done."""
+    vehicle is lost; vehicle: after its last loads, until the bridge ends the run or starts the next crossing),
+    done."""
 
     WAITING_PEERS = 'waiting_peers'
     RUNNING = 'running'
@@ -142,7 +143,11 @@ def missing_subscribers(node: Node, awaited: Sequence[str], others: bool) -> lis
     missing = []
     for topic in awaited:
         pub = own.get(topic)
-        if (pub.get_subscription_count() == 0) if pub is not None else (others and node.count_subscribers(topic) == 0):
+        if pub is not None:
+            subscribed = pub.get_subscription_count() > 0
+        else:
+            subscribed = not others or node.count_subscribers(topic) > 0
+        if not subscribed:
             missing.append(f'no subscriber on {topic}')
     return missing
 

@@ -21,7 +21,7 @@ from sensor_msgs.msg import JointState
 from vbi_twin.errors import FieldError
 
 from . import topics
-from .conversions import clock_msg, time_from_ns
+from .conversions import clock_msg, ns_from_time, time_from_ns
 from .node_support import TwinNodeMixin, exit_now, run_node_main, wall_timer
 from .params import REPLAY, declare, string_list
 
@@ -87,7 +87,7 @@ class BagReplayNode(TwinNodeMixin, Node):
         """The twin's crossing start: the replay's own start (the first one of this session; not the end of a
         run, event index < 0, which a replay started late would find latched)."""
         if self.twin_start_ns is None and self.crossing_started(msg) is not None:
-            self.twin_start_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+            self.twin_start_ns = ns_from_time(msg.header.stamp)
 
     def _unmatched(self) -> list[str]:
         """The ``wait_topics`` (empty: the bag's bridge/imu topics, one matched is enough) without a matched
