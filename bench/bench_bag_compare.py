@@ -46,15 +46,15 @@ def _peak_rss_mb() -> float:
 
 
 def _twin():
-    from vbi_twin.bags.twin import twin_signals
+    from vbi_twin.analysis.twin import twin_signals
     return twin_signals(LAB, overrides=[SENSORS])
 
 
 def generate(out: Path, minutes: float) -> dict:
     """Write the bag block by block (10 s per block): memory independent of the duration."""
     from vbi_twin import bags
-    from vbi_twin.bags.dsp import UniformSignal, antialias
-    from vbi_twin.bags.synth import stamps_ns
+    from vbi_twin.analysis.synth import stamps_ns
+    from vbi_twin.signals.dsp import UniformSignal, antialias
     twin = _twin()
     n_total = int(minutes * 60 * RATE_HZ)
     injected = min(INJECTED_S, max(0.0, minutes * 60 - twin.duration - 5.0) / 2)
@@ -85,7 +85,7 @@ def generate(out: Path, minutes: float) -> dict:
 def compare(bag: Path) -> dict:
     """Stream-compare the bag with the twin: cross-correlation pass + full-window metrics pass."""
     from vbi_twin import bags
-    from vbi_twin.bags.compare import CompareOptions, compare_bag
+    from vbi_twin.analysis.compare import CompareOptions, compare_bag
     twin = _twin()
     rss_twin = _peak_rss_mb()
     t0 = time.perf_counter()
@@ -109,9 +109,9 @@ def compare(bag: Path) -> dict:
 
 
 def _content_pass(bag: Path, info) -> dict:
-    """The quality checks of every IMU topic over the whole bag (bags.quality), one streaming pass."""
+    """The quality checks of every IMU topic over the whole bag (signals.quality), one streaming pass."""
     from vbi_twin import bags
-    from vbi_twin.bags.quality import QualityChecker
+    from vbi_twin.signals.quality import QualityChecker
     topics = bags.bridge_imu_sensors(info.topics).values()
     checkers = {t: QualityChecker(t, RATE_HZ, info.start_ns) for t in topics}
     for topic, block in bags.iter_imu_blocks(bag, topics):

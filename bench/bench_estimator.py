@@ -42,7 +42,7 @@ SENSOR_SET = ('sensors=[{name: s1, x: 0.27}, {name: s2, x: 0.54}, {name: s3, x: 
 
 def _setups():
     """The filter setups with the default bias states and without them (bias_std 0)."""
-    from vbi_twin.bags.estimate import Crossing, EstimateOptions, filter_setup, twin_input
+    from vbi_twin.analysis.estimate import Crossing, EstimateOptions, filter_setup, twin_input
     from vbi_twin.model import kalman
     twin = twin_input(LAB, Crossing(0.0, 0.5, 1.0, 'scenario'), 1 / RATE, (SENSOR_SET,))
     return {label: filter_setup(twin, list(SENSORS), EstimateOptions(overrides=(SENSOR_SET,),

@@ -1,6 +1,6 @@
 """Benchmark: ``bag events`` on a one-hour, four-sensor, 128 Hz record with ten vehicle crossings.
 
-The record (mcap) is made by ``vbi_twin.bags.synth.synth_record`` from ``config/ss25_sprung_mass.yaml`` with
+The record (mcap) is made by ``vbi_twin.analysis.synth.synth_record`` from ``config/ss25_sprung_mass.yaml`` with
 four deck IMUs (1/8, 1/4, 1/2 and 3/4 span): ten crossings of vehicle 0 at seeded entry times, speeds
 (15–35 m/s) and mass scales (0.6–1.8), ambient vibration of 5 mm/s² RMS at midspan, 2 mm/s² sensor noise,
 wall-clock stamps and no vehicle/position. ``events_report`` (what ``vbi-twin bag events`` runs) then
@@ -52,8 +52,8 @@ def _truth(minutes: float, count: int) -> list[dict]:
 
 
 def generate(out: Path, minutes: float, count: int) -> dict:
-    from vbi_twin.bags.synth import SynthOptions, VehicleEvent, synth_record
-    from vbi_twin.bags.twin import load_built
+    from vbi_twin.analysis.synth import SynthOptions, VehicleEvent, synth_record
+    from vbi_twin.analysis.twin import load_built
     built = load_built(SS25, overrides=[SENSORS])
     truth = _truth(minutes, count)
     t0 = time.perf_counter()
@@ -66,9 +66,9 @@ def generate(out: Path, minutes: float, count: int) -> dict:
 
 
 def events(bag: Path, repeats: int) -> dict:
-    from vbi_twin.bags.events import BagStreams, detect_events, events_report
+    from vbi_twin.analysis.events import BagStreams, detect_events, events_report
+    from vbi_twin.analysis.twin import load_built
     from vbi_twin.bags.reader import bag_info
-    from vbi_twin.bags.twin import load_built
     built = load_built(SS25, overrides=[SENSORS])
     t0 = time.perf_counter()
     bag_info(bag, verify=True)                       # every record checked once (then cached), timed apart

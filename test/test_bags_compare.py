@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from vbi_twin import bags
-from vbi_twin.bags.compare import CompareOptions, compare_bag
-from vbi_twin.bags.synth import SynthOptions, stamps_ns, synth_bag
-from vbi_twin.bags.twin import load_built, twin_signals
+from vbi_twin.analysis.compare import CompareOptions, compare_bag
+from vbi_twin.analysis.synth import SynthOptions, stamps_ns, synth_bag
+from vbi_twin.analysis.twin import load_built, twin_signals
 
 ROOT = Path(__file__).resolve().parent.parent
 LAB = ROOT / 'config' / 'lab_beam.yaml'
@@ -104,7 +104,7 @@ def test_sqlite3_and_mcap_give_identical_comparisons(tmp_path, twin):
 
 def _custom_imu_bag(path, twin, z_of, rate=128.0, delay_s=1.0):
     """A bag whose bridge IMUs read z_of(a) (a = twin deck acceleration at the bag rate, up)."""
-    from vbi_twin.bags.dsp import resample_uniform
+    from vbi_twin.signals.dsp import resample_uniform
     with bags.BagRecorder(path, 'mcap') as rec:
         for name, values in twin.sensors.items():
             a = np.concatenate([np.zeros(int(delay_s * rate)), resample_uniform(values, twin.fs, rate)])
@@ -133,7 +133,7 @@ def test_gravity_and_sign_conventions(tmp_path, twin, label, z_of, convention):
 
 def _imu_bag_3axis(path, twin, acc_of, rate=128.0, delay_s=1.0, names=None):
     """A bag whose bridge IMUs read acc_of(a, in_crossing) (n, 3) (a = twin deck acceleration, up)."""
-    from vbi_twin.bags.dsp import resample_uniform
+    from vbi_twin.signals.dsp import resample_uniform
     with bags.BagRecorder(path, 'mcap') as rec:
         for name in names or sorted(twin.sensors):
             values = twin.sensors[name]
@@ -373,7 +373,7 @@ def test_cli_bad_input_exit_codes(tmp_path, capsys):
 def test_header_stamps_on_another_clock_than_log_time(tmp_path, twin):
     """A recorded bag: log times in epoch ns with 5 ms latency, header stamps from the IMU's own clock,
     another topic 3 s before the IMUs start. The comparison uses header stamps throughout."""
-    from vbi_twin.bags.dsp import UniformSignal, antialias
+    from vbi_twin.signals.dsp import UniformSignal, antialias
     rate, delay, epoch = 128.0, 0.75, 1_700_000_000 * 10**9
     n = int((twin.duration + delay) * rate) + 1
     with bags.BagRecorder(tmp_path / 'bag', 'sqlite3') as rec:
@@ -394,8 +394,8 @@ def test_header_stamps_on_another_clock_than_log_time(tmp_path, twin):
 
 def test_shipped_sample_bag_is_reproduced_by_its_documented_command(tmp_path, twin):
     """If this fails after a change to config/lab_beam.yaml or the engine, regenerate the bag with
-    vbi_twin.bags.commands.SAMPLE_BAG_COMMAND (docs/bags.md)."""
-    from vbi_twin.bags.commands import SAMPLE_BAG_COMMAND
+    vbi_twin.cli.bags.SAMPLE_BAG_COMMAND (docs/bags.md)."""
+    from vbi_twin.cli.bags import SAMPLE_BAG_COMMAND
     assert '--rate 128 --noise 0.001 --seed 1 --delay 1 --storage mcap' in SAMPLE_BAG_COMMAND
     synth_bag(twin, tmp_path / 'again', SynthOptions(rate_hz=128.0, noise_std=0.001, seed=1, delay_s=1.0))
     for topic in ('bridge/imu/midspan', 'bridge/imu/quarter_span', 'vehicle/imu'):
@@ -406,7 +406,7 @@ def test_shipped_sample_bag_is_reproduced_by_its_documented_command(tmp_path, tw
 
 
 def test_demo_helper_writes_plot_and_json(tmp_path):
-    from vbi_twin.bags.commands import demo, sample_bag_path
+    from vbi_twin.cli.bags import demo, sample_bag_path
     assert sample_bag_path() == SAMPLE_BAG
     data = demo(tmp_path, LAB)
     files = data.pop('files')

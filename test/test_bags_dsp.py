@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from vbi_twin.bags import dsp
-from vbi_twin.bags.compare import GridResampler
+from vbi_twin.analysis.compare import GridResampler
+from vbi_twin.signals import dsp
 
 
 def test_streaming_welch_equals_scipy_welch():

@@ -12,11 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vbi_twin.bags import bag_info, bridge_imu_sensors, read_imu
-from vbi_twin.bags.dsp import dominant_frequencies, welch_psd
-from vbi_twin.bags.events import BagStreams, EventDetector, detect_events, find_events
-from vbi_twin.bags.identify import CrossingModel
-from vbi_twin.bags.synth import (
+from vbi_twin.analysis.events import BagStreams, EventDetector, detect_events, find_events
+from vbi_twin.analysis.identify import CrossingModel
+from vbi_twin.analysis.synth import (
     SynthOptions,
     VehicleEvent,
     ambient_record,
@@ -25,9 +23,11 @@ from vbi_twin.bags.synth import (
     vehicle_mass_kg,
     vehicle_record,
 )
+from vbi_twin.analysis.twin import load_built
+from vbi_twin.bags import bag_info, bridge_imu_sensors, read_imu
 from vbi_twin.bags.topics import VEHICLE_POSITION_TOPIC
-from vbi_twin.bags.twin import load_built
 from vbi_twin.errors import FieldError
+from vbi_twin.signals.dsp import dominant_frequencies, welch_psd
 
 ROOT = Path(__file__).resolve().parent.parent
 SS25 = ROOT / 'config' / 'ss25_sprung_mass.yaml'
@@ -292,8 +292,8 @@ def field_bags(tmp_path_factory):
     """A 25 m simply supported beam, 128 Hz REP-145 IMUs at midspan and quarter span, 0.5 s of rest, one
     sprung-mass crossing at 25 m/s, 10 s of free vibration, 2 mm/s² noise, no vehicle/position, wall-clock
     stamps; mcap and sqlite3."""
-    from vbi_twin.bags.synth import synth_bag
-    from vbi_twin.bags.twin import twin_signals
+    from vbi_twin.analysis.synth import synth_bag
+    from vbi_twin.analysis.twin import twin_signals
     root = tmp_path_factory.mktemp('field')
     signals = twin_signals(SS25, tail_s=10.0)
     for storage in ('mcap', 'sqlite3'):
@@ -306,7 +306,7 @@ def _filtered_noise_rms(sigma: float, fs: float = 128.0, lowpass: float = 32.0) 
     """RMS of white noise of std ``sigma`` after compare's causal low-pass: σ·sqrt(Σ h²)."""
     from scipy import signal as sps
 
-    from vbi_twin.bags.dsp import design_band
+    from vbi_twin.signals.dsp import design_band
     impulse = np.zeros(int(20 * fs))
     impulse[0] = 1.0
     return sigma * float(np.sqrt(np.sum(sps.sosfilt(design_band(fs, lowpass), impulse) ** 2)))
@@ -346,7 +346,7 @@ def test_compare_speed_auto_identifies_the_speed(field_bags, capsys):
 def test_replay_start_is_the_detected_event(field_bags, built):
     """`twin --replay` of a bag without vehicle/position starts the twin at the event, 0.5 s after the bag's
     first stamp (not at the first message)."""
-    from vbi_twin.bags.events import twin_start_in_bag
+    from vbi_twin.analysis.events import twin_start_in_bag
     start = twin_start_in_bag(field_bags['mcap'], built)
     assert start - EPOCH * 1e-9 == pytest.approx(0.5, abs=1 / 128 / 20)
 
@@ -373,8 +373,8 @@ def test_quality_checks_refuse_or_exclude_and_flag_the_event_they_touch(tmp_path
     exactly as in the clean record."""
     from bagtools import rewrite_bag
 
+    from vbi_twin.analysis.events import events_report
     from vbi_twin.bags import BagQualityError
-    from vbi_twin.bags.events import events_report
     clean = tmp_path / 'clean'
     synth_record(built, [VehicleEvent(3.0, 25.0), VehicleEvent(40.0, 22.0, 1.3)], clean,
                  SynthOptions(noise_std=NOISE, ambient_rms=AMBIENT, seed=2, include_position=False, epoch_ns=EPOCH),
@@ -415,7 +415,7 @@ def test_two_vehicles_on_the_deck_at_once_are_flagged_not_weighed_as_one(tmp_pat
     is flagged ``overlap`` with a warning instead of reported silently as one vehicle's mass."""
     from bagtools import rewrite_bag
 
-    from vbi_twin.bags.events import MAX_MISFIT_RATIO, events_report
+    from vbi_twin.analysis.events import MAX_MISFIT_RATIO, events_report
     first, second = tmp_path / 'first', tmp_path / 'second'
     synth_record(built, [VehicleEvent(3.0, 25.0)], first,
                  SynthOptions(noise_std=NOISE, ambient_rms=AMBIENT, seed=3, include_position=False, epoch_ns=EPOCH),
@@ -462,7 +462,7 @@ def test_uncertainties_are_consistent_with_the_errors_over_seeds(tmp_path, built
 def test_fit_settings_bridge_nuisance_fields_reject_bad_values():
     """The bridge nuisance of the crossing fit: κ over ``frequency_range`` (0.5 ≤ low ≤ 1 ≤ high ≤ 2, or None:
     κ = 1) and δ up to ``max_added_damping`` (in [0, 0.5]); a bad value is a FieldError naming the field."""
-    from vbi_twin.bags.identify import FitSettings
+    from vbi_twin.analysis.identify import FitSettings
     FitSettings(speed_range=(0.25, 1.0)).validate()
     FitSettings(speed_range=(0.25, 1.0), frequency_range=None, max_added_damping=0.0).validate()
     for bad in ((0.4, 1.1), (1.05, 1.1), (0.9, 0.95), (0.9, 2.5), (math.nan, 1.1), (0.9, math.inf)):

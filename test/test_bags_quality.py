@@ -13,10 +13,10 @@ import pytest
 from bagtools import rewrite_bag, storage_file
 
 from vbi_twin import bags
-from vbi_twin.bags.quality import QualityChecker
-from vbi_twin.bags.synth import SynthOptions, synth_bag
-from vbi_twin.bags.twin import twin_signals
+from vbi_twin.analysis.synth import SynthOptions, synth_bag
+from vbi_twin.analysis.twin import twin_signals
 from vbi_twin.cli import main
+from vbi_twin.signals.quality import QualityChecker
 
 ROOT = Path(__file__).resolve().parent.parent
 LAB = ROOT / 'config' / 'lab_beam.yaml'

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vbi_twin.bags.calibrate import (
+from vbi_twin.analysis.calibrate import (
     CalibrationError,
     apply_params,
     bag_frequencies,

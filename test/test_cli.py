@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vbi_twin import cli
+from vbi_twin.cli import app as cli
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIG = ROOT / 'config'

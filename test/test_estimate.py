@@ -15,12 +15,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from vbi_twin.analysis.estimate import EstimateOptions, csv_text, estimate_bag
+from vbi_twin.analysis.synth import SynthOptions, ambient_record, synth_bag
+from vbi_twin.analysis.twin import load_built, signals_from_result
 from vbi_twin.bags import BagRecorder, encode_imu_batch, imu_topic, read_imu
-from vbi_twin.bags.dsp import UniformSignal
-from vbi_twin.bags.estimate import EstimateOptions, csv_text, estimate_bag
-from vbi_twin.bags.synth import SynthOptions, ambient_record, synth_bag
-from vbi_twin.bags.twin import load_built, signals_from_result
 from vbi_twin.scenario import run
+from vbi_twin.signals.dsp import UniformSignal
 
 SCENARIO = 'config/lab_beam.yaml'
 SENSORS = ('sensors=[{name: quarter_span, x: 0.54}, {name: midspan, x: 1.08}, {name: three_quarter, x: 1.62}, '

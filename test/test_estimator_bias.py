@@ -15,10 +15,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from vbi_twin.analysis.estimate import EstimateOptions, estimate_bag
+from vbi_twin.analysis.synth import SynthOptions, VehicleEvent, synth_record
+from vbi_twin.analysis.twin import load_built
 from vbi_twin.bags import read_imu
-from vbi_twin.bags.estimate import EstimateOptions, estimate_bag
-from vbi_twin.bags.synth import SynthOptions, VehicleEvent, synth_record
-from vbi_twin.bags.twin import load_built
 from vbi_twin.model import kalman
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -97,7 +97,7 @@ def test_sensor_bias_does_not_bias_the_deflection(bags):
 
 
 def test_bad_bias_names_the_field():
-    from vbi_twin.bags.synth import SensorBias
+    from vbi_twin.analysis.synth import SensorBias
     from vbi_twin.errors import FieldError
     assert SensorBias.parse('midspan=0.03,1e-4') == SensorBias('midspan', 0.03, 1e-4)
     for text, field in (('midspan', 'bias[0]'), ('midspan=x', 'bias[0]'), ('=0.1', 'bias[0]'),

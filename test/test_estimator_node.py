@@ -26,7 +26,7 @@ from rclpy.node import Node  # noqa: E402
 from rclpy.serialization import serialize_message  # noqa: E402
 from sensor_msgs.msg import Imu  # noqa: E402
 
-from vbi_twin.bags.estimate import Crossing, EstimateOptions, filter_setup, twin_input  # noqa: E402
+from vbi_twin.analysis.estimate import Crossing, EstimateOptions, filter_setup, twin_input  # noqa: E402
 from vbi_twin.model import kalman  # noqa: E402
 from vbi_twin.ros import topics  # noqa: E402
 from vbi_twin.ros.conversions import ns_from_time, time_from_ns  # noqa: E402
@@ -45,7 +45,7 @@ pytestmark = [pytest.mark.ros]
 def _samples(n: int, lead: int, dead_from: int, seed: int = 3) -> np.ndarray:
     """(n, 2) deck accelerations of the lab crossing at 128 Hz, ``lead`` samples of rest first, 2 mm/s² noise;
     the midspan IMU silent (NaN) from sample ``dead_from``."""
-    from vbi_twin.bags.twin import load_built, signals_from_result
+    from vbi_twin.analysis.twin import load_built, signals_from_result
     from vbi_twin.scenario import run
     built = load_built(LAB)
     sig = signals_from_result(built, run(built).result)
@@ -250,9 +250,9 @@ def test_live_estimator_is_not_biased_by_a_constant_imu_bias(tmp_path):
     matched twin's crossing) of ``bias`` is that of ``clean`` and ten times smaller than ``plain``'s; it
     equals the offline filter on the same samples; the bias estimate is published (frame of the IMU) and
     on /diagnostics."""
-    from vbi_twin.bags.estimate import read_measurements
-    from vbi_twin.bags.synth import SensorBias, SynthOptions, VehicleEvent, synth_record
-    from vbi_twin.bags.twin import load_built
+    from vbi_twin.analysis.estimate import read_measurements
+    from vbi_twin.analysis.synth import SensorBias, SynthOptions, VehicleEvent, synth_record
+    from vbi_twin.analysis.twin import load_built
     built = load_built(LAB, overrides=[DAMPED])
     entry_twin = built.traffic.paths[0].time_at(-float(np.max(built.traffic.vehicles[0].contact_x)))
     lead, duration = 128, 7.0                                # 1 s of ambient vibration before the twin starts

@@ -163,7 +163,7 @@ def test_without_measurements_the_filter_is_the_open_loop_twin():
     """No sample fused: the filter mean with θ = 1 reproduces a simulated crossing's modal state at the
     filter steps to round-off (the PIM transition with the twin's exact forced increment), and the load
     scale's variance only grows."""
-    from vbi_twin.bags.twin import load_built
+    from vbi_twin.analysis.twin import load_built
     from vbi_twin.scenario import run
 
     substeps = 13

@@ -141,8 +141,8 @@ def test_iterated_exchange_over_dds_converges_to_the_same_crossing(reference, tm
 
 @pytest.mark.timeout(120)
 def test_demo_hook_runs_the_twin_on_the_lab_beam(tmp_path):
-    """What `make demo` calls (vbi_twin.ros.commands.demo): summary JSON and plot of the lab-beam twin."""
-    from vbi_twin.ros.commands import demo
+    """What `make demo` calls (vbi_twin.cli.twin.demo): summary JSON and plot of the lab-beam twin."""
+    from vbi_twin.cli.twin import demo
 
     part = demo(tmp_path)
     assert part['daf'] == pytest.approx(run(build(load_scenario(LAB))).daf, rel=1e-12)

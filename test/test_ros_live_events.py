@@ -2,7 +2,7 @@
 
 A test node plays two IMU drivers at 128 Hz: each message is stamped with the wall clock when it is sent
 and carries the deck acceleration of a 25 m beam crossed by a sprung mass at chosen wall-clock instants
-(``vbi_twin.bags.synth.vehicle_record``: the deck in free vibration between vehicles, no position topic),
+(``vbi_twin.analysis.synth.vehicle_record``: the deck in free vibration between vehicles, no position topic),
 plus 3 mm/s² of sensor noise and g (REP 145). The twin (``vbi-twin twin --trigger ...``, its own process
 tree) must find each vehicle, run its crossing from the entry instant, and compare:
 
@@ -40,7 +40,7 @@ from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from sensor_msgs.msg import Imu  # noqa: E402
 
-from vbi_twin.bags.synth import VehicleEvent, vehicle_record  # noqa: E402
+from vbi_twin.analysis.synth import VehicleEvent, vehicle_record  # noqa: E402
 from vbi_twin.ros import topics  # noqa: E402
 from vbi_twin.ros.conversions import time_from_ns  # noqa: E402
 from vbi_twin.ros.launcher import stop_processes  # noqa: E402

@@ -41,7 +41,7 @@ def test_cli_on_a_running_dask_scheduler(capsys):
 
     from distributed import LocalCluster
 
-    from vbi_twin.sweep.commands import main as sweep_main
+    from vbi_twin.cli.sweep import main as sweep_main
 
     args = ['sweep', str(SCENARIO), '--speeds', '150,400', '--json', '--no-progress', '--set', OVERRIDES[0]]
     cluster = LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None,

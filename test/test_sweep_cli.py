@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from vbi_twin.sweep.commands import main as sweep_main
+from vbi_twin.cli.sweep import main as sweep_main
 from vbi_twin.sweep.store import COLUMNS, read_table
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -28,7 +28,7 @@ def cli(*args: str) -> subprocess.CompletedProcess:
         import vbi_twin.cli  # noqa: F401
         module = 'vbi_twin.cli'
     except ImportError:  # until the product shell's cli.py lands
-        module = 'vbi_twin.sweep.commands'
+        module = 'vbi_twin.cli.sweep'
     return subprocess.run([sys.executable, '-m', module, 'sweep', *args], capture_output=True, text=True,
                           cwd=ROOT, timeout=120, env=_child_env())
 

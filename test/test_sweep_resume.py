@@ -25,7 +25,7 @@ OVERRIDES = ['simulation.dt=2e-6']   # ~10^4 steps per crossing: slow enough to 
 
 
 def _command(out: Path) -> list[str]:
-    return [sys.executable, '-m', 'vbi_twin.sweep.commands', 'sweep', str(SCENARIO), '--speeds', SPEEDS,
+    return [sys.executable, '-m', 'vbi_twin.cli.sweep', 'sweep', str(SCENARIO), '--speeds', SPEEDS,
             '--workers', '1', '--chunk-size', '1', '--out', str(out), '--json', '--no-progress',
             *[a for o in OVERRIDES for a in ('--set', o)]]
 

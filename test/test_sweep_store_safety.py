@@ -20,8 +20,8 @@ from pathlib import Path
 
 import pytest
 
+from vbi_twin.cli.sweep import main as sweep_main
 from vbi_twin.sweep.backends import Backend
-from vbi_twin.sweep.commands import main as sweep_main
 from vbi_twin.sweep.crossing import evaluate_chunk
 from vbi_twin.sweep.grid import SweepGrid, parse_speeds
 from vbi_twin.sweep.runner import run_sweep, sweep_fingerprint
@@ -248,7 +248,7 @@ def test_resume_after_a_crash_between_table_and_metadata(tmp_path, capsys, refer
 
 # -- 5. two sweeps on one table ---------------------------------------------------------------------
 def slow_sweep_command(out: Path, workers: int) -> list[str]:
-    return [sys.executable, '-m', 'vbi_twin.sweep.commands', 'sweep', str(SCENARIO), '--speeds', '100:200:48',
+    return [sys.executable, '-m', 'vbi_twin.cli.sweep', 'sweep', str(SCENARIO), '--speeds', '100:200:48',
             '--workers', str(workers), '--chunk-size', '1', '--out', str(out), '--json', '--no-progress', *SLOW]
 
 
@@ -351,7 +351,7 @@ def _limited_memory() -> None:
     (['--speeds', '0.5', '--chunk-size', '100000000'], '--chunk-size: must be in 1..10000'),
 ])
 def test_unbounded_grids_are_refused_at_once(tmp_path, args, fragment):
-    command = [sys.executable, '-m', 'vbi_twin.sweep.commands', 'sweep', str(ROOT / 'config' / 'lab_beam.yaml'),
+    command = [sys.executable, '-m', 'vbi_twin.cli.sweep', 'sweep', str(ROOT / 'config' / 'lab_beam.yaml'),
                *args, '--out', str(tmp_path / 'T.csv'), '--no-progress']
     t0 = time.monotonic()
     proc = subprocess.run(command, cwd=ROOT, env=_child_env(), capture_output=True, text=True, timeout=60,

@@ -164,7 +164,7 @@ class EstimatorNode(TwinNodeMixin, Node):
 
     def _configure(self, dt: float) -> None:
         """Build the filter for IMU period ``dt`` (s): the twin's crossing on a step dividing it."""
-        from vbi_twin.bags.estimate import Crossing, EstimateOptions, filter_setup, twin_input
+        from vbi_twin.analysis.estimate import Crossing, EstimateOptions, filter_setup, twin_input
         v, base = self.values, self.base
         path = base.traffic.paths[0]
         entry = path.time_at(-float(np.max(base.traffic.vehicles[0].contact_x)))

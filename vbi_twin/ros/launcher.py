@@ -162,7 +162,7 @@ def replay_setup(options: TwinOptions, built) -> tuple[dict[str, ParamValue], di
     The monitor compares ``replay/bridge/imu/<sensor>`` for every bag IMU of a scenario sensor; the
     external time offset aligns the bag with the twin from the vehicle-position topic when the bag has
     one (median of stamp − twin time at the recorded position), else from the bag's first vehicle event
-    (``vbi_twin.bags.events.twin_start_in_bag``), else the bag start.
+    (``vbi_twin.analysis.events.twin_start_in_bag``), else the bag start.
     """
     import numpy as np
 
@@ -187,7 +187,7 @@ def replay_setup(options: TwinOptions, built) -> tuple[dict[str, ParamValue], di
         if ok.sum() >= 2:
             offset = float(np.median(stamps[moving][ok] * 1e-9 - t_twin[ok]))
     else:                       # no vehicle/position: the twin's start from the first vehicle event
-        from vbi_twin.bags.events import twin_start_in_bag
+        from vbi_twin.analysis.events import twin_start_in_bag
         found = twin_start_in_bag(options.replay, built, list(sensors))
         if found is not None:
             offset = found

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from vbi_twin.bags.dsp import PairStatistics
+from vbi_twin.signals.dsp import PairStatistics
 
 
 class SampleBuffer:
@@ -93,8 +93,8 @@ def refine_entry(buffers: list[SampleBuffer], template: np.ndarray, template_dt:
     """Entry instant (s) of a detected vehicle, refined from the detector's ``guess``: the twin's crossing
     response from rest (``template`` (n_sensors, nt) at ``template_dt``, entry at its t = 0) placed at each
     whole-sample lag within ``guess + search`` that minimises the misfit to the measured samples (rest
-    level removed), as the offline alignment does (``vbi_twin.bags.identify.lag_misfits``)."""
-    from vbi_twin.bags.identify import lag_misfits
+    level removed), as the offline alignment does (``vbi_twin.analysis.identify.lag_misfits``)."""
+    from vbi_twin.analysis.identify import lag_misfits
 
     fs = float(rate_hz)
     t_lo = guess + search[0]

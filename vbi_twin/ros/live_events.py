@@ -4,7 +4,7 @@ It stands in the monitor's role (node name ``monitor_node``, the monitor's param
 runs live on ROS time with a trigger:
 
 - **trigger** — ``auto``: the external IMUs (stamped by their drivers, ROS time) stream through the
-  streaming :class:`vbi_twin.bags.detect.EventDetector`; each detected event's entry guess becomes the
+  streaming :class:`vbi_twin.analysis.detect.EventDetector`; each detected event's entry guess becomes the
   entry instant. ``TOPIC``: every message on TOPIC whose type starts with a ``std_msgs/Header`` (any
   such type; the type is looked up on the graph, the message is received raw and only its stamp is
   read) is one vehicle entering the deck at its stamp. Either way the entry instant goes to the bridge
@@ -196,7 +196,7 @@ class LiveEventsNode(TwinNodeMixin, Node):
             if len(self.rate_stamps) < RATE_SAMPLES:
                 return
             rate = 1.0 / float(np.median(np.diff(self.rate_stamps)))
-            from vbi_twin.bags.detect import EventDetector
+            from vbi_twin.analysis.detect import EventDetector
 
             self.detector = EventDetector(rate, [self.external[self.detector_topic]['sensor']])
             self.detector_t0 = self.rate_stamps[0]

@@ -31,11 +31,11 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import Imu, JointState, PointCloud2
 
 from vbi_twin.atomic import atomic_write, atomic_write_text
-from vbi_twin.bags.dsp import PairStatistics
 from vbi_twin.errors import FieldError
 from vbi_twin.model import response
 from vbi_twin.model.coupling import SimulationResult
 from vbi_twin.scenario import BuiltScenario
+from vbi_twin.signals.dsp import PairStatistics
 
 from . import topics
 from .conversions import (
@@ -643,7 +643,7 @@ def _pair_summary(topic: str, stats: PairStatistics) -> dict[str, Any]:
 
 
 def _metric(stats: PairStatistics, name: str) -> float:
-    """A PairStatistics metric with the mean offset (``bias``) removed (``<name>_at(offset)`` in bags.dsp)."""
+    """A PairStatistics metric with the mean offset (``bias``) removed (``<name>_at(offset)`` in signals.dsp)."""
     at = getattr(stats, f'{name}_at', None)
     if callable(at):
         return float(at(stats.bias))

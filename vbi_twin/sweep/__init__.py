@@ -1,9 +1,9 @@
 """Sweeps of many crossings: grids (speed × road class × seed × vehicle), backends (local processes,
 Dask), a resumable table store, DAF statistics and plots. The ``vbi-twin sweep`` command is in
-:mod:`vbi_twin.sweep.commands`.
+:mod:`vbi_twin.cli.sweep`.
 
 The package-level names are imported from their submodule on first use, so that registering the
-command (``vbi_twin.sweep.commands``) does not load multiprocessing, the store or numpy's statistics.
+command (``vbi_twin.cli.sweep``) does not load multiprocessing, the store or numpy's statistics.
 """
 
 from vbi_twin.lazy_names import lazy_package

@@ -36,8 +36,21 @@ from typing import Any
 
 import numpy as np
 
-from .cdr import ImuBlock, decode_imu_batch, decode_point_stamped
-from .dsp import (
+from vbi_twin.analysis.twin import TwinSignals
+from vbi_twin.bags.cdr import ImuBlock, decode_imu_batch, decode_point_stamped
+from vbi_twin.bags.errors import BagCorruptError, BagError, BagQualityError
+from vbi_twin.bags.reader import BagInfo, bag_info, iter_imu_blocks, iter_raw
+from vbi_twin.bags.topics import (
+    IMU_TYPE,
+    VEHICLE_IMU_TOPIC,
+    VEHICLE_POSITION_TOPIC,
+    bridge_imu_sensors,
+    find_topic,
+    imu_topic,
+    normalise_msgtype,
+    resolve_topic,
+)
+from vbi_twin.signals.dsp import (
     PAPER_LOWPASS_HZ,
     PairStatistics,
     StreamFilter,
@@ -49,8 +62,7 @@ from .dsp import (
     dominant_frequencies,
     side_lobe_separation_hz,
 )
-from .errors import BagCorruptError, BagError, BagQualityError
-from .quality import (
+from vbi_twin.signals.quality import (
     MAX_ABS_ACCELERATION_M_S2,
     MAX_BACKWARD_FRACTION,
     Exclusions,
@@ -58,18 +70,6 @@ from .quality import (
     TopicQuality,
     settling_time_s,
 )
-from .reader import BagInfo, bag_info, iter_imu_blocks, iter_raw
-from .topics import (
-    IMU_TYPE,
-    VEHICLE_IMU_TOPIC,
-    VEHICLE_POSITION_TOPIC,
-    bridge_imu_sensors,
-    find_topic,
-    imu_topic,
-    normalise_msgtype,
-    resolve_topic,
-)
-from .twin import TwinSignals
 
 LOG = logging.getLogger(__name__)
 
@@ -607,7 +607,7 @@ def _align(source: _Source, channels: list[_Channel], twin: TwinSignals, opts: C
                                f'{", ".join(partial)} {"has" if len(partial) == 1 else "have"} excluded stretches')
         method = 'xcorr'
     if method == 'event':
-        from .events import align_to_event
+        from vbi_twin.analysis.events import align_to_event
         found = align_to_event(source.path, twin, [ch.name for ch in channels if ch.name != _VEHICLE],
                                opts.lowpass_hz, opts.highpass_hz, opts.gravity, source.salvage)
         if found is not None:

@@ -15,11 +15,11 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .errors import BagCorruptError, BagError
-from .topics import STORAGES, VEHICLE_POSITION_TOPIC, resolve_topic
+from vbi_twin.bags.errors import BagCorruptError, BagError
+from vbi_twin.bags.topics import STORAGES, VEHICLE_POSITION_TOPIC, resolve_topic
 
 if TYPE_CHECKING:
-    from .reader import BagInfo
+    from vbi_twin.bags.reader import BagInfo
 
 MIN_FREE_VIBRATION_S = 4.0    # shortest free-vibration record calibrate --bag uses on its own, s
 EVENT_FREE_S = 120.0          # bag compare --window twin: free vibration of the twin after its crossing, s
@@ -42,13 +42,12 @@ def demo(out_dir: str | Path, scenario: str | Path | None = None) -> dict[str, A
     writes ``bag_compare.png`` and ``bag_compare.json`` in ``out_dir``; returns the comparison JSON."""
     import json
 
+    from vbi_twin.analysis.compare import compare_bag
+    from vbi_twin.analysis.compare_plot import plot_comparison
+    from vbi_twin.analysis.twin import twin_signals
     from vbi_twin.atomic import atomic_write_text
-
-    from .compare import compare_bag
-    from .plot import plot_comparison
-    from .twin import twin_signals
     if scenario is None:
-        from ..cli import CONFIG_DIR
+        from vbi_twin.cli import CONFIG_DIR
         scenario = CONFIG_DIR / 'lab_beam.yaml'
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -233,7 +232,7 @@ def register(subparsers: Any) -> None:
     p.add_argument('--json', action='store_true', help='print one JSON object on stdout')
     p.set_defaults(func=_info)
 
-    from .estimate_cli import add_estimate_parser
+    from vbi_twin.cli.bag_estimate import add_estimate_parser
     add_estimate_parser(bag_sub)
 
     p = subparsers.add_parser('calibrate', help='fit beam parameters to measured natural frequencies',
@@ -270,10 +269,9 @@ def register(subparsers: Any) -> None:
 # ------------------------------------------------------------------------------------------------
 
 def _synth(args: argparse.Namespace) -> int:
+    from vbi_twin.analysis.synth import SensorBias, SynthOptions, VehicleEvent, epoch_from_text, synth_bag, synth_record
+    from vbi_twin.analysis.twin import load_built, twin_signals
     from vbi_twin.errors import FieldError
-
-    from .synth import SensorBias, SynthOptions, VehicleEvent, epoch_from_text, synth_bag, synth_record
-    from .twin import load_built, twin_signals
     record = args.events is not None or args.ambient_rms is not None or args.duration is not None
     try:
         opts = SynthOptions(rate_hz=args.rate, noise_std=args.noise, seed=args.seed, band_hz=args.band,
@@ -320,11 +318,10 @@ def _synth(args: argparse.Namespace) -> int:
 
 
 def _compare(args: argparse.Namespace) -> int:
+    from vbi_twin.analysis.compare import CompareOptions, compare_bag
+    from vbi_twin.analysis.twin import twin_signals
+    from vbi_twin.bags.reader import bag_info  # rosbags only when a bag is read (start-up of the other commands)
     from vbi_twin.errors import FieldError
-
-    from .compare import CompareOptions, compare_bag
-    from .reader import bag_info  # rosbags only when a bag is read (start-up of the other commands)
-    from .twin import twin_signals
     opts = CompareOptions(lowpass_hz=args.lowpass, highpass_hz=args.highpass, gravity=args.gravity,
                           window=args.window, align=args.align, psd_segment_s=args.psd_segment,
                           sensors=tuple(args.sensors) if args.sensors else None, allow_partial=args.allow_partial)
@@ -358,7 +355,7 @@ def _compare(args: argparse.Namespace) -> int:
              f'peak ratio = {s.peak_ratio:.3f}  lag = {s.lag_s:.4f} s ({s.lag_method})  '
              f'peaks bag [{peaks}] twin [{twin_peaks}] Hz')
     if args.plot:
-        from .plot import plot_comparison
+        from vbi_twin.analysis.compare_plot import plot_comparison
         _log(f'plot: {plot_comparison(result, args.plot)}')
     if args.json:
         _print_json({'speed_m_s': signals.speed_m_s, 'speed_source': speed_source, **result.to_json()})
@@ -367,8 +364,8 @@ def _compare(args: argparse.Namespace) -> int:
 
 def _identified_speed(args: argparse.Namespace) -> float:
     """``--speed auto``: vehicle 0's speed identified from the bag's first vehicle event (bag events' fit)."""
-    from .events import events_report
-    from .twin import load_built
+    from vbi_twin.analysis.events import events_report
+    from vbi_twin.analysis.twin import load_built
     _log(f'identifying the speed from the first vehicle event of {args.bag} ...')
     built = load_built(args.scenario, None, args.overrides)
     report = events_report(args.bag, built, progress=_Progress(),
@@ -401,11 +398,10 @@ class _Progress:
 
 
 def _events(args: argparse.Namespace) -> int:
+    from vbi_twin.analysis.events import events_csv, events_report
+    from vbi_twin.analysis.twin import load_built
+    from vbi_twin.bags.reader import bag_info
     from vbi_twin.errors import FieldError
-
-    from .events import events_csv, events_report
-    from .reader import bag_info
-    from .twin import load_built
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format='warning: %(message)s')
     try:
         info = bag_info(args.bag, verify=True)   # a missing / damaged bag fails before building
@@ -441,7 +437,7 @@ def _events(args: argparse.Namespace) -> int:
             from vbi_twin.atomic import atomic_write_text
             _log(f'csv: {atomic_write_text(args.csv, events_csv(report))}')
         if args.plot:
-            from .events_plot import plot_events
+            from vbi_twin.analysis.events_plot import plot_events
             _log(f'plot: {plot_events(report, args.plot)}')
     except OSError as exc:
         _log(f'error: {exc}')
@@ -452,7 +448,7 @@ def _events(args: argparse.Namespace) -> int:
 
 
 def _info(args: argparse.Namespace) -> int:
-    from .reader import bag_info
+    from vbi_twin.bags.reader import bag_info
     try:
         info = bag_info(args.bag, verify=args.verify)
     except BagError as exc:
@@ -504,7 +500,7 @@ def _off_deck_position(mapping: dict[str, Any], base_dir: Path) -> float:
 
 def _free_vibration_s(bag: str, info: BagInfo, x_off: float, salvage: bool) -> tuple[float | None, str]:
     """(seconds of record after vehicle/position first reaches x_off, or None; the position topic)."""
-    from .reader import read_positions
+    from vbi_twin.bags.reader import read_positions
     topic = resolve_topic(VEHICLE_POSITION_TOPIC, info.topics)
     stamps, xs = read_positions(bag, topic, salvage=salvage, damage=[])
     beyond = np.flatnonzero(np.isfinite(xs) & (xs >= x_off))
@@ -572,11 +568,10 @@ def _calibrated_yaml(mapping: dict[str, Any], source: Path, result: Any, origin:
 
 
 def _calibrate(args: argparse.Namespace) -> int:
+    from vbi_twin.analysis.calibrate import CalibrationError, apply_params, bag_frequencies, calibrate, model_modes
+    from vbi_twin.bags.reader import bag_info
     from vbi_twin.errors import FieldError
     from vbi_twin.scenario import apply_overrides, read_mapping
-
-    from .calibrate import CalibrationError, apply_params, bag_frequencies, calibrate, model_modes
-    from .reader import bag_info
     try:
         path = Path(args.scenario)
         original = read_mapping(path)

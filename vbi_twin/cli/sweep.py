@@ -17,8 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from vbi_twin.errors import FieldError
-
-from .grid import (
+from vbi_twin.sweep.grid import (
     DEFAULT_CHUNK_SIZE,
     MAX_CHUNK_SIZE,
     SweepGrid,
@@ -27,7 +26,7 @@ from .grid import (
     parse_speeds,
     parse_vehicles,
 )
-from .stats import DEFAULT_CODE_DAF, daf_statistics, grouped_statistics
+from vbi_twin.sweep.stats import DEFAULT_CODE_DAF, daf_statistics, grouped_statistics
 
 log = logging.getLogger('vbi_twin.sweep')
 
@@ -113,9 +112,8 @@ def build_grid(args: argparse.Namespace) -> tuple[SweepGrid, dict[str, str]]:
 def check_against_scenario(args: argparse.Namespace, grid: SweepGrid, files: dict[str, str]) -> str:
     """Validate the scenario and every vehicle variant before any work; returns the scenario name."""
     from vbi_twin.scenario import load_scenario, scenario_from_mapping
-
-    from .crossing import _base_mapping, resolve_vehicle, road_is_random
-    from .runner import sweep_fingerprint
+    from vbi_twin.sweep.crossing import _base_mapping, resolve_vehicle, road_is_random
+    from vbi_twin.sweep.runner import sweep_fingerprint
 
     scenario = load_scenario(args.scenario, args.overrides)
     path = str(Path(args.scenario).resolve())
@@ -197,8 +195,8 @@ def _traceback_wanted() -> bool:
 def handle_sweep(args: argparse.Namespace) -> int:
     """Run ``vbi-twin sweep``; returns the exit code."""
 
-    from .backends import backend_from_options
-    from .runner import run_sweep
+    from vbi_twin.sweep.backends import backend_from_options
+    from vbi_twin.sweep.runner import run_sweep
 
     try:
         grid, files = build_grid(args)
@@ -214,7 +212,7 @@ def handle_sweep(args: argparse.Namespace) -> int:
                   file=sys.stderr)
         report = sweep_report(outcome, grid, args, name)
         if args.plot is not None:
-            from .plot import plot_daf_vs_speed
+            from vbi_twin.sweep.plot import plot_daf_vs_speed
             plot_daf_vs_speed(outcome.rows, args.plot, code_daf=args.code_daf, title=name)
     except FieldError as exc:   # bad input, or an --out that cannot be used (StoreError)
         if _traceback_wanted():
@@ -240,7 +238,7 @@ def handle_sweep(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Standalone entry: ``python -m vbi_twin.sweep.commands sweep ...`` (same as ``vbi-twin sweep``)."""
+    """Standalone entry: ``python -m vbi_twin.cli.sweep sweep ...`` (same as ``vbi-twin sweep``)."""
     parser = argparse.ArgumentParser(prog='vbi-twin')
     sub = parser.add_subparsers(dest='command', required=True)
     register(sub)

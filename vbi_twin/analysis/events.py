@@ -2,8 +2,8 @@
 
 Public API (``vbi-twin bag events`` calls it; the live twin uses the detector)::
 
-    from vbi_twin.bags.events import EventDetector, DetectedEvent, IdentifiedEvent, find_events, detect_events
-    from vbi_twin.bags.twin import load_built
+    from vbi_twin.analysis.events import EventDetector, DetectedEvent, IdentifiedEvent, find_events, detect_events
+    from vbi_twin.analysis.twin import load_built
 
     built = load_built('config/ss25_sprung_mass.yaml')
     for event in find_events('field_record', built):        # no vehicle/position needed
@@ -32,15 +32,14 @@ from typing import Any
 
 import numpy as np
 
+from vbi_twin.analysis.detect import DetectedEvent, DetectorTuning, EventDetector
+from vbi_twin.analysis.identify import CrossingFit, CrossingModel, FitSettings, fit_crossing
+from vbi_twin.bags.errors import BagCorruptError
+from vbi_twin.bags.reader import bag_info, iter_imu_blocks
+from vbi_twin.bags.topics import bridge_imu_sensors, imu_topic
 from vbi_twin.errors import FieldError
-
-from .detect import DetectedEvent, DetectorTuning, EventDetector
-from .dsp import PAPER_LOWPASS_HZ, StreamFilter, design_band
-from .errors import BagCorruptError
-from .identify import CrossingFit, CrossingModel, FitSettings, fit_crossing
-from .quality import Exclusions, QualityChecker, TopicQuality, settling_time_s
-from .reader import bag_info, iter_imu_blocks
-from .topics import bridge_imu_sensors, imu_topic
+from vbi_twin.signals.dsp import PAPER_LOWPASS_HZ, StreamFilter, design_band
+from vbi_twin.signals.quality import Exclusions, QualityChecker, TopicQuality, settling_time_s
 
 __all__ = ['BagStreams', 'DetectedEvent', 'DetectorTuning', 'EventAlignment', 'EventDetector', 'EventOptions',
            'EventsReport', 'IdentifiedEvent', 'align_to_event', 'detect_events', 'events_csv', 'events_report',
@@ -134,7 +133,7 @@ class BagStreams:
 
     def __init__(self, bag: str | os.PathLike[str], sensors: Sequence[str], gravity_m_s2: float,
                  gravity: str = 'auto', allow_partial: bool = False, block_size: int = 16384) -> None:
-        from .compare import _gravity, _probe
+        from vbi_twin.analysis.compare import _gravity, _probe
         self.path = Path(bag)
         self.info = bag_info(self.path, verify=True)
         if self.info.warnings and not allow_partial:
@@ -173,7 +172,7 @@ class BagStreams:
         samples k/rate (resampled linearly from the stamps; log time where a stamp is 0). Samples the quality
         checks refuse (:class:`QualityChecker`: NaN/inf, implausible values, duplicate or backward stamps) are
         left out; a full pass (no bounds) keeps the checks' reports in ``quality``."""
-        from .compare import GridResampler, _stamps
+        from vbi_twin.analysis.compare import GridResampler, _stamps
         grids = {name: GridResampler(self.rate_hz) for name in self.sensors}
         queues: dict[str, tuple[int, np.ndarray]] = {}
         by_topic = {topic: name for name, topic in self.topics.items()}
@@ -360,8 +359,8 @@ def align_to_event(bag: str | os.PathLike[str], twin: Any, sensors: Sequence[str
     ringing record, this cannot slip by whole cycles. None when no event is detected."""
     from scipy import optimize
 
-    from .dsp import UniformSignal, antialias
-    from .identify import lag_misfits
+    from vbi_twin.analysis.identify import lag_misfits
+    from vbi_twin.signals.dsp import UniformSignal, antialias
     names = list(sensors) if sensors else sorted(twin.sensors)
     streams = BagStreams(bag, names, float(twin.gravity), gravity, allow_partial)
     detected = detect_events(streams, detector)
@@ -407,9 +406,8 @@ def twin_start_in_bag(bag: str | os.PathLike[str], built: Any, sensors: Sequence
     """Bag stamp (s since the stamps' epoch) of the twin's t = 0 for a bag without vehicle/position: the
     scenario's crossing (continued in free vibration) aligned with the first vehicle event
     (:func:`align_to_event`); None when the bag has no event. For ``twin --replay``."""
+    from vbi_twin.analysis.twin import continue_free, signals_from_result
     from vbi_twin.scenario import run
-
-    from .twin import continue_free, signals_from_result
     longer = dataclasses.replace(built, duration=float(built.duration) + 2 * float(built.dt))
     result = run(longer).result
     twin = continue_free(signals_from_result(longer, result), longer, result, longer.duration + 30.0)
@@ -502,7 +500,7 @@ def events_report(bag: str | os.PathLike[str], built: Any, progress: Progress | 
     warnings.extend(dict.fromkeys(str(err) for err in streams.damage))
     warnings.extend(f'{q.topic}: {q.summary()}: these samples are left out, and the stretches (plus {settle:.3g} s '
                     'of filter settling after each gap) excluded' for q in streams.quality.values() if not q.intact)
-    from .synth import vehicle_mass_kg
+    from vbi_twin.analysis.synth import vehicle_mass_kg
     return EventsReport(bag=str(bag), scenario=str(built.scenario.name), synthetic=streams.info.synthetic,
                         storage=streams.info.storage, rate_hz=streams.rate_hz, duration_s=streams.duration_s,
                         sensors=streams.sensors, events=out,

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import BagQualityError
+from vbi_twin.bags.errors import BagQualityError
 
 __all__ = [
     'GAP_FACTOR', 'MAX_ABS_ACCELERATION_M_S2', 'MAX_BACKWARD_FRACTION', 'Exclusions', 'Gap', 'QualityChecker',

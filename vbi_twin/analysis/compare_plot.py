@@ -5,9 +5,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from vbi_twin.analysis.compare import ComparisonResult, SensorComparison
 from vbi_twin.atomic import atomic_write
-
-from .compare import ComparisonResult, SensorComparison
 
 
 def plot_comparison(result: ComparisonResult, out: str | os.PathLike[str]) -> Path:

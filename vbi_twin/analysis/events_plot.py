@@ -8,9 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
+from vbi_twin.analysis.events import EventsReport
 from vbi_twin.atomic import atomic_write_bytes
-
-from .events import EventsReport
 
 MAX_EVENT_ROWS = 8
 

@@ -7,8 +7,8 @@ which for a record hold the true events) and frame ids ending in ``_synthetic``.
 
 Python API (what the ``bag synth`` command calls; tests of other modules can call it too)::
 
-    from vbi_twin.bags.synth import SynthOptions, VehicleEvent, synth_bag, synth_record
-    from vbi_twin.bags.twin import load_built, twin_signals
+    from vbi_twin.analysis.synth import SynthOptions, VehicleEvent, synth_bag, synth_record
+    from vbi_twin.analysis.twin import load_built, twin_signals
 
     # one crossing (the scenario's), 1 s of rest before it, stamps from a wall-clock epoch
     synth_bag(twin_signals('config/ss25_sprung_mass.yaml', tail_s=10), 'out/one',
@@ -55,17 +55,15 @@ from typing import Any
 import numpy as np
 from numba import njit
 
-from vbi_twin.errors import FieldError
-
-from .cdr import (
+from vbi_twin.analysis.twin import TwinSignals
+from vbi_twin.bags.cdr import (
     encode_imu_batch,
     encode_point_stamped,
     encode_string,
 )
-from .dsp import UniformSignal, antialias
-from .reader import bag_info
-from .recorder import BagRecorder
-from .topics import (
+from vbi_twin.bags.reader import bag_info
+from vbi_twin.bags.recorder import BagRecorder
+from vbi_twin.bags.topics import (
     IMU_TYPE,
     POINT_STAMPED_TYPE,
     STORAGES,
@@ -77,7 +75,8 @@ from .topics import (
     absolute_topic,
     imu_topic,
 )
-from .twin import TwinSignals
+from vbi_twin.errors import FieldError
+from vbi_twin.signals.dsp import UniformSignal, antialias
 
 AMBIENT_BAND = 0.4        # ambient vibration: modes below this fraction of the bag rate
 AMBIENT_WARMUP_TAU = 5.0  # ambient starts stationary: simulated this many decay times 1/(ζω) before the record

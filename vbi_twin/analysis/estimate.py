@@ -20,11 +20,10 @@ from typing import Any
 
 import numpy as np
 
+from vbi_twin.bags import reader, topics
+from vbi_twin.bags.cdr import TYPESTORE
 from vbi_twin.errors import FieldError
 from vbi_twin.model import kalman
-
-from . import reader, topics
-from .cdr import TYPESTORE
 
 REST_MIN_S = 0.25            # rest before the entry needed to take the noise floor from it, s
 DEFAULT_NOISE_STD = 0.01     # m/s², measurement noise when neither the bag nor the options give one
@@ -187,10 +186,10 @@ def _position_crossing(bag: str | os.PathLike[str], topic: str, t0_ns: int, fron
 
 
 def _events_crossing(bag: str | os.PathLike[str], built: Any, sensors: tuple[str, ...] | None) -> Crossing:
-    """The first vehicle event found and identified in the bag (vbi_twin.bags.events) from the IMUs ``sensors``
+    """The first vehicle event found and identified in the bag (vbi_twin.analysis.events) from the IMUs ``sensors``
     (None: every scenario sensor the bag has): an IMU left out of the fusion stays out of the fit too."""
     try:
-        from .events import find_events
+        from vbi_twin.analysis.events import find_events
     except ImportError:
         raise FieldError('--speed', 'the bag has no vehicle/position and event identification is not available: '
                                     'give --speed and --entry-time') from None
@@ -243,8 +242,8 @@ def twin_input(scenario: str | os.PathLike[str], crossing: Crossing, dt: float, 
                ) -> TwinInput:
     """Simulate the scenario's crossing at the identified speed on a step dividing the IMU period ``dt``,
     with every vehicle's entry shifted so that twin time 0 is a filter step, and vehicle 0's masses and
-    inertias × the crossing's ``mass_scale`` (:func:`vbi_twin.bags.synth.scaled_vehicle`)."""
-    from .twin import load_built
+    inertias × the crossing's ``mass_scale`` (:func:`vbi_twin.analysis.synth.scaled_vehicle`)."""
+    from vbi_twin.analysis.twin import load_built
     base = load_built(scenario, crossing.speed_m_s, overrides)
     path0 = base.traffic.paths[0]
     tau_enter = path0.time_at(-float(np.max(base.traffic.vehicles[0].contact_x)))
@@ -258,7 +257,7 @@ def twin_input(scenario: str | os.PathLike[str], crossing: Crossing, dt: float, 
     extra += [f'vehicles.{i}.entry_time={p.t_start + shift!r}' for i, p in enumerate(base.traffic.paths)]
     built = load_built(scenario, crossing.speed_m_s, extra)
     if crossing.mass_scale != 1.0:
-        from .synth import scaled_vehicle
+        from vbi_twin.analysis.synth import scaled_vehicle
         vehicles = built.traffic.vehicles
         built.traffic = replace(built.traffic, vehicles=(scaled_vehicle(vehicles[0], crossing.mass_scale),
                                                          *vehicles[1:]))
@@ -407,7 +406,7 @@ def _static_history(twin: TwinInput, point: tuple[float, float], t_twin: np.ndar
 def estimate_bag(bag: str | os.PathLike[str], scenario: str | os.PathLike[str],
                  opts: EstimateOptions | None = None) -> EstimateResult:
     """Fuse the bag's IMUs into the scenario's twin; see the module docstring."""
-    from .twin import load_built
+    from vbi_twin.analysis.twin import load_built
     opts = opts or EstimateOptions()
     opts.validate()
     base = load_built(scenario, opts.speed if isinstance(opts.speed, float) else None, opts.overrides)

@@ -343,15 +343,15 @@ def bag_frequencies(bag: str | Path, model_hz: Sequence[float], tolerance: float
     Each model frequency takes the strongest PSD peak within ±``tolerance`` (relative) of it, or None.
 
     Every bridge IMU topic is used, or the call fails naming it (BagQualityError, exit 2): the same
-    content checks as ``bag compare`` (:mod:`vbi_twin.bags.quality`). With ``allow_partial`` a damaged
+    content checks as ``bag compare`` (:mod:`vbi_twin.signals.quality`). With ``allow_partial`` a damaged
     storage is used up to the damage, and a topic with gaps or bad samples is used without them: no
     Welch segment spans a gap, and the result lists what was left out.
     """
-    from .dsp import StreamingWelch, dominant_frequencies, side_lobe_separation_hz
-    from .errors import BagCorruptError, BagError, BagQualityError
-    from .quality import QualityChecker
-    from .reader import bag_info, iter_imu_blocks, read_positions
-    from .topics import VEHICLE_POSITION_TOPIC, bridge_imu_sensors, resolve_topic
+    from vbi_twin.bags.errors import BagCorruptError, BagError, BagQualityError
+    from vbi_twin.bags.reader import bag_info, iter_imu_blocks, read_positions
+    from vbi_twin.bags.topics import VEHICLE_POSITION_TOPIC, bridge_imu_sensors, resolve_topic
+    from vbi_twin.signals.dsp import StreamingWelch, dominant_frequencies, side_lobe_separation_hz
+    from vbi_twin.signals.quality import QualityChecker
     info = bag_info(bag, verify=True)
     if info.damaged and not allow_partial:
         raise BagCorruptError(str(bag), f'truncated or corrupted: {"; ".join(info.warnings)} (rerun with '

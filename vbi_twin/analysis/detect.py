@@ -35,8 +35,7 @@ import numpy as np
 from scipy import signal
 
 from vbi_twin.errors import FieldError
-
-from .dsp import StreamFilter
+from vbi_twin.signals.dsp import StreamFilter
 
 
 @dataclass(frozen=True)

@@ -4,8 +4,8 @@ Exit codes: 0 ok, 2 bad input (scenario, parameters, bag), 1 runtime failure. ``
 one JSON object on stdout; logs and progress go to stderr. Bad input prints one line
 ``error: <field>: <message>`` and no traceback (``VBI_TWIN_TRACEBACK=1`` shows it).
 
-Other command groups live beside their code: each of ``vbi_twin.sweep.commands``,
-``vbi_twin.bags.commands`` and ``vbi_twin.ros.commands`` defines ``register(subparsers)``, whose parsers
+Other command groups live beside their code: each of ``vbi_twin.cli.sweep``,
+``vbi_twin.cli.bags`` and ``vbi_twin.cli.twin`` defines ``register(subparsers)``, whose parsers
 ``set_defaults(func=handler)`` with ``handler(args) -> int``. :func:`add_scenario_arguments` and
 :func:`scenario_from_args` give them the shared SCENARIO / ``--set`` / ``--json`` handling. A group may
 also define ``demo(out_dir: Path) -> dict | None``: ``vbi-twin demo`` calls it after the benchmark and
@@ -28,20 +28,20 @@ from typing import Any
 
 import numpy as np
 
-from . import __version__
-from .errors import FieldError
-from .scenario import Scenario, load_scenario, speed_override
-from .scenario.loader import atomic_write
+from vbi_twin import __version__
+from vbi_twin.errors import FieldError
+from vbi_twin.scenario import Scenario, load_scenario, speed_override
+from vbi_twin.scenario.loader import atomic_write
 
 __all__ = ['PLUGIN_MODULES', 'add_scenario_arguments', 'build_parser', 'log', 'main', 'print_json',
            'scenario_from_args', 'scenario_overrides']
 
-PLUGIN_MODULES = ('vbi_twin.sweep.commands', 'vbi_twin.bags.commands', 'vbi_twin.ros.commands')
+PLUGIN_MODULES = ('vbi_twin.cli.sweep', 'vbi_twin.cli.bags', 'vbi_twin.cli.twin')
 
 
 def _config_dir() -> Path:
     """The shipped scenarios: ``config/`` of the source tree, else ``share/vbi_twin/config``."""
-    source = Path(__file__).resolve().parent.parent / 'config'
+    source = Path(__file__).resolve().parents[2] / 'config'
     if (source / 'lin_trethewey_1990_undamped.yaml').is_file():
         return source
     try:  # a colcon / ament install
@@ -165,7 +165,7 @@ def write_histories(outcome, path: Path) -> Path:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    from .scenario import build, run
+    from vbi_twin.scenario import build, run
 
     scenario = scenario_from_args(args)
     if args.out is not None and Path(args.out).suffix.lower() not in ('.csv', '.npz'):
@@ -175,7 +175,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     log(f'{built.bridge.n_modes} modes (of {built.all_modes.n_modes}), dt = {built.dt:.4g} s, '
         f'{built.n_steps} steps, duration {built.duration:.4g} s')
     if args.out is not None and built.memory is not None:   # the histories to write, before running
-        from .scenario.memory import check_memory, with_histories_output
+        from vbi_twin.scenario.memory import check_memory, with_histories_output
         vehicle = built.traffic.combined
         columns = 4 + 3 * len(built.sensors) + 2 * vehicle.n_contacts + 3 * vehicle.n_dof
         check_memory(with_histories_output(built.memory, columns, Path(args.out).suffix.lower() == '.npz'),
@@ -194,7 +194,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         log(f'time histories -> {path}')
         summary['out'] = str(path)
     if args.plot is not None:
-        from . import plots  # matplotlib only when a plot is asked for (start-up time)
+        from vbi_twin import plots  # matplotlib only when a plot is asked for (start-up time)
         title = f'{scenario.name}: reference point x = {built.daf_point[0]:.4g} m, DAF = {outcome.daf:.4f}'
         path = plots.save_crossing(args.plot, outcome.result.t, outcome.dynamic_history, outcome.static_history,
                                    outcome.field.x, outcome.field.daf, outcome.field.corrected_daf,
@@ -234,8 +234,8 @@ def _x_range(text: str) -> tuple[float, float]:
 
 
 def _cmd_modes(args: argparse.Namespace) -> int:
-    from .scenario import build
-    from .scenario.builder import mode_participation
+    from vbi_twin.scenario import build
+    from vbi_twin.scenario.builder import mode_participation
 
     scenario = scenario_from_args(args)
     built = build(scenario)
@@ -249,7 +249,7 @@ def _cmd_modes(args: argparse.Namespace) -> int:
              **({'mpn_range': float(part['mpn_range'][r])} if 'mpn_range' in part else {})}
             for r in range(basis.n_modes)]
     if args.plot is not None:
-        from . import plots
+        from vbi_twin import plots
         path = plots.save_mpn(args.plot, {'MPS (whole deck)': part['mps'],
                                           f'MPN at x = {built.daf_point[0]:.3g} m': part['mpn_reference']},
                               sorted(selected), basis.frequencies_hz, basis.kind,
@@ -298,7 +298,7 @@ def _describe(scenario: Scenario) -> dict[str, Any]:
 
 
 def _cmd_validate(args: argparse.Namespace) -> int:
-    from .scenario import apply_overrides, find_problems, read_mapping
+    from vbi_twin.scenario import apply_overrides, find_problems, read_mapping
 
     path = Path(args.scenario)
     problems = find_problems(apply_overrides(read_mapping(path), args.overrides), path.resolve().parent)
@@ -311,7 +311,7 @@ def _cmd_validate(args: argparse.Namespace) -> int:
     scenario = scenario_from_args(args)
     built_info: dict[str, Any] = {}
     if not args.no_build:
-        from .scenario import build
+        from vbi_twin.scenario import build
         built = build(scenario)
         memory = built.memory
         built_info = {'modes_selected': [int(i) + 1 for i in built.selected],
@@ -346,7 +346,7 @@ def _cmd_validate(args: argparse.Namespace) -> int:
 
 def run_benchmark(speeds: Sequence[float] = TAB3_SPEEDS, config_dir: Path = CONFIG_DIR) -> dict[str, Any]:
     """The paper's Tab. 3: DAF at midspan for both cases at ``speeds``, with the crossings."""
-    from .scenario import build, run
+    from vbi_twin.scenario import build, run
 
     cases: dict[str, Any] = {}
     for case, file in TAB3_CONFIGS.items():
@@ -362,8 +362,8 @@ def run_benchmark(speeds: Sequence[float] = TAB3_SPEEDS, config_dir: Path = CONF
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from . import plots
-    from .scenario import build, run
+    from vbi_twin import plots
+    from vbi_twin.scenario import build, run
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -409,7 +409,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
                                           fastest.field.corrected_daf, fastest.field.dac, fastest.built.deck_length,
                                           title=f'DAF along the span, {case}, v = {speeds[3]:g} m/s'))
     # the lab case: mode participation and the corrected DAF field (paper Fig. 8, 13)
-    from .scenario.builder import mode_participation
+    from vbi_twin.scenario.builder import mode_participation
     lab = build(load_scenario(CONFIG_DIR / 'lab_beam.yaml'))
     lab_outcome = run(lab)
     part = mode_participation(lab)

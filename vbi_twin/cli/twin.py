@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from .exit_codes import EXIT_BAD_INPUT, EXIT_OK, EXIT_SIGINT, EXIT_SIGTERM, domain_id_from_pid
+from vbi_twin.ros.exit_codes import EXIT_BAD_INPUT, EXIT_OK, EXIT_SIGINT, EXIT_SIGTERM, domain_id_from_pid
 
 
 def _log(message: str) -> None:
@@ -89,8 +89,7 @@ def options_from_args(args: argparse.Namespace):
     """TwinOptions from the parsed command line; ValueError naming the option on bad input. ``--speed`` is an
     override (``vehicles.*.speed=V``), checked with the scenario."""
     from vbi_twin.cli import scenario_overrides
-
-    from .launcher import TwinOptions
+    from vbi_twin.ros.launcher import TwinOptions
 
     if args.max_events < 0:
         raise ValueError(f'--max-events: must be >= 0 (0 = until stopped), got {args.max_events}')
@@ -143,8 +142,7 @@ def handle_twin(args: argparse.Namespace) -> int:
     import os
 
     from vbi_twin.cli import print_json
-
-    from .launcher import run_twin
+    from vbi_twin.ros.launcher import run_twin
 
     if args.domain_id is not None:
         if not 0 <= args.domain_id <= 232:
@@ -177,7 +175,7 @@ def handle_twin(args: argparse.Namespace) -> int:
               f'{s["max_static_m"] * 1e3:.4f} mm), {s["n_steps"]} steps, RTF {s["real_time_factor"]:.2f}; '
               f'wrote {outcome.out_dir}/summary.json and summary.png')
     if outcome.exit_code in (EXIT_SIGINT, EXIT_SIGTERM):
-        from .node_support import exit_now
+        from vbi_twin.ros.node_support import exit_now
 
         exit_now(outcome.exit_code)      # stopped by a signal: skip the slow interpreter teardown
     return outcome.exit_code
@@ -192,8 +190,7 @@ def demo(out_dir: Path) -> dict[str, Any] | None:
     import os
 
     from vbi_twin.cli import CONFIG_DIR
-
-    from .launcher import TwinOptions, run_twin
+    from vbi_twin.ros.launcher import TwinOptions, run_twin
 
     os.environ.setdefault('ROS_DOMAIN_ID', str(domain_id_from_pid()))
     target = Path(out_dir) / 'twin'

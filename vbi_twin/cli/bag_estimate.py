@@ -1,5 +1,5 @@
 """``vbi-twin bag estimate BAG --scenario S [--speed V|auto] [--sensor NAME]... --out EST.csv [--json]
-[--plot PNG]``: the command-line shell over :func:`vbi_twin.bags.estimate.estimate_bag`.
+[--plot PNG]``: the command-line shell over :func:`vbi_twin.analysis.estimate.estimate_bag`.
 
 Exit codes: 0 ok, 2 bad input (scenario, options, bag: one line naming the field), 1 runtime failure.
 """
@@ -11,7 +11,7 @@ import math
 import sys
 from typing import Any
 
-from .commands import speed_or_auto
+from vbi_twin.cli.bags import speed_or_auto
 
 
 def _number(name: str, low: float = 0.0, strict: bool = False):
@@ -75,11 +75,10 @@ def add_estimate_parser(bag_sub: Any) -> None:
 
 def handle_estimate(args: argparse.Namespace) -> int:
     """Run ``bag estimate``; exit 0, 2 on bad input (one line), 1 on a runtime failure."""
+    from vbi_twin.analysis.estimate import EstimateOptions, estimate_bag, plot_estimate, write_csv
+    from vbi_twin.bags.errors import BagError
     from vbi_twin.errors import FieldError
     from vbi_twin.model.kalman import NoiseSettings
-
-    from .errors import BagError
-    from .estimate import EstimateOptions, estimate_bag, plot_estimate, write_csv
 
     def log(message: str) -> None:
         print(message, file=sys.stderr, flush=True)
