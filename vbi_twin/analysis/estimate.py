@@ -24,6 +24,7 @@ from vbi_twin.bags import reader, topics
 from vbi_twin.bags.cdr import TYPESTORE
 from vbi_twin.errors import FieldError
 from vbi_twin.model import kalman
+from vbi_twin.model.kinematics import entry_time
 
 REST_MIN_S = 0.25            # rest before the entry needed to take the noise floor from it, s
 DEFAULT_NOISE_STD = 0.01     # m/s², measurement noise when neither the bag nor the options give one
@@ -246,7 +247,7 @@ def twin_input(scenario: str | os.PathLike[str], crossing: Crossing, dt: float, 
     from vbi_twin.analysis.twin import load_built
     base = load_built(scenario, crossing.speed_m_s, overrides)
     path0 = base.traffic.paths[0]
-    tau_enter = path0.time_at(-float(np.max(base.traffic.vehicles[0].contact_x)))
+    tau_enter = entry_time(path0, base.traffic.vehicles[0].contact_x, base.deck_length)
     offset = crossing.t_enter_s - tau_enter           # filter time of twin time 0 before the shift
     k0 = math.floor(offset / dt)
     shift = offset - k0 * dt                          # in [0, dt)

@@ -46,14 +46,14 @@ class Traffic:
 
 def batch_contact_kinematics(traffics: list[Traffic], t: np.ndarray
                              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Contact positions x (B, nt, nc) m, lateral positions y (B, nc) m and speeds (B, nt, nc) m/s of
+    """Contact positions x (B, nt, nc) m, lateral positions y (B, nc) m and velocities dx/dt (B, nt, nc) m/s of
     traffics sharing their vehicle models, at times t (nt,) s; vectorised over the batch with the paths'
     own formula (``reference_motion``)."""
     vehicles = traffics[0].vehicles
     contact_x = np.concatenate([v.contact_x for v in vehicles])
     contact_y = np.concatenate([v.contact_y for v in vehicles])
     owner = np.repeat(np.arange(len(vehicles)), [v.n_contacts for v in vehicles])
-    params = np.array([[(p.x0, p.speed, p.accel, p.y, p.t_start) for p in tr.paths] for tr in traffics])
-    x0, speed, accel, y0, t_start = (params[:, owner, i][:, None, :] for i in range(5))    # (B, 1, nc)
-    x_ref, v_ref = reference_motion(t[None, :, None], x0, speed, accel, t_start)
-    return x_ref + contact_x, y0[:, 0] + contact_y, v_ref
+    params = np.array([[(p.x0, p.speed, p.accel, p.y, p.t_start, p.sign) for p in tr.paths] for tr in traffics])
+    x0, speed, accel, y0, t_start, sign = (params[:, owner, i][:, None, :] for i in range(6))    # (B, 1, nc)
+    x_ref, v_ref = reference_motion(t[None, :, None], x0, speed, accel, t_start, sign)
+    return x_ref + sign * contact_x, y0[:, 0] + sign[:, 0] * contact_y, v_ref

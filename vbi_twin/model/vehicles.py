@@ -12,7 +12,7 @@ centre of mass moves ``z + x·θ``); roll DOFs lift the left side (+y moves ``z 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.linalg
@@ -171,6 +171,76 @@ def half_car(body_mass: float, pitch_inertia: float, wheel_masses: Sequence[floa
     return _build(name, "half_car", ["bounce", "pitch", "wheel_rear", "wheel_front"],
                   np.diag([body_mass, pitch_inertia, mw[0], mw[1]]), C, K, L, kt, ct, x, [0.0, 0.0],
                   ["rear", "front"], [body_mass, 0.0, mw[0], mw[1]], {"bounce": 0, "pitch": 1}, gravity)
+
+
+def _per_axle(name: str, value: float | Sequence[float], n: int, allow_zero: bool = False) -> np.ndarray:
+    """One value for every axle, or n values (front to rear); FieldError naming ``name`` otherwise."""
+    arr = np.atleast_1d(np.asarray(value, float))
+    if arr.size == 1:
+        arr = np.full(n, float(arr[0]))
+    if arr.shape != (n,):
+        raise FieldError(name, f"needs 1 value (every axle) or {n} (one per axle, front to rear), got {arr.size}")
+    bad = ~np.isfinite(arr) | ((arr < 0) if allow_zero else (arr <= 0))
+    if np.any(bad):
+        raise FieldError(name, f"must be finite and {'>= 0' if allow_zero else '> 0'}, got {arr.tolist()}")
+    return arr
+
+
+TRUCK_AXLES = (2, 6)          # axle counts of the pitch-plane truck
+TRUCK_GYRATION = 0.3          # default pitch radius of gyration / the front-to-rear axle distance
+
+
+def truck(axle_loads: Sequence[float], axle_spacing: Sequence[float], wheel_masses: float | Sequence[float],
+          k_suspension: float | Sequence[float], k_tyre: float | Sequence[float],
+          c_suspension: float | Sequence[float] = 0.0, c_tyre: float | Sequence[float] = 0.0,
+          pitch_inertia: float | None = None, gravity: float = STANDARD_GRAVITY, name: str = "truck") -> VehicleModel:
+    """Pitch-plane truck: a rigid body (bounce, pitch) on 2–6 axles, each an unsprung mass on a suspension
+    spring–damper above and a tyre spring–damper below (DOFs: bounce, pitch, axle_1 … axle_n).
+
+    ``axle_loads`` (N, front to rear) are the static loads the axles put on the road; ``axle_spacing`` (m) the
+    n − 1 distances between consecutive axles, front to rear. The body mass is Σ axle_loads / g − Σ wheel
+    masses, its centre of mass where the suspension forces ``axle_load − g·wheel_mass`` balance (the reference
+    point, contact_x relative to it). With three or more axles the springs alone would share the load in their
+    own way (statically indeterminate); here the suspension preloads are those of the stated axle loads (a
+    load-levelling suspension), so ``static_load`` is ``axle_loads`` exactly. ``pitch_inertia`` (kg·m²) defaults
+    to body mass × (0.3 × front-to-rear axle distance)². Per-axle values take one number or one per axle.
+    """
+    P = np.atleast_1d(np.asarray(axle_loads, float))
+    n = P.size
+    if not TRUCK_AXLES[0] <= n <= TRUCK_AXLES[1]:
+        raise FieldError("axle_loads", f"needs {TRUCK_AXLES[0]} to {TRUCK_AXLES[1]} values (one per axle), got {n}")
+    if np.any(~np.isfinite(P) | (P <= 0)):
+        raise FieldError("axle_loads", f"must be finite and > 0 N, got {P.tolist()}")
+    gaps = np.atleast_1d(np.asarray(axle_spacing, float))
+    if gaps.shape != (n - 1,) or np.any(~np.isfinite(gaps) | (gaps <= 0)):
+        raise FieldError("axle_spacing", f"needs {n - 1} distances > 0 m (one per pair of axles, front to rear), "
+                                         f"got {gaps.tolist()}")
+    if not (np.isfinite(gravity) and gravity > 0):
+        raise FieldError("gravity", f"a truck is defined by its axle loads and needs gravity > 0, got {gravity}")
+    mw = _per_axle("wheel_masses", wheel_masses, n)
+    ks, kt = _per_axle("k_suspension", k_suspension, n), _per_axle("k_tyre", k_tyre, n)
+    cs, ct = _per_axle("c_suspension", c_suspension, n, True), _per_axle("c_tyre", c_tyre, n, True)
+    sprung = P - gravity * mw                         # suspension force of each axle at rest, N
+    if np.any(sprung <= 0):
+        j = int(np.argmax(sprung <= 0))
+        raise FieldError(f"wheel_masses[{j}]", f"weighs {gravity * mw[j]:.6g} N, not less than its axle load "
+                                                f"{P[j]:.6g} N: the body would hang from the axle")
+    body = float(sprung.sum() / gravity)
+    behind_front = np.concatenate([[0.0], np.cumsum(gaps)])  # m, each axle behind the front one
+    x = -(behind_front - float(sprung @ behind_front / sprung.sum()))   # m, + ahead of the centre of mass
+    if pitch_inertia is None:
+        pitch_inertia = body * (TRUCK_GYRATION * float(behind_front[-1]))**2
+    _check_positive("pitch_inertia", pitch_inertia)
+    B = np.zeros((n, n + 2))
+    B[:, 0], B[:, 1] = 1.0, x
+    B[np.arange(n), 2 + np.arange(n)] = -1.0          # suspension stroke = body point above the axle − axle
+    L = np.zeros((n, n + 2))
+    L[np.arange(n), 2 + np.arange(n)] = 1.0
+    names = tuple(f"axle_{j + 1}" for j in range(n))
+    model = _build(name, "truck", ("bounce", "pitch") + names, np.diag(np.concatenate([[body, pitch_inertia], mw])),
+                   B.T @ (cs[:, None] * B), B.T @ (ks[:, None] * B), L, kt, ct, x, np.zeros(n), names,
+                   np.concatenate([[body, 0.0], mw]), {"bounce": 0, "pitch": 1}, gravity)
+    return replace(model, static_load=P.copy())
 
 
 def _full_car_corners(a_rear: float, a_front: float, half_track: float) -> tuple[np.ndarray, np.ndarray]:

@@ -27,6 +27,7 @@ from std_msgs.msg import Header
 
 from vbi_twin.model.block_exchange import BlockBridge, BlockPrediction, LiveBlockSizer, advance_free
 from vbi_twin.model.coupling import BridgeStepper
+from vbi_twin.model.kinematics import entry_time
 from vbi_twin.scenario import BuiltScenario
 
 from . import topics
@@ -128,7 +129,7 @@ class BridgeNode(TwinNodeMixin, Node):
         self.event_index = 0
         self.deck_ns: int | None = None                # live, between events: ROS time of the deck state
         self.triggers: list[int] = []                  # pending entry instants (ROS ns)
-        self.t_enter_s = float(b.traffic.paths[0].time_at(-float(np.max(b.traffic.vehicles[0].contact_x))))
+        self.t_enter_s = entry_time(b.traffic.paths[0], b.traffic.vehicles[0].contact_x, b.deck_length)
         self.paced_block = False
         self.start_on_clock = False                    # live on /clock: start once ROS time has begun
         self.clock_seen = (-1, time.monotonic())       # last ROS time read (ns) and the wall time it changed

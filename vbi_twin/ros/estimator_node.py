@@ -40,6 +40,7 @@ from sensor_msgs.msg import Imu
 
 from vbi_twin.errors import FieldError
 from vbi_twin.model import kalman
+from vbi_twin.model.kinematics import entry_time
 
 from . import topics
 from .conversions import RejectedMessageError, read_imu, time_from_ns
@@ -167,7 +168,7 @@ class EstimatorNode(TwinNodeMixin, Node):
         from vbi_twin.analysis.estimate import Crossing, EstimateOptions, filter_setup, twin_input
         v, base = self.values, self.base
         path = base.traffic.paths[0]
-        entry = path.time_at(-float(np.max(base.traffic.vehicles[0].contact_x)))
+        entry = entry_time(path, base.traffic.vehicles[0].contact_x, base.deck_length)
         speed = float(v['speed']) or float(path.speed)
         noise = kalman.NoiseSettings(contact_noise_rel=float(v['contact_noise']), load_noise_rel=float(v['load_noise']),
                                      scale_std=float(v['scale_std']), scale_walk=float(v['scale_walk']),

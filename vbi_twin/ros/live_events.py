@@ -40,6 +40,7 @@ from std_msgs.msg import Header
 
 from vbi_twin.atomic import atomic_write_text
 from vbi_twin.errors import FieldError
+from vbi_twin.model.kinematics import entry_time
 from vbi_twin.scenario import BuiltScenario
 
 from . import topics
@@ -94,7 +95,7 @@ class LiveEventsNode(TwinNodeMixin, Node):
         self.session = str(v['session'])
         self.last_step = b.n_steps
         self.tail_steps = int(round(float(v['event_tail']) / b.dt))
-        self.t_enter_s = float(b.traffic.paths[0].time_at(-float(np.max(b.traffic.vehicles[0].contact_x))))
+        self.t_enter_s = entry_time(b.traffic.paths[0], b.traffic.vehicles[0].contact_x, b.deck_length)
         self.summary: dict[str, Any] | None = None
         self.events: list[dict[str, Any]] = []
         self.triggers: list[dict[str, Any]] = []       # sent to the bridge, in order (one per crossing)

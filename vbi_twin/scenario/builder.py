@@ -53,6 +53,7 @@ _VEHICLE_FACTORIES = {
     'half_car': veh.half_car,
     'full_car_3dof': veh.full_car_3dof,
     'full_car_7dof': veh.full_car_7dof,
+    'truck': veh.truck,
     'lab_vehicle': veh.lab_vehicle,
 }
 
@@ -303,14 +304,16 @@ def _models_and_paths(scenario: Scenario, deck_length: float, half_width: float
     models, paths = [], []
     for i, spec in enumerate(scenario.vehicles):
         model = _vehicle_model(spec, i, scenario.simulation.gravity)
-        wheel_y = spec.y + model.contact_y
+        wheel_y = spec.y + model.contact_y * (-1.0 if spec.direction == 'reverse' else 1.0)
         if np.any(np.abs(wheel_y) > half_width + 1e-12):
             raise FieldError(f'vehicles[{i}].y', f'puts a contact at y = {wheel_y[np.argmax(np.abs(wheel_y))]:g} m, '
                                                    f'off the deck [{-half_width:g}, {half_width:g}] m '
                                                    f'(got y = {spec.y:g})')
-        x0 = spec.entry_x - float(np.max(model.contact_x))
+        sign = -1.0 if spec.direction == 'reverse' else 1.0
+        x0 = spec.entry_x_on(deck_length) - sign * float(np.max(model.contact_x))
         try:
-            path = VehiclePath(x0=x0, speed=spec.speed, accel=spec.accel, y=spec.y, t_start=spec.entry_time)
+            path = VehiclePath(x0=x0, speed=spec.speed, accel=spec.accel, y=spec.y, t_start=spec.entry_time,
+                               direction=spec.direction)
         except FieldError as exc:
             name = _PATH_FIELDS.get(exc.field, exc.field)
             raise FieldError(f'vehicles[{i}].{name}', exc.message) from None
@@ -339,7 +342,8 @@ def _road(scenario: Scenario, models: list[veh.VehicleModel], paths: list[Vehicl
     spec = scenario.road
     if spec.type == 'smooth':
         return smooth_profile()
-    lines = sorted({round(float(p.y + y), 9) for m, p in zip(models, paths, strict=True) for y in m.contact_y})
+    lines = sorted({round(float(p.y + p.sign * y), 9) for m, p in zip(models, paths, strict=True)
+                    for y in m.contact_y})
     tracks = list(spec.tracks_y) if spec.tracks_y is not None else (lines if spec.type == 'iso8608' else [0.0])
     if spec.type == 'file':
         if spec.file_info is not None:          # an imported deck's length is known only now
@@ -350,8 +354,10 @@ def _road(scenario: Scenario, models: list[veh.VehicleModel], paths: list[Vehicl
             raise FieldError(exc.field, f'{spec.file}: {exc.message}') from None
         except (ValueError, OSError) as exc:
             raise FieldError('road.file', f'{spec.file}: {exc}') from None
-    x_start = min(float(p.position(0.0) + m.contact_x.min()) for m, p in zip(models, paths, strict=True)) - 1.0
-    x_end = max(float(p.position(duration) + m.contact_x.max()) for m, p in zip(models, paths, strict=True)) + 1.0
+    ends = [p.contact_positions(np.array([0.0, duration]), m.contact_x, m.contact_y)[0]
+            for m, p in zip(models, paths, strict=True)]
+    x_start = min(float(e.min()) for e in ends) - 1.0
+    x_end = max(float(e.max()) for e in ends) + 1.0
     return iso8608_profile(spec.road_class, x_start, x_end, spec.seed, tracks, n_min=spec.n_min,
                            n_max=spec.n_max)
 
@@ -407,7 +413,7 @@ def _warn_coarse_step(dt: float, models: Sequence[veh.VehicleModel], paths: Sequ
                       f'{1 / (dt * f_vehicle):.1f} steps per period (use <= {1 / (8 * f_vehicle):.3g} s)',
                       RuntimeWarning, stacklevel=3)
     h = float(np.min(np.diff(node_x))) if node_x.size > 1 else np.inf
-    v_max = max((float(np.max(p.velocity(np.array([0.0, duration])))) for p in paths), default=0.0)
+    v_max = max((float(np.max(np.abs(p.velocity(np.array([0.0, duration]))))) for p in paths), default=0.0)
     if v_max * dt > h:
         warnings.warn(f'simulation.dt = {dt:g} s: a wheel crosses {v_max * dt / h:.1f} deck elements per step; '
                       'the contact load is interpolated linearly across the step', RuntimeWarning, stacklevel=3)

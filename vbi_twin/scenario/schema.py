@@ -17,8 +17,8 @@ from .fields import Fields, as_integer, as_number, join, show
 from .road_file import RoadFileInfo, check_road_coverage, inspect_road_file
 
 __all__ = [
-    'BRIDGE_TYPES', 'DAMPING_TYPES', 'ROAD_CLASSES', 'ROAD_INTERPOLATIONS', 'ROAD_TYPES', 'SELECTION_METHODS',
-    'SUPPORT_KINDS',
+    'BRIDGE_TYPES', 'DAMPING_TYPES', 'DIRECTIONS', 'ROAD_CLASSES', 'ROAD_INTERPOLATIONS', 'ROAD_TYPES',
+    'SELECTION_METHODS', 'SUPPORT_KINDS',
     'VEHICLE_PARAMS', 'VEHICLE_TYPES',
     'BeamSpec', 'DafSpec', 'DampingSpec', 'ImportedSpec', 'ModesSpec', 'ParamSpec', 'PointMassSpec',
     'RoadSpec', 'Scenario', 'SectionSpec', 'SensorSpec', 'SimulationSpec', 'SupportSpec', 'VehicleSpec',
@@ -167,8 +167,10 @@ class ModesSpec:
 class VehicleSpec:
     """One vehicle: its model type and factory parameters, and its path on the deck.
 
-    speed (m/s, > 0) and accel (m/s²) along +x, y the lateral offset of its centreline (m, + left),
-    entry_time (s) the time at which its front contact is at entry_x (m, deck coordinate).
+    direction forward (drives +x) or reverse (drives −x, entering at x = L); speed (m/s, > 0) and accel
+    (m/s²) along the direction of travel, y the lateral offset of its centreline (m, + left of the deck),
+    entry_time (s) the time at which its front contact is at entry_x (m, deck coordinate; None: the
+    entering end, 0 forward and the deck length reverse).
     """
 
     type: str
@@ -178,7 +180,14 @@ class VehicleSpec:
     accel: float = 0.0
     y: float = 0.0
     entry_time: float = 0.0
-    entry_x: float = 0.0
+    entry_x: float | None = None
+    direction: str = 'forward'
+
+    def entry_x_on(self, deck_length: float) -> float:
+        """The front contact's deck position at entry_time, m (the entering end when not given)."""
+        if self.entry_x is not None:
+            return self.entry_x
+        return float(deck_length) if self.direction == 'reverse' else 0.0
 
 
 @dataclass(frozen=True)
@@ -326,10 +335,24 @@ VEHICLE_PARAMS: dict[str, dict[str, ParamSpec]] = {
         'c_suspension': _damp((1, 4), 0.0), 'k_tyre': _stiff((1, 4)), 'c_tyre': _damp((1, 4), 0.0),
         'a_rear': _length(), 'a_front': _length(), 'half_track': _length(),
     },
+    'truck': {
+        'axle_loads': ParamSpec('N', **RANGES['load'], shape=-1, doc='static load of each axle, front to rear '
+                                                                    '(2 to 6 axles)'),
+        'axle_spacing': ParamSpec('m', **RANGES['vehicle_length'], shape=-1,
+                                  doc='distance between consecutive axles, front to rear (axles - 1 values)'),
+        'wheel_masses': ParamSpec('kg', **RANGES['vehicle_mass'], shape=-1, doc='unsprung mass of each axle '
+                                                                                '(one for all or one per axle)'),
+        'k_suspension': _stiff(-1, 'one for all or one per axle'), 'k_tyre': _stiff(-1, 'one for all or one per axle'),
+        'c_suspension': _damp(-1, (0.0,), 'one for all or one per axle'),
+        'c_tyre': _damp(-1, (0.0,), 'one for all or one per axle'),
+        'pitch_inertia': ParamSpec('kg·m²', **RANGES['vehicle_inertia'], default=None,
+                                   doc='default: body mass × (0.3 × front-to-rear axle distance)²'),
+    },
     'lab_vehicle': {},
 }
 VEHICLE_TYPES = tuple(VEHICLE_PARAMS)
-_VEHICLE_COMMON = ('type', 'name', 'speed', 'accel', 'y', 'entry_time', 'entry_x')
+_VEHICLE_COMMON = ('type', 'name', 'direction', 'speed', 'accel', 'y', 'entry_time', 'entry_x')
+DIRECTIONS = ('forward', 'reverse')
 
 
 def _param_value(spec: ParamSpec, value: Any, name: str) -> Any:
@@ -377,7 +400,8 @@ def _vehicle(item: Any, path: str, index: int) -> VehicleSpec:
         accel=f.number('accel', 0.0, **RANGES['accel'], unit='m/s²'),
         y=f.number('y', 0.0, unit='m'),
         entry_time=f.number('entry_time', 0.0, **RANGES['time'], unit='s'),
-        entry_x=f.number('entry_x', 0.0, **RANGES['approach'], unit='m'),
+        entry_x=f.number('entry_x', None, **RANGES['approach'], unit='m'),
+        direction=f.choice('direction', DIRECTIONS, 'forward'),
     )
 
 
@@ -662,9 +686,13 @@ def deck_problems(scenario: Scenario, deck_length: float, half_width: float) -> 
             problems.append(FieldError(field, f'must be in [{low:g}, {high:g}] m (got {value:g})'))
 
     for i, v in enumerate(scenario.vehicles):
-        if v.entry_x >= deck_length:
-            problems.append(FieldError(f'vehicles[{i}].entry_x', f'must be < {deck_length:g} m, the deck length '
-                                                                   f'(got {v.entry_x:g})'))
+        if v.entry_x is not None and v.direction == 'forward' and v.entry_x >= deck_length:
+            problems.append(FieldError(f'vehicles[{i}].entry_x', f'must be < {deck_length:g} m, the deck length, '
+                                                                   f'for a forward vehicle (got {v.entry_x:g})'))
+        if v.entry_x is not None and v.direction == 'reverse' and not 0 < v.entry_x <= deck_length + 1e5:
+            problems.append(FieldError(f'vehicles[{i}].entry_x',
+                                       f'must be in (0, {deck_length + 1e5:g}] m for a reverse vehicle '
+                                       f'(it drives -x; got {v.entry_x:g})'))
         if abs(v.y) > half_width + 1e-12:
             problems.append(FieldError(f'vehicles[{i}].y', f'must be in [{-half_width:g}, {half_width:g}] m '
                                                              f'(within the deck width; got {v.y:g})'))

@@ -69,7 +69,7 @@ def resolve_vehicle(name: str | None, mapping: dict[str, Any], vehicle_files: di
     if name is None:
         return None
     own = [v for v in mapping.get('vehicles', []) if isinstance(v, dict)]
-    path_keys = ('speed', 'accel', 'y', 'entry_time', 'entry_x')
+    path_keys = ('direction', 'speed', 'accel', 'y', 'entry_time', 'entry_x')
     template = {k: own[0][k] for k in path_keys if own and k in own[0]}
     if name in vehicle_files:
         items = [dict(template, **item) for item in _vehicle_file(vehicle_files[name], fingerprint)]

@@ -1,0 +1,163 @@
+"""Multi-axle trucks (closed forms, statics) and vehicles driving either way (mirror symmetry)."""
+
+import copy
+
+import numpy as np
+import pytest
+
+from vbi_twin.errors import FieldError
+from vbi_twin.model import vehicles as vm
+from vbi_twin.model.kinematics import VehiclePath, crossing_duration, entering_path
+from vbi_twin.scenario import build, run
+from vbi_twin.scenario.loader import scenario_from_mapping
+
+G = 9.81
+
+
+def test_two_axle_truck_is_the_half_car():
+    """Two axles: the body's statics are determinate, so the truck is the half car with the same masses,
+    springs and lever arms (same frequencies, same static loads)."""
+    loads, spacing, mw = [62e3, 118e3], 5.2, [600.0, 1100.0]
+    ks, kt = [4e5, 1.1e6], [1.8e6, 3.6e6]
+    t = vm.truck(loads, [spacing], mw, ks, kt, pitch_inertia=9e4, gravity=G)
+    body = sum(loads) / G - sum(mw)
+    front_share = (loads[0] - G * mw[0]) / (sum(loads) - G * sum(mw))
+    a_front, a_rear = spacing * (1 - front_share), spacing * front_share
+    h = vm.half_car(body, 9e4, mw[::-1], ks[::-1], [0, 0], kt[::-1], [0, 0], a_rear, a_front, gravity=G)
+    assert t.frequencies_hz() == pytest.approx(h.frequencies_hz(), rel=1e-12)
+    assert t.static_load == pytest.approx(h.static_load[::-1], rel=1e-12)   # truck front first, half car rear first
+    assert t.contact_x == pytest.approx(h.contact_x[::-1], rel=1e-12)
+
+
+@pytest.mark.parametrize("n_axles", [2, 3, 5, 6])
+def test_truck_static_loads_balance_the_body(n_axles):
+    rng = np.random.default_rng(n_axles)
+    loads = rng.uniform(40e3, 110e3, n_axles)
+    spacing = rng.uniform(1.3, 5.0, n_axles - 1)
+    mw = rng.uniform(500, 1200, n_axles)
+    t = vm.truck(loads, spacing, mw, 8e5, 3e6, 2e4, 1e3, gravity=G)
+    assert t.n_dof == n_axles + 2 and t.n_contacts == n_axles
+    assert t.weight == pytest.approx(loads.sum(), rel=1e-12)
+    assert t.M.trace() - t.M[1, 1] == pytest.approx(loads.sum() / G, rel=1e-12)   # gross mass
+    sprung = loads - G * mw
+    assert float(sprung @ t.contact_x) == pytest.approx(0.0, abs=1e-9 * loads.sum())   # moment about the CoM
+    assert np.diff(t.contact_x) == pytest.approx(-spacing, rel=1e-12)
+
+
+def test_truck_decoupled_limits():
+    """Centre of stiffness at the centre of mass and near-rigid tyres: bounce and pitch decouple,
+    ω_z² = Σks/m, ω_θ² = Σks·x²/J (to O(ks/kt)); very stiff suspensions: each axle hops at (ks+kt)/mw."""
+    loads = [90e3, 90e3, 90e3]                   # equal loads and springs: CoM at the middle axle
+    mw, ks, J = 800.0, 6e5, 1.2e5
+    t = vm.truck(loads, [1.4, 1.4], mw, ks, 1e13, pitch_inertia=J, gravity=G)
+    body = sum(loads) / G - 3 * mw
+    fz, ft = np.sqrt(3 * ks / body), np.sqrt(ks * 2 * 1.4**2 / J)
+    assert t.frequencies_hz()[:2] == pytest.approx(np.sort([fz, ft]) / (2 * np.pi), rel=1e-6)
+    # soft body springs against the wheels: wheel hop at sqrt((ks + kt)/mw) for every axle
+    kt = 3e6
+    hop = vm.truck(loads, [1.4, 1.4], mw, 1e3, kt, pitch_inertia=J, gravity=G).frequencies_hz()[2:]
+    assert hop == pytest.approx(np.full(3, np.sqrt((1e3 + kt) / mw) / (2 * np.pi)), rel=1e-6)
+
+
+@pytest.mark.parametrize("bad,field", [
+    (dict(axle_loads=[1e5]), "axle_loads"), (dict(axle_loads=[1e5] * 7, axle_spacing=[1.0] * 6), "axle_loads"),
+    (dict(axle_spacing=[4.0, 1.3]), "axle_spacing"), (dict(wheel_masses=[500.0, 600.0, 700.0]), "wheel_masses"),
+    (dict(wheel_masses=20000.0), "wheel_masses[0]"), (dict(k_tyre=[-1.0]), "k_tyre"),
+])
+def test_truck_bad_parameters_name_the_field(bad, field):
+    args = dict(axle_loads=[6e4, 1e5], axle_spacing=[4.0], wheel_masses=700.0, k_suspension=5e5,
+                k_tyre=2e6) | bad
+    with pytest.raises(FieldError) as err:
+        vm.truck(**args)
+    assert err.value.field == field
+
+
+def test_reverse_path_kinematics():
+    cx = np.array([2.0, -3.0])
+    p = entering_path(cx, 20.0, direction="reverse", deck_length=30.0, t_start=1.0)
+    x, y = p.contact_positions(np.array([1.0, 2.0]), cx, np.array([0.5, -0.5]))
+    assert x[0] == pytest.approx([30.0, 35.0]) and x[1] == pytest.approx([10.0, 15.0])
+    assert y == pytest.approx([-0.5, 0.5])          # the vehicle's left is the deck's right
+    assert p.velocity(np.array([2.0]))[0] == -20.0
+    assert p.front_time_at(cx, 30.0) == pytest.approx(1.0)
+    assert crossing_duration(p, cx, 30.0) == pytest.approx(1.0 + 35.0 / 20.0)
+    with pytest.raises(FieldError, match="forward, reverse"):
+        VehiclePath(0.0, 1.0, direction="backwards")
+
+
+SCENARIO = {
+    "bridge": {"type": "beam", "spans": [24.0], "elements_per_span": 16,
+               "section": {"E": 3.5e10, "nu": 0.2, "A": 2.0, "I": 0.35, "J": 0.6, "rho": 2400, "width": 6.0},
+               "supports": ["pinned", "roller"], "torsion": True},
+    "modes": {"count": 8, "selection": "all", "damping": {"type": "rayleigh", "modes": [1, 2],
+                                                            "ratios": [0.02, 0.02]}},
+    "vehicles": [{"type": "full_car_7dof", "name": "car", "body_mass": 12000.0, "pitch_inertia": 3e4,
+                  "roll_inertia": 8e3, "wheel_masses": [500.0, 550.0, 450.0, 600.0],
+                  "k_suspension": [4e5, 5e5, 3e5, 6e5], "c_suspension": 1e4, "k_tyre": [2e6, 1.5e6, 2.5e6, 1.8e6],
+                  "a_rear": 1.5, "a_front": 2.5, "half_track": 0.9, "speed": 18.0, "y": 1.2}],
+    "simulation": {"dt": 1e-3},
+    "sensors": [{"name": "a", "x": 6.0, "y": 2.0}, {"name": "b", "x": 18.0, "y": -2.0}],
+}
+
+
+def _reverse(data):
+    out = copy.deepcopy(data)
+    out["vehicles"][0].update(direction="reverse", y=-data["vehicles"][0]["y"])
+    return out
+
+
+def test_reverse_crossing_mirrors_the_forward_one():
+    """A symmetric deck under a vehicle turned 180° about the vertical axis at midspan: the response at
+    (x, y) of the forward crossing is the reverse crossing's at (L − x, −y), at every step (an asymmetric
+    vehicle, eccentric, with torsion: a wrong contact x, y or road rate would break it)."""
+    fwd = run(build(scenario_from_mapping(SCENARIO)))
+    rev = run(build(scenario_from_mapping(_reverse(SCENARIO))))
+    assert fwd.result.t.size == rev.result.t.size
+    for x, y in ((6.0, 2.0), (12.0, 0.0), (20.0, -1.0)):
+        wf = fwd.result.displacement([x], y)[:, 0]
+        wr = rev.result.displacement([24.0 - x], -y)[:, 0]
+        af = fwd.result.acceleration([x], y)[:, 0]
+        ar = rev.result.acceleration([24.0 - x], -y)[:, 0]
+        assert np.abs(wf).max() > 1e-4
+        assert np.allclose(wr, wf, rtol=0, atol=1e-9 * np.abs(wf).max())
+        assert np.allclose(ar, af, rtol=0, atol=1e-9 * np.abs(af).max())
+    assert np.allclose(rev.result.contact_force, fwd.result.contact_force, rtol=1e-9)
+    assert rev.result.contact_x == pytest.approx(24.0 - fwd.result.contact_x, abs=1e-9)
+    # and not the same crossing: the forward vehicle loads x = 6 first
+    peak = [int(np.argmax(np.abs(o.result.displacement([6.0], 0.0)))) for o in (fwd, rev)]
+    assert peak[0] < peak[1]
+
+
+def test_direction_and_entry_validation_name_the_field():
+    bad = copy.deepcopy(SCENARIO)
+    bad["vehicles"][0]["direction"] = "backward"
+    with pytest.raises(FieldError) as err:
+        scenario_from_mapping(bad)
+    assert err.value.field == "vehicles[0].direction" and "forward, reverse" in str(err.value)
+    bad = _reverse(SCENARIO)
+    bad["vehicles"][0]["entry_x"] = 0.0
+    with pytest.raises(FieldError) as err:
+        scenario_from_mapping(bad)
+    assert err.value.field == "vehicles[0].entry_x" and "reverse" in str(err.value)
+    ok = _reverse(SCENARIO)
+    ok["vehicles"][0]["entry_x"] = 30.0          # a reverse vehicle may start beyond the far end
+    assert scenario_from_mapping(ok).vehicles[0].entry_x_on(24.0) == 30.0
+
+
+def test_truck_scenario_builds_and_crosses():
+    data = copy.deepcopy(SCENARIO)
+    data["vehicles"] = [{"type": "truck", "name": "t5", "axle_loads": [60e3, 95e3, 95e3, 80e3, 80e3],
+                         "axle_spacing": [3.6, 1.3, 5.5, 1.3], "wheel_masses": 700.0, "k_suspension": 1e6,
+                         "c_suspension": 2e4, "k_tyre": 3.5e6, "speed": 22.0, "direction": "reverse"}]
+    built = build(scenario_from_mapping(data))
+    truck = built.traffic.vehicles[0]
+    assert truck.weight == pytest.approx(410e3, rel=1e-12)
+    out = run(built)
+    # off the deck at both ends: the deck carries the axle loads in between, each in turn
+    on = out.result.on_deck
+    assert on[0].any() and not on[-1].any()
+    assert out.result.contact_force[on].mean() == pytest.approx(82e3, rel=0.1)
+    data["vehicles"][0]["axle_spacing"] = [3.6, 1.3]
+    with pytest.raises(FieldError) as err:
+        build(scenario_from_mapping(data))
+    assert err.value.field == "vehicles[0].axle_spacing"
