@@ -168,6 +168,38 @@ def register(subparsers: Any) -> None:
     p.add_argument('--duration', type=_positive_float('--duration'), default=None, metavar='S',
                    help='a record: its length, s (default: the last vehicle leaves the deck, then --tail)')
     p.add_argument('--overwrite', action='store_true', help='replace DIR if it exists')
+    t = p.add_argument_group('traffic records (realistic test data; docs/bags.md "Traffic records")')
+    t.add_argument('--traffic', metavar='FILE.yaml', default=None,
+                   help='a traffic record: the vehicles of FILE (vehicles: [{t_enter, speed, direction, lane_y, '
+                        'vehicle, load_scale}]) on the bridge, modes and sensors of SCENARIO; needs --duration')
+    t.add_argument('--arrival-rate', type=_non_negative_float('--arrival-rate'), default=None, metavar='PER_H',
+                   help='a traffic record of seeded Poisson traffic, vehicles per hour (both directions); '
+                        'needs --duration')
+    t.add_argument('--vehicle-mix', default=None, metavar='PRESET=W,...',
+                   help='generator vehicle mix, e.g. car=0.35,truck2=0.2,truck3=0.15,truck4=0.1,truck5=0.2 '
+                        '(the default)')
+    t.add_argument('--reverse-fraction', type=_non_negative_float('--reverse-fraction'), default=0.5,
+                   metavar='F', help='generator: share of vehicles driving -x (default 0.5)')
+    t.add_argument('--mean-speed', type=_positive_float('--mean-speed'), default=22.0, metavar='M_S',
+                   help='generator: mean speed, m/s (default 22; std 2.5)')
+    t.add_argument('--lane', dest='lanes', action='append', default=[], metavar='DIRECTION,Y[,CLASS]',
+                   help='a lane: forward|reverse, centreline y (m), road smooth|A..H (default --road-class); '
+                        'repeatable (default: forward at -W/4, reverse at +W/4)')
+    t.add_argument('--road-class', default='A', metavar='CLASS',
+                   help='ISO 8608 road class of the lanes without one (smooth, A..H; default A)')
+    t.add_argument('--road-seed', type=int, default=None, help='road seed (default --seed)')
+    t.add_argument('--jitter-ms', type=_non_negative_float('--jitter-ms'), default=0.0, metavar='MS',
+                   help='stamp jitter, std in ms (normal, clipped at 4 std; default 0)')
+    t.add_argument('--drop-fraction', type=_non_negative_float('--drop-fraction'), default=0.0, metavar='F',
+                   help='probability of a dropped sample, per IMU (default 0)')
+    t.add_argument('--gap', dest='gaps', action='append', default=[], metavar='START,LENGTH[,SENSOR]',
+                   help='no samples from START s for LENGTH s (every IMU, or SENSOR); repeatable')
+    t.add_argument('--tilt', dest='tilts', action='append', default=[], metavar='SENSOR=DEG',
+                   help='IMU mounted tilted by DEG about its y axis; repeatable')
+    t.add_argument('--truth', metavar='FILE.json', default=None,
+                   help='truth sidecar of every vehicle (default <out>.truth.json)')
+    t.add_argument('--runup', type=_non_negative_float('--runup'), default=3.0, metavar='S',
+                   help='seconds each vehicle drives on the approach before the deck (default 3)')
     _add_common(p)
     p.set_defaults(func=_synth)
 
@@ -268,10 +300,87 @@ def register(subparsers: Any) -> None:
 
 # ------------------------------------------------------------------------------------------------
 
+def _vehicle_mix(text: str | None) -> dict[str, float] | None:
+    from vbi_twin.errors import FieldError
+    if text is None:
+        return None
+    mix = {}
+    for part in text.split(','):
+        name, sep, value = part.partition('=')
+        try:
+            mix[name.strip()] = float(value)
+        except ValueError:
+            raise FieldError('--vehicle-mix', f'must be PRESET=WEIGHT,... got {text!r}') from None
+        if not sep:
+            raise FieldError('--vehicle-mix', f'must be PRESET=WEIGHT,... got {text!r}')
+    return mix
+
+
+def _synth_traffic(args: argparse.Namespace, opts: Any, out: Path) -> int:
+    from vbi_twin.analysis.synth_traffic import (
+        DEFAULT_MIX,
+        Gap,
+        Lane,
+        LoggerOptions,
+        SensorTilt,
+        TrafficGenerator,
+        default_lanes,
+        read_traffic_file,
+        synth_traffic_record,
+    )
+    from vbi_twin.analysis.twin import load_built
+    if args.traffic is not None and args.arrival_rate is not None:
+        raise ValueError('--traffic: give a traffic list or --arrival-rate, not both')
+    if args.duration is None:
+        raise ValueError('--duration: a traffic record needs its length, s')
+    if args.events:
+        raise ValueError('--event: not used with --traffic / --arrival-rate (the traffic gives the vehicles)')
+    built = load_built(args.scenario, None, args.overrides)
+    road_class = 'smooth' if args.road_class.lower() == 'smooth' else args.road_class.upper()
+    lanes = ([Lane.parse(text, i, road_class) for i, text in enumerate(args.lanes)] if args.lanes
+             else list(default_lanes(built.half_width, road_class)))
+    if args.traffic is not None:
+        traffic = read_traffic_file(args.traffic)
+    else:
+        gen = TrafficGenerator(duration_s=args.duration, arrival_rate_per_h=args.arrival_rate,
+                               vehicle_mix=_vehicle_mix(args.vehicle_mix) or dict(DEFAULT_MIX),
+                               reverse_fraction=args.reverse_fraction, speed_mean_m_s=args.mean_speed, seed=args.seed)
+        traffic = gen.vehicles(built)
+    logger = LoggerOptions(jitter_ms=args.jitter_ms, drop_fraction=args.drop_fraction,
+                           gaps=tuple(Gap.parse(text, i) for i, text in enumerate(args.gaps)),
+                           tilt=tuple(SensorTilt.parse(text, i) for i, text in enumerate(args.tilts)))
+    _log(f'traffic record: {len(traffic)} vehicles over {args.duration:g} s on {args.scenario} ...')
+    report = synth_traffic_record(built, traffic, out, opts, args.duration, logger, lanes, args.road_seed,
+                                  args.truth, args.runup, overwrite=args.overwrite)
+    _log(f'wrote SYNTHETIC traffic bag {report.path} ({report.storage}, {report.rate_hz:g} Hz, '
+         f'{report.duration_s:.3f} s, {len(report.vehicles)} vehicles, {report.timings_s["total"]:.1f} s); '
+         f'truth: {report.truth_path}')
+    if args.json:
+        _print_json({'bag': report.path, 'truth': report.truth_path, 'storage': report.storage,
+                     'rate_hz': report.rate_hz, 'duration_s': report.duration_s, 'epoch_ns': report.epoch_ns,
+                     'topics': report.topics, 'synthetic': True, 'vehicles': list(report.vehicles),
+                     'dt_s': report.dt_s, 'coupled_steps': report.coupled_steps, 'timing_s': report.timings_s})
+    return 0
+
+
 def _synth(args: argparse.Namespace) -> int:
     from vbi_twin.analysis.synth import SensorBias, SynthOptions, VehicleEvent, epoch_from_text, synth_bag, synth_record
     from vbi_twin.analysis.twin import load_built, twin_signals
     from vbi_twin.errors import FieldError
+    if args.traffic is not None or args.arrival_rate is not None:
+        try:
+            opts = SynthOptions(rate_hz=args.rate, noise_std=args.noise, seed=args.seed, storage=args.storage,
+                                include_vehicle=False, epoch_ns=epoch_from_text(args.epoch),
+                                ambient_rms=args.ambient_rms or 0.0,
+                                bias=tuple(SensorBias.parse(text, i) for i, text in enumerate(args.biases)))
+            if args.band is not None or args.delay or args.speed is not None or args.tail:
+                raise ValueError('--band, --delay, --speed and --tail are not used by a traffic record')
+            out = Path(args.out)
+            if out.exists() and not args.overwrite:
+                raise BagError(f'--out {out}', 'exists; choose another directory or pass --overwrite')
+            return _synth_traffic(args, opts, out)
+        except (ValueError, BagError, FieldError) as exc:
+            return _bad_input(exc)
     record = args.events is not None or args.ambient_rms is not None or args.duration is not None
     try:
         opts = SynthOptions(rate_hz=args.rate, noise_std=args.noise, seed=args.seed, band_hz=args.band,

@@ -12,7 +12,7 @@ the same jitted pieces. This module re-exports the names callers use.
 from __future__ import annotations
 
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -39,7 +39,7 @@ if TYPE_CHECKING:
     from .modes import ModalBasis
 
 __all__ = ['BridgeStepper', 'ContactPrediction', 'SimulationResult', 'Traffic', 'VehicleStepper', 'simulate',
-           'simulate_batch']
+           'simulate_batch', 'simulate_from_state']
 
 CHUNK_BYTES = 64 * 2**20  # mode ordinates and slopes under the contacts evaluated per chunk of steps
 
@@ -225,3 +225,43 @@ def simulate(bridge: ModalBasis, traffic: Traffic, dt: float, duration: float, m
              progress: bool = False) -> SimulationResult:
     """Simulate one crossing: modal bridge (PIM) ⇄ vehicles through the contact springs (dt, duration in s)."""
     return simulate_batch(bridge, [traffic], dt, [duration], method, tol, max_iter, relax, progress)[0]
+
+
+def simulate_from_state(bridge: ModalBasis, traffic: Traffic, dt: float, k0: int, k1: int, xi0: np.ndarray,
+                        xid0: np.ndarray, method: str = "newton", tol: float = 1e-10, max_iter: int = 20,
+                        relax: float = 0.5, block: int = 4096) -> Iterator[tuple[int, np.ndarray, np.ndarray,
+                                                                                 np.ndarray]]:
+    """Steps k0 … k1 (t = k·dt, s) of ``traffic`` on a deck that is in the modal state (ξ0, ξ'0) at step k0
+    (the vehicles then in quasi-static equilibrium on the road under them), through the fused kernel, in
+    blocks of at most ``block`` steps: yields (first step, ξ, ξ', p) with rows (n, m) for consecutive steps
+    from k0 to k1 inclusive (p the modal load, so ξ'' = p − 2ζωξ' − ω²ξ). Memory is bounded by the block, so a
+    long stretch (a deck that carries traffic for minutes) streams."""
+    check_time_step(dt)
+    settings = solver_settings(method, tol, max_iter, relax)
+    vehicle = traffic.combined
+    co = _coefficients(bridge, vehicle, vehicle_step_matrices(vehicle, dt), dt)
+    m, nc, ns = bridge.omega.size, vehicle.n_contacts, 2 * vehicle.n_dof
+    buf = kern.step_buffers(m, nc, ns)
+
+    def inputs(lo: int, hi: int):
+        X, y, S = batch_contact_kinematics([traffic], np.arange(lo, hi) * dt)
+        Y = np.broadcast_to(y[:, None, :], X.shape)
+        R, RD = _road_under_contacts([traffic], X, Y, S)
+        on_deck = bridge.shapes.on_deck(X.ravel()).reshape(X.shape)
+        Phi, Phix = _contact_shapes(bridge, X, Y, on_deck)(0, hi - lo)
+        return Phi, Phix, S, R, RD
+
+    Phi, _, _, R, RD = inputs(k0, k0 + 1)
+    first = _allocate_outputs(1, 1, m, ns, nc)
+    state = _initial_state(vehicle, co, Phi[:, 0], R, RD, first)
+    state.xi[0], state.xi_dot[0] = np.asarray(xi0, float), np.asarray(xid0, float)
+    yield k0, state.xi.copy(), state.xi_dot.copy(), state.p.copy()
+    for lo in range(k0 + 1, k1 + 1, block):
+        hi = min(k1 + 1, lo + block)
+        Phi, Phix, S, R, RD = inputs(lo, hi)
+        out = _allocate_outputs(1, hi - lo, m, ns, nc)
+        step_in = kern.StepInputs(Phi=Phi, Phix=Phix, speed=np.ascontiguousarray(S), r=np.ascontiguousarray(R),
+                                  rd=np.ascontiguousarray(RD), n_active=np.array([hi - lo]))
+        kern.run_steps(co, step_in, state, out, settings, buf)
+        _check_finite(out, dt)
+        yield lo, out.xi[0], out.xi_dot[0], out.p[0]

@@ -39,7 +39,7 @@ from .schema import BeamSpec, ImportedSpec, Scenario, VehicleSpec, deck_problems
 from .yaml_input import describe_yaml_error
 
 __all__ = ['MAX_STEPS', 'BuiltScenario', 'CrossingOutcome', 'FieldResponse', 'build', 'mode_participation',
-           'moving_force_pre_run', 'run', 'with_traffic']
+           'moving_force_pre_run', 'run', 'vehicle_model', 'with_traffic']
 
 MAX_STEPS = 5_000_000          # steps of one crossing; more is a scenario error (memory)
 DEFAULT_STEPS_PER_PERIOD = 20.0
@@ -282,7 +282,8 @@ def _imported_modes(scenario: Scenario) -> tuple[ModalBasis, float, float, tuple
 # --------------------------------------------------------------------------------------------------
 # traffic
 
-def _vehicle_model(spec: VehicleSpec, index: int, gravity: float) -> veh.VehicleModel:
+def vehicle_model(spec: VehicleSpec, index: int, gravity: float) -> veh.VehicleModel:
+    """The model of a scenario vehicle (its path keys unused); the factory's FieldErrors named vehicles[index]."""
     factory = _VEHICLE_FACTORIES[spec.type]
     kwargs: dict[str, Any] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in spec.params.items()}
     if spec.type != 'moving_force':
@@ -303,7 +304,7 @@ def _models_and_paths(scenario: Scenario, deck_length: float, half_width: float
     """Each vehicle's model and its path along the deck (contacts checked to lie within the deck width)."""
     models, paths = [], []
     for i, spec in enumerate(scenario.vehicles):
-        model = _vehicle_model(spec, i, scenario.simulation.gravity)
+        model = vehicle_model(spec, i, scenario.simulation.gravity)
         wheel_y = spec.y + model.contact_y * (-1.0 if spec.direction == 'reverse' else 1.0)
         if np.any(np.abs(wheel_y) > half_width + 1e-12):
             raise FieldError(f'vehicles[{i}].y', f'puts a contact at y = {wheel_y[np.argmax(np.abs(wheel_y))]:g} m, '

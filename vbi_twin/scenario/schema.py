@@ -22,7 +22,7 @@ __all__ = [
     'VEHICLE_PARAMS', 'VEHICLE_TYPES',
     'BeamSpec', 'DafSpec', 'DampingSpec', 'ImportedSpec', 'ModesSpec', 'ParamSpec', 'PointMassSpec',
     'RoadSpec', 'Scenario', 'SectionSpec', 'SensorSpec', 'SimulationSpec', 'SupportSpec', 'VehicleSpec',
-    'deck_problems', 'find_problems', 'validate',
+    'deck_problems', 'find_problems', 'validate', 'vehicle_model_params',
 ]
 
 BRIDGE_TYPES = ('beam', 'imported')
@@ -371,12 +371,15 @@ def _param_value(spec: ParamSpec, value: Any, name: str) -> Any:
                  for i, v in enumerate(items))
 
 
-def _vehicle(item: Any, path: str, index: int) -> VehicleSpec:
+def vehicle_model_params(item: Any, path: str, other_keys: tuple[str, ...] = ('type', 'name')
+                         ) -> tuple[str, dict[str, Any], Fields]:
+    """A vehicle mapping's model type and checked factory parameters (``other_keys`` the keys allowed beside
+    them), and its Fields; FieldError naming the field and its allowed range."""
     if not isinstance(item, dict):
         raise FieldError(path, f'must be a mapping with a type (got {show(item)})')
     kind = Fields({'type': item.get('type')}, path, ('type',)).choice('type', VEHICLE_TYPES)
     table = VEHICLE_PARAMS[kind]
-    f = Fields(item, path, _VEHICLE_COMMON + tuple(table))
+    f = Fields(item, path, other_keys + tuple(table))
     params: dict[str, Any] = {}
     for pname, spec in table.items():
         if f.has(pname):
@@ -391,6 +394,11 @@ def _vehicle(item: Any, path: str, index: int) -> VehicleSpec:
         for key in ('x_offsets', 'y_offsets'):
             if key in params and len(params[key]) != n:
                 raise FieldError(f.field(key), f'needs one value per load ({n}), got {len(params[key])}')
+    return kind, params, f
+
+
+def _vehicle(item: Any, path: str, index: int) -> VehicleSpec:
+    kind, params, f = vehicle_model_params(item, path, _VEHICLE_COMMON)
     name = f.string('name', f'{kind}_{index}')
     if not SENSOR_NAME.match(name):
         raise FieldError(f.field('name'), f'must match [a-z][a-z0-9_]* (got {show(name)})')
