@@ -209,7 +209,9 @@ class TrafficGenerator:
     together, ``reverse_fraction`` of them reverse), types drawn from ``vehicle_mix`` (preset -> weight),
     speeds normal (``speed_mean_m_s``, ``speed_std_m_s``, clipped to ±3σ and [5, 40] m/s), trucks' payload
     ``load_scale`` uniform in ``load_scale_range`` (cars 1), entries in [``start_s``, duration − crossing − 2 s],
-    at least ``min_headway_s`` between entries in one lane."""
+    at least ``min_headway_s`` between entries in one lane. ``pair_fraction`` of the arrivals bring a second
+    vehicle onto the deck with them (the rate counts both): half the pairs meet (the other direction, entering
+    0.2–1.2 s later), half are platoons (same lane, ``min_headway_s`` to + 0.5 s behind)."""
 
     duration_s: float
     arrival_rate_per_h: float = 120.0
@@ -220,12 +222,14 @@ class TrafficGenerator:
     load_scale_range: tuple[float, float] = (0.55, 1.1)
     min_headway_s: float = 1.5
     start_s: float = 5.0
+    pair_fraction: float = 0.0
     seed: int = 0
 
     def validate(self) -> None:
         checks = [('arrival_rate', self.arrival_rate_per_h, 0, 3600), ('reverse_fraction', self.reverse_fraction, 0, 1),
                   ('speed', self.speed_mean_m_s, 5, 40), ('speed_std', self.speed_std_m_s, 0, 10),
-                  ('headway', self.min_headway_s, 0, 60), ('start', self.start_s, 0, 1e5)]
+                  ('headway', self.min_headway_s, 0, 60), ('start', self.start_s, 0, 1e5),
+                  ('pair_fraction', self.pair_fraction, 0, 1)]
         for name, value, lo, hi in checks:
             if not (math.isfinite(value) and lo <= value <= hi):
                 raise FieldError(name, f'must be in [{lo:g}, {hi:g}], got {value}')
@@ -247,21 +251,29 @@ class TrafficGenerator:
         out: list[TrafficVehicle] = []
         last_in_lane = {'forward': -np.inf, 'reverse': -np.inf}
         t = self.start_s
-        rate = self.arrival_rate_per_h / 3600.0
+        rate = self.arrival_rate_per_h / 3600.0 / (1.0 + self.pair_fraction)    # arrivals (a pair is one)
+
+        def draw(direction: str, earliest: float) -> None:
+            kind = names[int(rng.choice(len(names), p=weights / weights.sum()))]
+            speed = float(np.clip(self.speed_mean_m_s + self.speed_std_m_s * np.clip(rng.standard_normal(), -3, 3),
+                                  5.0, 40.0))
+            scale = 1.0 if kind == 'car' else float(rng.uniform(*self.load_scale_range))
+            entry = max(earliest, last_in_lane[direction] + self.min_headway_s)
+            if entry <= last_entry:
+                last_in_lane[direction] = entry
+                out.append(TrafficVehicle(round(entry, 6), round(speed, 4), direction, None, kind, round(scale, 4)))
+
         while rate > 0:
             t += rng.exponential(1.0 / rate)
             if t > last_entry:
                 break
             direction = 'reverse' if rng.random() < self.reverse_fraction else 'forward'
-            kind = names[int(rng.choice(len(names), p=weights / weights.sum()))]
-            speed = float(np.clip(self.speed_mean_m_s + self.speed_std_m_s * np.clip(rng.standard_normal(), -3, 3),
-                                  5.0, 40.0))
-            scale = 1.0 if kind == 'car' else float(rng.uniform(*self.load_scale_range))
-            entry = max(t, last_in_lane[direction] + self.min_headway_s)
-            if entry > last_entry:
-                continue
-            last_in_lane[direction] = entry
-            out.append(TrafficVehicle(round(entry, 6), round(speed, 4), direction, None, kind, round(scale, 4)))
+            draw(direction, t)
+            if rng.random() < self.pair_fraction:
+                if rng.random() < 0.5:       # a meeting pair
+                    draw('forward' if direction == 'reverse' else 'reverse', t + float(rng.uniform(0.2, 1.2)))
+                else:                        # a platoon
+                    draw(direction, last_in_lane[direction] + self.min_headway_s + float(rng.uniform(0.0, 0.5)))
         return sorted(out, key=lambda v: v.t_enter_s)
 
 

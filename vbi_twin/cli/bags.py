@@ -180,6 +180,9 @@ def register(subparsers: Any) -> None:
                         '(the default)')
     t.add_argument('--reverse-fraction', type=_non_negative_float('--reverse-fraction'), default=0.5,
                    metavar='F', help='generator: share of vehicles driving -x (default 0.5)')
+    t.add_argument('--pair-fraction', type=_non_negative_float('--pair-fraction'), default=0.0, metavar='F',
+                   help='generator: share of arrivals that bring a second vehicle onto the deck with them (half '
+                        'meeting pairs, half platoons; default 0)')
     t.add_argument('--mean-speed', type=_positive_float('--mean-speed'), default=22.0, metavar='M_S',
                    help='generator: mean speed, m/s (default 22; std 2.5)')
     t.add_argument('--lane', dest='lanes', action='append', default=[], metavar='DIRECTION,Y[,CLASS]',
@@ -344,7 +347,8 @@ def _synth_traffic(args: argparse.Namespace, opts: Any, out: Path) -> int:
     else:
         gen = TrafficGenerator(duration_s=args.duration, arrival_rate_per_h=args.arrival_rate,
                                vehicle_mix=_vehicle_mix(args.vehicle_mix) or dict(DEFAULT_MIX),
-                               reverse_fraction=args.reverse_fraction, speed_mean_m_s=args.mean_speed, seed=args.seed)
+                               reverse_fraction=args.reverse_fraction, speed_mean_m_s=args.mean_speed,
+                               pair_fraction=args.pair_fraction, seed=args.seed)
         traffic = gen.vehicles(built)
     logger = LoggerOptions(jitter_ms=args.jitter_ms, drop_fraction=args.drop_fraction,
                            gaps=tuple(Gap.parse(text, i) for i, text in enumerate(args.gaps)),
