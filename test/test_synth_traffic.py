@@ -67,15 +67,15 @@ def test_blockwise_decimation_joins_seamlessly():
 
 def test_record_is_the_engine_crossing_of_the_group(built, tmp_path):
     """No noise, ambient or logger: the bag holds the coupled crossing of a meeting pair (a forward 3-axle
-    truck and a reverse 5-axle truck on the deck together), as ``simulate`` of both vehicles gives it,
+    truck and a reverse tractor–semitrailer on the deck together), as ``simulate`` of both vehicles gives it,
     low-passed and sampled at the bag rate; the truth says they overlap."""
     traffic = [st.TrafficVehicle(4.0, 20.0, 'forward', vehicle='truck3', load_scale=0.9),
-               st.TrafficVehicle(4.4, 24.0, 'reverse', vehicle='truck5')]
+               st.TrafficVehicle(4.4, 24.0, 'reverse', vehicle='semi5')]
     lanes = (st.Lane(-2.25, 'forward', 'smooth'), st.Lane(2.25, 'reverse', 'smooth'))
     report = st.synth_traffic_record(built, traffic, tmp_path / 'bag', SynthOptions(storage='sqlite3'), 12.0,
                                      lanes=lanes, runup_s=2.0)
     rate, q = report.rate_hz, round(1 / (report.rate_hz * report.dt_s))
-    models = [_model(built, 'truck3', 0.9), _model(built, 'truck5')]
+    models = [_model(built, 'truck3', 0.9), _model(built, 'semi5')]
     # each starts its 2 s run-up at t_enter − 2 (the same float: an entry at a support is a switch)
     paths = [VehiclePath(x0=-float(models[0].contact_x.max()) - 40.0, speed=20.0, y=-2.25, t_start=4.0 - 2.0),
              VehiclePath(x0=28.0 + float(models[1].contact_x.max()) + 48.0, speed=24.0, y=2.25, t_start=4.4 - 2.0,

@@ -161,3 +161,57 @@ def test_truck_scenario_builds_and_crosses():
     with pytest.raises(FieldError) as err:
         build(scenario_from_mapping(data))
     assert err.value.field == "vehicles[0].axle_spacing"
+
+
+def _penalty_semitrailer(P, spacing, n1, kingpin_x, m1, mw, ks, kt, J1, J2, k_hinge):
+    """The tractor and the trailer as two free bodies (z1, θ1, z2, θ2, wheels) joined by a stiff vertical
+    spring at the kingpin, masses and centres of mass from the statics of the stated loads."""
+    n = len(P)
+    x = -np.concatenate([[0.0], np.cumsum(spacing)])
+    S = np.asarray(P) - G * np.asarray(mw)
+    K = S[:n1].sum() - G * m1
+    m2 = (S[n1:].sum() + K) / G
+    xh = -kingpin_x
+    x1 = (S[:n1] @ x[:n1] - K * xh) / (G * m1)
+    x2 = (S[n1:] @ x[n1:] + K * xh) / (G * m2)
+    nd = n + 4
+    Kmat = np.zeros((nd, nd))
+    for j in range(n):
+        b = np.zeros(nd)
+        b[0:2] = (1.0, x[j] - x1) if j < n1 else (0.0, 0.0)
+        b[2:4] = (1.0, x[j] - x2) if j >= n1 else (0.0, 0.0)
+        b[4 + j] = -1.0
+        Kmat += ks[j] * np.outer(b, b)
+        Kmat[4 + j, 4 + j] += kt[j]
+    h = np.array([1.0, xh - x1, -1.0, -(xh - x2)] + [0.0] * n)
+    Kmat += k_hinge * np.outer(h, h)
+    M = np.diag([m1, J1, m2, J2, *mw])
+    d = np.linalg.solve(Kmat, -G * np.array([m1, 0.0, m2, 0.0, *mw]))
+    loads = -np.asarray(kt) * d[4:]
+    w2 = np.sort(np.linalg.eigvals(np.linalg.solve(M, Kmat)).real)
+    return loads, np.sqrt(w2[:n + 3]) / (2 * np.pi)
+
+
+def test_tractor_semitrailer_is_two_bodies_and_a_hinge():
+    """Against an independent model (two free bodies and a stiff kingpin spring): same rigid-ground
+    frequencies (to the penalty's O(1/k)), and for a 2 + 1 axle rig (statically determinate) the springs'
+    own equilibrium carries exactly the stated axle loads."""
+    P, spacing, mw = [6.2e4, 1.05e5, 8.8e4], [3.7, 7.9], [650.0, 1050.0, 800.0]
+    ks, kt = [3.8e5, 9e5, 7e5], [1.8e6, 3.6e6, 3.2e6]
+    v = vm.tractor_semitrailer(P, spacing, 2, 3.2, 6500.0, mw, ks, kt, tractor_pitch_inertia=2.2e4,
+                               trailer_pitch_inertia=2.5e5, gravity=G)
+    loads, freqs = _penalty_semitrailer(P, spacing, 2, 3.2, 6500.0, mw, ks, kt, 2.2e4, 2.5e5, 1e13)
+    assert loads == pytest.approx(P, rel=1e-6)
+    assert v.frequencies_hz() == pytest.approx(freqs, rel=1e-6)
+    assert v.weight == pytest.approx(sum(P), rel=1e-12) and v.n_dof == 6
+    # 2 + 3 axles (a tri-axle trailer, indeterminate): the frequencies are still the penalty model's
+    P5, s5 = [6.5e4, 1.1e5, 7.5e4, 7.5e4, 7.5e4], [3.6, 6.3, 1.31, 1.31]
+    mw5, ks5, kt5 = [650.0, 1050.0, 750, 750, 750], [3.8e5, 9e5, 6.5e5, 6.5e5, 6.5e5], [1.8e6, 3.6e6, 3e6, 3e6, 3e6]
+    v5 = vm.tractor_semitrailer(P5, s5, 2, 3.3, 6000.0, mw5, ks5, kt5, tractor_pitch_inertia=2e4,
+                                trailer_pitch_inertia=3e5, gravity=G)
+    assert v5.frequencies_hz() == pytest.approx(_penalty_semitrailer(P5, s5, 2, 3.3, 6000.0, mw5, ks5, kt5, 2e4,
+                                                                     3e5, 1e13)[1], rel=1e-6)
+    assert v5.static_load == pytest.approx(P5, rel=1e-12)
+    with pytest.raises(FieldError) as err:
+        vm.tractor_semitrailer(P5, s5, 2, 3.3, 20000.0, mw5, ks5, kt5)
+    assert err.value.field == "tractor_mass"

@@ -82,7 +82,8 @@ ROAD_CLASSES = ('smooth', 'A', 'B', 'C', 'D', 'E', 'F', 'G', 'H')
 # per-axle unsprung masses kg, suspension and tyre N/m, N·s/m). Rigid-ground body modes 1.2–2.5 Hz, axle hop
 # 9–14 Hz. 'car' is a 1.4 t two-axle car; truck2 … truck5 are 18, 26, 32 and 40 t (fully loaded) trucks: a
 # two-axle rigid, a three-axle rigid (tandem drive), a four-axle rigid (twin steer, tandem drive) and a
-# five-axle articulated truck modelled as one body (steer, drive, tri-axle trailer).
+# five-axle articulated truck modelled as one body (steer, drive, tri-axle trailer); semi5 is that truck as
+# a tractor–semitrailer (two bodies and a hinge, 41 t).
 TRAFFIC_PRESETS: dict[str, dict[str, Any]] = {
     'car': {'type': 'truck', 'axle_loads': [7.6e3, 6.1e3], 'axle_spacing': [2.65], 'wheel_masses': [80.0, 70.0],
             'k_suspension': [4.4e4, 3.8e4], 'c_suspension': [3.2e3, 2.8e3], 'k_tyre': [4.0e5, 4.0e5],
@@ -101,8 +102,13 @@ TRAFFIC_PRESETS: dict[str, dict[str, Any]] = {
                'axle_spacing': [3.6, 6.3, 1.31, 1.31], 'wheel_masses': [650.0, 1050.0, 750.0, 750.0, 750.0],
                'k_suspension': [3.8e5, 9.0e5, 6.5e5, 6.5e5, 6.5e5], 'c_suspension': [1.2e4, 2.6e4, 2.0e4, 2.0e4, 2.0e4],
                'k_tyre': [1.8e6, 3.6e6, 3.0e6, 3.0e6, 3.0e6], 'c_tyre': [1.0e3, 2.0e3, 1.5e3, 1.5e3, 1.5e3]},
+    'semi5': {'type': 'tractor_semitrailer', 'axle_loads': [6.5e4, 1.1e5, 7.5e4, 7.5e4, 7.5e4],
+              'axle_spacing': [3.6, 6.3, 1.31, 1.31], 'tractor_axles': 2, 'kingpin_x': 3.2, 'tractor_mass': 6000.0,
+              'wheel_masses': [650.0, 1050.0, 750.0, 750.0, 750.0], 'k_suspension': [3.8e5, 9.0e5, 6.5e5, 6.5e5, 6.5e5],
+              'c_suspension': [1.2e4, 2.6e4, 2.0e4, 2.0e4, 2.0e4], 'k_tyre': [1.8e6, 3.6e6, 3.0e6, 3.0e6, 3.0e6],
+              'c_tyre': [1.0e3, 2.0e3, 1.5e3, 1.5e3, 1.5e3]},
 }
-DEFAULT_MIX = {'car': 0.35, 'truck2': 0.2, 'truck3': 0.15, 'truck4': 0.1, 'truck5': 0.2}
+DEFAULT_MIX = {'car': 0.35, 'truck2': 0.2, 'truck3': 0.15, 'truck4': 0.1, 'truck5': 0.05, 'semi5': 0.15}
 
 
 # ------------------------------------------------------------------------------------------------

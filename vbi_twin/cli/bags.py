@@ -176,8 +176,8 @@ def register(subparsers: Any) -> None:
                    help='a traffic record of seeded Poisson traffic, vehicles per hour (both directions); '
                         'needs --duration')
     t.add_argument('--vehicle-mix', default=None, metavar='PRESET=W,...',
-                   help='generator vehicle mix, e.g. car=0.35,truck2=0.2,truck3=0.15,truck4=0.1,truck5=0.2 '
-                        '(the default)')
+                   help='generator vehicle mix, e.g. car=0.35,truck2=0.2,truck3=0.15,truck4=0.1,truck5=0.05,'
+                        'semi5=0.15 (the default)')
     t.add_argument('--reverse-fraction', type=_non_negative_float('--reverse-fraction'), default=0.5,
                    metavar='F', help='generator: share of vehicles driving -x (default 0.5)')
     t.add_argument('--pair-fraction', type=_non_negative_float('--pair-fraction'), default=0.0, metavar='F',

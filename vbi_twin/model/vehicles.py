@@ -243,6 +243,92 @@ def truck(axle_loads: Sequence[float], axle_spacing: Sequence[float], wheel_mass
     return replace(model, static_load=P.copy())
 
 
+SEMITRAILER_TRACTOR_AXLES = (2, 3)    # tractor axles of the tractor–semitrailer
+SEMITRAILER_TRAILER_AXLES = (1, 3)    # trailer axles
+
+
+def tractor_semitrailer(axle_loads: Sequence[float], axle_spacing: Sequence[float], tractor_axles: int,
+                        kingpin_x: float, tractor_mass: float, wheel_masses: float | Sequence[float],
+                        k_suspension: float | Sequence[float], k_tyre: float | Sequence[float],
+                        c_suspension: float | Sequence[float] = 0.0, c_tyre: float | Sequence[float] = 0.0,
+                        tractor_pitch_inertia: float | None = None, trailer_pitch_inertia: float | None = None,
+                        gravity: float = STANDARD_GRAVITY, name: str = "tractor_semitrailer") -> VehicleModel:
+    """Tractor and semitrailer: two pitch-plane bodies joined by a hinge (the fifth wheel, free in pitch,
+    rigid vertically), on 2–3 tractor and 1–3 trailer axles, each an unsprung mass between suspension and tyre.
+
+    DOFs: tractor bounce and pitch, trailer pitch (the trailer's bounce follows from the hinge), axle_1 …
+    axle_n front to rear; reference point the tractor's centre of mass. ``axle_loads`` (N) and ``axle_spacing``
+    (m) run front to rear over all axles (the first ``tractor_axles`` are the tractor's); ``kingpin_x`` (m) is
+    the hinge behind the front axle; ``tractor_mass`` (kg) the tractor body's sprung mass. From the statics:
+    the kingpin load is the tractor's suspension forces less its weight, the trailer body mass is its
+    suspension forces plus the kingpin load over g, and each body's centre of mass is where its moments balance.
+    Suspension preloads are those of the stated loads (``static_load`` = ``axle_loads``). Pitch inertias default
+    to mass × (0.3 × the body's axle-to-hinge extent)².
+    """
+    P = np.atleast_1d(np.asarray(axle_loads, float))
+    n, n1 = P.size, int(tractor_axles)
+    if n1 != tractor_axles or not SEMITRAILER_TRACTOR_AXLES[0] <= n1 <= SEMITRAILER_TRACTOR_AXLES[1]:
+        raise FieldError("tractor_axles", f"must be 2 or 3, got {tractor_axles}")
+    if not SEMITRAILER_TRAILER_AXLES[0] <= n - n1 <= SEMITRAILER_TRAILER_AXLES[1]:
+        raise FieldError("axle_loads", f"needs {n1 + 1} to {n1 + 3} values (the tractor's {n1} axles, then 1 to 3 "
+                                       f"trailer axles), got {n}")
+    if np.any(~np.isfinite(P) | (P <= 0)):
+        raise FieldError("axle_loads", f"must be finite and > 0 N, got {P.tolist()}")
+    gaps = np.atleast_1d(np.asarray(axle_spacing, float))
+    if gaps.shape != (n - 1,) or np.any(~np.isfinite(gaps) | (gaps <= 0)):
+        raise FieldError("axle_spacing", f"needs {n - 1} distances > 0 m (front to rear), got {gaps.tolist()}")
+    if not (np.isfinite(gravity) and gravity > 0):
+        raise FieldError("gravity", f"a tractor–semitrailer is defined by its axle loads and needs gravity > 0, "
+                                    f"got {gravity}")
+    behind = np.concatenate([[0.0], np.cumsum(gaps)])          # m behind the front axle
+    if not 0 < kingpin_x < behind[n1]:
+        raise FieldError("kingpin_x", f"must lie between the front axle (0 m) and the first trailer axle "
+                                      f"({behind[n1]:g} m behind it), got {kingpin_x}")
+    _check_positive("tractor_mass", tractor_mass)
+    mw = _per_axle("wheel_masses", wheel_masses, n)
+    ks, kt = _per_axle("k_suspension", k_suspension, n), _per_axle("k_tyre", k_tyre, n)
+    cs, ct = _per_axle("c_suspension", c_suspension, n, True), _per_axle("c_tyre", c_tyre, n, True)
+    S = P - gravity * mw
+    if np.any(S <= 0):
+        j = int(np.argmax(S <= 0))
+        raise FieldError(f"wheel_masses[{j}]", f"weighs {gravity * mw[j]:.6g} N, not less than its axle load "
+                                                f"{P[j]:.6g} N")
+    x = -behind                                                # + ahead of the front axle, for now
+    xh = -float(kingpin_x)
+    kingpin = float(S[:n1].sum() - gravity * tractor_mass)     # N, down on the tractor
+    if kingpin <= 0:
+        raise FieldError("tractor_mass", f"leaves no load on the kingpin: the tractor axles carry "
+                                         f"{S[:n1].sum() / gravity:.6g} kg of sprung mass (got {tractor_mass})")
+    trailer_mass = float((S[n1:].sum() + kingpin) / gravity)
+    x1 = float((S[:n1] @ x[:n1] - kingpin * xh) / (gravity * tractor_mass))
+    x2 = float((S[n1:] @ x[n1:] + kingpin * xh) / (gravity * trailer_mass))
+    J1 = tractor_pitch_inertia if tractor_pitch_inertia is not None else \
+        tractor_mass * (TRUCK_GYRATION * float(kingpin_x))**2
+    J2 = trailer_pitch_inertia if trailer_pitch_inertia is not None else \
+        trailer_mass * (TRUCK_GYRATION * float(behind[-1] - kingpin_x))**2
+    _check_positive("tractor_pitch_inertia", J1), _check_positive("trailer_pitch_inertia", J2)
+    # full coordinates u = [z1, θ1, z2, θ2, w_1..w_n] = T q, q = [z1, θ1, θ2, w_1..w_n]: the hinge
+    # z1 + (xh − x1) θ1 = z2 + (xh − x2) θ2
+    T = np.zeros((n + 4, n + 3))
+    T[0, 0] = T[1, 1] = T[3, 2] = 1.0
+    T[2, 0], T[2, 1], T[2, 2] = 1.0, xh - x1, -(xh - x2)
+    T[4:, 3:] = np.eye(n)
+    B = np.zeros((n, n + 4))                                   # suspension strokes in full coordinates
+    B[:n1, 0], B[:n1, 1] = 1.0, x[:n1] - x1
+    B[n1:, 2], B[n1:, 3] = 1.0, x[n1:] - x2
+    B[np.arange(n), 4 + np.arange(n)] = -1.0
+    Br = B @ T
+    Mf = np.diag(np.concatenate([[tractor_mass, J1, trailer_mass, J2], mw]))
+    L = np.zeros((n, n + 3))
+    L[np.arange(n), 3 + np.arange(n)] = 1.0
+    names = tuple(f"axle_{j + 1}" for j in range(n))
+    model = _build(name, "tractor_semitrailer", ("bounce", "pitch", "trailer_pitch") + names, T.T @ Mf @ T,
+                   Br.T @ (cs[:, None] * Br), Br.T @ (ks[:, None] * Br), L, kt, ct, x - x1, np.zeros(n), names,
+                   T.T @ np.concatenate([[tractor_mass, 0.0, trailer_mass, 0.0], mw]), {"bounce": 0, "pitch": 1},
+                   gravity)
+    return replace(model, static_load=P.copy())
+
+
 def _full_car_corners(a_rear: float, a_front: float, half_track: float) -> tuple[np.ndarray, np.ndarray]:
     """Corner positions ordered (rear-left, rear-right, front-left, front-right)."""
     x = np.array([-a_rear, -a_rear, a_front, a_front])

@@ -54,6 +54,7 @@ _VEHICLE_FACTORIES = {
     'full_car_3dof': veh.full_car_3dof,
     'full_car_7dof': veh.full_car_7dof,
     'truck': veh.truck,
+    'tractor_semitrailer': veh.tractor_semitrailer,
     'lab_vehicle': veh.lab_vehicle,
 }
 

@@ -348,6 +348,23 @@ VEHICLE_PARAMS: dict[str, dict[str, ParamSpec]] = {
         'pitch_inertia': ParamSpec('kg·m²', **RANGES['vehicle_inertia'], default=None,
                                    doc='default: body mass × (0.3 × front-to-rear axle distance)²'),
     },
+    'tractor_semitrailer': {
+        'axle_loads': ParamSpec('N', **RANGES['load'], shape=-1, doc='static load of each axle, front to rear '
+                                                                    '(tractor axles first)'),
+        'axle_spacing': ParamSpec('m', **RANGES['vehicle_length'], shape=-1,
+                                  doc='distance between consecutive axles, front to rear (axles - 1 values)'),
+        'tractor_axles': ParamSpec('-', ge=2, le=3, doc='number of tractor axles (2 or 3)'),
+        'kingpin_x': _length('hinge (fifth wheel) behind the front axle'),
+        'tractor_mass': _mass('tractor body (sprung) mass'),
+        'wheel_masses': ParamSpec('kg', **RANGES['vehicle_mass'], shape=-1, doc='one for all or one per axle'),
+        'k_suspension': _stiff(-1, 'one for all or one per axle'), 'k_tyre': _stiff(-1, 'one for all or one per axle'),
+        'c_suspension': _damp(-1, (0.0,), 'one for all or one per axle'),
+        'c_tyre': _damp(-1, (0.0,), 'one for all or one per axle'),
+        'tractor_pitch_inertia': ParamSpec('kg·m²', **RANGES['vehicle_inertia'], default=None,
+                                           doc='default: tractor mass × (0.3 × kingpin_x)²'),
+        'trailer_pitch_inertia': ParamSpec('kg·m²', **RANGES['vehicle_inertia'], default=None,
+                                           doc='default: trailer mass × (0.3 × kingpin to last axle)²'),
+    },
     'lab_vehicle': {},
 }
 VEHICLE_TYPES = tuple(VEHICLE_PARAMS)
