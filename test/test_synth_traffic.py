@@ -209,3 +209,18 @@ def test_cli_traffic_file(tmp_path, capsys):
     code, _, stderr = run_cli(capsys, *['bag', 'synth', str(SCENARIO), '--out', str(tmp_path / 'b2'),
                                         '--arrival-rate', '60', '--duration', '30', '--vehicle-mix', 'car=1,lorry=2'])
     assert code == 2 and 'vehicle_mix' in stderr
+
+
+def test_each_lane_has_its_own_road(built, tmp_path):
+    """A vehicle rides its own lane's profile: the other lane's class changes nothing, its own does."""
+    traffic = [st.TrafficVehicle(2.0, 22.0, 'forward', vehicle='truck2')]
+
+    def midspan(name, lanes):
+        st.synth_traffic_record(built, traffic, tmp_path / name, SynthOptions(), 7.0, lanes=lanes, runup_s=2.0)
+        return read_imu(tmp_path / name, imu_topic('midspan')).linear_acceleration[:, 2] - G
+
+    smooth = midspan('a', (st.Lane(-2.25, 'forward', 'smooth'), st.Lane(2.25, 'reverse', 'smooth')))
+    other_rough = midspan('b', (st.Lane(-2.25, 'forward', 'smooth'), st.Lane(2.25, 'reverse', 'D')))
+    own_rough = midspan('c', (st.Lane(-2.25, 'forward', 'C'), st.Lane(2.25, 'reverse', 'smooth')))
+    assert np.array_equal(smooth, other_rough)
+    assert np.max(np.abs(own_rough - smooth)) > 0.1 * np.max(np.abs(smooth))

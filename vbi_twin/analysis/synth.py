@@ -38,6 +38,9 @@ A record (``synth_record``) is the sum of two linear responses of the deck:
   stationary ambient vibration and is refused.
 
 Then sensor noise, the optional band limit and g (REP 145) are added as for one crossing.
+
+Realistic traffic records (multi-axle trucks and cars both ways, overlapping, ISO roads per lane, logger
+imperfections, a truth sidecar) are ``vbi_twin.analysis.synth_traffic.synth_traffic_record``.
 """
 
 from __future__ import annotations
