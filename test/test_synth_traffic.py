@@ -224,3 +224,14 @@ def test_each_lane_has_its_own_road(built, tmp_path):
     own_rough = midspan('c', (st.Lane(-2.25, 'forward', 'C'), st.Lane(2.25, 'reverse', 'smooth')))
     assert np.array_equal(smooth, other_rough)
     assert np.max(np.abs(own_rough - smooth)) > 0.1 * np.max(np.abs(smooth))
+
+
+def test_nominal_scenario_differs_from_the_generator_where_it_should():
+    """config/traffic_girder_28m_nominal.yaml is the user's model of the generator's bridge: same deck and
+    sensors, other damping, vehicle model and road (so a fit on the records commits no inverse crime)."""
+    from vbi_twin.scenario import load_scenario
+    gen = load_scenario(SCENARIO)
+    nominal = load_scenario(SCENARIO.with_name('traffic_girder_28m_nominal.yaml'))
+    assert nominal.bridge == gen.bridge and nominal.sensors == gen.sensors
+    assert nominal.modes.damping != gen.modes.damping
+    assert nominal.vehicles[0].type not in ('truck', 'tractor_semitrailer') and nominal.road.type == 'smooth'
