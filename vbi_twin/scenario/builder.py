@@ -140,6 +140,7 @@ class CrossingOutcome:
         return {
             'scenario': built.scenario.name,
             'speed_m_s': [v.speed for v in built.scenario.vehicles],
+            'direction': [v.direction for v in built.scenario.vehicles],
             'daf': self.daf,
             'max_dynamic_m': self.max_dynamic_m,
             'max_static_m': self.max_static_m,
