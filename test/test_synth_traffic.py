@@ -197,11 +197,12 @@ def test_cli_traffic_file(tmp_path, capsys):
                        '               k_suspension: 6e5, k_tyre: 3e6, c_suspension: 2e4}}\n', encoding='utf-8')
     out = tmp_path / 'bag'
     code, stdout, _ = run_cli(capsys, *['bag', 'synth', str(SCENARIO), '--out', str(out), '--traffic', str(traffic),
-                               '--duration', '12', '--set', 'modes.count=6', '--lane', 'forward,-2.25,B',
+                               '--set', 'modes.count=6', '--lane', 'forward,-2.25,B',
                                '--lane', 'reverse,2.25,C', '--jitter-ms', '1', '--json'])
     assert code == 0
     data = json.loads(stdout)
     truth = st.read_truth(data['truth'])
+    assert truth['duration_s'] == pytest.approx(6.0 + 68.0 / 25.0 + 5.0, abs=1 / 128)   # default: last off + 5 s
     assert [v['direction'] for v in truth['vehicles']] == ['forward', 'reverse', 'reverse']
     assert [v['lane_y_m'] for v in truth['vehicles']] == [-2.25, 2.25, 1.0]
     assert truth['vehicles'][2]['preset'] == 'custom' and truth['vehicles'][0]['overlaps_with'] == [1]

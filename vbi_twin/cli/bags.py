@@ -171,7 +171,8 @@ def register(subparsers: Any) -> None:
     t = p.add_argument_group('traffic records (realistic test data; docs/bags.md "Traffic records")')
     t.add_argument('--traffic', metavar='FILE.yaml', default=None,
                    help='a traffic record: the vehicles of FILE (vehicles: [{t_enter, speed, direction, lane_y, '
-                        'vehicle, load_scale}]) on the bridge, modes and sensors of SCENARIO; needs --duration')
+                        'vehicle, load_scale}]) on the bridge, modes and sensors of SCENARIO (default --duration: '
+                        'the last vehicle off the deck + 5 s + --tail)')
     t.add_argument('--arrival-rate', type=_non_negative_float('--arrival-rate'), default=None, metavar='PER_H',
                    help='a traffic record of seeded Poisson traffic, vehicles per hour (both directions); '
                         'needs --duration')
@@ -334,8 +335,8 @@ def _synth_traffic(args: argparse.Namespace, opts: Any, out: Path) -> int:
     from vbi_twin.analysis.twin import load_built
     if args.traffic is not None and args.arrival_rate is not None:
         raise ValueError('--traffic: give a traffic list or --arrival-rate, not both')
-    if args.duration is None:
-        raise ValueError('--duration: a traffic record needs its length, s')
+    if args.duration is None and args.traffic is None:
+        raise ValueError('--duration: a generated traffic record needs its length, s')
     if args.events:
         raise ValueError('--event: not used with --traffic / --arrival-rate (the traffic gives the vehicles)')
     built = load_built(args.scenario, None, args.overrides)
@@ -344,6 +345,9 @@ def _synth_traffic(args: argparse.Namespace, opts: Any, out: Path) -> int:
              else list(default_lanes(built.half_width, road_class)))
     if args.traffic is not None:
         traffic = read_traffic_file(args.traffic)
+        if args.duration is None:         # the last vehicle off the deck (40 m of vehicle at most), + 5 s + --tail
+            args.duration = max(v.t_enter_s + (built.deck_length + 40.0) / v.speed_m_s for v in traffic) + 5.0 \
+                + args.tail
     else:
         gen = TrafficGenerator(duration_s=args.duration, arrival_rate_per_h=args.arrival_rate,
                                vehicle_mix=_vehicle_mix(args.vehicle_mix) or dict(DEFAULT_MIX),
@@ -377,8 +381,8 @@ def _synth(args: argparse.Namespace) -> int:
                                 include_vehicle=False, epoch_ns=epoch_from_text(args.epoch),
                                 ambient_rms=args.ambient_rms or 0.0,
                                 bias=tuple(SensorBias.parse(text, i) for i, text in enumerate(args.biases)))
-            if args.band is not None or args.delay or args.speed is not None or args.tail:
-                raise ValueError('--band, --delay, --speed and --tail are not used by a traffic record')
+            if args.band is not None or args.delay or args.speed is not None:
+                raise ValueError('--band, --delay and --speed are not used by a traffic record')
             out = Path(args.out)
             if out.exists() and not args.overwrite:
                 raise BagError(f'--out {out}', 'exists; choose another directory or pass --overwrite')
