@@ -10,7 +10,7 @@ a sidecar JSON and into the bag's metadata.
 Python API (docs/bags.md, "Traffic records")::
 
     from vbi_twin.analysis.synth import SynthOptions
-    from vbi_twin.analysis.synth_traffic import (LoggerOptions, TrafficGenerator, TrafficVehicle,
+    from vbi_twin.analysis.synth_traffic import (LoggerOptions, TrafficGenerator, TrafficVehicle, read_truth,
                                                  synth_traffic_record)
     from vbi_twin.analysis.twin import load_built
 
