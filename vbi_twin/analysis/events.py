@@ -236,13 +236,17 @@ class BagStreams:
 
 
 def detect_events(streams: BagStreams, tuning: Mapping[str, Any] | None = None, progress: Progress | None = None,
-                  overview: list[tuple[float, float]] | None = None) -> list[DetectedEvent]:
+                  overview: list[tuple[float, float]] | None = None,
+                  on_block: Callable[[np.ndarray, dict[str, np.ndarray]], None] | None = None) -> list[DetectedEvent]:
     """Stream every deck IMU of the bag through the detector (one pass, bounded memory). With an
     ``overview`` list, (time s, largest |acceleration − block median| over the sensors, m/s²) is appended
-    per detector frame, for a plot of the whole record (8 points per second by default)."""
+    per detector frame, for a plot of the whole record (8 points per second by default); ``on_block(t,
+    values)`` sees every block of the pass (the modal analysis keeps them)."""
     detector = EventDetector(streams.rate_hz, streams.sensors, **dict(tuning or {}))
     events: list[DetectedEvent] = []
     for t, values in streams.blocks():
+        if on_block is not None:
+            on_block(t, values)
         events.extend(detector.push_block(t, values))
         if overview is not None:
             peak = np.max([np.abs(v - np.median(v)) for v in values.values()], axis=0)

@@ -234,6 +234,8 @@ def register(subparsers: Any) -> None:
 
     from vbi_twin.cli.bag_estimate import add_estimate_parser
     add_estimate_parser(bag_sub)
+    from vbi_twin.cli.modes import add_modes_parser
+    add_modes_parser(bag_sub)
 
     p = subparsers.add_parser('calibrate', help='fit beam parameters to measured natural frequencies',
                               description='Bounded least squares (log-parametrised k_rot) of support '
