@@ -51,7 +51,7 @@ class ModesOptions:
 
     sensors: tuple[str, ...] | None = None
     event_before_s: float = 2.0
-    event_after_s: float = 10.0
+    event_after_s: float = 5.0
     detector: Mapping[str, Any] = field(default_factory=dict)
     oma: OmaSettings | None = None
     gravity: str = 'auto'

@@ -30,8 +30,9 @@ The steps:
    uncertainty come from the same numbers (the whole record's clustered median, which defines the mode
    and its shape, can sit a few of those stds away where the diagram splits a pole; it is kept when
    fewer than 3 blocks find the mode, with a NaN std).
-6. **FDD** (Brincker et al. 2001): Welch cross-spectral matrix over fully valid Hann segments, its first
-   singular value and vector at each frequency; per mode the peak of the first singular value nearest
+6. **FDD** (Brincker et al. 2001): the cross-spectral matrix from the same masked correlations
+   (Blackman–Tukey, Hann lag window of ``fdd_segment_s``/2), its first singular value and vector at each
+   frequency; per mode the peak of the first singular value nearest
    the SSI frequency (parabolic refinement in log) and the MAC of its singular vector with the SSI shape.
 """
 
@@ -54,7 +55,7 @@ class OmaSettings:
     the modes kept (Hz; None: 0.45·fs); stable_*: stabilisation criteria (relative frequency, relative
     damping, MAC); max_damping: poles with ζ above this are spurious; cluster_distance: cut of the
     clustering (d = |Δf|/f + 1 − MAC); min_cluster_fraction: a mode needs stable poles at this share of
-    the orders; n_blocks: blocks for the uncertainty; fdd_segment_s: FDD Welch segment (s)."""
+    the orders; n_blocks: blocks for the uncertainty; fdd_segment_s: twice the FDD's longest lag (s)."""
 
     block_rows: int | None = None
     min_order: int = 4
@@ -356,28 +357,33 @@ def _block_estimate(diagram: list[Poles], mode: Mode, settings: OmaSettings, fs:
 
 def fdd_spectrum(y: np.ndarray, valid: np.ndarray, fs: float, segment_s: float
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(f Hz, first singular value s1(f), first singular vector (nf, l)) of the Welch cross-spectral
-    matrix over fully valid Hann segments (50 % overlap, within valid runs only)."""
+    """(f Hz, first singular value s1(f), first singular vector (nf, l)) of the cross-spectral matrix
+    estimated as the Fourier transform of the masked correlation functions (Blackman–Tukey: lags up to
+    L = segment_s·fs/2 under a Hann lag window, frequency step fs/2L). The correlations, like SSI's, use
+    only pairs of valid samples, so scattered drops and holes need no fully valid segment."""
     l, n = y.shape
-    nper = int(min(max(16, round(segment_s * fs)), n))
-    window = np.hanning(nper)
-    step = nper // 2
     ok = np.asarray(valid, bool) & np.all(np.isfinite(y), axis=0)
-    edges = np.flatnonzero(np.diff(np.concatenate([[0], ok.astype(np.int8), [0]])))
-    nf = nper // 2 + 1
-    g = np.zeros((nf, l, l), complex)
-    count = 0
-    for lo, hi in zip(edges[::2], edges[1::2], strict=True):
-        for start in range(lo, hi - nper + 1, step):
-            seg = y[:, start:start + nper]
-            x = np.fft.rfft((seg - seg.mean(axis=1, keepdims=True)) * window, axis=1)
-            g += np.einsum('if,jf->fij', x, x.conj())
-            count += 1
-    freqs = np.fft.rfftfreq(nper, 1.0 / fs)
-    if count == 0:
-        return freqs, np.zeros(nf), np.zeros((nf, l))
-    u, s, _ = np.linalg.svd(g / count)
-    return freqs, s[:, 0], u[:, :, 0]
+    lags = int(max(8, min(round(segment_s * fs / 2), n // 4)))
+    nfft = 1 << int(math.ceil(math.log2(n + lags + 1)))
+    mean = y[:, ok].mean(axis=1, keepdims=True) if ok.any() else np.zeros((l, 1))
+    spectra = np.fft.rfft(np.where(ok, y - mean, 0.0), nfft, axis=1)
+    mask = np.fft.rfft(ok.astype(float), nfft)
+    pairs = np.fft.irfft(mask * mask.conj(), nfft)[:lags + 1]
+    pairs = np.where(pairs > 0.5, pairs, np.inf)
+    r = np.zeros((lags + 1, l, l))
+    for i in range(l):
+        for j in range(l):                      # R_ij(τ) = mean y_i(t+τ) y_j(t) over valid pairs
+            r[:, i, j] = np.fft.irfft(spectra[i] * spectra[j].conj(), nfft)[:lags + 1] / pairs
+    window = 0.5 * (1 + np.cos(np.pi * np.arange(lags + 1) / lags))
+    seq = np.zeros((2 * lags, l, l))
+    seq[:lags + 1] = r * window[:, None, None]
+    seq[lags + 1:] = np.transpose(seq[1:lags][::-1], (0, 2, 1))      # R(−τ) = R(τ)ᵀ
+    g = np.fft.fft(seq, axis=0)[:lags + 1] / fs
+    freqs = np.arange(lags + 1) * fs / (2 * lags)
+    if not ok.any():
+        return freqs, np.zeros(lags + 1), np.zeros((lags + 1, l))
+    u, sv, _ = np.linalg.svd(g)
+    return freqs, sv[:, 0], u[:, :, 0]
 
 
 def _fdd_peak(freqs: np.ndarray, s1: np.ndarray, vectors: np.ndarray, f0: float) -> tuple[float, np.ndarray]:

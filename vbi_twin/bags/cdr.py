@@ -1,5 +1,5 @@
 """CDR codec of the bag messages: ``sensor_msgs/Imu`` vectorised (fixed layout for a given frame_id),
-``PointStamped`` and ``String`` through the ``rosbags`` ROS 2 Jazzy type store.
+``PointStamped``, ``Temperature`` and ``String`` through the ``rosbags`` ROS 2 Jazzy type store.
 
 A payload that is not a valid CDR message of its type raises :class:`BagError` naming the topic
 (``topic=``) and the message's log time, never a serialiser's internal error.
@@ -15,11 +15,12 @@ import numpy as np
 from rosbags.typesys import Stores, get_typestore
 
 from .errors import BagError
-from .topics import IMU_TYPE, POINT_STAMPED_TYPE, STRING_TYPE
+from .topics import IMU_TYPE, POINT_STAMPED_TYPE, STRING_TYPE, TEMPERATURE_TYPE
 
 __all__ = [
     'TYPESTORE', 'ImuBlock', 'PositionSample', 'decode_imu_batch', 'decode_imu_rows', 'decode_point_stamped',
-    'decode_string', 'encode_imu_batch', 'encode_point_stamped', 'encode_string',
+    'decode_string', 'decode_temperature', 'encode_imu_batch', 'encode_point_stamped', 'encode_string',
+    'encode_temperature',
 ]
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
@@ -185,3 +186,17 @@ def encode_string(text: str) -> bytes:
 def decode_string(data: bytes, topic: str = '') -> str:
     """Text of a std_msgs/String; BagError (field ``topic``) if it is not one."""
     return str(_deserialize(data, STRING_TYPE, topic, None).data)
+
+
+def encode_temperature(stamp_ns: int, celsius: float, variance: float = 0.0, frame_id: str = 'deck') -> bytes:
+    """Serialise a sensor_msgs/Temperature (°C, variance in °C²; 0: unknown)."""
+    T = TYPESTORE.types
+    msg = T[TEMPERATURE_TYPE](header=T['std_msgs/msg/Header'](stamp=_time(stamp_ns), frame_id=frame_id),
+                              temperature=float(celsius), variance=float(variance))
+    return bytes(TYPESTORE.serialize_cdr(msg, TEMPERATURE_TYPE))
+
+
+def decode_temperature(data: bytes, topic: str = '', log_ns: int | None = None) -> tuple[int, float]:
+    """(header stamp ns, °C) of a sensor_msgs/Temperature; BagError (field ``topic``) if it is not one."""
+    msg = _deserialize(data, TEMPERATURE_TYPE, topic, log_ns)
+    return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec, float(msg.temperature)

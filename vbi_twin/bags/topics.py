@@ -18,17 +18,20 @@ from .errors import BagError
 
 __all__ = [
     'BRIDGE_IMU_PREFIX', 'IMU_TYPE', 'POINT_STAMPED_TYPE', 'STORAGES', 'STRING_TYPE', 'SYNTHETIC_KEY',
-    'SYNTHETIC_TOPIC', 'VEHICLE_IMU_TOPIC', 'VEHICLE_POSITION_TOPIC', 'absolute_topic', 'bridge_imu_sensors',
+    'SYNTHETIC_TOPIC', 'TEMPERATURE_TOPIC', 'TEMPERATURE_TYPE', 'VEHICLE_IMU_TOPIC', 'VEHICLE_POSITION_TOPIC',
+    'absolute_topic', 'bridge_imu_sensors',
     'find_topic', 'imu_topic', 'normalise_msgtype', 'resolve_topic',
 ]
 
 IMU_TYPE = 'sensor_msgs/msg/Imu'
 POINT_STAMPED_TYPE = 'geometry_msgs/msg/PointStamped'
 STRING_TYPE = 'std_msgs/msg/String'
+TEMPERATURE_TYPE = 'sensor_msgs/msg/Temperature'
 BRIDGE_IMU_PREFIX = 'bridge/imu/'
 VEHICLE_POSITION_TOPIC = 'vehicle/position'
 VEHICLE_IMU_TOPIC = 'vehicle/imu'
 SYNTHETIC_TOPIC = 'synthetic'
+TEMPERATURE_TOPIC = 'bridge/temperature'   # the deck's temperature, °C (track)
 SYNTHETIC_KEY = 'vbi_twin.synthetic'      # metadata.yaml custom_data key of a synthetic bag
 STORAGES = ('mcap', 'sqlite3')
 

@@ -43,8 +43,8 @@ def add_oma_arguments(p: argparse.ArgumentParser) -> None:
                         'twin\'s fundamental)')
     p.add_argument('--blocks', type=_int_in('--blocks', 2, 100), default=8, metavar='N',
                    help='blocks of the record whose scatter gives the uncertainties (default 8)')
-    p.add_argument('--event-margin', type=_margins, default=(2.0, 10.0), metavar='BEFORE,AFTER',
-                   help='s left out before each detected vehicle event and after its end (default 2,10)')
+    p.add_argument('--event-margin', type=_margins, default=(2.0, 5.0), metavar='BEFORE,AFTER',
+                   help='s left out before each detected vehicle event and after its end (default 2,5)')
 
 
 def modes_options(args: argparse.Namespace, built: Any, sensors: tuple[str, ...] | None = None) -> Any:
