@@ -178,3 +178,24 @@ def test_bag_modes_cli_without_traffic_and_with_gaps(tmp_path, capsys):
         assert freqs == sorted(freqs)
     assert not math.isnan(data['modes'][0]['damping_std'])
     shutil.rmtree(tmp_path / 'gappy')
+
+
+@pytest.mark.slow
+def test_calibrate_bag_recovers_a_stiffness_change_from_a_record_with_traffic(tmp_path, capsys):
+    """The girder 3 % stiffer than the scenario (a cold morning) and damped otherwise (1.5 / 2.5 % where the
+    scenario has 2 / 2 %), 10 min with 5 vehicles: the nominal scenario calibrated with --bag (OMA of the
+    ambient stretches, crossings left out, modes paired by MAC) gets e_scale within 0.5 % of 1.03, and its σ
+    covers the truth. (Before: the PSD of the whole record gave 43 % of the change.)"""
+    from vbi_twin.cli import main
+    truth = ['bridge.e_scale=1.03', 'modes.damping={type: rayleigh, modes: [1, 2], ratios: [0.015, 0.025]}']
+    bag, _, _ = _record(tmp_path, 'stiffer', 600.0, True, seed=21, overrides=truth, spacing_s=120.0)
+    assert main(['calibrate', str(SCENARIO), '--bag', str(bag), '--params', 'e_scale', '--set', THREE_IMUS,
+                 '--json']) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data['source'].startswith(f'bag {bag} (OMA of')
+    assert data['bending_modes'] == [1, 2, 3]
+    assert data['oma']['events'] == 5
+    scale, sigma = data['fitted']['e_scale'], data['std']['e_scale']
+    assert abs(scale - 1.03) < 0.005
+    assert abs(scale - 1.03) < 4 * sigma
+    assert 0 < sigma < 0.005

@@ -64,6 +64,8 @@ class CalibrationResult:
     bending_modes: list[int] = field(default_factory=list)   # 0-based bending-mode number of each target
     warnings: list[str] = field(default_factory=list)
     mapping: dict[str, Any] = field(default_factory=dict, repr=False)
+    std: dict[str, float] = field(default_factory=dict)      # σ of each fitted value (targets with σ given)
+    chi2: float | None = None                                  # Σ (residual/σ)² at the fit (targets with σ)
 
     @property
     def errors_before_pct(self) -> list[float]:
@@ -92,7 +94,7 @@ class CalibrationResult:
             'matched_modes_after': [i + 1 for i in self.matched_modes_after],
             'mac_after': self.mac_after, 'bending_modes': [i + 1 for i in self.bending_modes], 'success': self.success,
             'message': self.message, 'nfev': self.nfev,
-            'warnings': self.warnings,
+            'warnings': self.warnings, 'std': self.std, 'chi2': self.chi2,
         }
 
 
@@ -220,12 +222,15 @@ def _check_targets(targets: Sequence[float]) -> list[float]:
 
 def calibrate(mapping: dict[str, Any], base_dir: str | Path, targets_hz: Sequence[float],
               params: Iterable[str] = ('k_rot',), match: str = 'mac', n_modes: int | None = None,
-              mode_numbers: Sequence[int] | None = None) -> CalibrationResult:
+              mode_numbers: Sequence[int] | None = None, sigmas_hz: Sequence[float] | None = None
+              ) -> CalibrationResult:
     """Fit ``params`` so the beam's bending frequencies match ``targets_hz`` (ascending, Hz).
 
     ``mode_numbers`` (0-based, ascending) says which bending modes the targets are (default: the first
     ones). ``mapping`` is a scenario mapping (overrides applied); the result's ``mapping`` is a copy
-    with only the fitted fields changed.
+    with only the fitted fields changed. ``sigmas_hz``, the targets' standard deviations (e.g. from
+    OMA), weight the residuals by 1/σ and give the fitted values' σ (``std``: (JᵀJ)⁻¹ of the weighted
+    residuals at the fit, linearised; k_rot's through its log) and ``chi2``.
     """
     base_dir = Path(base_dir)
     names = _parse_params(params)
@@ -285,11 +290,17 @@ def calibrate(mapping: dict[str, Any], base_dir: str | Path, targets_hz: Sequenc
     reference = modes0.shapes[ref_idx] if match == 'mac' else None
     before = modes0.frequencies_hz[ref_idx]
     target_arr = np.asarray(targets)
+    weight = np.ones(len(targets))
+    if sigmas_hz is not None:
+        sig = np.asarray([float(v) for v in sigmas_hz])
+        if sig.shape != target_arr.shape or not np.all(np.isfinite(sig) & (sig > 0)):
+            raise CalibrationError('sigmas', f'need one finite σ > 0 Hz per frequency, got {list(sig)}')
+        weight = target_arr / sig                  # relative residual / relative σ
 
     def residuals(x: np.ndarray) -> np.ndarray:
         modes = model_modes(apply_params(mapping, values_of(x)), base_dir, count)
         idx, _ = _match(modes, numbers, match, reference)
-        return (modes.frequencies_hz[idx] - target_arr) / target_arr
+        return weight * (modes.frequencies_hz[idx] - target_arr) / target_arr
 
     fit = least_squares(residuals, x0_arr, bounds=(lower, upper), method='trf', diff_step=1e-6,
                         xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=200)
@@ -303,12 +314,38 @@ def calibrate(mapping: dict[str, Any], base_dir: str | Path, targets_hz: Sequenc
                             'this fit does not have')
     if len(targets) < len(names):
         warnings.append(f'{len(names)} parameters from {len(targets)} frequencies: under-determined')
+    std: dict[str, float] = {}
+    chi2 = None
+    if sigmas_hz is not None:
+        chi2 = float(np.sum(fit.fun ** 2))
+        jac = np.atleast_2d(fit.jac)
+        cov = np.linalg.pinv(jac.T @ jac)
+        for i, p in enumerate(names):
+            sd = float(np.sqrt(max(cov[i, i], 0.0)))
+            std[p] = fitted[p] * math.log(10.0) * sd if p == 'k_rot' else sd
     return CalibrationResult(
         params=names, initial=start, fitted=fitted, targets_hz=targets,
         before_hz=[float(f) for f in before], after_hz=[float(f) for f in modes1.frequencies_hz[idx1]],
         matched_modes_before=[int(i) for i in ref_idx], matched_modes_after=[int(i) for i in idx1],
         mac_after=[float(v) for v in mac1], success=bool(fit.success), message=str(fit.message),
-        nfev=int(fit.nfev), bending_modes=numbers, warnings=warnings, mapping=final_mapping)
+        nfev=int(fit.nfev), bending_modes=numbers, warnings=warnings, mapping=final_mapping, std=std, chi2=chi2)
+
+
+def bending_shapes_at(mapping: dict[str, Any], base_dir: str | Path, n_modes: int, x: Sequence[float],
+                      y: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+    """(frequencies Hz, shapes at the points (n_points, n_bending)) of the model's bending modes among
+    its first ``n_modes``, in order: what identified mode shapes at the sensors are paired with."""
+    from vbi_twin.model.modes import modal_analysis
+    from vbi_twin.scenario import scenario_from_mapping
+    from vbi_twin.scenario.builder import beam_model
+    spec = scenario_from_mapping(mapping, Path(base_dir)).bridge
+    if getattr(spec, 'type', '') != 'beam':
+        raise CalibrationError('bridge.type', 'calibration needs a built-in FE beam (type beam), not imported modes')
+    beam = beam_model(spec)
+    basis = modal_analysis(beam, min(n_modes, beam.n_dof - 1))
+    idx = [i for i, k in enumerate(basis.kind) if k == 'bending'] or list(range(len(basis.kind)))
+    phi = np.asarray(basis.shapes.values(np.asarray(x, float), np.asarray(y, float)), float)
+    return np.asarray(basis.frequencies_hz, float)[idx], phi[:, idx]
 
 
 def _rho_a(mapping: dict[str, Any], base_dir: Path) -> float:

@@ -244,7 +244,7 @@ def register(subparsers: Any) -> None:
     p.add_argument('scenario', metavar='SCENARIO', help='scenario YAML file (bridge type beam)')
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument('--frequencies', metavar='F1,F2,...', help='measured natural frequencies, Hz, ascending')
-    src.add_argument('--bag', metavar='BAG', help='identify the frequencies from a bag\'s IMU PSD peaks')
+    src.add_argument('--bag', metavar='BAG', help='identify the frequencies from a bag (--method)')
     p.add_argument('--params', default='k_rot', metavar='P1,P2',
                    help='parameters to fit, from k_rot,e_scale,added_mass (default k_rot)')
     p.add_argument('--match', choices=('mac', 'order'), default='mac',
@@ -263,6 +263,12 @@ def register(subparsers: Any) -> None:
     p.add_argument('--allow-partial', action='store_true',
                    help='with --bag: use the readable part of a damaged bag, and IMU topics without their gaps '
                         'and bad samples (reported); without it such a bag is refused')
+    p.add_argument('--method', choices=('auto', 'oma', 'psd'), default='auto',
+                   help='with --bag: frequencies from the OMA of the ambient stretches (vehicle events and gaps '
+                        'left out; σ weight the fit), or the PSD peaks; auto: OMA when the bag holds at least 30 s '
+                        'of ambient vibration and neither --free-vibration nor --whole-record is given')
+    from vbi_twin.cli.modes import add_oma_arguments
+    add_oma_arguments(p)
     p.add_argument('--out', metavar='NEW.yaml', help='write the scenario with the fitted fields (atomic)')
     _add_common(p)
     p.set_defaults(func=_calibrate)
@@ -569,6 +575,64 @@ def _calibrated_yaml(mapping: dict[str, Any], source: Path, result: Any, origin:
     return header + yaml.safe_dump(data, sort_keys=False, default_flow_style=None, allow_unicode=True)
 
 
+MIN_OMA_MAC = 0.9     # calibrate --bag pairs an identified mode with a model bending mode only above this MAC
+
+
+def _wants_oma(args: argparse.Namespace) -> bool:
+    """calibrate --bag: OMA unless --method psd, or --free-vibration / --whole-record (PSD choices)."""
+    if args.method == 'oma' and (args.free_vibration or args.whole_record):
+        raise ValueError('--method oma: --free-vibration and --whole-record choose the PSD\'s record; drop them')
+    return args.method == 'oma' or (args.method == 'auto' and not (args.free_vibration or args.whole_record))
+
+
+def _oma_targets(args: argparse.Namespace, mapping: dict[str, Any], base_dir: Path) -> tuple[Any, ...] | None:
+    """(targets Hz, σ Hz or None, bending numbers 0-based, source, what was read) from the OMA of the bag's
+    ambient stretches, modes paired with the model's bending modes by MAC at the sensors; None (with
+    --method auto) when the ambient stretches are too short, so the PSD path runs."""
+    from types import SimpleNamespace
+
+    from vbi_twin.analysis.calibrate import CalibrationError, bending_shapes_at
+    from vbi_twin.analysis.modes import MIN_AMBIENT_S, modes_of_record, pair_with_twin, read_ambient
+    from vbi_twin.cli.modes import modes_options
+    from vbi_twin.scenario import build, scenario_from_mapping
+    built = build(scenario_from_mapping(mapping, base_dir))
+    opts = modes_options(args, built)
+    record = read_ambient(args.bag, built, opts)
+    if record.ambient_s < MIN_AMBIENT_S and args.method == 'auto':
+        _log(f'note: only {record.ambient_s:.1f} s of ambient vibration once the {len(record.events)} vehicle '
+             f'event(s) are left out (OMA needs {MIN_AMBIENT_S:g} s): using the PSD peaks')
+        return None
+    report = modes_of_record(record, built, opts.oma, args.bag)
+    xy = np.array([built.sensors[name] for name in record.sensors], float).reshape(-1, 2)
+    bend_hz, bend_phi = bending_shapes_at(mapping, base_dir, 3 * args.modes + 8, xy[:, 0], xy[:, 1])
+    bend_hz, bend_phi = bend_hz[:args.modes], bend_phi[:, :args.modes]
+    chosen: dict[int, tuple[float, Any]] = {}
+    for mode in report.modes:
+        j, mac = pair_with_twin(mode.frequency_hz, mode.shape, bend_hz, bend_phi)
+        if j is not None and mac >= MIN_OMA_MAC and (j not in chosen or mac > chosen[j][0]):
+            chosen[j] = (mac, mode)
+    if not chosen:
+        listed = ', '.join(f'{m.frequency_hz:.3f}' for m in report.modes) or 'none'
+        raise CalibrationError('--bag', f'no identified mode ({listed} Hz) pairs with a model bending mode (MAC ≥ '
+                                        f'{MIN_OMA_MAC} within 30 %)')
+    numbers = sorted(chosen)
+    modes = [chosen[j][1] for j in numbers]
+    sigmas = [m.frequency_std_hz for m in modes]
+    for w in record.warnings:
+        _log(f'warning: {w}')
+    if not all(math.isfinite(v) and v > 0 for v in sigmas):
+        _log('warning: a mode was found in fewer than 3 blocks: no σ, the fit is unweighted and reports none')
+        sigmas = None
+    for j, m in zip(numbers, modes, strict=True):
+        _log(f'OMA: bending mode {j + 1}: {m.frequency_hz:.4f} ± {m.frequency_std_hz:.4f} Hz (MAC {chosen[j][0]:.4f})')
+    source = (f'bag {args.bag} (OMA of {record.ambient_s:.1f} s of ambient vibration, {len(record.events)} vehicle '
+              'events left out)')
+    found = SimpleNamespace(partial=report.to_json()['partial'], quality=record.quality, warnings=record.warnings,
+                            oma={'ambient_s': record.ambient_s, 'events': len(record.events),
+                                 'modes': report.to_json()['modes']})
+    return [m.frequency_hz for m in modes], sigmas, numbers, source, found
+
+
 def _calibrate(args: argparse.Namespace) -> int:
     from vbi_twin.analysis.calibrate import CalibrationError, apply_params, bag_frequencies, calibrate, model_modes
     from vbi_twin.bags.reader import bag_info
@@ -579,6 +643,7 @@ def _calibrate(args: argparse.Namespace) -> int:
         original = read_mapping(path)
         mapping = apply_overrides(original, args.overrides)
         base_dir = path.resolve().parent
+        sigmas = None
         if args.frequencies is not None:
             targets = _parse_frequencies(args.frequencies)
             numbers = None
@@ -595,30 +660,36 @@ def _calibrate(args: argparse.Namespace) -> int:
             if info.synthetic:
                 _log(f'warning: {args.bag} is a SYNTHETIC bag: this calibrates the model to a simulation, '
                      'not to measurements')
-            after, record = _choose_record(args, info, mapping, base_dir)
-            found = bag_frequencies(args.bag, bending[:args.modes], after_position_m=after,
-                                    allow_partial=args.allow_partial)
-            matched, peaks = found.matched, found.peaks
-            for w in found.warnings:
-                _log(f'warning: {w}')
-            _log(f'bag PSD peaks: {", ".join(f"{f:.3f}" for f in peaks)} Hz')
-            numbers = [i for i, f in enumerate(matched) if f is not None]
-            targets = [float(matched[i]) for i in numbers]
-            if len(numbers) < len(matched):
-                missing = [i + 1 for i, f in enumerate(matched) if f is None]
-                _log(f'warning: no bag peak within 25 % of model bending mode(s) {missing}; fitting '
-                     f'{len(targets)} frequencies')
-            if not targets:
-                raise CalibrationError('--bag', 'no PSD peak near any model bending frequency')
-            source = f'bag {args.bag} ({record})'
+            oma = _oma_targets(args, mapping, base_dir) if _wants_oma(args) else None
+            if oma is not None:
+                targets, sigmas, numbers, source, found = oma
+            else:
+                after, record = _choose_record(args, info, mapping, base_dir)
+                found = bag_frequencies(args.bag, bending[:args.modes], after_position_m=after,
+                                        allow_partial=args.allow_partial)
+                matched, peaks = found.matched, found.peaks
+                for w in found.warnings:
+                    _log(f'warning: {w}')
+                _log(f'bag PSD peaks: {", ".join(f"{f:.3f}" for f in peaks)} Hz')
+                numbers = [i for i, f in enumerate(matched) if f is not None]
+                targets = [float(matched[i]) for i in numbers]
+                if len(numbers) < len(matched):
+                    missing = [i + 1 for i, f in enumerate(matched) if f is None]
+                    _log(f'warning: no bag peak within 25 % of model bending mode(s) {missing}; fitting '
+                         f'{len(targets)} frequencies')
+                if not targets:
+                    raise CalibrationError('--bag', 'no PSD peak near any model bending frequency')
+                source = f'bag {args.bag} ({record})'
         params = [p for p in args.params.split(',') if p.strip()]
-        result = calibrate(mapping, base_dir, targets, params, match=args.match, mode_numbers=numbers)
+        result = calibrate(mapping, base_dir, targets, params, match=args.match, mode_numbers=numbers,
+                           sigmas_hz=sigmas)
     except (ValueError, BagError, FieldError, CalibrationError) as exc:
         return _bad_input(exc)
     for w in result.warnings:
         _log(f'warning: {w}')
     _log(f'targets ({source}): {", ".join(f"{f:.3f}" for f in result.targets_hz)} Hz')
-    _log('fitted: ' + ', '.join(f'{k} = {v:.6g}' for k, v in result.fitted.items())
+    _log('fitted: ' + ', '.join(f'{k} = {v:.6g}' + (f' ± {result.std[k]:.2g}' if k in result.std else '')
+                                for k, v in result.fitted.items())
          + '  (initial: ' + ', '.join(f'{k} = {v:.6g}' for k, v in result.initial.items()) + ')')
     for i, t in enumerate(result.targets_hz):
         _log(f'  bending mode {result.bending_modes[i] + 1}: target {t:8.3f} Hz  before {result.before_hz[i]:8.3f} Hz '
@@ -630,6 +701,8 @@ def _calibrate(args: argparse.Namespace) -> int:
         data['partial'] = found.partial
         data['quality'] = {topic: q.to_json() for topic, q in found.quality.items()}
         data['warnings'] = [*data['warnings'], *found.warnings]
+        if oma is not None:
+            data['oma'] = found.oma
     if args.out:
         try:
             from vbi_twin.atomic import atomic_write_text
