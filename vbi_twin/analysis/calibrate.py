@@ -468,3 +468,25 @@ def bag_frequencies(bag: str | Path, model_hz: Sequence[float], tolerance: float
         result.matched.append(max(near)[1] if near else None)
     result.peaks = sorted(fr for fr, _ in peaks)
     return result
+
+
+MIN_OMA_MAC = 0.9     # an identified mode pairs with a model bending mode only above this MAC
+
+
+def oma_targets(report: Any, built: Any, mapping: dict[str, Any], base_dir: str | Path, n_modes: int
+                ) -> tuple[list[int], list[Any], list[float]]:
+    """(bending numbers 0-based ascending, identified modes, MACs): the modes of a ``bag modes`` report
+    paired with the model's first ``n_modes`` bending modes by MAC at the sensors (within ±30 % in
+    frequency, MAC ≥ ``MIN_OMA_MAC``; the best MAC wins a bending mode)."""
+    from vbi_twin.analysis.modes import pair_with_twin
+    sensors = report.record.sensors
+    xy = np.array([built.sensors[name] for name in sensors], float).reshape(-1, 2)
+    bend_hz, bend_phi = bending_shapes_at(mapping, base_dir, 3 * n_modes + 8, xy[:, 0], xy[:, 1])
+    bend_hz, bend_phi = bend_hz[:n_modes], bend_phi[:, :n_modes]
+    chosen: dict[int, tuple[float, Any]] = {}
+    for mode in report.modes:
+        j, value = pair_with_twin(mode.frequency_hz, mode.shape, bend_hz, bend_phi)
+        if j is not None and value >= MIN_OMA_MAC and (j not in chosen or value > chosen[j][0]):
+            chosen[j] = (value, mode)
+    numbers = sorted(chosen)
+    return numbers, [chosen[j][1] for j in numbers], [chosen[j][0] for j in numbers]

@@ -36,7 +36,7 @@ from vbi_twin.scenario.loader import atomic_write
 __all__ = ['PLUGIN_MODULES', 'add_scenario_arguments', 'build_parser', 'log', 'main', 'print_json',
            'scenario_from_args', 'scenario_overrides']
 
-PLUGIN_MODULES = ('vbi_twin.cli.sweep', 'vbi_twin.cli.bags', 'vbi_twin.cli.twin')
+PLUGIN_MODULES = ('vbi_twin.cli.sweep', 'vbi_twin.cli.bags', 'vbi_twin.cli.twin', 'vbi_twin.cli.track')
 
 
 def _config_dir() -> Path:

@@ -575,9 +575,6 @@ def _calibrated_yaml(mapping: dict[str, Any], source: Path, result: Any, origin:
     return header + yaml.safe_dump(data, sort_keys=False, default_flow_style=None, allow_unicode=True)
 
 
-MIN_OMA_MAC = 0.9     # calibrate --bag pairs an identified mode with a model bending mode only above this MAC
-
-
 def _wants_oma(args: argparse.Namespace) -> bool:
     """calibrate --bag: OMA unless --method psd, or --free-vibration / --whole-record (PSD choices)."""
     if args.method == 'oma' and (args.free_vibration or args.whole_record):
@@ -591,8 +588,8 @@ def _oma_targets(args: argparse.Namespace, mapping: dict[str, Any], base_dir: Pa
     --method auto) when the ambient stretches are too short, so the PSD path runs."""
     from types import SimpleNamespace
 
-    from vbi_twin.analysis.calibrate import CalibrationError, bending_shapes_at
-    from vbi_twin.analysis.modes import MIN_AMBIENT_S, modes_of_record, pair_with_twin, read_ambient
+    from vbi_twin.analysis.calibrate import MIN_OMA_MAC, CalibrationError, oma_targets
+    from vbi_twin.analysis.modes import MIN_AMBIENT_S, modes_of_record, read_ambient
     from vbi_twin.cli.modes import modes_options
     from vbi_twin.scenario import build, scenario_from_mapping
     built = build(scenario_from_mapping(mapping, base_dir))
@@ -603,28 +600,19 @@ def _oma_targets(args: argparse.Namespace, mapping: dict[str, Any], base_dir: Pa
              f'event(s) are left out (OMA needs {MIN_AMBIENT_S:g} s): using the PSD peaks')
         return None
     report = modes_of_record(record, built, opts.oma, args.bag)
-    xy = np.array([built.sensors[name] for name in record.sensors], float).reshape(-1, 2)
-    bend_hz, bend_phi = bending_shapes_at(mapping, base_dir, 3 * args.modes + 8, xy[:, 0], xy[:, 1])
-    bend_hz, bend_phi = bend_hz[:args.modes], bend_phi[:, :args.modes]
-    chosen: dict[int, tuple[float, Any]] = {}
-    for mode in report.modes:
-        j, mac = pair_with_twin(mode.frequency_hz, mode.shape, bend_hz, bend_phi)
-        if j is not None and mac >= MIN_OMA_MAC and (j not in chosen or mac > chosen[j][0]):
-            chosen[j] = (mac, mode)
-    if not chosen:
+    numbers, modes, macs = oma_targets(report, built, mapping, base_dir, args.modes)
+    if not numbers:
         listed = ', '.join(f'{m.frequency_hz:.3f}' for m in report.modes) or 'none'
         raise CalibrationError('--bag', f'no identified mode ({listed} Hz) pairs with a model bending mode (MAC ≥ '
                                         f'{MIN_OMA_MAC} within 30 %)')
-    numbers = sorted(chosen)
-    modes = [chosen[j][1] for j in numbers]
     sigmas = [m.frequency_std_hz for m in modes]
     for w in record.warnings:
         _log(f'warning: {w}')
     if not all(math.isfinite(v) and v > 0 for v in sigmas):
         _log('warning: a mode was found in fewer than 3 blocks: no σ, the fit is unweighted and reports none')
         sigmas = None
-    for j, m in zip(numbers, modes, strict=True):
-        _log(f'OMA: bending mode {j + 1}: {m.frequency_hz:.4f} ± {m.frequency_std_hz:.4f} Hz (MAC {chosen[j][0]:.4f})')
+    for j, m, mac in zip(numbers, modes, macs, strict=True):
+        _log(f'OMA: bending mode {j + 1}: {m.frequency_hz:.4f} ± {m.frequency_std_hz:.4f} Hz (MAC {mac:.4f})')
     source = (f'bag {args.bag} (OMA of {record.ambient_s:.1f} s of ambient vibration, {len(record.events)} vehicle '
               'events left out)')
     found = SimpleNamespace(partial=report.to_json()['partial'], quality=record.quality, warnings=record.warnings,

@@ -55,6 +55,9 @@ COLUMNS: dict[str, tuple[type, str]] = {
 }
 
 
+Columns = dict[str, tuple[type, str]]   # column name -> (type, description)
+
+
 class StoreError(FieldError):
     """The output table, its parts or its lock cannot be used; the message names the file and the way
     to recover (field ``--out``)."""
@@ -76,19 +79,20 @@ def rows_checksum(rows: Sequence[dict[str, Any]]) -> str:
     return hashlib.sha256(_json_dumps(list(rows)).encode()).hexdigest()
 
 
-def check_row(row: Any, where: str, recover: str = '') -> dict[str, Any]:
-    """``row`` if it has exactly the COLUMNS keys with their types (a float column takes an int too,
+def check_row(row: Any, where: str, recover: str = '', columns: Columns | None = None) -> dict[str, Any]:
+    """``row`` if it has exactly the columns keys with their types (a float column takes an int too,
     returned as float); else StoreError naming ``where`` (and ``recover``, the way out)."""
+    columns = COLUMNS if columns is None else columns
     tail = f'; {recover}' if recover else ''
     if not isinstance(row, dict):
         raise StoreError(f'{where}: a row must be a mapping, got {type(row).__name__}{tail}')
-    missing = [name for name in COLUMNS if name not in row]
-    unknown = [name for name in row if name not in COLUMNS]
+    missing = [name for name in columns if name not in row]
+    unknown = [name for name in row if name not in columns]
     if missing or unknown:
         raise StoreError(f'{where}: columns differ from the sweep table (missing {missing}, unknown {unknown})'
                          + tail)
     checked: dict[str, Any] = {}
-    for name, (kind, _) in COLUMNS.items():
+    for name, (kind, _) in columns.items():
         value = row[name]
         if kind is float and isinstance(value, int) and not isinstance(value, bool):
             value = float(value)
@@ -102,8 +106,9 @@ def check_row(row: Any, where: str, recover: str = '') -> dict[str, Any]:
 class TableStore:
     """Completed rows of one sweep on disk, appended chunk by chunk, checked on every resume."""
 
-    def __init__(self, out: Path, fingerprint: str) -> None:
+    def __init__(self, out: Path, fingerprint: str, columns: Columns | None = None) -> None:
         out = Path(out)
+        self.columns = COLUMNS if columns is None else columns
         if out.suffix.lower() not in TABLE_SUFFIXES:
             raise StoreError(f'{out}: the table must end in .csv or .parquet')
         self.out = out
@@ -183,7 +188,7 @@ class TableStore:
             raise StoreError(f'{path}: belongs to another sweep (fingerprint differs); {recover}')
         if rows_checksum(data['rows']) != data['sha256']:
             raise StoreError(f'{path}: changed since it was written (sha256 differs); {recover}')
-        return [check_row(row, f'{path} row {i}', recover) for i, row in enumerate(data['rows'])]
+        return [check_row(row, f'{path} row {i}', recover, self.columns) for i, row in enumerate(data['rows'])]
 
     def _read_finished_table(self, manifest: dict[str, Any] | None) -> list[dict[str, Any]]:
         """The rows of a finished table of this sweep, checked against its metadata (or against the
@@ -206,14 +211,14 @@ class TableStore:
             if meta.get('sha256') != digest:
                 raise StoreError(f'{self.out}: changed since the sweep wrote it (sha256 differs from '
                                  f'{self.meta_path.name}); {recover}')
-        return decode_table(self.out, data)
+        return decode_table(self.out, data, self.columns)
 
     # -- writing -----------------------------------------------------------------------------------
     def start(self) -> None:
         """Create the parts folder with its manifest, atomically (nothing to do if it exists)."""
         if self.parts.exists():
             return
-        manifest = {'format': STORE_FORMAT, 'fingerprint': self.fingerprint, 'columns': list(COLUMNS),
+        manifest = {'format': STORE_FORMAT, 'fingerprint': self.fingerprint, 'columns': list(self.columns),
                     'replaces_table': self.replaces_table}
         with atomic_directory(self.parts) as tmp:
             atomic_write_bytes(tmp / 'manifest.json', _json_dumps(manifest).encode())
@@ -221,7 +226,7 @@ class TableStore:
     def append(self, chunk_index: int, rows: Sequence[dict[str, Any]]) -> None:
         """Persist the rows of one finished chunk as one atomic, checksummed part file."""
         path = self.parts / f'chunk-{chunk_index:06d}.json'
-        rows = [check_row(row, f'chunk {chunk_index} row {i}') for i, row in enumerate(rows)]
+        rows = [check_row(row, f'chunk {chunk_index} row {i}', columns=self.columns) for i, row in enumerate(rows)]
         part = {'format': STORE_FORMAT, 'fingerprint': self.fingerprint, 'chunk': int(chunk_index),
                 'sha256': rows_checksum(rows), 'rows': rows}
         atomic_write_bytes(path, _json_dumps(part).encode())
@@ -229,14 +234,14 @@ class TableStore:
     def finalize(self, rows: Sequence[dict[str, Any]]) -> None:
         """Write the table and its metadata, then drop the parts. The manifest records the table's
         checksum first, so a run killed between the two writes still resumes."""
-        rows = [check_row(row, f'row {i}') for i, row in enumerate(rows)]
-        data = encode_table(self.out, rows)
+        rows = [check_row(row, f'row {i}', columns=self.columns) for i, row in enumerate(rows)]
+        data = encode_table(self.out, rows, self.columns)
         digest = hashlib.sha256(data).hexdigest()
         if self.parts.exists():
             manifest = self._read_manifest() or {}
             atomic_write_bytes(self.manifest_path, _json_dumps(dict(manifest, table_sha256=digest)).encode())
         atomic_write_bytes(self.out, data)
-        meta = {'format': STORE_FORMAT, 'fingerprint': self.fingerprint, 'columns': list(COLUMNS),
+        meta = {'format': STORE_FORMAT, 'fingerprint': self.fingerprint, 'columns': list(self.columns),
                 'n_rows': len(rows), 'sha256': digest}
         atomic_write_bytes(self.meta_path, _json_dumps(meta).encode())
         if self.parts.exists():
@@ -250,11 +255,12 @@ def _cell(value: Any) -> str:
     return str(value)
 
 
-def encode_table(path: Path, rows: Iterable[dict[str, Any]]) -> bytes:
-    """The bytes of a CSV or Parquet table (by ``path``'s suffix) of ``rows`` (dicts with the COLUMNS keys)."""
+def encode_table(path: Path, rows: Iterable[dict[str, Any]], columns: Columns | None = None) -> bytes:
+    """The bytes of a CSV or Parquet table (by ``path``'s suffix) of ``rows`` (dicts with the columns keys)."""
+    columns = COLUMNS if columns is None else columns
     path = Path(path)
     rows = list(rows)
-    names = list(COLUMNS)
+    names = list(columns)
     suffix = path.suffix.lower()
     if suffix == '.csv':
         buffer = io.StringIO()
@@ -270,7 +276,7 @@ def encode_table(path: Path, rows: Iterable[dict[str, Any]]) -> bytes:
         except ImportError as exc:  # pragma: no cover - depends on the install
             raise StoreError(f'{path}: Parquet needs pyarrow (pip install "vbi_twin[scale]"); or write .csv') from exc
         arrow_types = {str: pa.string(), int: pa.int64(), float: pa.float64()}
-        schema = pa.schema([(name, arrow_types[kind]) for name, (kind, _) in COLUMNS.items()])
+        schema = pa.schema([(name, arrow_types[kind]) for name, (kind, _) in columns.items()])
         table = pa.table({name: [row[name] for row in rows] for name in names}, schema=schema)
         sink = io.BytesIO()
         pq.write_table(table, sink)
@@ -278,15 +284,16 @@ def encode_table(path: Path, rows: Iterable[dict[str, Any]]) -> bytes:
     raise StoreError(f'{path}: the table must end in .csv or .parquet')
 
 
-def write_table(path: Path, rows: Iterable[dict[str, Any]]) -> None:
-    """Write ``rows`` to CSV or Parquet atomically (every row checked against COLUMNS first)."""
-    checked = [check_row(row, f'row {i}') for i, row in enumerate(rows)]
-    atomic_write_bytes(Path(path), encode_table(path, checked))
+def write_table(path: Path, rows: Iterable[dict[str, Any]], columns: Columns | None = None) -> None:
+    """Write ``rows`` to CSV or Parquet atomically (every row checked against columns first)."""
+    checked = [check_row(row, f'row {i}', columns=columns) for i, row in enumerate(rows)]
+    atomic_write_bytes(Path(path), encode_table(path, checked, columns))
 
 
-def decode_table(path: Path, data: bytes) -> list[dict[str, Any]]:
+def decode_table(path: Path, data: bytes, columns: Columns | None = None) -> list[dict[str, Any]]:
     """Rows of a table's bytes, with the documented types; StoreError naming the file, line and column
     for anything else (wrong header, unparsable cell, bad encoding)."""
+    columns = COLUMNS if columns is None else columns
     path = Path(path)
     recover = 'restore it, or move it away (or pass --fresh) to recompute'
     if path.suffix.lower() == '.parquet':
@@ -296,24 +303,24 @@ def decode_table(path: Path, data: bytes) -> list[dict[str, Any]]:
             raw_rows = pq.read_table(pa.BufferReader(data)).to_pylist()
         except (pa.ArrowException, OSError) as exc:
             raise StoreError(f'{path}: not a readable Parquet table ({type(exc).__name__}); {recover}') from None
-        return [check_row(row, f'{path} row {i}', recover) for i, row in enumerate(raw_rows)]
+        return [check_row(row, f'{path} row {i}', recover, columns) for i, row in enumerate(raw_rows)]
     try:
         text = data.decode('utf-8')
     except UnicodeDecodeError as exc:
         raise StoreError(f'{path}: not UTF-8 text (byte {exc.start}); {recover}') from None
     reader = csv.reader(io.StringIO(text, newline=''))
     header = next(reader, [])
-    if header != list(COLUMNS):
-        missing = [name for name in COLUMNS if name not in header]
-        unknown = [name for name in header if name not in COLUMNS]
+    if header != list(columns):
+        missing = [name for name in columns if name not in header]
+        unknown = [name for name in header if name not in columns]
         raise StoreError(f'{path}: header differs from the sweep table (missing {missing}, unknown {unknown}); '
                          f'{recover}')
     rows = []
     for line, cells in enumerate(reader, start=2):
-        if len(cells) != len(COLUMNS):
-            raise StoreError(f'{path} line {line}: {len(cells)} cells, expected {len(COLUMNS)}; {recover}')
+        if len(cells) != len(columns):
+            raise StoreError(f'{path} line {line}: {len(cells)} cells, expected {len(columns)}; {recover}')
         row: dict[str, Any] = {}
-        for (name, (kind, _)), text_value in zip(COLUMNS.items(), cells, strict=True):
+        for (name, (kind, _)), text_value in zip(columns.items(), cells, strict=True):
             try:
                 row[name] = kind(text_value)
             except ValueError:
@@ -323,12 +330,12 @@ def decode_table(path: Path, data: bytes) -> list[dict[str, Any]]:
     return rows
 
 
-def read_table(path: Path) -> list[dict[str, Any]]:
+def read_table(path: Path, columns: Columns | None = None) -> list[dict[str, Any]]:
     """Read a table written by :func:`write_table` back into row dicts with the documented types."""
     path = Path(path)
     try:
         data = path.read_bytes()
     except OSError as exc:
         raise StoreError(f'{path}: unreadable ({exc.strerror})') from None
-    return decode_table(path, data)
+    return decode_table(path, data, columns)
 
