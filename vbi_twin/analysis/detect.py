@@ -186,6 +186,13 @@ class EventDetector:
         return out
 
     @property
+    def open_event_start_s(self) -> float | None:
+        """Onset (s) of an event not yet returned (under way, or ended and held for a merge), or None."""
+        if self._active is not None:
+            return float(self._active['t_start'])
+        return None if self._pending is None else float(self._pending.t_start_s)
+
+    @property
     def floor(self) -> float:
         """Current ambient energy floor, (m/s²)² (``floor_min`` before any quiet frame)."""
         if not self._floor:
