@@ -230,7 +230,8 @@ def calibrate(mapping: dict[str, Any], base_dir: str | Path, targets_hz: Sequenc
     ones). ``mapping`` is a scenario mapping (overrides applied); the result's ``mapping`` is a copy
     with only the fitted fields changed. ``sigmas_hz``, the targets' standard deviations (e.g. from
     OMA), weight the residuals by 1/σ and give the fitted values' σ (``std``: (JᵀJ)⁻¹ of the weighted
-    residuals at the fit, linearised; k_rot's through its log) and ``chi2``.
+    residuals at the fit, linearised, times χ²/dof when that exceeds 1 (the targets disagree with each
+    other more than their σ say: the model's own error); k_rot's through its log) and ``chi2``.
     """
     base_dir = Path(base_dir)
     names = _parse_params(params)
@@ -319,7 +320,9 @@ def calibrate(mapping: dict[str, Any], base_dir: str | Path, targets_hz: Sequenc
     if sigmas_hz is not None:
         chi2 = float(np.sum(fit.fun ** 2))
         jac = np.atleast_2d(fit.jac)
-        cov = np.linalg.pinv(jac.T @ jac)
+        dof = len(targets) - len(names)
+        # (JᵀJ)⁻¹, scaled by the Birge ratio χ²/dof when the targets scatter more than their σ say
+        cov = np.linalg.pinv(jac.T @ jac) * (max(1.0, chi2 / dof) if dof > 0 else 1.0)
         for i, p in enumerate(names):
             sd = float(np.sqrt(max(cov[i, i], 0.0)))
             std[p] = fitted[p] * math.log(10.0) * sd if p == 'k_rot' else sd
