@@ -64,3 +64,26 @@ def test_rolling_windows_find_the_modes_and_leave_the_burst_out():
 def test_a_stiffness_loss_raises_the_health_level():
     updates = _run(_stream(TRUTH * math.sqrt(0.97), seed=8), _reference_chart())
     assert updates and all(u.level == 'ERROR' for u in updates), [u.message for u in updates]
+
+
+def test_samples_at_their_own_stamps_are_aligned_on_one_grid():
+    """Two sensors, jittered stamps, one sample at a time in interleaved order: every grid point k/rate
+    both cover comes out once, the linear interpolation of each sensor's samples."""
+    from vbi_twin.analysis.rolling import AlignedStreams
+    rng = np.random.default_rng(2)
+    aligned = AlignedStreams(100.0, ('a', 'b'))
+    stamps = {s: np.sort(np.arange(500) / 100.0 + rng.uniform(-0.002, 0.002, 500)) for s in 'ab'}
+    signal = {'a': lambda t: 3 * t + 1, 'b': lambda t: -2 * t}     # linear: interpolation is exact
+    ts, out = [], {'a': [], 'b': []}
+    for i in range(500):
+        for s in 'ab':
+            block = aligned.push(s, stamps[s][i], signal[s](stamps[s][i]))
+            if block is not None:
+                ts.append(block[0])
+                for name in 'ab':
+                    out[name].append(block[1][name])
+    t = np.concatenate(ts)
+    np.testing.assert_allclose(np.diff(t), 0.01, rtol=1e-9)
+    assert t[0] >= max(stamps['a'][0], stamps['b'][0]) - 1e-12 and t.size >= 495
+    for name in 'ab':
+        np.testing.assert_allclose(np.concatenate(out[name]), signal[name](t), rtol=1e-12, atol=1e-12)

@@ -53,6 +53,41 @@ class ModesUpdate:
     message: str = ''
 
 
+class AlignedStreams:
+    """Samples of several sensors, each at its own pace and stamps, onto one uniform grid k/rate (linear
+    interpolation, as ``bag events`` reads a bag): ``push(sensor, t_s, value)`` returns the grid block that
+    every sensor now covers (or None)."""
+
+    def __init__(self, rate_hz: float, sensors: Sequence[str]) -> None:
+        from vbi_twin.analysis.compare import GridResampler
+        self.rate_hz = float(rate_hz)
+        self.sensors = tuple(sensors)
+        self._grids = {s: GridResampler(self.rate_hz) for s in self.sensors}
+        self._queues: dict[str, tuple[int, np.ndarray]] = {}
+
+    def push(self, sensor: str, t_s: float | np.ndarray, value: float | np.ndarray
+             ) -> tuple[np.ndarray, dict[str, np.ndarray]] | None:
+        """Add sample(s) of ``sensor`` (s, m/s²); the newly aligned (grid times, {sensor: values}) or None."""
+        ks, values = self._grids[sensor](np.atleast_1d(np.asarray(t_s, float)), np.atleast_1d(np.asarray(value, float)))
+        if ks.size:
+            if sensor in self._queues:
+                k0, old = self._queues[sensor]
+                self._queues[sensor] = (k0, np.concatenate([old, values]))
+            else:
+                self._queues[sensor] = (int(ks[0]), values)
+        if len(self._queues) < len(self.sensors):
+            return None
+        lo = max(k0 for k0, _ in self._queues.values())
+        hi = min(k0 + v.size for k0, v in self._queues.values())
+        if hi <= lo:
+            return None
+        out = {}
+        for name, (k0, v) in self._queues.items():
+            out[name] = v[lo - k0:hi - k0]
+            self._queues[name] = (hi, v[hi - k0:])
+        return np.arange(lo, hi) / self.rate_hz, out
+
+
 class RollingModes:
     """OMA of the last ``window_s`` s every ``step_s`` s of a live stream (module docstring)."""
 
@@ -80,6 +115,7 @@ class RollingModes:
         self._y = np.zeros((len(self.sensors), 0))
         self._events: list[tuple[float, float]] = []          # masked stretches (s)
         self._since = 0                                       # samples since the last analysis
+        self._aligned: AlignedStreams | None = None
 
     def push_block(self, t_s: np.ndarray, values: Mapping[str, np.ndarray]) -> list[ModesUpdate]:
         """Add samples at grid times ``t_s`` (s, uniform at the rate); the windows analysed on the way."""
@@ -95,6 +131,13 @@ class RollingModes:
             self._since = 0
             out.append(self.analyse())
         return out
+
+    def push_sample(self, sensor: str, t_s: float, value: float) -> list[ModesUpdate]:
+        """One sample of one sensor at its own stamp (s): aligned with the others (:class:`AlignedStreams`)."""
+        if self._aligned is None:
+            self._aligned = AlignedStreams(self.rate_hz, self.sensors)
+        block = self._aligned.push(sensor, t_s, value)
+        return [] if block is None else self.push_block(*block)
 
     def ambient(self) -> np.ndarray:
         """Which buffered samples are ambient (outside masked events and any event under way)."""

@@ -256,7 +256,9 @@ class TrackReport:
                 'regression': {'intercept_hz': self.model.intercept.tolist(),
                                'slope_hz_per_c': self.model.slope.tolist(),
                                'residual_std_hz': self.model.residual_std.tolist(),
-                               'dof': self.model.dof.tolist()}}
+                               'dof': self.model.dof.tolist(), 't_mean_c': self.model.t_mean.tolist(),
+                               't_sxx': [v if math.isfinite(v) else None for v in self.model.t_sxx.tolist()],
+                               'n': self.model.n.tolist(), 'with_temperature': self.model.with_temperature}}
 
 
 CHARTS = ('frequencies', 'stiffness')

@@ -147,6 +147,10 @@ class MonitorNode(TwinNodeMixin, Node):
             ext['subscription'] = self.create_subscription(
                 Imu, topic, lambda data, t=topic: self._on_external(t, data), topics.SENSOR_STREAM_QOS, raw=True)
 
+        self.oma = None                           # live OMA of the external IMUs (oma_window_s > 0)
+        if float(v['oma_window_s']) > 0 and self.external:
+            from .oma_hook import OmaHook
+            self.oma = OmaHook(self, b, [e['sensor'] for e in self.external.values()], v)
         self.pub_daf = self.create_publisher(JointState, topics.DAF, topics.STATE_QOS)
         self.send_daf = raw_sender(self.pub_daf)
         self.raw_daf = JointStateCodec(self.point_names, '', (len(self.point_names), 0, 0))
@@ -274,6 +278,8 @@ class MonitorNode(TwinNodeMixin, Node):
                 ext['spacing_s'] = stamp_s - ext['newest_s']
             ext['newest_s'] = stamp_s
         ext['pending'].append((stamp_s, a))
+        if self.oma is not None:
+            self.oma.push(ext['sensor'], stamp_s, a)
         if self.recorder is not None:
             # on the time base of the twin's own outputs (k·dt, or t0 + k·dt on ROS time live)
             self._record(topic, 'sensor_msgs/msg/Imu', data, topics.SENSOR_QOS, external=True)
@@ -381,6 +387,8 @@ class MonitorNode(TwinNodeMixin, Node):
                          'correlation': f'{stats.correlation:.6f}', 'bias_m_s2': f'{stats.bias:.6f}',
                          'peak_ratio': f'{_metric(stats, "peak_ratio"):.6f}',
                          'wall_gap_s': f'{gap:.3f}', 'messages': ext['count']}, counted))
+        if self.oma is not None:
+            out.append(self.oma.status())
         return out
 
     def _publish_diagnostics(self) -> None:

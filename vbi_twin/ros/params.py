@@ -194,6 +194,12 @@ MONITOR = parameter_table(
     NodeParameter('history_path', '', 'end-of-crossing NPZ of the received histories (empty = none)', dynamic=True),
     NodeParameter('plot_path', '', 'end-of-crossing plot PNG file (empty = none)', dynamic=True),
     NodeParameter('record_bag', '', 'record twin outputs and external sensors to this rosbag2 directory'),
+    NodeParameter('oma_window_s', 0.0, 'live OMA of the external IMUs over this rolling window, s (0 = off)', 0.0,
+                  86400.0),
+    NodeParameter('oma_step_s', 60.0, 'live OMA: a window analysed every this many s of stream', 1.0, 86400.0),
+    NodeParameter('oma_rate_hz', 100.0, 'live OMA: the grid the external IMUs are resampled to, Hz', 1.0, 10000.0),
+    NodeParameter('oma_reference', '', 'live OMA health: a track --chart frequencies --json output (empty: modes '
+                  'only, level OK)'),
 )
 
 THRESHOLD_PAIRS = (('daf_warn', 'daf_error'), ('stale_warn', 'stale_error'), ('mismatch_warn', 'mismatch_error'))

@@ -41,6 +41,7 @@ VEHICLE_POSITION = 'vehicle/position'              # PointStamped, reference poi
 VEHICLE_IMU = 'vehicle/imu'                        # Imu at the body centre of mass of vehicle 0
 # --- monitor outputs -------------------------------------------------------------------------------
 DAF = 'monitor/daf'                                # JointState: name = point, position = running DAF
+MODES = 'monitor/modes'                            # Float64MultiArray [f1, ζ1, f2, ζ2, f3, ζ3] (live OMA)
 DIAGNOSTICS = '/diagnostics'                       # diagnostic_msgs/DiagnosticArray
 
 DECK_FRAME = 'deck'                                # x along the deck from its left end, z up
@@ -102,6 +103,9 @@ START_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=Rel
 #: /diagnostics as diagnostic_updater publishes it.
 DIAGNOSTICS_QOS = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST,
                              reliability=ReliabilityPolicy.RELIABLE)
+#: monitor/modes: one message per analysed window (every oma_step_s), kept for a late subscriber.
+MODES_QOS = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
 #: External (measured or replayed) IMU streams as IMU drivers publish them: sensor data (best effort, depth 5).
 SENSOR_QOS = qos_profile_sensor_data
 #: Reading an external IMU stream (monitor, live events, estimator) and the replay's IMU publishers: best
