@@ -3,9 +3,9 @@
 Records: ``config/ss25_sprung_mass.yaml`` with three IMUs (1/4, 1/2, 3/4 span), ``synth_record`` at 100 Hz,
 5 mm/s² ambient, 2 mm/s² noise, one vehicle per 2 minutes, mcap. For each duration: the read and detection
 pass (``read_ambient``) and the modal analysis (``identify_modes`` with the twin pairing), best of
-``--repeats``, as ratios against the shortest record's in the same run. ``--archive N``: N two-minute
-records reduced by ``track``'s archive runner (``run_archive``) in this process, on a 1-worker and on a
-2-worker Dask LocalCluster (cluster start-up included), in bags per minute. Run:
+``--repeats`` run round-robin over the durations, as ratios against the shortest record's in the same run.
+``--archive N``: N two-minute records reduced by ``track``'s archive runner (``run_archive``) in this
+process, on a 1-worker and on a 2-worker Dask LocalCluster (cluster start-up included), in bags per minute. Run:
 
     .venv/bin/python bench/bench_modes.py [--minutes 2.5,5,10,20] [--repeats 2] [--archive 8]
 """
@@ -25,7 +25,7 @@ for _name in ('OMP_NUM_THREADS', 'OPENBLAS_NUM_THREADS', 'MKL_NUM_THREADS'):
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from bench.timing import best_of, footer, header  # noqa: E402
+from bench.timing import footer, header, time_interleaved  # noqa: E402
 
 SS25 = ROOT / 'config' / 'ss25_sprung_mass.yaml'
 THREE_IMUS = 'sensors=[{name: a_quarter, x: 6.25}, {name: b_mid, x: 12.5}, {name: c_three_quarter, x: 18.75}]'
@@ -55,18 +55,21 @@ def main() -> None:
     built = load_built(SS25, overrides=[THREE_IMUS])
     minutes = [float(m) for m in args.minutes.split(',')]
     with tempfile.TemporaryDirectory() as tmp:
-        rows = []
+        records = {}
         for i, m in enumerate(minutes):
             bag = _record(Path(tmp) / f'rec_{i}', m, 10 + i, built)
-            holder: dict = {}
-            read_s = best_of(lambda b=bag, h=holder: h.update(rec=read_ambient(b, built, ModesOptions())),
-                             args.repeats)
-            oma_s = best_of(lambda h=holder: h.update(rep=modes_of_record(h['rec'], built)), args.repeats)
-            rows.append((m, read_s, oma_s, holder['rec'].ambient_s, len(holder['rep'].modes)))
-        base_read, base_oma = rows[0][1], rows[0][2]
+            records[m] = read_ambient(bag, built, ModesOptions())
+        # round-robin over the durations, so a change of the machine's load hits them alike
+        read = time_interleaved({m: (lambda b=Path(tmp) / f'rec_{i}': read_ambient(b, built, ModesOptions()))
+                                 for i, m in enumerate(minutes)}, args.repeats)
+        oma = time_interleaved({m: (lambda r=records[m]: modes_of_record(r, built)) for m in minutes}, args.repeats)
+        base_read, base_oma = min(read[minutes[0]].seconds), min(oma[minutes[0]].seconds)
         print(f'{"minutes":>8} {"read+detect s":>14} {"ratio":>6} {"OMA s":>7} {"ratio":>6} {"ambient s":>9} modes')
-        for m, r, o, a, n in rows:
-            print(f'{m:8.1f} {r:14.2f} {r / base_read:6.2f} {o:7.2f} {o / base_oma:6.2f} {a:9.0f} {n:5d}')
+        for m in minutes:
+            r, o = min(read[m].seconds), min(oma[m].seconds)
+            n_modes = len(modes_of_record(records[m], built).modes)
+            print(f'{m:8.1f} {r:14.2f} {r / base_read:6.2f} {o:7.2f} {o / base_oma:6.2f} {records[m].ambient_s:9.0f} '
+                  f'{n_modes:5d}')
         if args.archive:
             from vbi_twin.analysis.tracking import TrackTask
             from vbi_twin.sweep.archive import run_archive
