@@ -185,7 +185,8 @@ def test_calibrate_bag_recovers_a_stiffness_change_from_a_record_with_traffic(tm
     """The girder 3 % stiffer than the scenario (a cold morning) and damped otherwise (1.5 / 2.5 % where the
     scenario has 2 / 2 %), 10 min with 5 vehicles: the nominal scenario calibrated with --bag (OMA of the
     ambient stretches, crossings left out, modes paired by MAC) gets e_scale within 0.5 % of 1.03, and its σ
-    covers the truth. (Before: the PSD of the whole record gave 43 % of the change.)"""
+    covers the truth; the same with 5 % of the samples dropped (--allow-partial). (Before: the PSD of the whole
+    record gave 43 % of the change.)"""
     from vbi_twin.cli import main
     truth = ['bridge.e_scale=1.03', 'modes.damping={type: rayleigh, modes: [1, 2], ratios: [0.015, 0.025]}']
     bag, _, _ = _record(tmp_path, 'stiffer', 600.0, True, seed=21, overrides=truth, spacing_s=120.0)
@@ -199,3 +200,22 @@ def test_calibrate_bag_recovers_a_stiffness_change_from_a_record_with_traffic(tm
     assert abs(scale - 1.03) < 0.005
     assert abs(scale - 1.03) < 4 * sigma
     assert 0 < sigma < 0.005
+    # the issue's dropped samples: 5 % of every IMU's samples missing (refused without --allow-partial, as
+    # before; with it the PSD path had f1 3.2 % off): the same recovery
+    from bagtools import rewrite_bag
+    rng = np.random.default_rng(9)
+
+    def drop(topic, stamps, logs, acc):
+        keep = rng.random(stamps.size) > 0.05
+        return stamps[keep], logs[keep], acc[keep]
+
+    gappy = rewrite_bag(bag, tmp_path / 'dropped', drop)
+    args = ['calibrate', str(SCENARIO), '--bag', str(gappy), '--params', 'e_scale', '--set', THREE_IMUS, '--json']
+    assert main(args) == 2
+    capsys.readouterr()
+    assert main([*args, '--allow-partial']) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data['partial'] is True
+    scale, sigma = data['fitted']['e_scale'], data['std']['e_scale']
+    assert abs(scale - 1.03) < 0.005
+    assert abs(scale - 1.03) < 4 * sigma
