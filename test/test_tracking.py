@@ -134,3 +134,29 @@ def test_archive_on_dask_gives_the_serial_rows_and_resumes_after_a_kill(tmp_path
                 np.testing.assert_allclose([b[key], c[key]], a[key], rtol=1e-9, equal_nan=True, err_msg=key)
             else:
                 assert a[key] == b[key] == c[key], key
+
+
+@pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
+def test_synthetic_records_carry_the_temperature(tmp_path, storage):
+    """sensor_msgs/Temperature on bridge/temperature at 1 Hz, read back by track (a real rosbag2 bag; a bag
+    without the topic gives NaN)."""
+    import math
+
+    from vbi_twin.analysis.synth import SynthOptions, synth_record
+    from vbi_twin.analysis.tracking import read_temperature
+    from vbi_twin.analysis.twin import load_built
+    from vbi_twin.bags.cdr import decode_temperature
+    from vbi_twin.bags.reader import bag_info, iter_raw
+    built = load_built(HERE.parent / 'config' / 'ss25_sprung_mass.yaml')
+    bag = tmp_path / 'warm'
+    synth_record(built, [], bag, SynthOptions(rate_hz=50.0, ambient_rms=5e-3, temperature_c=-3.25, storage=storage,
+                                              epoch_ns=7 * 10**9), 5.0)
+    info = bag_info(bag)
+    assert info.topics['/bridge/temperature'].msgtype == 'sensor_msgs/msg/Temperature'
+    samples = [decode_temperature(m.data, m.topic) for m in iter_raw(bag, ['/bridge/temperature'])]
+    assert [s for s, _ in samples] == [7 * 10**9 + k * 10**9 for k in range(6)]
+    assert {c for _, c in samples} == {-3.25}
+    assert read_temperature(bag, 'bridge/temperature') == -3.25
+    plain = tmp_path / 'plain'
+    synth_record(built, [], plain, SynthOptions(rate_hz=50.0, ambient_rms=5e-3, storage=storage), 5.0)
+    assert math.isnan(read_temperature(plain, 'bridge/temperature'))

@@ -162,6 +162,9 @@ def register(subparsers: Any) -> None:
     p.add_argument('--ambient-rms', type=_non_negative_float('--ambient-rms'), default=None, metavar='M_S2',
                    help='a record: ambient vibration (white-noise modal loads on the selected modes below '
                         '0.4 × rate), scaled to this RMS deck acceleration at the DAF reference point, m/s²')
+    p.add_argument('--temperature', type=float, default=None, metavar='C',
+                   help='a record: write the deck temperature on bridge/temperature (sensor_msgs/Temperature, '
+                        '°C) at 1 Hz')
     p.add_argument('--bias', dest='biases', action='append', default=[], metavar='SENSOR=VALUE[,DRIFT]',
                    help='add a sensor bias to bridge/imu/SENSOR: VALUE m/s² at the first sample, plus DRIFT '
                         'm/s²/s × t (default 0); repeatable')
@@ -280,13 +283,15 @@ def _synth(args: argparse.Namespace) -> int:
     from vbi_twin.analysis.synth import SensorBias, SynthOptions, VehicleEvent, epoch_from_text, synth_bag, synth_record
     from vbi_twin.analysis.twin import load_built, twin_signals
     from vbi_twin.errors import FieldError
-    record = args.events is not None or args.ambient_rms is not None or args.duration is not None
+    record = (args.events is not None or args.ambient_rms is not None or args.duration is not None
+              or args.temperature is not None)
     try:
         opts = SynthOptions(rate_hz=args.rate, noise_std=args.noise, seed=args.seed, band_hz=args.band,
                             delay_s=args.delay, include_vehicle=not args.no_vehicle, storage=args.storage,
                             speed=args.speed, include_position=not args.no_position,
                             epoch_ns=epoch_from_text(args.epoch), ambient_rms=args.ambient_rms or 0.0,
-                            bias=tuple(SensorBias.parse(text, i) for i, text in enumerate(args.biases)))
+                            bias=tuple(SensorBias.parse(text, i) for i, text in enumerate(args.biases)),
+                            temperature_c=args.temperature)
         opts.validate()
         out = Path(args.out)
         if out.exists() and not args.overwrite:
