@@ -131,6 +131,11 @@ def _histories(outcome) -> dict[str, np.ndarray]:
         cols[f'w_{name}_m'] = res.displacement([x], y)[:, 0]
         cols[f'v_{name}_m_s'] = res.velocity([x], y)[:, 0]
         cols[f'a_{name}_m_s2'] = res.acceleration([x], y)[:, 0]
+    if built.gauges is not None:
+        values = outcome.gauge_history()
+        for j, name in enumerate(built.gauges.names):
+            unit = 'strain_{}' if built.gauges.kind[j] == 'strain' else 'w_{}_m'
+            cols[unit.format(name)] = values[:, j]
     names = built.traffic.combined.contact_names
     for j, name in enumerate(names):
         cols[f'x_{name}_m'] = res.contact_x[:, j]
@@ -177,7 +182,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     if args.out is not None and built.memory is not None:   # the histories to write, before running
         from vbi_twin.scenario.memory import check_memory, with_histories_output
         vehicle = built.traffic.combined
-        columns = 4 + 3 * len(built.sensors) + 2 * vehicle.n_contacts + 3 * vehicle.n_dof
+        columns = (4 + 3 * len(built.sensors) + (built.gauges.n if built.gauges is not None else 0)
+                   + 2 * vehicle.n_contacts + 3 * vehicle.n_dof)
         check_memory(with_histories_output(built.memory, columns, Path(args.out).suffix.lower() == '.npz'),
                      scenario.simulation.memory_limit_gb)
     outcome = run(built, progress=not args.json and sys.stderr.isatty())

@@ -46,6 +46,7 @@ __all__ = [
     'build_beam',
     'shape_function_matrix',
     'shear_modulus',
+    'snap_to_nodes',
     'static_influence_lines',
 ]
 
@@ -228,16 +229,18 @@ def _element_mass(L: np.ndarray, m: np.ndarray, mp: np.ndarray) -> np.ndarray:
     return me
 
 
-def _local_shapes(node_x: np.ndarray, x: np.ndarray, y: np.ndarray, derivative: int
+def _local_shapes(node_x: np.ndarray, x: np.ndarray, y: np.ndarray, derivative: int, side: str = 'right'
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Element index (n,), local shape values (n, 6) and on-deck mask (n,) at points (x, y).
 
     Row k multiplies [w1, w1', θ1, w2, w2', θ2] of the element holding x; the vertical ordinate is
-    w + y·θ (derivative=0) or its x-derivative (derivative=1). Off-deck rows are zero.
+    w + y·θ (derivative=0), its x-derivative (derivative=1) or the curvature w″ of the centreline
+    (derivative=2: θ is linear, so the twist adds none). A point on a node belongs to the element on its
+    right (``side='right'``) or on its left (``'left'``). Off-deck rows are zero.
     """
     n_el = node_x.size - 1
     on = (x >= node_x[0]) & (x <= node_x[-1])
-    e = np.clip(np.searchsorted(node_x, x, side='right') - 1, 0, n_el - 1)
+    e = np.clip(np.searchsorted(node_x, x, side=side) - 1, 0, n_el - 1)
     x0 = node_x[e]
     L = node_x[e + 1] - x0
     s = np.where(on, (x - x0) / L, 0.0)
@@ -258,10 +261,32 @@ def _local_shapes(node_x: np.ndarray, x: np.ndarray, y: np.ndarray, derivative: 
         N[:, 3] = (6.0 * s - 6.0 * s2) / L
         N[:, 4] = 3.0 * s2 - 2.0 * s
         N[:, 5] = y / L
+    elif derivative == 2:
+        N[:, 0] = (12.0 * s - 6.0) / L**2
+        N[:, 1] = (6.0 * s - 4.0) / L
+        N[:, 2] = 0.0
+        N[:, 3] = (6.0 - 12.0 * s) / L**2
+        N[:, 4] = (6.0 * s - 2.0) / L
+        N[:, 5] = 0.0
     else:
-        raise ValueError(f'derivative must be 0 or 1, got {derivative!r}')
+        raise ValueError(f'derivative must be 0, 1 or 2, got {derivative!r}')
     N[~on] = 0.0
     return e, N, on
+
+
+#: a point within NODE_SNAP × the element length of a node is on it (the curvature there is the mean of both sides)
+NODE_SNAP = 1e-9
+
+
+def snap_to_nodes(node_x: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """x with every point within NODE_SNAP element lengths of a node moved onto it (m)."""
+    x = np.array(x, dtype=float)
+    k = np.clip(np.searchsorted(node_x, x), 1, node_x.size - 1)
+    nearest = np.where(np.abs(x - node_x[k - 1]) <= np.abs(node_x[k] - x), k - 1, k)
+    h = np.diff(node_x)[np.clip(nearest, 0, node_x.size - 2)]
+    close = np.abs(x - node_x[nearest]) <= NODE_SNAP * h
+    x[close] = node_x[nearest[close]]
+    return x
 
 
 def shape_function_matrix(
@@ -274,12 +299,25 @@ def shape_function_matrix(
     with a ``dof_map`` (n_nodes, 3) the columns are the reduced DOFs (constrained entries dropped).
     ``derivative=1`` gives ∂/∂x (1/m). Points with x outside [node_x[0], node_x[-1]] give zero rows.
     x of any shape is flattened (row order = x.ravel()); y broadcasts against x.
+    ``derivative=2`` gives the curvature w″ of the centreline (1/m²), piecewise linear and discontinuous at
+    the nodes: a point within ``NODE_SNAP`` of an interior node takes the mean of its two elements' values
+    (where a point load sits, both are the exact curvature of the FE solution).
     """
     node_x = np.asarray(node_x, dtype=float)
     x_in = np.atleast_1d(np.asarray(x, dtype=float))
     y = np.broadcast_to(np.asarray(y, dtype=float), x_in.shape).ravel()
     x = x_in.ravel()
-    e, N, _ = _local_shapes(node_x, x, y, derivative)
+    if derivative != 2:
+        return _shape_matrix(node_x, x, y, derivative, dof_map, 'right')
+    x = snap_to_nodes(node_x, x)
+    return ((_shape_matrix(node_x, x, y, 2, dof_map, 'right') + _shape_matrix(node_x, x, y, 2, dof_map, 'left'))
+            * 0.5).tocsr()
+
+
+def _shape_matrix(node_x: np.ndarray, x: np.ndarray, y: np.ndarray, derivative: int, dof_map: np.ndarray | None,
+                  side: str) -> sp.csr_matrix:
+    """:func:`shape_function_matrix` with a node's point on the element of ``side``."""
+    e, N, _ = _local_shapes(node_x, x, y, derivative, side)
     base = DOFS_PER_NODE * e
     cols = base[:, None] + np.array([0, 1, 2, 3, 4, 5])[None, :]
     n_full = DOFS_PER_NODE * node_x.size
@@ -489,16 +527,18 @@ class StaticInfluence:
         return self.lines.values(np.ravel(x_load), np.broadcast_to(np.asarray(y_load, float), np.shape(x_load)).ravel())
 
 
-def static_influence_lines(beam: BeamModel, x_out: np.ndarray, y_out: np.ndarray | float = 0.0
-                           ) -> StaticInfluence:
-    """Factorise K once (splu) and solve K U = N(x_out, y_out)ᵀ for all output points (m/N)."""
+def static_influence_lines(beam: BeamModel, x_out: np.ndarray, y_out: np.ndarray | float = 0.0,
+                           derivative: int = 0) -> StaticInfluence:
+    """Factorise K once (splu) and solve K U = N(x_out, y_out)ᵀ for all output points (m/N); with
+    ``derivative=2`` the outputs are the curvature w″ at x_out (1/(m·N), Maxwell–Betti: the field whose
+    ordinate at a load point is the curvature at the output per unit upward force there)."""
     x_out = np.atleast_1d(np.asarray(x_out, dtype=float)).ravel()
     y_out = np.broadcast_to(np.asarray(y_out, dtype=float), x_out.shape).copy()
     if not np.all(np.isfinite(x_out)) or np.any((x_out < 0) | (x_out > beam.length)):
         raise FieldError('x_out', f'output points must lie on the deck [0, {beam.length:g}] m')
     if not np.all(np.isfinite(y_out)):
         raise FieldError('y_out', 'output offsets must be finite (m)')
-    N = shape_function_matrix(beam.node_x, x_out, y_out, dof_map=beam.dof_map)
+    N = shape_function_matrix(beam.node_x, x_out, y_out, derivative, dof_map=beam.dof_map)
     try:
         lu = spla.splu(beam.K.tocsc())
     except RuntimeError as exc:

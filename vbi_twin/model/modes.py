@@ -33,7 +33,7 @@ import scipy.linalg as sla
 import scipy.sparse.linalg as spla
 
 from vbi_twin.errors import FieldError
-from vbi_twin.model.beam import DOFS_PER_NODE, BeamModel
+from vbi_twin.model.beam import DOFS_PER_NODE, BeamModel, shape_function_matrix
 from vbi_twin.model.jit import kernel
 
 __all__ = [
@@ -65,6 +65,11 @@ class ModeShapes(Protocol):
 
     def slopes(self, x: np.ndarray, y: np.ndarray | float = 0.0) -> np.ndarray:
         """(n, m) ∂/∂x of the ordinate (1/m); 0 off the deck."""
+        ...
+
+    def curvatures(self, x: np.ndarray) -> np.ndarray:
+        """(n, m) curvature ∂²w/∂x² of the centreline ordinate (1/m²), the bending strain of a fibre z from
+        the neutral axis being −z·w″; 0 off the deck."""
         ...
 
     def on_deck(self, x: np.ndarray) -> np.ndarray:
@@ -184,6 +189,13 @@ class BeamModeShapes:
     def slopes(self, x: np.ndarray, y: np.ndarray | float = 0.0) -> np.ndarray:
         """(n, m) ∂/∂x of values (1/m)."""
         return self._interp(x, y, 1)
+
+    def curvatures(self, x: np.ndarray) -> np.ndarray:
+        """(n, m) curvature w″ of the centreline (1/m²): the second derivative of the Hermite cubics, linear
+        in each element; at a node the mean of its two elements (``beam.shape_function_matrix``)."""
+        n_nodes, _, m = self.nodal.shape
+        N = shape_function_matrix(self.node_x, np.atleast_1d(np.asarray(x, dtype=float)), 0.0, 2)
+        return np.asarray(N @ self.nodal.reshape(n_nodes * DOFS_PER_NODE, m))
 
     def on_deck(self, x: np.ndarray) -> np.ndarray:
         """(n,) True where node_x[0] <= x <= node_x[-1]."""

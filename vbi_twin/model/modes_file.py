@@ -38,6 +38,7 @@ import yaml
 from scipy.interpolate import CubicSpline
 
 from vbi_twin.errors import FieldError
+from vbi_twin.model.beam import snap_to_nodes
 from vbi_twin.model.modes import (
     BeamModeShapes,
     Damping,
@@ -110,22 +111,24 @@ class ImportedModeShapes:
         x = np.atleast_1d(np.asarray(x, dtype=float))
         return (x >= self.node_x[0]) & (x <= self.node_x[-1])
 
-    def _matrix(self, x: np.ndarray, y: np.ndarray | float, derivative: int) -> sp.csr_matrix:
+    def _matrix(self, x: np.ndarray, y: np.ndarray | float, derivative: int, side: str = 'right') -> sp.csr_matrix:
         x_in = np.atleast_1d(np.asarray(x, dtype=float))
         y = np.broadcast_to(np.asarray(y, dtype=float), x_in.shape).ravel()
         x = x_in.ravel()
         nx = self.node_x
         n_el = nx.size - 1
         on = self.on_deck(x)
-        e = np.clip(np.searchsorted(nx, x, side='right') - 1, 0, n_el - 1)
+        e = np.clip(np.searchsorted(nx, x, side=side) - 1, 0, n_el - 1)
         h = nx[e + 1] - nx[e]
         s = np.where(on, (x - nx[e]) / h, 0.0)
         s2, s3 = s * s, s * s * s
         if derivative == 0:
             N = np.stack([1 - 3 * s2 + 2 * s3, h * (s - 2 * s2 + s3), 3 * s2 - 2 * s3, h * (s3 - s2)], axis=1)
-        else:
+        elif derivative == 1:
             N = np.stack([(6 * s2 - 6 * s) / h, 1 - 4 * s + 3 * s2, (6 * s - 6 * s2) / h, 3 * s2 - 2 * s],
                          axis=1)
+        else:
+            N = np.stack([(12 * s - 6) / h**2, (6 * s - 4) / h, (6 - 12 * s) / h**2, (6 * s - 2) / h], axis=1)
         N[~on] = 0.0
         ly = self.line_y
         if ly.size == 1:
@@ -150,6 +153,13 @@ class ImportedModeShapes:
     def slopes(self, x: np.ndarray, y: np.ndarray | float = 0.0) -> np.ndarray:
         """(n, m) ∂/∂x of values (1/m); 0 off the deck."""
         return np.asarray(self._matrix(x, y, 1) @ self._hermite)
+
+    def curvatures(self, x: np.ndarray) -> np.ndarray:
+        """(n, m) curvature w″ (1/m²) on the centreline (y = 0, linear between lines): the splines' second
+        derivative, continuous within a span; at a support the mean of both sides. 0 off the deck."""
+        x = snap_to_nodes(self.node_x, np.atleast_1d(np.asarray(x, dtype=float)).ravel())
+        both = self._matrix(x, 0.0, 2, 'right') + self._matrix(x, 0.0, 2, 'left')
+        return 0.5 * np.asarray(both @ self._hermite)
 
     def node_values(self, y: float = 0.0) -> np.ndarray:
         """(n_x, m) ordinates at the node x positions on line y (linear between lines, clamped)."""

@@ -30,6 +30,7 @@ from ..model import response as resp
 from ..model import vehicles as veh
 from ..model.beam import BeamModel, PointMass, Section, Support, build_beam, static_influence_lines
 from ..model.coupling import SimulationResult, Traffic, simulate
+from ..model.gauges import DeckGauges
 from ..model.kinematics import VehiclePath, crossing_duration
 from ..model.modes import Damping, ModalBasis, modal_analysis
 from ..model.roughness import RoadProfile, iso8608_profile, profile_from_file, smooth_profile
@@ -72,7 +73,7 @@ class BuiltScenario:
     dt: float
     duration: float
     gravity: float
-    sensors: dict[str, tuple[float, float]]
+    sensors: dict[str, tuple[float, float]]     # the IMUs (kind imu): name -> (x, y) m
     daf_point: tuple[float, float]          # (x, y) m, the DAF reference point (daf.x/y or mid longest span)
     deck_length: float
     half_width: float                       # m, lateral extent of the deck grid (|y| <= half_width)
@@ -81,6 +82,7 @@ class BuiltScenario:
     pre_run: SimulationResult | None = None           # the moving-force pre-run (selection mps)
     memory: MemoryEstimate | None = None              # estimated peak memory of the build and the crossing
     timings: dict[str, float] = field(default_factory=dict)
+    gauges: DeckGauges | None = None                  # strain gauges and displacement sensors (None: none)
 
     @property
     def vehicle_omega(self) -> np.ndarray:
@@ -123,13 +125,34 @@ class CrossingOutcome:
     dynamic_history: np.ndarray      # (nt,) dynamic displacement at the reference point, m
     timings: dict[str, float]
 
-    def sensor_peaks(self) -> dict[str, dict[str, float]]:
-        """Largest |displacement| (m) and |acceleration| (m/s², gravity excluded) at each sensor (sampled)."""
+    def sensor_peaks(self) -> dict[str, dict[str, Any]]:
+        """Largest |displacement| (m) and |acceleration| (m/s², gravity excluded) at each IMU (sampled); the
+        largest |value| of each strain gauge (m/m, ``max_abs_strain``) and displacement sensor (m)."""
         res = self.result
-        return {name: {'x_m': x, 'y_m': y,
-                       'max_abs_displacement_m': float(np.max(np.abs(res.displacement([x], y)))),
-                       'max_abs_acceleration_m_s2': float(np.max(np.abs(res.acceleration([x], y))))}
-                for name, (x, y) in self.built.sensors.items()}
+        peaks: dict[str, dict[str, Any]] = {
+            name: {'kind': 'imu', 'x_m': x, 'y_m': y,
+                   'max_abs_displacement_m': float(np.max(np.abs(res.displacement([x], y)))),
+                   'max_abs_acceleration_m_s2': float(np.max(np.abs(res.acceleration([x], y))))}
+            for name, (x, y) in self.built.sensors.items()}
+        gauges = self.built.gauges
+        if gauges is not None:
+            values = self.gauge_history()
+            for j, name in enumerate(gauges.names):
+                entry: dict[str, Any] = {'kind': str(gauges.kind[j]), 'x_m': float(gauges.x[j]),
+                                         'y_m': float(gauges.y[j])}
+                if gauges.kind[j] == 'strain':
+                    entry.update(z_m=float(gauges.z[j]), max_abs_strain=float(np.max(np.abs(values[:, j]))))
+                else:
+                    entry['max_abs_displacement_m'] = float(np.max(np.abs(values[:, j])))
+                peaks[name] = entry
+        return peaks
+
+    def gauge_history(self) -> np.ndarray:
+        """(nt, n_gauges) strain (m/m) / displacement (m) at the strain gauges and displacement sensors,
+        the omitted modes' static share included (``model.gauges``); (nt, 0) without any."""
+        if self.built.gauges is None:
+            return np.zeros((self.result.t.size, 0))
+        return self.built.gauges.history(self.result)
 
     def summary(self) -> dict[str, Any]:
         """JSON-ready summary (plain floats / lists; NaN as None)."""
@@ -603,12 +626,24 @@ def build(scenario: Scenario) -> BuiltScenario:
     return BuiltScenario(
         scenario=scenario, beam=beam, all_modes=all_modes, bridge=bridge, selected=np.asarray(selected),
         traffic=traffic, static=static, static_points=points, dt=float(dt), duration=float(duration),
-        gravity=scenario.simulation.gravity, sensors={s.name: (s.x, s.y) for s in scenario.sensors},
+        gravity=scenario.simulation.gravity,
+        sensors={s.name: (s.x, s.y) for s in scenario.sensors if s.kind == 'imu'},
+        gauges=deck_gauges(scenario, bridge, all_modes, beam),
         daf_point=(float(ref[0]), float(ref[1])), deck_length=float(deck_length),
         half_width=float(half_width), field_x=field_x,
         participation=participation, pre_run=pre_run, memory=memory,
         timings={'modal_analysis': t1 - t0, 'mode_selection': t2 - t1, 'build_rest': t3 - t2},
     )
+
+
+def deck_gauges(scenario: Scenario, bridge: ModalBasis, all_modes: ModalBasis, beam: BeamModel | None
+                ) -> DeckGauges | None:
+    """The scenario's strain gauges and displacement sensors on the retained modes (None without any)."""
+    specs = [s for s in scenario.sensors if s.kind != 'imu']
+    if not specs:
+        return None
+    return DeckGauges.build([s.name for s in specs], [s.kind for s in specs], [s.x for s in specs],
+                            [s.y for s in specs], [s.z for s in specs], bridge, all_modes, beam)
 
 
 def run(built: BuiltScenario, progress: bool = False) -> CrossingOutcome:

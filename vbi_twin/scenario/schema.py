@@ -21,7 +21,7 @@ __all__ = [
     'SUPPORT_KINDS',
     'VEHICLE_PARAMS', 'VEHICLE_TYPES',
     'BeamSpec', 'DafSpec', 'DampingSpec', 'ImportedSpec', 'ModesSpec', 'ParamSpec', 'PointMassSpec',
-    'RoadSpec', 'Scenario', 'SectionSpec', 'SensorSpec', 'SimulationSpec', 'SupportSpec', 'VehicleSpec',
+    'SENSOR_KINDS', 'RoadSpec', 'Scenario', 'SectionSpec', 'SensorSpec', 'SimulationSpec', 'SupportSpec', 'VehicleSpec',
     'deck_problems', 'find_problems', 'validate',
 ]
 
@@ -35,6 +35,9 @@ COUPLING_METHODS = ('newton', 'fixed_point')
 ROAD_CLASSES = ('A', 'B', 'C', 'D', 'E', 'F', 'G', 'H')
 MODE_KINDS = ('bending', 'torsion')
 SENSOR_NAME = re.compile(r'^[a-z][a-z0-9_]*$')
+SENSOR_KINDS = ('imu', 'strain', 'displacement')
+#: |z| of a strain gauge's fibre (m from the neutral axis): any real girder or laboratory beam
+STRAIN_FIBRE_RANGE = 100.0
 _TOP_KEYS = ('name', 'description', 'bridge', 'modes', 'vehicles', 'road', 'simulation', 'sensors', 'daf')
 
 # Physical ranges (SI), as keyword bounds of Fields.number. Wide enough for any real bridge, vehicle or
@@ -218,11 +221,15 @@ class SimulationSpec:
 
 @dataclass(frozen=True)
 class SensorSpec:
-    """A deck sensor (virtual IMU / output point): name, x (m), y (m)."""
+    """A deck sensor: name, x (m), y (m), kind (``SENSOR_KINDS``: ``imu`` vertical acceleration, ``strain``
+    longitudinal strain of the fibre z (m from the neutral axis, + up; strain = −z·w″, tension +),
+    ``displacement`` vertical displacement, + up)."""
 
     name: str
     x: float
     y: float = 0.0
+    kind: str = 'imu'
+    z: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -623,11 +630,22 @@ def _simulation(data: Any) -> SimulationSpec:
 
 def _sensor(item: Any, path: str, bridge: BeamSpec | ImportedSpec) -> SensorSpec:
     """One sensor (its place on the deck is checked by :func:`deck_problems`)."""
-    f = Fields(item, path, ('name', 'x', 'y'))
+    f = Fields(item, path, ('name', 'kind', 'x', 'y', 'z'))
     name = f.string('name')
     if not SENSOR_NAME.match(name):
         raise FieldError(f.field('name'), f'must match [a-z][a-z0-9_]* (a ROS topic name; got {show(name)})')
-    return SensorSpec(name=name, x=f.number('x', ge=0, unit='m'), y=f.number('y', 0.0, unit='m'))
+    kind = f.choice('kind', SENSOR_KINDS, 'imu')
+    if kind == 'strain':
+        z = f.number('z', ge=-STRAIN_FIBRE_RANGE, le=STRAIN_FIBRE_RANGE, unit='m')
+        if z == 0.0:
+            raise FieldError(f.field('z'), 'must be non-zero: a gauge on the neutral axis reads no bending strain '
+                                           '(m from the neutral axis, negative below it)')
+    elif f.has('z'):
+        raise FieldError(f.field('z'), f"is the fibre of a strain gauge; a {kind} sensor has none (remove it or "
+                                       "set kind: strain)")
+    else:
+        z = 0.0
+    return SensorSpec(name=name, x=f.number('x', ge=0, unit='m'), y=f.number('y', 0.0, unit='m'), kind=kind, z=z)
 
 
 def _sensors(data: Any, bridge: BeamSpec | ImportedSpec) -> tuple[SensorSpec, ...]:
