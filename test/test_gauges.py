@@ -138,3 +138,51 @@ def test_static_influence_curvature_is_symmetric_in_load_and_output():
     beam = build_beam([L], [28], SEC, ['pinned', 'roller'])
     k = static_influence_lines(beam, [7.0, 14.0], 0.0, derivative=2)
     assert k.at([14.0])[0, 0] == pytest.approx(k.at([7.0])[0, 1], rel=1e-9)
+
+
+@pytest.mark.parametrize('storage', ['sqlite3', 'mcap'])
+def test_bag_synth_writes_strain_and_displacement_topics(tmp_path, storage):
+    """One crossing to a rosbag2 (both storages), read back with the bag reader: the documented types, frames
+    and components, equal to the twin's readings at the bag's samples."""
+    from vbi_twin.analysis.synth import SynthOptions, synth_bag
+    from vbi_twin.analysis.twin import twin_signals
+    from vbi_twin.bags.reader import bag_info, iter_raw, read_sensor
+    from vbi_twin.bags.topics import POINT_STAMPED_TYPE, VECTOR3_STAMPED_TYPE
+    from vbi_twin.scenario.loader import write_scenario
+
+    path = write_scenario(_scenario(speed=20.0), tmp_path / 'girder.yaml')
+    signals = twin_signals(path)
+    assert set(signals.gauges) == {'midspan_strain', 'midspan_disp'}
+    bag = tmp_path / f'bag_{storage}'
+    synth_bag(signals, bag, SynthOptions(rate_hz=50.0, storage=storage, include_vehicle=False))
+    info = bag_info(bag)
+    assert info.topics['/bridge/strain/midspan_strain'].msgtype == VECTOR3_STAMPED_TYPE
+    assert info.topics['/bridge/displacement/midspan_disp'].msgtype == POINT_STAMPED_TYPE
+    strain = read_sensor(bag, '/bridge/strain/midspan_strain', 'strain')
+    disp = read_sensor(bag, '/bridge/displacement/midspan_disp', 'displacement')
+    n = strain.value.size
+    np.testing.assert_allclose(strain.value, signals.gauges['midspan_strain'][:n], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(disp.value, signals.gauges['midspan_disp'][:n], rtol=0, atol=1e-15)
+    assert np.all(np.diff(strain.stamp_ns) == 20_000_000)
+    assert strain.value.max() > 0 > disp.value.min()              # tension below, deflection down
+    from vbi_twin.bags.cdr import TYPESTORE
+    msg = next(iter_raw(bag, ['/bridge/strain/midspan_strain']))
+    decoded = TYPESTORE.deserialize_cdr(msg.data, VECTOR3_STAMPED_TYPE)
+    assert decoded.header.frame_id == 'strain_midspan_strain_synthetic'
+    assert decoded.vector.y == decoded.vector.z == 0.0
+
+
+def test_bag_synth_record_carries_the_gauges(tmp_path):
+    """A record (the deck stepped through rest, the crossing and free vibration): a 1 m/s force peaks the
+    midspan strain at M·c/EI and the displacement at PL³/48EI; at rest both read 0."""
+    from vbi_twin.analysis.synth import SynthOptions, VehicleEvent, synth_record
+    from vbi_twin.bags.reader import read_sensor
+
+    built = build(scenario_from_mapping(_scenario(speed=1.0)))
+    bag = tmp_path / 'record'
+    synth_record(built, [VehicleEvent(3.0, 1.0)], bag, SynthOptions(rate_hz=50.0, include_vehicle=False), 35.0)
+    strain = read_sensor(bag, '/bridge/strain/midspan_strain', 'strain').value
+    disp = read_sensor(bag, '/bridge/displacement/midspan_disp', 'displacement').value
+    assert strain.max() == pytest.approx(-C * P * L / 4 / EI, rel=2e-3)
+    assert disp.min() == pytest.approx(-P * L**3 / (48 * EI), rel=2e-3)
+    assert np.abs(strain[:100]).max() < 1e-9 * strain.max() and np.abs(disp[:100]).max() < 1e-9 * -disp.min()

@@ -60,12 +60,14 @@ from vbi_twin.bags.cdr import (
     encode_imu_batch,
     encode_point_stamped,
     encode_string,
+    encode_xyz_batch,
 )
 from vbi_twin.bags.reader import bag_info
 from vbi_twin.bags.recorder import BagRecorder
 from vbi_twin.bags.topics import (
     IMU_TYPE,
     POINT_STAMPED_TYPE,
+    SENSOR_KINDS,
     STORAGES,
     STRING_TYPE,
     SYNTHETIC_KEY,
@@ -74,6 +76,8 @@ from vbi_twin.bags.topics import (
     VEHICLE_POSITION_TOPIC,
     absolute_topic,
     imu_topic,
+    sensor_frame,
+    sensor_topic,
 )
 from vbi_twin.errors import FieldError
 from vbi_twin.signals.dsp import UniformSignal, antialias
@@ -108,7 +112,9 @@ class SynthOptions:
     sample (ns since 1970; 0: stamps start at 0); ambient_rms: ambient deck acceleration RMS at the DAF
     reference point (m/s², ≥ 0; records only); bias: a sensor bias per bridge IMU, ``SensorBias`` (name,
     m/s² at the first sample, drift m/s²/s) added to its linear_acceleration.z (after noise and band
-    limit: a constant offset of the sensor, as a MEMS zero-g offset).
+    limit: a constant offset of the sensor, as a MEMS zero-g offset); strain_noise_std (m/m) and
+    displacement_noise_std (m): white noise on each strain gauge / displacement sensor (scenario sensors of
+    kind strain / displacement, on ``bridge/strain/<name>`` and ``bridge/displacement/<name>``).
     """
 
     rate_hz: float = 128.0
@@ -123,6 +129,8 @@ class SynthOptions:
     epoch_ns: int = 0
     ambient_rms: float = 0.0
     bias: tuple[SensorBias, ...] = ()
+    strain_noise_std: float = 0.0
+    displacement_noise_std: float = 0.0
 
     def validate(self) -> None:
         """Raise FieldError naming the bad field and its allowed range."""
@@ -144,6 +152,14 @@ class SynthOptions:
             raise FieldError('ambient_rms', f'must be ≥ 0 m/s², got {self.ambient_rms}')
         for i, b in enumerate(self.bias):
             b.validate(f'bias[{i}]')
+        if not (math.isfinite(self.strain_noise_std) and 0 <= self.strain_noise_std <= 1e-2):
+            raise FieldError('strain_noise', f'must be in [0, 0.01] m/m, got {self.strain_noise_std}')
+        if not (math.isfinite(self.displacement_noise_std) and 0 <= self.displacement_noise_std <= 1.0):
+            raise FieldError('displacement_noise', f'must be in [0, 1] m, got {self.displacement_noise_std}')
+
+    def gauge_noise(self, kind: str) -> float:
+        """White-noise std of a gauge of ``kind`` (m/m for strain, m for displacement)."""
+        return self.strain_noise_std if kind == 'strain' else self.displacement_noise_std
 
     def bias_series(self, sensors: Sequence[str], n: int) -> dict[str, np.ndarray]:
         """The bias (m/s²) of each sensor at samples k = 0..n-1 (absent: none); FieldError naming an
@@ -294,6 +310,36 @@ def _imu_encoder(stamps: np.ndarray, z: np.ndarray, frame: str, rates: np.ndarra
     return encode
 
 
+def _gauge_encoder(stamps: np.ndarray, value: np.ndarray, kind: str, frame: str) -> Encoder:
+    """Messages lo..hi-1 of a strain gauge (Vector3Stamped, vector.x m/m) or displacement sensor
+    (PointStamped, point.z m) reading ``value``."""
+    axis = SENSOR_KINDS[kind].axis
+
+    def encode(lo: int, hi: int) -> list[bytes]:
+        xyz = np.zeros((hi - lo, 3))
+        xyz[:, axis] = value[lo:hi]
+        return encode_xyz_batch(stamps[lo:hi], xyz, frame)
+    return encode
+
+
+def _gauge_channels(stamps: np.ndarray, series: dict[str, np.ndarray], kinds: dict[str, str], opts: SynthOptions,
+                    rng: np.random.Generator) -> dict[str, tuple[str, Encoder]]:
+    """The topics of the strain gauges and displacement sensors: ``series`` at the bag's samples, noise added
+    (and band-limited as the IMUs)."""
+    channels: dict[str, tuple[str, Encoder]] = {}
+    for name in sorted(series):
+        kind = kinds[name]
+        value = series[name]
+        noise = opts.gauge_noise(kind)
+        if noise > 0:
+            value = value + rng.normal(0.0, noise, value.shape)
+        if opts.band_hz is not None:
+            value = antialias(value, opts.rate_hz, opts.rate_hz, opts.band_hz)
+        frame = f'{sensor_frame(kind, name)}_synthetic'
+        channels[sensor_topic(kind, name)] = (SENSOR_KINDS[kind].msgtype, _gauge_encoder(stamps, value, kind, frame))
+    return channels
+
+
 def _position_encoder(stamps: np.ndarray, x: np.ndarray) -> Encoder:
     def encode(lo: int, hi: int) -> list[bytes]:
         return [encode_point_stamped(int(s), float(xi), frame_id='deck_synthetic')
@@ -342,6 +388,9 @@ def synth_bag(signals: TwinSignals, out: str | os.PathLike[str], opts: SynthOpti
     for name in sorted(signals.sensors):
         a = _sensor_series(signals.sensors[name], fs, opts, n, rng) + bias.get(name, 0.0)
         channels[imu_topic(name)] = (IMU_TYPE, _imu_encoder(stamps, a + g, f'{name}_imu_synthetic'))
+    gauge_rng = np.random.default_rng([opts.seed, 3])
+    channels.update(_gauge_channels(stamps, {name: _delayed(v, fs, opts, n) for name, v in signals.gauges.items()},
+                                    signals.gauge_kinds, opts, gauge_rng))
     if opts.include_vehicle:
         if opts.include_position:
             t_bag = np.arange(n) / opts.rate_hz
@@ -402,9 +451,11 @@ def modal_response(bridge: Any, dt: float, p: np.ndarray, xi0: np.ndarray | None
 
 
 def _coupled_stretch(built: Any, vehicle: Any, event: VehicleEvent, k0: int, k1: int, xi0: np.ndarray,
-                     xid0: np.ndarray, phi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                     xid0: np.ndarray, phi: np.ndarray, gauges: np.ndarray | None = None
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Deck accelerations (k1 − k0 + 1, n_sensors) at steps k0..k1 while ``vehicle`` crosses, from the deck
-    state (ξ0, ξ'0) at step k0, and the state at k1. The vehicle starts off the deck in quasi-static
+    state (ξ0, ξ'0) at step k0, and the state at k1; with ``gauges`` ((k1 − k0 + 1, n_gauges)) also the
+    readings of ``built.gauges`` (strain, displacement). The vehicle starts off the deck in quasi-static
     equilibrium on the road (its front contact reaches x = 0 at t_enter)."""
     from vbi_twin.model.coupling import BridgeStepper, VehicleStepper
     from vbi_twin.model.kinematics import VehiclePath
@@ -430,10 +481,19 @@ def _coupled_stretch(built: Any, vehicle: Any, event: VehicleEvent, k0: int, k1:
     bridge_step.xi, bridge_step.xi_dot = np.asarray(xi0, float).copy(), np.asarray(xid0, float).copy()
     acc = np.zeros((len(t), phi.shape[0]))
     acc[0] = phi @ bridge_step.xi_ddot
+    xi_all = np.zeros((len(t), xi0.size)) if gauges is not None else None
+    loads = np.zeros(xs.shape) if gauges is not None else None
+    if gauges is not None:
+        xi_all[0], loads[0] = bridge_step.xi, q
     for i in range(1, len(t)):
         pred = bridge_step.predict(xs[i], ys, speeds[i])
-        bridge_step.commit(vehicle_step.solve(pred, r[i], rd[i]))
+        Q = vehicle_step.solve(pred, r[i], rd[i])
+        bridge_step.commit(Q)
         acc[i] = phi @ bridge_step.xi_ddot
+        if gauges is not None:
+            xi_all[i], loads[i] = bridge_step.xi, Q
+    if gauges is not None:
+        gauges[:] = built.gauges.values(xi_all, xs, ys, loads)
     return acc, bridge_step.xi.copy(), bridge_step.xi_dot.copy()
 
 
@@ -457,8 +517,15 @@ def _check_events(built: Any, events: Sequence[VehicleEvent], duration_s: float)
 
 
 def vehicle_record(built: Any, events: Sequence[VehicleEvent], duration_s: float) -> np.ndarray:
-    """Deck acceleration (m/s², up, no g) at each scenario sensor, (n_steps + 1, n_sensors) at t = k·dt over
+    """Deck acceleration (m/s², up, no g) at each scenario IMU, (n_steps + 1, n_sensors) at t = k·dt over
     ``duration_s``, for the vehicles of ``events`` (see the module docstring)."""
+    return vehicle_record_with_gauges(built, events, duration_s)[0]
+
+
+def vehicle_record_with_gauges(built: Any, events: Sequence[VehicleEvent], duration_s: float
+                               ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`vehicle_record` and the readings (n_steps + 1, n_gauges) of the scenario's strain gauges (m/m)
+    and displacement sensors (m) in the order of ``built.gauges.names`` ((n, 0) without any)."""
     dt = built.dt
     bridge = built.bridge
     names = sorted(built.sensors)
@@ -466,6 +533,8 @@ def vehicle_record(built: Any, events: Sequence[VehicleEvent], duration_s: float
     phi = bridge.shapes.values(pos[:, 0], pos[:, 1])
     n = int(math.floor(duration_s / dt + 1e-9)) + 1
     acc = np.zeros((n, len(names)))
+    rows = built.gauges.rows if built.gauges is not None else None
+    gauges = np.zeros((n, 0 if rows is None else rows.shape[0]))
     m = bridge.omega.size
     xi, xid = np.zeros(m), np.zeros(m)
     base = built.traffic.vehicles[0]
@@ -474,27 +543,31 @@ def vehicle_record(built: Any, events: Sequence[VehicleEvent], duration_s: float
     for event in _check_events(built, events, duration_s):
         k0 = max(0, int(math.floor(event.t_enter_s / dt)) - 1)
         k1 = min(n - 1, int(math.ceil((event.t_enter_s + length / event.speed_m_s) / dt)) + 1)
-        xi, xid = _free_stretch(bridge, dt, k, k0, xi, xid, phi, acc)     # free vibration up to the entry
+        xi, xid = _free_stretch(bridge, dt, k, k0, xi, xid, phi, acc, rows, gauges)   # free vibration up to the entry
         k = max(k, k0)
         stretch, xi, xid = _coupled_stretch(built, scaled_vehicle(base, event.mass_scale), event, k, k1, xi, xid,
-                                            phi)
+                                            phi, gauges[k:k1 + 1] if rows is not None else None)
         acc[k:k1 + 1] = stretch
         k = k1
-    _free_stretch(bridge, dt, k, n - 1, xi, xid, phi, acc)
-    return acc
+    _free_stretch(bridge, dt, k, n - 1, xi, xid, phi, acc, rows, gauges)
+    return acc, gauges
 
 
 _FREE_CHUNK = 1 << 18      # steps of free vibration stepped at a time (bounded scratch memory)
 
 
 def _free_stretch(bridge: Any, dt: float, k0: int, k1: int, xi: np.ndarray, xid: np.ndarray, phi: np.ndarray,
-                  acc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Free vibration from the state (ξ, ξ') at step k0 to step k1: fills acc[k0..k1]; the state at k1."""
+                  acc: np.ndarray, rows: np.ndarray | None = None, gauges: np.ndarray | None = None
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Free vibration from the state (ξ, ξ') at step k0 to step k1: fills acc[k0..k1] (and gauges[k0..k1]
+    from the gauges' modal ``rows``: no load on the deck); the state at k1."""
     m = bridge.omega.size
     while k0 < k1:
         hi = min(k1, k0 + _FREE_CHUNK)
         free_xi, free_xid, free_xidd = modal_response(bridge, dt, np.zeros((hi - k0 + 1, m)), xi, xid)
         acc[k0:hi + 1] = free_xidd @ phi.T
+        if rows is not None:
+            gauges[k0:hi + 1] = free_xi @ rows.T
         xi, xid, k0 = free_xi[-1], free_xid[-1], hi
     return xi, xid
 
@@ -543,7 +616,7 @@ def synth_record(built: Any, events: Sequence[VehicleEvent], out: str | os.PathL
     n = int(math.floor(duration_s * opts.rate_hz + 1e-9)) + 1
     t_bag = np.arange(n) / opts.rate_hz
     names = sorted(built.sensors)
-    vehicles = vehicle_record(built, ordered, duration_s)
+    vehicles, gauge_values = vehicle_record_with_gauges(built, ordered, duration_s)
     ambient = ambient_record(built, n, opts.rate_hz, opts.ambient_rms, np.random.default_rng([opts.seed, 1]))
     noise_rng = np.random.default_rng([opts.seed, 2])
     stamps = stamps_ns(n, opts.rate_hz, opts.epoch_ns)
@@ -555,6 +628,13 @@ def synth_record(built: Any, events: Sequence[VehicleEvent], out: str | os.PathL
         deck = UniformSignal(antialias(vehicles[:, j], fs, opts.rate_hz), fs)(t_bag) + ambient[:, j]
         channels[imu_topic(name)] = (IMU_TYPE, _imu_encoder(stamps, _finish(deck, opts, noise_rng) + g
                                                             + bias.get(name, 0.0), f'{name}_imu_synthetic'))
+    if built.gauges is not None:
+        g_names = built.gauges.names
+        channels.update(_gauge_channels(
+            stamps, {name: UniformSignal(antialias(gauge_values[:, j], fs, opts.rate_hz), fs)(t_bag)
+                     for j, name in enumerate(g_names)},
+            {name: str(built.gauges.kind[j]) for j, name in enumerate(g_names)}, opts,
+            np.random.default_rng([opts.seed, 3])))
     base = built.traffic.vehicles[0]
     if opts.include_vehicle and opts.include_position and ordered:
         enters = np.array([e.t_enter_s for e in ordered])

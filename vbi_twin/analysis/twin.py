@@ -1,15 +1,17 @@
 """The twin's predicted sensor signals for one scenario crossing (what bags are compared against).
 
-Signals are the deck's dynamic vertical acceleration at each scenario sensor (m/s², z up, gravity
-excluded: a REP-145 IMU reads this + g on z) and the first vehicle's reference position and body
-motion, sampled at the simulation's t = k·dt.
+Signals are the deck's dynamic vertical acceleration at each scenario IMU (m/s², z up, gravity
+excluded: a REP-145 IMU reads this + g on z), the strain (m/m, tension +) at each strain gauge and the
+vertical displacement (m, up) at each displacement sensor (``model.gauges``: the omitted modes' static
+share included), and the first vehicle's reference position and body motion, sampled at the
+simulation's t = k·dt.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +34,8 @@ class TwinSignals:
     source: str = ''
     crossing_s: float | None = None   # s: the simulated crossing; later samples are the deck's free vibration
     speed_m_s: float = math.nan       # vehicle 0's speed
+    gauges: dict[str, np.ndarray] = field(default_factory=dict)   # gauge -> (nt,) strain m/m | displacement m
+    gauge_kinds: dict[str, str] = field(default_factory=dict)     # gauge -> 'strain' | 'displacement'
 
     @property
     def crossing_duration(self) -> float:
@@ -120,17 +124,22 @@ def continue_free(signals: TwinSignals, built: Any, result: Any, until_s: float,
     loaded = bridge.shapes.values(np.asarray(result.contact_x[-1], float), np.asarray(result.contact_y, float))
     if extra <= 0 or np.abs(loaded).max(initial=0.0) > 1e-9:      # a contact still loads the deck
         return signals
-    _, _, xidd = modal_response(bridge, signals.dt, np.zeros((extra + 1, bridge.omega.size)), result.xi[-1],
-                                result.xi_dot[-1])
+    xi_free, _, xidd = modal_response(bridge, signals.dt, np.zeros((extra + 1, bridge.omega.size)), result.xi[-1],
+                                      result.xi_dot[-1])
     sensors = {}
     for name, (x, y) in signals.sensor_positions.items():
         phi = bridge.shapes.values(np.array([x]), y)[0]
         sensors[name] = np.concatenate([signals.sensors[name], xidd[1:] @ phi])
+    gauges = {}
+    if built.gauges is not None:          # no load on the deck: the modal sum alone
+        free = xi_free[1:] @ built.gauges.rows.T
+        gauges = {name: np.concatenate([signals.gauges[name], free[:, j]])
+                  for j, name in enumerate(built.gauges.names)}
     speed = float(built.traffic.paths[0].speed)
     x_more = signals.vehicle_x[-1] + speed * signals.dt * np.arange(1, extra + 1)
     pad = np.zeros(extra)
     from dataclasses import replace
-    return replace(signals, sensors=sensors, vehicle_x=np.concatenate([signals.vehicle_x, x_more]),
+    return replace(signals, sensors=sensors, gauges=gauges, vehicle_x=np.concatenate([signals.vehicle_x, x_more]),
                    vehicle_az=None if signals.vehicle_az is None else np.concatenate([signals.vehicle_az, pad]),
                    vehicle_rates=None if signals.vehicle_rates is None
                    else np.vstack([signals.vehicle_rates, np.zeros((extra, 3))]), crossing_s=end)
@@ -145,6 +154,12 @@ def signals_from_result(built: Any, result: Any, source: str = '') -> TwinSignal
     for name, (x, y) in built.sensors.items():
         sensors[name] = np.asarray(result.acceleration(x, y))[:, 0].copy()
         positions[name] = (float(x), float(y))
+    gauges, kinds = {}, {}
+    if built.gauges is not None:
+        values = built.gauges.history(result)
+        for j, name in enumerate(built.gauges.names):
+            gauges[name] = values[:, j].copy()
+            kinds[name] = str(built.gauges.kind[j])
     vehicle = built.traffic.vehicles[0]
     path = built.traffic.paths[0]
     vehicle_x = np.asarray(path.position(t), dtype=float)
@@ -163,4 +178,4 @@ def signals_from_result(built: Any, result: Any, source: str = '') -> TwinSignal
     return TwinSignals(scenario_name=str(getattr(scenario, 'name', '')), dt=dt, gravity=float(built.gravity),
                        sensors=sensors, sensor_positions=positions, vehicle_x=vehicle_x, vehicle_az=vehicle_az,
                        vehicle_rates=rates, vehicle_name=str(getattr(vehicle, 'name', '')), source=source,
-                       speed_m_s=float(path.speed))
+                       speed_m_s=float(path.speed), gauges=gauges, gauge_kinds=kinds)

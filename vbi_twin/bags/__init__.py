@@ -21,15 +21,17 @@ submodule (``vbi_twin.bags.topics``, the command registration) does not load ``r
 from vbi_twin.lazy_names import lazy_package
 
 _SUBMODULE_NAMES = {   # the package-level names by submodule, imported on first use (PEP 562)
-    'cdr': ('TYPESTORE', 'ImuBlock', 'PositionSample', 'decode_imu_batch', 'decode_imu_rows',
-            'decode_point_stamped', 'decode_string', 'encode_imu_batch', 'encode_point_stamped', 'encode_string'),
+    'cdr': ('TYPESTORE', 'ImuBlock', 'PositionSample', 'SensorBlock', 'decode_imu_batch', 'decode_imu_rows',
+            'decode_point_stamped', 'decode_sensor_batch', 'decode_string', 'decode_xyz_batch', 'encode_imu_batch',
+            'encode_point_stamped', 'encode_string', 'encode_xyz_batch'),
     'errors': ('BagCorruptError', 'BagError', 'BagQualityError'),
     'reader': ('BagInfo', 'PositionSeries', 'RawMessage', 'TopicInfo', 'bag_info', 'iter_imu_blocks', 'iter_raw',
-               'iter_replay', 'read_imu', 'read_positions', 'storage_file_of'),
+               'iter_replay', 'iter_sensor_blocks', 'read_imu', 'read_positions', 'read_sensor', 'storage_file_of'),
     'recorder': ('BagRecorder', 'rclpy_msgtype'),
     'salvage': ('verify_storage',),
-    'topics': ('BRIDGE_IMU_PREFIX', 'IMU_TYPE', 'POINT_STAMPED_TYPE', 'STORAGES', 'STRING_TYPE', 'SYNTHETIC_KEY',
-               'SYNTHETIC_TOPIC', 'VEHICLE_IMU_TOPIC', 'VEHICLE_POSITION_TOPIC', 'absolute_topic',
-               'bridge_imu_sensors', 'find_topic', 'imu_topic', 'normalise_msgtype', 'resolve_topic'),
+    'topics': ('BRIDGE_IMU_PREFIX', 'IMU_TYPE', 'POINT_STAMPED_TYPE', 'SENSOR_KINDS', 'STORAGES', 'STRING_TYPE',
+               'SYNTHETIC_KEY', 'SYNTHETIC_TOPIC', 'VECTOR3_STAMPED_TYPE', 'VEHICLE_IMU_TOPIC',
+               'VEHICLE_POSITION_TOPIC', 'SensorKind', 'absolute_topic', 'bridge_imu_sensors', 'bridge_sensors',
+               'find_topic', 'imu_topic', 'normalise_msgtype', 'resolve_topic', 'sensor_frame', 'sensor_topic'),
 }
 __all__, __getattr__, __dir__ = lazy_package(__name__, _SUBMODULE_NAMES)

@@ -15,11 +15,12 @@ import numpy as np
 from rosbags.typesys import Stores, get_typestore
 
 from .errors import BagError
-from .topics import IMU_TYPE, POINT_STAMPED_TYPE, STRING_TYPE
+from .topics import IMU_TYPE, POINT_STAMPED_TYPE, SENSOR_KINDS, STRING_TYPE, VECTOR3_STAMPED_TYPE
 
 __all__ = [
-    'TYPESTORE', 'ImuBlock', 'PositionSample', 'decode_imu_batch', 'decode_imu_rows', 'decode_point_stamped',
-    'decode_string', 'encode_imu_batch', 'encode_point_stamped', 'encode_string',
+    'TYPESTORE', 'ImuBlock', 'PositionSample', 'SensorBlock', 'decode_imu_batch', 'decode_imu_rows',
+    'decode_point_stamped', 'decode_sensor_batch', 'decode_string', 'decode_xyz_batch', 'encode_imu_batch',
+    'encode_point_stamped', 'encode_string', 'encode_xyz_batch',
 ]
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
@@ -63,11 +64,88 @@ def _deserialize(data: bytes, msgtype: str, topic: str, log_ns: int | None) -> A
                               'the topic recorded with another type?') from None
 
 
-def _imu_layout(frame_id_len: int) -> tuple[int, int]:
-    """(offset of the 37 doubles, total size) of a little-endian Imu CDR with that frame_id length."""
+def _imu_layout(frame_id_len: int, doubles: int = _IMU_DOUBLES) -> tuple[int, int]:
+    """(offset of the doubles, total size) of a little-endian CDR of a Header followed by ``doubles`` float64
+    (Imu: 37; Vector3Stamped and PointStamped: 3) with that frame_id length."""
     pos = 16 + frame_id_len + 1                 # header(4) sec(4) nsec(4) strlen(4) chars + NUL
     start = 4 + -(-(pos - 4) // 8) * 8          # 8-byte alignment relative to the CDR payload
-    return start, start + 8 * _IMU_DOUBLES
+    return start, start + 8 * doubles
+
+
+_XYZ_TYPES = (VECTOR3_STAMPED_TYPE, POINT_STAMPED_TYPE)    # Header + (x, y, z): one CDR layout
+
+
+def encode_xyz_batch(stamps_ns: np.ndarray, xyz: np.ndarray, frame_id: str) -> list[bytes]:
+    """Serialise geometry_msgs/Vector3Stamped or PointStamped messages (the same CDR, little endian),
+    vectorised: stamps_ns (n,) int ns, xyz (n, 3)."""
+    stamps = np.asarray(stamps_ns, dtype=np.int64)
+    xyz = np.asarray(xyz, dtype=np.float64)
+    n = stamps.shape[0]
+    if xyz.shape != (n, 3):
+        raise ValueError(f'xyz must have shape ({n}, 3), got {xyz.shape}')
+    name = frame_id.encode()
+    start, size = _imu_layout(len(name), 3)
+    template = bytearray(size)
+    template[0:4] = _CDR_LE
+    struct.pack_into('<I', template, 12, len(name) + 1)
+    template[16:16 + len(name)] = name
+    buf = np.tile(np.frombuffer(bytes(template), dtype=np.uint8), (n, 1))
+    sec, nsec = np.divmod(stamps, 1_000_000_000)
+    buf[:, 4:8] = sec.astype('<i4').view(np.uint8).reshape(n, 4)
+    buf[:, 8:12] = nsec.astype('<u4').view(np.uint8).reshape(n, 4)
+    buf[:, start:size] = xyz.astype('<f8').view(np.uint8).reshape(n, 24)
+    return [row.tobytes() for row in buf]
+
+
+def decode_xyz_batch(datas: list[bytes], log_ns: Iterable[int], msgtype: str, topic: str = '') -> ImuBlock:
+    """Decode Vector3Stamped / PointStamped messages: an :class:`ImuBlock` whose third field holds the
+    (n, 3) vector / point (at fixed offsets when the payloads share one layout, else one by one).
+    BagError (field ``topic``) for a payload that is not a message of ``msgtype``."""
+    n = len(datas)
+    log = np.fromiter(log_ns, dtype=np.int64, count=n)
+    if n == 0:
+        return ImuBlock.empty()
+    if all(len(d) == len(datas[0]) for d in datas):
+        rows = np.frombuffer(b''.join(datas), dtype=np.uint8).reshape(n, len(datas[0]))
+        if (rows.shape[1] >= 16 and np.all(rows[:, :4] == np.frombuffer(_CDR_LE, np.uint8))
+                and np.all(rows[:, 12:16] == rows[0, 12:16])):
+            strlen = int(rows[0, 12:16].view('<u4')[0])
+            start, end = _imu_layout(max(strlen - 1, 0), 3)
+            if strlen >= 1 and end == rows.shape[1]:
+                sec = np.ascontiguousarray(rows[:, 4:8]).view('<i4')[:, 0].astype(np.int64)
+                nsec = np.ascontiguousarray(rows[:, 8:12]).view('<u4')[:, 0].astype(np.int64)
+                xyz = np.ascontiguousarray(rows[:, start:end]).view('<f8').astype(np.float64)
+                return ImuBlock(sec * 1_000_000_000 + nsec, log, xyz)
+    stamps = np.empty(n, np.int64)
+    xyz = np.empty((n, 3))
+    for i, data in enumerate(datas):
+        msg = _deserialize(data, msgtype, topic, int(log[i]))
+        stamps[i] = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        v = msg.vector if msgtype == VECTOR3_STAMPED_TYPE else msg.point
+        xyz[i] = (v.x, v.y, v.z)
+    return ImuBlock(stamps, log, xyz)
+
+
+class SensorBlock(NamedTuple):
+    """Decoded messages of one deck sensor: header stamps (ns), log times (ns), the reading (n,) in the unit of
+    its kind (Imu linear_acceleration.z m/s² with g; Vector3Stamped vector.x m/m; PointStamped point.z m)."""
+
+    stamp_ns: np.ndarray
+    log_ns: np.ndarray
+    value: np.ndarray
+
+
+def decode_sensor_batch(datas: list[bytes] | np.ndarray, log_ns: Iterable[int], kind: str, topic: str = ''
+                        ) -> SensorBlock:
+    """Decode the messages of a deck sensor of ``kind`` (``topics.SENSOR_KINDS``) into its reading."""
+    spec = SENSOR_KINDS[kind]
+    if spec.msgtype == IMU_TYPE:
+        block = decode_imu_batch(datas, log_ns, topic)
+    else:
+        if isinstance(datas, np.ndarray):
+            datas = [row.tobytes() for row in datas]
+        block = decode_xyz_batch(datas, log_ns, spec.msgtype, topic)
+    return SensorBlock(block.stamp_ns, block.log_ns, block.linear_acceleration[:, spec.axis].copy())
 
 
 def encode_imu_batch(stamps_ns: np.ndarray, linear_acceleration: np.ndarray, frame_id: str,

@@ -25,15 +25,17 @@ import numpy as np
 from rosbags.rosbag2 import Reader
 
 from .batchread import iter_payload_batches
-from .cdr import ImuBlock, decode_imu_batch, decode_point_stamped
+from .cdr import ImuBlock, SensorBlock, decode_imu_batch, decode_point_stamped, decode_sensor_batch
 from .errors import BagCorruptError, BagError
 from .salvage import ChannelRecord, DamageRecord, MessageRecord, check_storage, scan_storage, verify_storage
 from .topics import (
     IMU_TYPE,
     POINT_STAMPED_TYPE,
+    SENSOR_KINDS,
     SYNTHETIC_KEY,
     SYNTHETIC_TOPIC,
     VEHICLE_POSITION_TOPIC,
+    absolute_topic,
     find_topic,
     normalise_msgtype,
     resolve_topic,
@@ -41,7 +43,7 @@ from .topics import (
 
 __all__ = [
     'BagInfo', 'PositionSeries', 'RawMessage', 'TopicInfo', 'bag_info', 'iter_imu_blocks', 'iter_raw',
-    'iter_replay', 'read_imu', 'read_positions', 'storage_file_of',
+    'iter_replay', 'iter_sensor_blocks', 'read_imu', 'read_positions', 'read_sensor', 'storage_file_of',
 ]
 
 LOG = logging.getLogger(__name__)
@@ -431,39 +433,64 @@ def iter_imu_blocks(path: str | os.PathLike[str], topics: Iterable[str], block_s
     an Imu raises BagError naming it, and so does a payload that is not a valid Imu message.
     """
     topics = list(topics)
+    yield from _iter_blocks(path, dict.fromkeys(topics, IMU_TYPE), decode_imu_batch, block_size, salvage, damage,
+                            start_ns, stop_ns)
+
+
+def iter_sensor_blocks(path: str | os.PathLike[str], kinds: dict[str, str], block_size: int = 16384,
+                       salvage: bool = False, damage: list[BagCorruptError] | None = None,
+                       start_ns: int | None = None, stop_ns: int | None = None
+                       ) -> Iterator[tuple[str, SensorBlock]]:
+    """:func:`iter_imu_blocks` for deck sensors of any kind: ``kinds`` maps each absolute topic to its sensor
+    kind (``topics.SENSOR_KINDS``: imu, strain, displacement); yields (topic, SensorBlock) with the reading
+    of the kind (an Imu's linear_acceleration.z, a Vector3Stamped's vector.x, a PointStamped's point.z)."""
+    types = {topic: SENSOR_KINDS[kind].msgtype for topic, kind in kinds.items()}
+    by_topic = {absolute_topic(topic): kind for topic, kind in kinds.items()}
+
+    def decode(payloads, log, topic: str) -> SensorBlock:
+        return decode_sensor_batch(payloads, log, by_topic[absolute_topic(topic)], topic)
+    yield from _iter_blocks(path, types, decode, block_size, salvage, damage, start_ns, stop_ns)
+
+
+def _iter_blocks(path: str | os.PathLike[str], types: dict[str, str], decode, block_size: int, salvage: bool,
+                 damage: list[BagCorruptError] | None, start_ns: int | None, stop_ns: int | None) -> Iterator:
+    """Blocks of the topics of ``types`` (topic → expected message type), decoded by ``decode(payloads, log_ns,
+    topic)``: in batches from an intact storage file, else message by message."""
+    topics = list(types)
+    expected = {absolute_topic(topic): msgtype for topic, msgtype in types.items()}
     _reader_target(Path(path))
     storage_file = storage_file_of(path)
     batches = None
     if storage_file is not None and (Path(path).is_file() or (Path(path) / 'metadata.yaml').exists()):
         batches = iter_payload_batches(storage_file, topics, start_ns, stop_ns, block_size)
     if batches is None:
-        yield from _iter_imu_blocks_raw(path, topics, block_size, salvage, damage, start_ns, stop_ns)
+        yield from _iter_blocks_raw(path, types, decode, block_size, salvage, damage, start_ns, stop_ns)
         return
     checked: set[tuple[str, str]] = set()
     pending: dict[str, list[tuple[np.ndarray, np.ndarray | list[bytes]]]] = {}
     counts: dict[str, int] = {}
     for batch in batches:
         if (batch.topic, batch.msgtype) not in checked:
-            _check_type(RawMessage(batch.topic, batch.msgtype, 0, b''), IMU_TYPE)
+            _check_type(RawMessage(batch.topic, batch.msgtype, 0, b''), expected[absolute_topic(batch.topic)])
             checked.add((batch.topic, batch.msgtype))
         parts = pending.setdefault(batch.topic, [])
         parts.append((batch.log_ns, batch.payloads))
         counts[batch.topic] = counts.get(batch.topic, 0) + batch.log_ns.size
         while counts[batch.topic] >= block_size:
-            yield batch.topic, _decode_parts(parts, batch.topic, block_size)
+            yield batch.topic, _decode_parts(parts, batch.topic, block_size, decode)
             counts[batch.topic] -= block_size
     for topic, parts in pending.items():
         if counts[topic]:
-            yield topic, _decode_parts(parts, topic, counts[topic])
+            yield topic, _decode_parts(parts, topic, counts[topic], decode)
 
 
-def _decode_parts(parts: list[tuple[np.ndarray, np.ndarray | list[bytes]]], topic: str, n: int) -> ImuBlock:
+def _decode_parts(parts: list[tuple[np.ndarray, np.ndarray | list[bytes]]], topic: str, n: int, decode):
     """Decode the first ``n`` messages of ``parts`` (log times, payloads) and drop them from ``parts``."""
     blocks, taken = [], 0
     while taken < n:
         log, payloads = parts[0]
         k = min(n - taken, log.size)
-        blocks.append(decode_imu_batch(payloads[:k], log[:k], topic))
+        blocks.append(decode(payloads[:k], log[:k], topic))
         taken += k
         if k == log.size:
             parts.pop(0)
@@ -471,28 +498,28 @@ def _decode_parts(parts: list[tuple[np.ndarray, np.ndarray | list[bytes]]], topi
             parts[0] = (log[k:], payloads[k:])
     if len(blocks) == 1:
         return blocks[0]
-    return ImuBlock(*(np.concatenate(p) for p in zip(*blocks, strict=True)))
+    return type(blocks[0])(*(np.concatenate(p) for p in zip(*blocks, strict=True)))
 
 
-def _iter_imu_blocks_raw(path: str | os.PathLike[str], topics: Iterable[str], block_size: int, salvage: bool,
-                         damage: list[BagCorruptError] | None, start_ns: int | None, stop_ns: int | None
-                         ) -> Iterator[tuple[str, ImuBlock]]:
-    """:func:`iter_imu_blocks` message by message through :func:`iter_raw` (damaged or unusual storage)."""
+def _iter_blocks_raw(path: str | os.PathLike[str], types: dict[str, str], decode, block_size: int, salvage: bool,
+                     damage: list[BagCorruptError] | None, start_ns: int | None, stop_ns: int | None) -> Iterator:
+    """:func:`_iter_blocks` message by message through :func:`iter_raw` (damaged or unusual storage)."""
     pending: dict[str, tuple[list[bytes], list[int]]] = {}
     checked: set[tuple[str, str]] = set()
-    for msg in iter_raw(path, topics, salvage=salvage, damage=damage, start_ns=start_ns, stop_ns=stop_ns):
+    expected = {absolute_topic(topic): msgtype for topic, msgtype in types.items()}
+    for msg in iter_raw(path, list(types), salvage=salvage, damage=damage, start_ns=start_ns, stop_ns=stop_ns):
         if (msg.topic, msg.msgtype) not in checked:
-            _check_type(msg, IMU_TYPE)
+            _check_type(msg, expected[absolute_topic(msg.topic)])
             checked.add((msg.topic, msg.msgtype))
         datas, logs = pending.setdefault(msg.topic, ([], []))
         datas.append(msg.data)
         logs.append(msg.timestamp_ns)
         if len(datas) >= block_size:
-            yield msg.topic, decode_imu_batch(datas, logs, msg.topic)
+            yield msg.topic, decode(datas, logs, msg.topic)
             pending[msg.topic] = ([], [])
     for topic, (datas, logs) in pending.items():
         if datas:
-            yield topic, decode_imu_batch(datas, logs, topic)
+            yield topic, decode(datas, logs, topic)
 
 
 def read_imu(path: str | os.PathLike[str], topic: str, salvage: bool = False) -> ImuBlock:
@@ -501,6 +528,14 @@ def read_imu(path: str | os.PathLike[str], topic: str, salvage: bool = False) ->
     if not blocks:
         return ImuBlock.empty()
     return ImuBlock(*(np.concatenate(parts) for parts in zip(*blocks, strict=True)))
+
+
+def read_sensor(path: str | os.PathLike[str], topic: str, kind: str, salvage: bool = False) -> SensorBlock:
+    """Whole series of one deck sensor topic of ``kind`` (imu, strain, displacement)."""
+    blocks = [b for _, b in iter_sensor_blocks(path, {topic: kind}, salvage=salvage)]
+    if not blocks:
+        return SensorBlock(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
+    return SensorBlock(*(np.concatenate(parts) for parts in zip(*blocks, strict=True)))
 
 
 def read_positions(path: str | os.PathLike[str], topic: str = VEHICLE_POSITION_TOPIC,

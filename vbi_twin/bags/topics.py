@@ -4,6 +4,10 @@ Topics (relative names; bags store them absolute, e.g. ``/bridge/imu/midspan``):
 
 - ``bridge/imu/<sensor>``: ``sensor_msgs/msg/Imu``, REP 103/145, linear_acceleration.z = a_z + g (m/s²),
   covariance[0] = -1 for orientation and angular velocity (not provided);
+- ``bridge/strain/<sensor>``: ``geometry_msgs/msg/Vector3Stamped``, vector.x = longitudinal strain (m/m,
+  tension +) of a scenario strain gauge, frame ``strain_<sensor>``;
+- ``bridge/displacement/<sensor>``: ``geometry_msgs/msg/PointStamped``, point.z = vertical displacement (m,
+  up +) of a scenario displacement sensor, frame ``displacement_<sensor>``;
 - ``vehicle/position``: ``geometry_msgs/msg/PointStamped``, point.x = vehicle reference position along
   the deck (m);
 - ``vehicle/imu``: ``sensor_msgs/msg/Imu`` of the vehicle body;
@@ -13,19 +17,40 @@ Topics (relative names; bags store them absolute, e.g. ``/bridge/imu/midspan``):
 from __future__ import annotations
 
 from collections.abc import Iterable
+from typing import NamedTuple
 
 from .errors import BagError
 
 __all__ = [
-    'BRIDGE_IMU_PREFIX', 'IMU_TYPE', 'POINT_STAMPED_TYPE', 'STORAGES', 'STRING_TYPE', 'SYNTHETIC_KEY',
-    'SYNTHETIC_TOPIC', 'VEHICLE_IMU_TOPIC', 'VEHICLE_POSITION_TOPIC', 'absolute_topic', 'bridge_imu_sensors',
-    'find_topic', 'imu_topic', 'normalise_msgtype', 'resolve_topic',
+    'BRIDGE_IMU_PREFIX', 'IMU_TYPE', 'POINT_STAMPED_TYPE', 'SENSOR_KINDS', 'STORAGES', 'STRING_TYPE', 'SYNTHETIC_KEY',
+    'SYNTHETIC_TOPIC', 'VECTOR3_STAMPED_TYPE', 'VEHICLE_IMU_TOPIC', 'VEHICLE_POSITION_TOPIC', 'SensorKind',
+    'absolute_topic', 'bridge_imu_sensors', 'bridge_sensors', 'find_topic', 'imu_topic', 'normalise_msgtype',
+    'resolve_topic', 'sensor_frame', 'sensor_topic',
 ]
 
 IMU_TYPE = 'sensor_msgs/msg/Imu'
 POINT_STAMPED_TYPE = 'geometry_msgs/msg/PointStamped'
+VECTOR3_STAMPED_TYPE = 'geometry_msgs/msg/Vector3Stamped'
 STRING_TYPE = 'std_msgs/msg/String'
 BRIDGE_IMU_PREFIX = 'bridge/imu/'
+
+
+class SensorKind(NamedTuple):
+    """How one kind of deck sensor travels: topic prefix, message type, the component of the message's
+    3-vector that carries the reading (0 x, 2 z), its unit."""
+
+    prefix: str
+    msgtype: str
+    axis: int
+    unit: str
+
+
+#: Every deck sensor kind of a scenario (``sensors[i].kind``) on the wire and in bags.
+SENSOR_KINDS = {
+    'imu': SensorKind(BRIDGE_IMU_PREFIX, IMU_TYPE, 2, 'm/s²'),          # linear_acceleration.z = a + g
+    'strain': SensorKind('bridge/strain/', VECTOR3_STAMPED_TYPE, 0, 'm/m'),          # vector.x, tension +
+    'displacement': SensorKind('bridge/displacement/', POINT_STAMPED_TYPE, 2, 'm'),  # point.z, up +
+}
 VEHICLE_POSITION_TOPIC = 'vehicle/position'
 VEHICLE_IMU_TOPIC = 'vehicle/imu'
 SYNTHETIC_TOPIC = 'synthetic'
@@ -74,10 +99,25 @@ def find_topic(relative: str, available: Iterable[str]) -> str | None:
     return next((t for t in sorted(available) if t.rstrip('/').endswith(suffix)), None)
 
 
+def sensor_topic(kind: str, sensor: str) -> str:
+    """Absolute topic of a deck sensor of ``kind`` (``/bridge/strain/<sensor>``, ...)."""
+    return absolute_topic(SENSOR_KINDS[kind].prefix + sensor)
+
+
+def sensor_frame(kind: str, sensor: str) -> str:
+    """frame_id of a deck sensor's messages: ``imu_<sensor>``, ``strain_<sensor>``, ``displacement_<sensor>``."""
+    return f'{kind}_{sensor}'
+
+
 def bridge_imu_sensors(topics: Iterable[str]) -> dict[str, str]:
     """Sensor name → absolute topic for every ``.../bridge/imu/<name>`` topic."""
+    return bridge_sensors(topics, 'imu')
+
+
+def bridge_sensors(topics: Iterable[str], kind: str) -> dict[str, str]:
+    """Sensor name → absolute topic for every ``.../bridge/<kind prefix>/<name>`` topic of ``kind``."""
     found: dict[str, str] = {}
-    marker = '/' + BRIDGE_IMU_PREFIX
+    marker = '/' + SENSOR_KINDS[kind].prefix
     for name in sorted(topics):
         if marker in name:
             sensor = name.rsplit(marker, 1)[1]

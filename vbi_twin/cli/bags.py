@@ -143,6 +143,11 @@ def register(subparsers: Any) -> None:
                    help='sample rate of every topic, Hz (default 128, as the paper\'s IMUs)')
     p.add_argument('--noise', type=_non_negative_float('--noise'), default=0.0, metavar='STD',
                    help='white noise std on each IMU linear acceleration, m/s² (default 0)')
+    p.add_argument('--strain-noise', type=_non_negative_float('--strain-noise'), default=0.0, metavar='STD',
+                   help='white noise std on each strain gauge (bridge/strain/<name>), m/m (default 0)')
+    p.add_argument('--displacement-noise', type=_non_negative_float('--displacement-noise'), default=0.0,
+                   metavar='STD', help='white noise std on each displacement sensor (bridge/displacement/<name>), '
+                                       'm (default 0)')
     p.add_argument('--seed', type=int, default=0, help='noise seed (default 0)')
     p.add_argument('--band', type=_positive_float('--band'), default=None, metavar='HZ',
                    help='sensor band limit: zero-phase low-pass of signal + noise, Hz (< rate/2)')
@@ -278,7 +283,8 @@ def _synth(args: argparse.Namespace) -> int:
                             delay_s=args.delay, include_vehicle=not args.no_vehicle, storage=args.storage,
                             speed=args.speed, include_position=not args.no_position,
                             epoch_ns=epoch_from_text(args.epoch), ambient_rms=args.ambient_rms or 0.0,
-                            bias=tuple(SensorBias.parse(text, i) for i, text in enumerate(args.biases)))
+                            bias=tuple(SensorBias.parse(text, i) for i, text in enumerate(args.biases)),
+                            strain_noise_std=args.strain_noise, displacement_noise_std=args.displacement_noise)
         opts.validate()
         out = Path(args.out)
         if out.exists() and not args.overwrite:
