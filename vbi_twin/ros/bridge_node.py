@@ -19,6 +19,7 @@ from collections.abc import Sequence
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PointStamped, Vector3Stamped
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
@@ -44,6 +45,7 @@ from .conversions import (
     cloud_fields,
     ns_from_time,
     read_joint_state,
+    virtual_gauge,
     virtual_imu,
 )
 from .node_support import (
@@ -173,6 +175,16 @@ class BridgeNode(TwinNodeMixin, Node):
         self.pub_clock = self.create_publisher(Clock, topics.CLOCK, topics.CLOCK_QOS)
         self.raw_clock = PatchedMessage(Clock(), stamp_path='clock')
         self.raw_imu = [virtual_imu(f'imu_{s}', b.gravity) for s in self.sensor_names]
+        # strain gauges and displacement sensors: the modal sum + the omitted modes' static share under the
+        # committed contact loads (model/gauges.py), at the IMUs' decimation
+        gauges = b.gauges
+        self.gauge_names = list(gauges.names) if gauges is not None else []
+        kinds = [str(k) for k in gauges.kind] if gauges is not None else []
+        self.contact_y = np.asarray(b.traffic.contact_kinematics(np.zeros(1))[1], float).reshape(-1)
+        self.pub_gauge = [self.create_publisher(Vector3Stamped if k == 'strain' else PointStamped,
+                                                topics.deck_sensor_topic(k, name), topics.STATE_QOS)
+                          for name, k in zip(self.gauge_names, kinds, strict=True)]
+        self.raw_gauge = [virtual_gauge(k, f'{k}_{name}') for name, k in zip(self.gauge_names, kinds, strict=True)]
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS)
         self.send_prediction = raw_sender(self.pub_prediction)
         # streamed outputs: each computed and sent only while subscribed (state_batch always: the monitor's)
@@ -180,8 +192,9 @@ class BridgeNode(TwinNodeMixin, Node):
             OutputStream(pub) for pub in (self.pub_clock, self.pub_contact, self.pub_modal, self.pub_field,
                                           self.pub_batch))
         self.stream_imu = [OutputStream(pub) for pub in self.pub_imu]
+        self.stream_gauge = [OutputStream(pub) for pub in self.pub_gauge]
         self.streams = [self.stream_clock, self.stream_contact, self.stream_modal, self.stream_field, self.stream_batch,
-                        *self.stream_imu]
+                        *self.stream_imu, *self.stream_gauge]
         self.final_publishers = [self.pub_start, *(s.publisher for s in self.streams)]
         self.create_subscription(PointCloud2, topics.WHEEL_POSITIONS, self._on_positions, q, raw=True)
         self.create_subscription(JointState, topics.WHEEL_LOADS, self._on_loads, q, raw=True)
@@ -552,6 +565,13 @@ class BridgeNode(TwinNodeMixin, Node):
             for ns, values in zip(stamps, acc, strict=True):
                 for i, a in zip(imu, values, strict=True):
                     self.stream_imu[i].send(self.raw_imu[i].encode(ns, a))
+        gauge = [i for i, out in enumerate(self.stream_gauge) if out.wanted()]
+        rows, stamps = due_at(dec['imu']) if gauge else ([], [])
+        if rows:
+            readings = self.built.gauges.values(xi[rows], contact_x[rows], self.contact_y, contact_q[rows]).tolist()
+            for ns, values in zip(stamps, readings, strict=True):
+                for i in gauge:
+                    self.stream_gauge[i].send(self.raw_gauge[i].encode(ns, values[i]))
 
     def _flush_batch(self) -> None:
         """Publish the buffered rows (one per step) on bridge/state_batch, stamped with the first step."""

@@ -501,6 +501,16 @@ def virtual_imu(frame_id: str, gravity: float, rates: bool = False) -> PatchedMe
     return PatchedMessage(msg, fields)
 
 
+def virtual_gauge(kind: str, frame_id: str) -> PatchedMessage:
+    """Raw virtual strain gauge (geometry_msgs/Vector3Stamped: encode(ns, strain m/m) into vector.x, tension +)
+    or displacement sensor (geometry_msgs/PointStamped: encode(ns, w m) into point.z, up +)."""
+    from geometry_msgs.msg import PointStamped, Vector3Stamped
+
+    msg = Vector3Stamped() if kind == 'strain' else PointStamped()
+    msg.header.frame_id = frame_id
+    return PatchedMessage(msg, ['vector.x' if kind == 'strain' else 'point.z'])
+
+
 @dataclass(frozen=True)
 class ImuSample:
     """What the twin reads of an external sensor_msgs/Imu: stamp (ns), frame, ``linear_acceleration.z``

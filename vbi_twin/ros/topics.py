@@ -34,7 +34,9 @@ CONTACT_STATE = 'bridge/contact_state'             # JointState w, ẇ (convecti
 MODAL_STATE = 'bridge/modal_state'                 # JointState mode_1..: ξ, ξ̇, ξ̈
 STATE_BATCH = 'bridge/state_batch'                 # PointCloud2, one row per step: modal state, loads
 DECK_FIELD = 'bridge/deck_field'                   # PointCloud2 at the FE nodes (x, y, z=w, vz, az)
-IMU_PREFIX = 'bridge/imu/'                         # sensor_msgs/Imu per scenario sensor
+IMU_PREFIX = 'bridge/imu/'                         # sensor_msgs/Imu per scenario IMU
+STRAIN_PREFIX = 'bridge/strain/'                   # geometry_msgs/Vector3Stamped per strain gauge (vector.x m/m)
+DISPLACEMENT_PREFIX = 'bridge/displacement/'       # geometry_msgs/PointStamped per displacement sensor (point.z m)
 CLOCK = '/clock'                                   # rosgraph_msgs/Clock, owned by the bridge
 # --- vehicle outputs -------------------------------------------------------------------------------
 VEHICLE_POSITION = 'vehicle/position'              # PointStamped, reference point of vehicle 0
@@ -49,6 +51,12 @@ DECK_FRAME = 'deck'                                # x along the deck from its l
 def virtual_imu_topic(sensor_name: str) -> str:
     """Relative topic of the twin's virtual IMU at one scenario sensor (``bridge/imu/<sensor>``)."""
     return IMU_PREFIX + sensor_name
+
+
+def deck_sensor_topic(kind: str, sensor_name: str) -> str:
+    """Relative topic of a scenario sensor of ``kind``: ``bridge/imu/<s>``, ``bridge/strain/<s>``,
+    ``bridge/displacement/<s>``."""
+    return {'imu': IMU_PREFIX, 'strain': STRAIN_PREFIX, 'displacement': DISPLACEMENT_PREFIX}[kind] + sensor_name
 
 
 def twin_namespace(name: str) -> str:
