@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -28,6 +29,9 @@ from vbi_twin.model import kalman
 REST_MIN_S = 0.25            # rest before the entry needed to take the noise floor from it, s
 DEFAULT_NOISE_STD = 0.01     # m/s², measurement noise when neither the bag nor the options give one
 DAF_POINT = 'daf'
+#: measurement noise of a gauge when neither the options nor a rest period give one: a strain gauge's
+#: resolution (m/m) and a displacement sensor's (m)
+GAUGE_NOISE_STD = {'strain': 1e-6, 'displacement': 1e-4}
 #: --speed auto: a fitted bridge frequency scale κ farther than this from 1 (0.5 %: 1 % in stiffness), or an
 #: added damping ratio δ larger than this in magnitude (0.2 %), flags a bridge mismatch (the NIS may not:
 #: the filter follows a few % of frequency error through its process noise)
@@ -41,8 +45,10 @@ class EstimateOptions:
 
     speed: m/s, or None (vehicle/position, else the events fit), or 'auto' (the events fit);
     entry_time_s: front contact entering the deck at x = 0, s after the first IMU stamp (None: found);
-    sensors: the bag IMUs fused (None: every scenario sensor the bag has); noise_std: measurement noise
-    std of every sensor, m/s² (None: the message covariance, else the rest period's scatter);
+    sensors: the bag IMUs, strain gauges and displacement sensors fused (None: every scenario sensor the bag
+    has); noise_std: measurement noise std of every IMU, m/s² (None: the message covariance, else the rest
+    period's scatter); strain_noise_std (m/m), displacement_noise_std (m): the same of every strain gauge /
+    displacement sensor (None: the rest period's scatter, else GAUGE_NOISE_STD);
     noise: the filter's process-noise settings; dynamic_band: modes below dynamic_band·rate are in the
     filter state, the others quasi-static.
     """
@@ -51,6 +57,8 @@ class EstimateOptions:
     entry_time_s: float | None = None
     sensors: tuple[str, ...] | None = None
     noise_std: float | None = None
+    strain_noise_std: float | None = None
+    displacement_noise_std: float | None = None
     noise: kalman.NoiseSettings = field(default_factory=kalman.NoiseSettings)
     dynamic_band: float = kalman.DEFAULT_DYNAMIC_BAND
     overrides: tuple[str, ...] = ()
@@ -66,6 +74,10 @@ class EstimateOptions:
             raise FieldError('--entry-time', f'must be a finite time in s, got {self.entry_time_s}')
         if self.noise_std is not None and not (math.isfinite(self.noise_std) and self.noise_std > 0):
             raise FieldError('--noise-std', f'must be > 0 m/s², got {self.noise_std}')
+        for flag, value, unit in (('--strain-noise-std', self.strain_noise_std, 'm/m'),
+                                  ('--displacement-noise-std', self.displacement_noise_std, 'm')):
+            if value is not None and not (math.isfinite(value) and value > 0):
+                raise FieldError(flag, f'must be > 0 {unit}, got {value}')
         self.noise.validate()
 
 
@@ -143,6 +155,72 @@ def read_measurements(bag: str | os.PathLike[str], sensor_names: list[str]) -> M
     if rejected['out_of_order']:
         warnings.append(f'{rejected["out_of_order"]} IMU stamps out of order (sorted)')
     return Measurements(t0, dt, names, z, {s: _covariance_std(bag, available[s]) for s in names}, rejected, warnings)
+
+
+@dataclass
+class GaugeMeasurements:
+    """Strain gauge (m/m) and displacement sensor (m) samples on the IMUs' grid, zero offset not removed."""
+
+    names: list[str]
+    kinds: list[str]
+    z: np.ndarray                          # (N, n_g), NaN = none
+    rejected: dict[str, int]
+
+
+def read_gauge_measurements(bag: str | os.PathLike[str], gauges: Any, meas: Measurements) -> GaugeMeasurements:
+    """Read ``bridge/strain/<name>`` / ``bridge/displacement/<name>`` of each scenario gauge the bag has onto the
+    IMU grid of ``meas`` (nearest step; non-finite values and second samples at one step rejected and counted
+    into ``meas.rejected``)."""
+    if gauges is None:
+        return GaugeMeasurements([], [], np.zeros((meas.z.shape[0], 0)), {})
+    info = reader.bag_info(bag)
+    names, kinds, columns = [], [], []
+    n = meas.z.shape[0]
+    for name, kind in zip(gauges.names, gauges.kind, strict=True):
+        topic = topics.bridge_sensors(info.topics, str(kind)).get(name)
+        if topic is None:
+            continue
+        block = reader.read_sensor(bag, topic, str(kind))
+        order = np.argsort(block.stamp_ns, kind='stable')
+        meas.rejected['out_of_order'] += int(np.sum(np.diff(block.stamp_ns) < 0))
+        k = np.rint((block.stamp_ns[order] - meas.t0_ns) * 1e-9 / meas.dt).astype(np.int64)
+        values = block.value[order]
+        ok = np.isfinite(values) & (k >= 0) & (k < n)
+        meas.rejected['non_finite'] += int(np.sum(~np.isfinite(values)))
+        k, values = k[ok], values[ok]
+        first = np.concatenate([[True], np.diff(k) != 0])
+        meas.rejected['duplicate'] += int(np.sum(~first))
+        column = np.full(n, np.nan)
+        column[k[first]] = values[first]
+        names.append(name)
+        kinds.append(str(kind))
+        columns.append(column)
+    z = np.column_stack(columns) if columns else np.zeros((n, 0))
+    return GaugeMeasurements(names, kinds, z, {})
+
+
+def _gauge_noise_and_offset(gm: GaugeMeasurements, t: np.ndarray, t_enter: float, opts: EstimateOptions,
+                            warnings: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """Per gauge: the measurement noise std (the option, else the white floor of the rest before the entry,
+    else GAUGE_NOISE_STD with a warning) and the zero offset (the median of that rest, else 0)."""
+    noise, offset = np.zeros(len(gm.names)), np.zeros(len(gm.names))
+    rest = t < t_enter
+    for j, (name, kind) in enumerate(zip(gm.names, gm.kinds, strict=True)):
+        given = opts.strain_noise_std if kind == 'strain' else opts.displacement_noise_std
+        values = gm.z[rest, j]
+        values = values[np.isfinite(values)]
+        enough = values.size * float(t[1] - t[0] if t.size > 1 else 0.0) >= REST_MIN_S
+        if enough:
+            offset[j] = float(np.median(values))
+        if given is not None:
+            noise[j] = given
+        elif enough:
+            noise[j] = max(float(np.std(np.diff(values, 2))) / math.sqrt(6.0), 1e-15)
+        else:
+            noise[j] = GAUGE_NOISE_STD[kind]
+            warnings.append(f'{name}: no rest period before the entry: {kind} noise {GAUGE_NOISE_STD[kind]:g} assumed '
+                            f'(set --{kind}-noise-std) and no zero offset removed')
+    return noise, offset
 
 
 # ----------------------------------------------------------------------------------------------- crossing
@@ -276,21 +354,26 @@ class FilterSetup:
     points: dict[str, tuple[float, float]]
 
 
-def filter_setup(twin: TwinInput, fused: list[str], opts: EstimateOptions) -> FilterSetup:
-    """The filter model of the twin's bridge at the IMU rate (sensors ``fused``) and the twin's load (each
-    vehicle's load scale, over the twin's vehicle, with prior 1)."""
+def filter_setup(twin: TwinInput, fused: list[str], opts: EstimateOptions, fused_gauges: Sequence[str] = ()
+                 ) -> FilterSetup:
+    """The filter model of the twin's bridge at the IMU rate (IMUs ``fused``, then the strain gauges and
+    displacement sensors ``fused_gauges``) and the twin's load (each vehicle's load scale, over the twin's
+    vehicle, with prior 1)."""
     built, result = twin.built, twin.result
+    gauges = (built.gauges.subset(list(fused_gauges), built.bridge, built.all_modes, built.beam)
+              if fused_gauges else None)
     points = {name: built.sensors[name] for name in built.sensors}
     points[DAF_POINT] = built.daf_point
     nv = len(built.traffic.vehicles)
     contacts = [v.n_contacts for v in built.traffic.vehicles]
     peak_load = np.max(np.abs(kalman.vehicle_modal_loads(result, contacts).sum(axis=1)), axis=0)
-    model = kalman.ModalFilterModel.build(built.bridge, twin.dt, {s: built.sensors[s] for s in fused}, points,
-                                          peak_load, nv, opts.noise, [1.0] * nv, opts.dynamic_band)
+    model = kalman.ModalFilterModel.build(
+        built.bridge, twin.dt, {s: built.sensors[s] for s in fused}, points, peak_load, nv, opts.noise, [1.0] * nv,
+        opts.dynamic_band, None if gauges is None else dict(zip(gauges.names, gauges.rows, strict=True)))
     xy = np.array(list(points.values()), float)
     phi_all = built.bridge.shapes.values(xy[:, 0], xy[:, 1])
     load = kalman.twin_load_input(model, result, contacts, twin.substeps, twin.k0, phi_all,
-                                  built.traffic.combined.static_load, opts.noise.contact_noise_rel)
+                                  built.traffic.combined.static_load, opts.noise.contact_noise_rel, gauges)
     return FilterSetup(twin, model, load, points)
 
 
@@ -333,6 +416,7 @@ class EstimateResult:
     warnings: list[str]
     synthetic: bool = False
     bias: dict[str, dict[str, float]] = field(default_factory=dict)   # fused sensor -> smoothed bias, m/s²
+    vehicles: list[dict[str, Any]] = field(default_factory=list)     # per vehicle: mass, peaks, DAF (to_json)
 
     @property
     def mismatch_sources(self) -> list[str]:
@@ -354,7 +438,7 @@ class EstimateResult:
                 'mismatch': bool(self.mismatch_sources), 'mismatch_sources': self.mismatch_sources,
                 'noise_std_m_s2': self.noise_std, 'rejected': self.rejected,
                 'dynamic_modes_hz': self.dynamic_modes_hz, 'quasi_static_modes_hz': self.quasi_static_modes_hz,
-                'bias': self.bias, 'warnings': self.warnings}
+                'bias': self.bias, 'vehicles': self.vehicles, 'warnings': self.warnings}
 
 
 def _sensor_signs(meas: Measurements, warnings: list[str]) -> np.ndarray:
@@ -412,14 +496,19 @@ def estimate_bag(bag: str | os.PathLike[str], scenario: str | os.PathLike[str],
     base = load_built(scenario, opts.speed if isinstance(opts.speed, float) else None, opts.overrides)
     sensor_names = list(base.sensors)
     meas = read_measurements(bag, sensor_names)
+    gm = read_gauge_measurements(bag, base.gauges, meas)
     warnings = list(meas.warnings)
     if opts.sensors is not None:
-        unknown = [s for s in opts.sensors if s not in meas.names]
+        unknown = [s for s in opts.sensors if s not in meas.names and s not in gm.names]
         if unknown:
-            raise FieldError('--sensor', f'{unknown} not among the scenario sensors the bag has: {meas.names}')
+            raise FieldError('--sensor', f'{unknown} not among the scenario sensors the bag has: '
+                                         f'{meas.names + gm.names}')
         fused = [s for s in meas.names if s in opts.sensors]
+        fused_gauges = [s for s in gm.names if s in opts.sensors]
+        if not fused:
+            raise FieldError('--sensor', f'fuse at least one IMU (of {meas.names}): the filter runs at the IMU rate')
     else:
-        fused = list(meas.names)
+        fused, fused_gauges = list(meas.names), list(gm.names)
     crossing = identify_crossing(bag, base, meas.t0_ns, opts)
     twin = twin_input(scenario, crossing, meas.dt, opts.overrides)
     built, result = twin.built, twin.result
@@ -428,11 +517,17 @@ def estimate_bag(bag: str | os.PathLike[str], scenario: str | os.PathLike[str],
     acc = meas.z * _sensor_signs(meas, warnings) - float(built.gravity)
     noise = _noise_std(meas, acc, crossing.t_enter_s, opts, warnings)
 
-    setup = filter_setup(twin, fused, opts)
+    gauge_noise, gauge_offset = _gauge_noise_and_offset(gm, meas.t, crossing.t_enter_s, opts, warnings)
+    gauge_values = gm.z - gauge_offset
+
+    setup = filter_setup(twin, fused, opts, fused_gauges)
     model, load, points = setup.model, setup.load, setup.points
     nv = len(built.traffic.vehicles)
     cols = [meas.names.index(s) for s in fused]
-    rec = kalman.filter_record(model, load, acc[:, cols], noise[cols]**2)
+    g_cols = [gm.names.index(s) for s in fused_gauges]
+    z = np.column_stack([acc[:, cols], gauge_values[:, g_cols]])
+    r = np.concatenate([noise[cols]**2, gauge_noise[g_cols]**2])
+    rec = kalman.filter_record(model, load, z, r)
     kalman.smooth_record(model, load, rec)
     out = kalman.record_outputs(model, load, rec)
     open_loop = kalman.open_loop_outputs(model, load, meas.z.shape[0])
@@ -449,15 +544,21 @@ def estimate_bag(bag: str | os.PathLike[str], scenario: str | os.PathLike[str],
     scale = rec.x_smooth[:, s_idx:s_idx + nv]
     scale_sd = np.sqrt(np.stack([rec.P_smooth[:, s_idx + i, s_idx + i] for i in range(nv)], axis=1))
     on_deck = _on_deck_steps(result, twin, t.size)
-    # each vehicle's load scale at its exit, over the twin's vehicle (rel) and reported over the scenario's
-    # (vehicle 0 is simulated × the crossing's mass scale)
+    # each vehicle's load scale (its weight over the twin's vehicle, rel; reported over the scenario's: vehicle
+    # 0 is simulated × the crossing's mass scale): the smoothed random walk θ(t) averaged over the vehicle's
+    # time on the deck with weights 1/σ²(t) — where the data determine it (a walk drifts where they say
+    # little, e.g. at the exit), and averaged over the wheel forces' dynamic swings as weigh-in-motion does;
+    # its σ the smallest σ(t) (the steps are correlated: no √N gain is claimed)
     load_scale, rel = [], np.ones(nv)
     for i, v in enumerate(built.traffic.vehicles):
-        k = int(np.flatnonzero(on_deck[:, i])[-1]) if on_deck[:, i].any() else t.size - 1
-        rel[i] = scale[k, i]
+        steps = np.flatnonzero(on_deck[:, i])
+        if not steps.size:
+            steps = np.array([t.size - 1])
+        weights = 1.0 / np.maximum(scale_sd[steps, i], 1e-12)**2
+        rel[i] = float(np.sum(weights * scale[steps, i]) / np.sum(weights))
         twin_scale = crossing.mass_scale if i == 0 else 1.0
-        load_scale.append({'vehicle': v.name or f'vehicle_{i}', 'scale': float(scale[k, i] * twin_scale),
-                           'sigma': float(scale_sd[k, i] * twin_scale)})
+        load_scale.append({'vehicle': v.name or f'vehicle_{i}', 'scale': float(rel[i] * twin_scale),
+                           'sigma': float(np.min(scale_sd[steps, i]) * twin_scale)})
     # the quasi-static response of the estimated load, on the filter grid
     t_twin = (np.arange(t.size) - twin.k0) * meas.dt
     peaks = {}
@@ -476,7 +577,8 @@ def estimate_bag(bag: str | os.PathLike[str], scenario: str | os.PathLike[str],
                        'twin_peak_deflection_m': float(np.max(np.abs(est.twin_w))),
                        'twin_daf': _ratio(float(np.max(np.abs(est.twin_w))), float(np.max(np.abs(sta_twin)))),
                        'peak_acceleration_m_s2': float(np.max(np.abs(est.a)))}
-    nis = {s: rec.stats[i].to_json() for i, s in enumerate(fused)}
+    vehicles = _vehicle_reports(twin, crossing, load_scale, estimates, on_deck, t, t_twin)
+    nis = {s: rec.stats[i].to_json() for i, s in enumerate(fused + fused_gauges)}
     for s, v in nis.items():
         if v['verdict'] == 'mismatch':
             lo, hi = v['nis_bounds']
@@ -487,12 +589,61 @@ def estimate_bag(bag: str | os.PathLike[str], scenario: str | os.PathLike[str],
                         f'{crossing.frequency_scale:.4f}, damping ratios {crossing.damping_added:+.4f}: calibrate '
                         'the model (vbi-twin calibrate)')
     info = reader.bag_info(bag)
-    return EstimateResult(str(bag), str(scenario), t, estimates, fused,
+    noise_json = {s: float(noise[j]) for j, s in enumerate(meas.names)}
+    noise_json.update({s: float(gauge_noise[j]) for j, s in enumerate(gm.names)})
+    return EstimateResult(str(bag), str(scenario), t, estimates, fused + fused_gauges,
                           {s: acc[:, j] for j, s in enumerate(meas.names)}, crossing, 1.0 / meas.dt, load_scale, nis,
-                          {s: float(noise[j]) for j, s in enumerate(meas.names)}, meas.rejected, peaks,
+                          noise_json, meas.rejected, peaks,
                           [float(f) for f in built.bridge.frequencies_hz[model.dynamic]],
                           [float(f) for f in built.bridge.frequencies_hz[~model.dynamic]], warnings, info.synthetic,
-                          {s: kalman.bias_summary(bias[:, i], bias_sd[:, i]) for i, s in enumerate(fused)})
+                          {s: kalman.bias_summary(bias[:, i], bias_sd[:, i]) for i, s in enumerate(fused)}, vehicles)
+
+
+#: a DAF is reported only where its quasi-static reference (the vehicle's weight) is identified: the load
+#: scale's 1-σ below this fraction of it (else the DAF would be the prior's, not the record's)
+DAF_WEIGHT_SIGMA = 0.05
+
+
+def _vehicle_reports(twin: TwinInput, crossing: Crossing, load_scale: list[dict[str, Any]],
+                     estimates: dict[str, PointEstimate], on_deck: np.ndarray, t: np.ndarray, t_twin: np.ndarray
+                     ) -> list[dict[str, Any]]:
+    """One entry per twin vehicle: entry, direction, speed, gross mass (load scale × the scenario's vehicle)
+    with its σ, and per point its peak deflection while the vehicle is on the deck with σ and the DAF over
+    its estimated quasi-static response (``null`` with ``daf_reason`` when the weight is not identified)."""
+    from vbi_twin.analysis.synth import vehicle_mass_kg
+    built, result = twin.built, twin.result
+    out = []
+    for i, (vehicle, path) in enumerate(zip(built.traffic.vehicles, built.traffic.paths, strict=True)):
+        nominal = vehicle_mass_kg(vehicle, float(built.gravity)) / (crossing.mass_scale if i == 0 else 1.0)
+        scale, sigma = load_scale[i]['scale'], load_scale[i]['sigma']
+        on = on_deck[:, i]
+        identified = scale > 0 and sigma < DAF_WEIGHT_SIGMA * scale
+        points = {}
+        for name, est in estimates.items():
+            if not on.any():
+                continue
+            k = int(np.flatnonzero(on)[np.argmax(np.abs(est.w[on]))])
+            dyn, dyn_sd = float(abs(est.w[k])), float(est.w_sd[k])
+            sta = _static_history(twin, (est.x, est.y), np.clip(t_twin, 0.0, result.t[-1]))[:, i]
+            sta = np.where((t_twin >= 0) & (t_twin <= result.t[-1]), sta, 0.0)
+            reference = float(np.max(np.abs(sta))) * scale / (crossing.mass_scale if i == 0 else 1.0)
+            entry: dict[str, Any] = {'peak_deflection_m': dyn, 'peak_deflection_sigma_m': dyn_sd,
+                                     'peak_time_s': float(t[k]), 'daf': None, 'daf_sigma': None}
+            if identified and reference > 0:
+                daf = dyn / reference
+                entry['daf'] = daf
+                entry['daf_sigma'] = daf * math.hypot(dyn_sd / dyn if dyn > 0 else 0.0, sigma / scale)
+            else:
+                entry['daf_reason'] = (f'quasi-static reference not identified: the weight (load scale {scale:.3g} '
+                                       f'± {sigma:.2g}) is known to no better than {DAF_WEIGHT_SIGMA:.0%}; fuse a '
+                                       'strain gauge or identify the weight (bag events)')
+            points[name] = entry
+        out.append({'vehicle': vehicle.name or f'vehicle_{i}',
+                    't_enter_s': float(twin.k0 * twin.dt + path.time_at(-float(np.max(vehicle.contact_x)))),
+                    'direction': 'forward',            # the twin's vehicles travel +x
+                    'speed_m_s': float(abs(path.speed)), 'mass_kg': float(scale * nominal),
+                    'mass_sigma_kg': float(sigma * nominal), 'points': points})
+    return out
 
 
 def _ratio(a: float, b: float) -> float | None:

@@ -113,6 +113,13 @@ class DeckGauges:
         return cls(names=tuple(names), kind=kind_a, x=xa, y=ya, z=za, rows=rows, full=full,
                    retained=_ModalRowsFlexibility(bridge, rows))
 
+    def subset(self, names: Sequence[str], bridge: ModalBasis, all_modes: ModalBasis, beam: BeamModel | None
+               ) -> DeckGauges:
+        """The gauges ``names`` (in that order) on the same modes."""
+        idx = [self.names.index(name) for name in names]
+        return DeckGauges.build([self.names[i] for i in idx], [self.kind[i] for i in idx], self.x[idx], self.y[idx],
+                                self.z[idx], bridge, all_modes, beam)
+
     @property
     def n(self) -> int:
         """Number of gauges."""

@@ -207,6 +207,9 @@ class LoadInput:
     (the dynamic contact forces of the twin's vehicles, by default), added as a known input.
     contact_noise: (n, n_c, 2·m_d) the [ξ, ξ̇] response over step k → k+1 to each contact's unmodelled
     force (its std, held over the step): the process noise that follows the vehicle.
+    g_static: (n, q_v, n_g) each fused strain gauge's / displacement sensor's reading not carried by the
+    dynamic modes (the quasi-static modes and the static share of the modes left out, ``model.gauges``) per
+    unit load scale; g_fixed: (n, n_g) the same of the unscaled load. Empty (n_g = 0) without gauges.
     """
 
     k0: int
@@ -219,6 +222,8 @@ class LoadInput:
     p_fixed: np.ndarray
     w_fixed: np.ndarray
     contact_noise: np.ndarray
+    g_static: np.ndarray | None = None
+    g_fixed: np.ndarray | None = None
 
     @property
     def n_vehicles(self) -> int:
@@ -266,6 +271,20 @@ class LoadInput:
         if deflection is not None:
             deflection[:] = self.w_fixed[i]
 
+    def gauge_outputs(self, k: int, H: np.ndarray, offset: np.ndarray, m: int) -> None:
+        """The gauges' load-scale columns of their rows ``H`` (n_g, n) and the unscaled load's share
+        ``offset`` (n_g,) at step k (m: the dynamic modes; the load scales follow ξ, ξ̇)."""
+        if self.g_static is None or not H.shape[0]:
+            return
+        i = self.index(k)
+        nv = self.n_vehicles
+        if i < 0:
+            H[:, 2 * m:2 * m + nv] = 0.0
+            offset[:] = 0.0
+        else:
+            H[:, 2 * m:2 * m + nv] = self.g_static[i].T
+            offset[:] = self.g_fixed[i]
+
 
 @dataclass(frozen=True, eq=False)
 class ModalFilterModel:
@@ -287,7 +306,9 @@ class ModalFilterModel:
     P0: np.ndarray                # (n, n) prior covariance
     x0: np.ndarray                # (n,) prior mean
     residual: bool                # modal load residual states present
-    n_bias: int = 0               # sensor bias states (0, or one per sensor), the last of the state
+    n_bias: int = 0               # sensor bias states (0, or one per IMU), the last of the state
+    gauge_rows: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))   # (n_g, m_d) fused gauges
+    gauge_names: tuple[str, ...] = ()
 
     @property
     def m(self) -> int:
@@ -313,9 +334,12 @@ class ModalFilterModel:
     def build(cls, basis, dt: float, sensors: dict[str, tuple[float, float]],
               points: dict[str, tuple[float, float]], peak_load: np.ndarray, n_vehicles: int = 1,
               noise: NoiseSettings | None = None, scale_prior: Sequence[float] | None = None,
-              dynamic_band: float = DEFAULT_DYNAMIC_BAND) -> ModalFilterModel:
+              dynamic_band: float = DEFAULT_DYNAMIC_BAND, gauges: dict[str, np.ndarray] | None = None
+              ) -> ModalFilterModel:
         """Model of a ModalBasis sampled every ``dt`` s; ``peak_load`` (m,) the twin's peak |p| per mode
-        (m/s², sets the relative load noise); ``scale_prior`` the prior mean of each load scale."""
+        (m/s², sets the relative load noise); ``scale_prior`` the prior mean of each load scale; ``gauges``
+        the fused strain gauges / displacement sensors: name → their reading per unit modal coordinate of
+        every mode of the basis (``DeckGauges.rows``), measured after the IMUs."""
         from vbi_twin.errors import FieldError
         noise = noise or NoiseSettings()
         noise.validate()
@@ -370,8 +394,11 @@ class ModalFilterModel:
         P0[b0:, b0:] = np.eye(n_bias) * noise.bias_std**2
         x0 = np.zeros(n)
         x0[2 * m:2 * m + n_vehicles] = 1.0 if scale_prior is None else np.asarray(scale_prior, float)
+        gauges = gauges or {}
+        gauge_rows = (np.ascontiguousarray(np.array(list(gauges.values()), float).reshape(-1, dynamic.size)[:, dynamic])
+                      if gauges else np.zeros((0, m)))
         return cls(float(dt), omega, zeta, dynamic, shapes(sensors), shapes(points), tuple(sensors), tuple(points),
-                   int(n_vehicles), T, G_res, Q, P0, x0, residual, n_bias)
+                   int(n_vehicles), T, G_res, Q, P0, x0, residual, n_bias, gauge_rows, tuple(gauges))
 
     def fill_transition(self, load: LoadInput, k: int, F: np.ndarray) -> None:
         """Write the transition matrix of step k → k+1 into F (only the input columns change)."""
@@ -394,11 +421,20 @@ class ModalFilterModel:
             H[:, 2 * m + self.n_vehicles:self.bias_index] = phi
         return H
 
+    @property
+    def n_measured(self) -> int:
+        """Fused measurements per step: the IMUs, then the gauges."""
+        return len(self.sensor_names) + len(self.gauge_names)
+
     def sensor_rows(self) -> np.ndarray:
-        """Measurement rows of the sensors: their deck acceleration plus their own bias state."""
-        H = self.acceleration_rows(self.phi_sensors)
+        """Measurement rows (n_s + n_g, n): each IMU's deck acceleration plus its own bias state, then each
+        gauge's reading of the dynamic modes (its load columns: :meth:`LoadInput.gauge_outputs`)."""
+        ns = len(self.sensor_names)
+        H = np.zeros((self.n_measured, self.n))
+        H[:ns] = self.acceleration_rows(self.phi_sensors)
         if self.n_bias:
-            H[:, self.bias_index:] = np.eye(self.n_bias)
+            H[:ns, self.bias_index:] = np.eye(self.n_bias)
+        H[ns:, :self.m] = self.gauge_rows
         return H
 
     def set_load_rows(self, load: LoadInput, k: int, phi: np.ndarray, H: np.ndarray) -> None:
@@ -457,7 +493,7 @@ def vehicle_modal_loads(result, contacts_per_vehicle: Sequence[int], forces: np.
 
 def twin_load_input(model: ModalFilterModel, result, contacts_per_vehicle: Sequence[int], substeps: int,
                     k0: int, phi_points_all: np.ndarray, static_loads: np.ndarray,
-                    contact_noise_rel: float = 0.0) -> LoadInput:
+                    contact_noise_rel: float = 0.0, gauges=None) -> LoadInput:
     """LoadInput from a simulated crossing whose step is ``model.dt / substeps`` and whose t = 0 is filter
     step ``k0``: modal responses by PIM over the twin's steps (exact for its piecewise-linear load),
     sampled every ``substeps`` twin steps.
@@ -468,7 +504,9 @@ def twin_load_input(model: ModalFilterModel, result, contacts_per_vehicle: Seque
     exactly. The load's feedthrough into the accelerations is low-passed at FEEDTHROUGH_BAND · rate, as an
     IMU's anti-alias filter would (the wheel forces carry the road's roughness far above the IMU band).
     Each contact's unmodelled force has the std ``contact_noise_rel``·static load (N).
-    ``phi_points_all`` (n_out, m): every basis mode at the output points."""
+    ``phi_points_all`` (n_out, m): every basis mode at the output points. ``gauges`` (a
+    ``model.gauges.DeckGauges`` of the fused gauges, on the result's basis, in the order of
+    ``model.gauge_names``): their quasi-static share per load scale (``LoadInput.g_static``)."""
     from .steppers import modal_steps
     basis = result.bridge
     if abs(result.dt * substeps - model.dt) > 1e-9 * model.dt:
@@ -485,24 +523,41 @@ def twin_load_input(model: ModalFilterModel, result, contacts_per_vehicle: Seque
     sos = signal.butter(8, cutoff, btype='lowpass', fs=1.0 / result.dt, output='sos') \
         if cutoff < 0.45 / result.dt else None
 
-    def sampled(p_fine: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    n_g = 0 if gauges is None else gauges.n
+    bounds = np.concatenate([[0], np.cumsum(contacts_per_vehicle)]).astype(int)
+    x_coarse = result.contact_x[coarse]
+    static_f = np.broadcast_to(np.asarray(static_loads, float), result.contact_x.shape)[coarse]
+    loads_f = result.contact_force[coarse]
+
+    def sampled(p_fine: np.ndarray, forces: np.ndarray) -> tuple[np.ndarray, ...]:
         _modal_response(sm.T, sm.g0, sm.g1, np.ascontiguousarray(p_fine), fine)
         state = np.concatenate([fine[coarse][:, dyn, 0], fine[coarse][:, dyn, 1]], axis=1)    # (n, 2m_d)
         increment = np.zeros_like(state)
         increment[:-1] = state[1:] - state[:-1] @ model.T.T
         p_band = p_fine if sos is None or nt < 64 else signal.sosfiltfilt(sos, p_fine, axis=0)
-        return state, increment, p_band[coarse][:, dyn], fine[coarse][:, ~dyn, 0] @ phi_points_all[:, ~dyn].T
+        g = np.zeros((coarse.size, n_g))
+        if n_g:        # quasi-static modes + the static share of the modes left out, under ``forces``
+            xi_qs = np.zeros((coarse.size, m_all))
+            xi_qs[:, ~dyn] = fine[coarse][:, ~dyn, 0]
+            g = gauges.values(xi_qs, x_coarse, result.contact_y, forces)
+        return (state, increment, p_band[coarse][:, dyn], fine[coarse][:, ~dyn, 0] @ phi_points_all[:, ~dyn].T, g)
 
-    parts = [sampled(scaled[:, i]) for i in range(nv)]
-    v, u, p, w_static = (np.stack([part[j] for part in parts], axis=1) for j in range(4))
-    v_f, u_f, p_f, w_f = sampled(fixed)
+    def own(forces: np.ndarray, i: int) -> np.ndarray:
+        out = np.zeros_like(forces)
+        out[:, bounds[i]:bounds[i + 1]] = forces[:, bounds[i]:bounds[i + 1]]
+        return out
+
+    parts = [sampled(scaled[:, i], own(static_f, i)) for i in range(nv)]
+    v, u, p, w_static, g_static = (np.stack([part[j] for part in parts], axis=1) for j in range(5))
+    v_f, u_f, p_f, w_f, g_f = sampled(fixed, loads_f - static_f)
     # unit modal load of each contact at the filter steps, times its force std, through the held-load step
     n = coarse.size
     x_c, y_c = result.contact_x[coarse], np.broadcast_to(result.contact_y, (n, result.contact_x.shape[1]))
     phi_c = basis.shapes.values(x_c.ravel(), y_c.ravel())[:, dyn].reshape(n, -1, model.m)
     unit = phi_c * (basis.dmx[dyn]**2) * (contact_noise_rel * np.asarray(static_loads, float))[None, :, None]
     noise = unit @ model.G_residual.T                                                   # (n, nc, 2m_d)
-    return LoadInput(int(k0), v, u, p, w_static, v_f, u_f, p_f, w_f, np.ascontiguousarray(noise))
+    return LoadInput(int(k0), v, u, p, w_static, v_f, u_f, p_f, w_f, np.ascontiguousarray(noise),
+                     np.ascontiguousarray(g_static), np.ascontiguousarray(g_f))
 
 
 def initial_transition(model: ModalFilterModel) -> np.ndarray:
@@ -568,19 +623,21 @@ class InnovationStats:
 class ModalKalmanFilter:
     """Sample-by-sample filter: ``step(z)`` advances one filter step and fuses the sensors' values.
 
-    ``z`` (n_s,) holds the gravity- and bias-free deck acceleration of each sensor at the new step
-    (m/s², up); NaN = no sample (not fused: a predict-only step for that sensor). ``r`` (n_s,) the
-    measurement noise variances (m²/s⁴). Every buffer is allocated here; ``step`` allocates nothing.
-    After a step, ``x_pred``/``P_pred`` hold its prediction and ``x``/``P`` the filtered state.
+    ``z`` (n_s + n_g,) holds the gravity-free deck acceleration of each IMU at the new step (m/s², up),
+    then each gauge's reading (strain m/m, displacement m); NaN = no sample (not fused: a predict-only
+    step for that sensor). ``r`` the measurement noise variances (m²/s⁴, then m²/m² or m²). Every buffer
+    is allocated here; ``step`` allocates nothing. After a step, ``x_pred``/``P_pred`` hold its prediction
+    and ``x``/``P`` the filtered state.
     """
 
     def __init__(self, model: ModalFilterModel, load: LoadInput, r: np.ndarray, k_start: int = 0) -> None:
         self.model, self.load = model, load
         self.r = np.asarray(r, float).copy()
-        if self.r.shape != (len(model.sensor_names),) or np.any(~np.isfinite(self.r)) or np.any(self.r <= 0):
+        if self.r.shape != (model.n_measured,) or np.any(~np.isfinite(self.r)) or np.any(self.r <= 0):
             from vbi_twin.errors import FieldError
             raise FieldError('noise', f'measurement variances must be finite and > 0, one per sensor, got {r}')
-        n, ns = model.n, len(model.sensor_names)
+        n, ns = model.n, model.n_measured
+        self._n_imu = len(model.sensor_names)
         self.F = initial_transition(model)
         self.x, self.P = model.x0.copy(), model.P0.copy()
         # a record that starts with a vehicle on the deck: the prior is the twin's state, scaled
@@ -611,8 +668,10 @@ class ModalKalmanFilter:
             self.P[:] = self.P_pred
         self.k += 1
         self._first = False
-        model.set_load_rows(self.load, self.k, model.phi_sensors, self.H_s)
-        self.load.fixed_outputs(self.k, model.phi_sensors, self._d)
+        ni = self._n_imu
+        model.set_load_rows(self.load, self.k, model.phi_sensors, self.H_s[:ni])
+        self.load.fixed_outputs(self.k, model.phi_sensors, self._d[:ni])
+        self.load.gauge_outputs(self.k, self.H_s[ni:], self._d[ni:], model.m)
         for s in range(self.H_s.shape[0]):
             value = z[s]
             if not np.isfinite(value):
@@ -748,7 +807,6 @@ def bias_summary(bias: np.ndarray, sd: np.ndarray) -> dict[str, float]:
 
 def open_loop_outputs(model: ModalFilterModel, load: LoadInput, n_steps: int, k0: int = 0) -> dict[str, np.ndarray]:
     """The open-loop twin (no measurement, load scales at their prior) at the points: ``w``, ``a`` (N, n_out)."""
-    rec = filter_record(model, load, np.full((n_steps, len(model.sensor_names)), np.nan),
-                        np.ones(len(model.sensor_names)), k0)
+    rec = filter_record(model, load, np.full((n_steps, model.n_measured), np.nan), np.ones(model.n_measured), k0)
     out = record_outputs(model, load, rec, smoothed=False)
     return {'w': out['w'], 'a': out['a']}
