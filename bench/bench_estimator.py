@@ -13,6 +13,8 @@ with the bias states (the default) and without them (``bias_std`` 0), as a same-
    without and then with the bias states.
 
 The load average is printed before and after: the machine is shared, so figures move with its load.
+3. the filter with four IMUs and one strain gauge at 200 Hz against the four IMUs alone (same run).
+
 Prints a summary and one JSON object on stdout.
 """
 
@@ -201,6 +203,44 @@ def live_node(seconds: float, bias_std: float | None = None) -> dict[str, float]
         stop_processes({'estimator_node': proc}, signal.SIGINT, grace_s=10.0)
 
 
+GAUGE_RATE = 200.0
+GAUGE_SET = ('sensors=[{name: s1, x: 0.27}, {name: s2, x: 0.54}, {name: s3, x: 1.08}, {name: s4, x: 1.62}, '
+             '{name: g1, kind: strain, x: 1.08, z: -0.003}]')
+
+
+def gauge_throughput(n_steps: int, repeats: int) -> dict[str, float]:
+    """The filter step with 4 IMUs + 1 strain gauge at 200 Hz (the gauge's quasi-static share per step
+    included), against 4 IMUs alone at 200 Hz in the same run (interleaved): µs per sample, the ratio."""
+    from vbi_twin.analysis.estimate import Crossing, EstimateOptions, filter_setup, twin_input
+    from vbi_twin.model import kalman
+    twin = twin_input(LAB, Crossing(0.0, 0.5, 1.0, 'scenario'), 1 / GAUGE_RATE, (GAUGE_SET,))
+    opts = EstimateOptions(overrides=(GAUGE_SET,))
+    setups = {'imu_gauge': filter_setup(twin, list(SENSORS), opts, ['g1']),
+              'imu': filter_setup(twin, list(SENSORS), opts)}
+    rng = np.random.default_rng(0)
+    z = {'imu_gauge': np.column_stack([rng.normal(0.0, 1e-3, (n_steps, 4)), rng.normal(0.0, 1e-7, n_steps)]),
+         'imu': rng.normal(0.0, 1e-3, (n_steps, 4))}
+    r = {'imu_gauge': np.array([1e-6] * 4 + [1e-14]), 'imu': np.full(4, 1e-6)}
+    npts = len(setups['imu'].points)
+    out = [np.zeros(npts) for _ in range(4)]
+
+    def run(label: str) -> None:
+        setup = setups[label]
+        kf = kalman.ModalKalmanFilter(setup.model, setup.load, r[label])
+        for k in range(n_steps):
+            kf.step(z[label][k])
+            kf.outputs(*out)
+
+    for label in setups:
+        run(label)
+    t = time_interleaved({label: (lambda label=label: run(label)) for label in setups}, repeats)
+    us = {label: t[label].best / n_steps * 1e6 for label in setups}
+    return {'rate_hz': GAUGE_RATE, 'states': setups['imu_gauge'].model.n, 'steps': n_steps,
+            'us_per_step_imu_gauge': us['imu_gauge'], 'us_per_step_imu': us['imu'],
+            'gauge_over_imu': ratio(t['imu_gauge'].best, t['imu'].best),
+            'real_time_factor': 1e6 / us['imu_gauge'] / GAUGE_RATE}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     parser.add_argument('--steps', type=int, default=5000, help='filter steps of the throughput case (default 5000)')
@@ -217,6 +257,11 @@ def main() -> None:
           f"{f['filter_over_propagation']:.1f}× the bare propagation); without the 4 bias states "
           f"({f['states_no_bias']} states) {f['us_per_step_no_bias']:.1f} µs: with / without "
           f"{f['bias_over_no_bias']:.2f}× (wall), {f['bias_over_no_bias_cpu']:.2f}× (CPU)")
+    g = gauge_throughput(args.steps, args.repeats)
+    result['gauge'] = g
+    print(f"filter with 4 IMUs + 1 strain gauge at {g['rate_hz']:g} Hz ({g['states']} states): "
+          f"{g['us_per_step_imu_gauge']:.1f} µs per sample step (RTF {g['real_time_factor']:.0f}); 4 IMUs alone "
+          f"{g['us_per_step_imu']:.1f} µs: {g['gauge_over_imu']:.2f}×")
     if not args.no_live:
         lives = {'no_bias': live_node(args.seconds, 0.0), 'bias': live_node(args.seconds)}
         result['live'], result['live_no_bias'] = lives['bias'], lives['no_bias']

@@ -186,3 +186,22 @@ def test_bag_synth_record_carries_the_gauges(tmp_path):
     assert strain.max() == pytest.approx(-C * P * L / 4 / EI, rel=2e-3)
     assert disp.min() == pytest.approx(-P * L**3 / (48 * EI), rel=2e-3)
     assert np.abs(strain[:100]).max() < 1e-9 * strain.max() and np.abs(disp[:100]).max() < 1e-9 * -disp.min()
+
+
+def test_twin_external_takes_the_kind_from_the_scenario(tmp_path):
+    """``twin --external TOPIC=SENSOR``: an IMU pairs as with --external-imu; a strain gauge is refused naming
+    the flag (not paired live yet), and so is a sensor the scenario does not have."""
+    import argparse
+
+    from vbi_twin.cli.twin import options_from_args, register
+    from vbi_twin.scenario.loader import write_scenario
+    path = str(write_scenario(_scenario(), tmp_path / 'girder.yaml'))
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers(dest='command'))
+    opts = options_from_args(parser.parse_args(['twin', path, '--external', '/site/imu=midspan']))
+    monitor = opts.node_params['monitor_node']
+    assert monitor['external_imu_topics'] == ['/site/imu'] and monitor['external_imu_sensors'] == ['midspan']
+    for sensor, text in (('midspan_strain', 'strain sensor'), ('nowhere', 'no scenario sensor')):
+        with pytest.raises(FieldError, match=text) as err:
+            options_from_args(parser.parse_args(['twin', path, '--external', f'/site/g={sensor}']))
+        assert err.value.field == '--external'

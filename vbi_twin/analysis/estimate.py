@@ -314,6 +314,7 @@ class TwinInput:
     substeps: int
     k0: int
     dt: float                 # s, the filter step (IMU period)
+    t_enter_s: float = math.nan   # s, the crossing's entry on the filter's time base
 
 
 def twin_input(scenario: str | os.PathLike[str], crossing: Crossing, dt: float, overrides: tuple[str, ...] = ()
@@ -340,7 +341,7 @@ def twin_input(scenario: str | os.PathLike[str], crossing: Crossing, dt: float, 
         built.traffic = replace(built.traffic, vehicles=(scaled_vehicle(vehicles[0], crossing.mass_scale),
                                                          *vehicles[1:]))
     from vbi_twin.scenario import run
-    return TwinInput(built, run(built).result, substeps, k0, float(dt))
+    return TwinInput(built, run(built).result, substeps, k0, float(dt), float(crossing.t_enter_s))
 
 
 @dataclass
@@ -375,6 +376,25 @@ def filter_setup(twin: TwinInput, fused: list[str], opts: EstimateOptions, fused
     load = kalman.twin_load_input(model, result, contacts, twin.substeps, twin.k0, phi_all,
                                   built.traffic.combined.static_load, opts.noise.contact_noise_rel, gauges)
     return FilterSetup(twin, model, load, points)
+
+
+def event_load(scenario: str | os.PathLike[str], setup: FilterSetup, crossing: Crossing,
+               opts: EstimateOptions, on_grid: bool = False) -> kalman.LoadInput:
+    """The load input of another vehicle event of the same scenario for the filter model of ``setup``: its
+    crossing simulated at the event's entry (``crossing``, s on the filter's time base) and turned into the
+    filter's input on the model of the first (the live node's events, and the offline filter over them).
+    ``on_grid``: the entry moved to the nearest whole number of filter steps from ``setup``'s crossing (at
+    most half a step), whose load input is then ``setup``'s shifted, exactly and without a simulation (the
+    live node: a simulation would stall its executor while samples queue)."""
+    dt = setup.twin.dt
+    if on_grid and crossing.speed_m_s == setup.twin.built.traffic.paths[0].speed and crossing.mass_scale == 1.0:
+        return replace(setup.load, k0=setup.load.k0 + int(round((crossing.t_enter_s - setup.twin.t_enter_s) / dt)))
+    twin = twin_input(scenario, crossing, dt, opts.overrides)
+    built, result = twin.built, twin.result
+    xy = np.array(list(setup.points.values()), float)
+    phi_all = built.bridge.shapes.values(xy[:, 0], xy[:, 1])
+    return kalman.twin_load_input(setup.model, result, [v.n_contacts for v in built.traffic.vehicles], twin.substeps,
+                                  twin.k0, phi_all, built.traffic.combined.static_load, opts.noise.contact_noise_rel)
 
 
 # ----------------------------------------------------------------------------------------------- estimate

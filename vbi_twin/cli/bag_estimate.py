@@ -44,12 +44,19 @@ def add_estimate_parser(bag_sub: Any) -> None:
     p.add_argument('--entry-time', type=_number('--entry-time', -math.inf), metavar='T',
                    help='time the front contact enters the deck (x = 0), s after the first IMU stamp (default: found)')
     p.add_argument('--sensor', dest='sensors', action='append', metavar='NAME',
-                   help='fuse this bag IMU (repeatable; default: every scenario sensor the bag has)')
+                   help='fuse this bag IMU, strain gauge or displacement sensor (repeatable; default: every scenario '
+                        'sensor the bag has)')
     p.add_argument('--out', required=True, metavar='EST.csv', help='CSV of the smoothed estimates (atomic)')
     p.add_argument('--plot', metavar='PNG', help='estimated (±2σ) against the open-loop twin at each point')
     p.add_argument('--noise-std', type=_number('--noise-std', 0.0, True), metavar='M_S2',
                    help='measurement noise std of every IMU, m/s² (default: the message covariance, else the scatter '
                         'of the rest before the entry)')
+    p.add_argument('--strain-noise-std', type=_number('--strain-noise-std', 0.0, True), metavar='STRAIN',
+                   help='measurement noise std of every strain gauge, m/m (default: the scatter of the rest before '
+                        'the entry, else 1e-6)')
+    p.add_argument('--displacement-noise-std', type=_number('--displacement-noise-std', 0.0, True), metavar='M',
+                   help='measurement noise std of every displacement sensor, m (default: the scatter of the rest '
+                        'before the entry, else 1e-4)')
     p.add_argument('--contact-noise', type=_number('--contact-noise'), default=d.contact_noise_rel, metavar='REL',
                    help='unmodelled contact force per filter step / static wheel load '
                         f'(default {d.contact_noise_rel:g})')
@@ -88,6 +95,7 @@ def handle_estimate(args: argparse.Namespace) -> int:
                           bias_walk=args.bias_walk)
     opts = EstimateOptions(speed=args.speed, entry_time_s=args.entry_time,
                            sensors=tuple(args.sensors) if args.sensors else None, noise_std=args.noise_std,
+                           strain_noise_std=args.strain_noise_std, displacement_noise_std=args.displacement_noise_std,
                            noise=noise, dynamic_band=args.dynamic_band, overrides=tuple(args.overrides))
     try:
         result = estimate_bag(args.bag, args.scenario, opts)

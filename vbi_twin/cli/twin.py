@@ -16,6 +16,21 @@ from typing import Any
 from vbi_twin.ros.exit_codes import EXIT_BAD_INPUT, EXIT_OK, EXIT_SIGINT, EXIT_SIGTERM, domain_id_from_pid
 
 
+def _external_kind(args: argparse.Namespace, sensor: str) -> str:
+    """The scenario kind of ``--external``'s SENSOR (FieldError: no such sensor, or a kind not paired live)."""
+    from vbi_twin.cli.app import scenario_overrides
+    from vbi_twin.errors import FieldError
+    from vbi_twin.scenario import load_scenario
+    kinds = {s.name: s.kind for s in load_scenario(args.scenario, scenario_overrides(args)).sensors}
+    if sensor not in kinds:
+        raise FieldError('--external', f'{sensor!r} is no scenario sensor; the scenario has {sorted(kinds)}')
+    if kinds[sensor] != 'imu':
+        raise FieldError('--external', f'{sensor!r} is a {kinds[sensor]} sensor: live pairing of strain gauges and '
+                                       'displacement sensors is not implemented yet (bag compare and bag estimate '
+                                       'take them from bags; the twin publishes them on bridge/strain/<name> and '
+                                       'bridge/displacement/<name>)')
+    return kinds[sensor]
+
 def _log(message: str) -> None:
     print(message, file=sys.stderr, flush=True)
 
@@ -58,6 +73,9 @@ def register(subparsers) -> None:
                    help='folder for summary.json, summary.png and history.npz (default out/twin)')
     p.add_argument('--external-imu', action='append', default=[], metavar='TOPIC=SENSOR',
                    help='compare an external sensor_msgs/Imu topic with the virtual IMU at SENSOR (repeatable)')
+    p.add_argument('--external', action='append', default=[], metavar='TOPIC=SENSOR',
+                   help='pair an external topic with scenario sensor SENSOR, of the kind the scenario gives it '
+                        '(imu: as --external-imu; strain and displacement: not paired live yet); repeatable')
     p.add_argument('--replay', metavar='BAG', help='replay a rosbag2 beside the twin and compare its IMUs')
     p.add_argument('--rate-factor', type=float, default=1.0, metavar='F',
                    help='replay speed: bag seconds per wall second (default 1)')
@@ -105,12 +123,15 @@ def options_from_args(args: argparse.Namespace):
             raise ValueError(f'--{name.replace("_", "-")}: must be > 0 (got {value:g})')
     monitor: dict[str, Any] = {}
     topics, sensors = [], []
-    for item in args.external_imu:
-        topic, sep, sensor = item.partition('=')
-        if not sep or not topic or not sensor:
-            raise ValueError(f'--external-imu: expected TOPIC=SENSOR, got {item!r}')
-        topics.append(topic)
-        sensors.append(sensor)
+    for flag, items in (('--external-imu', args.external_imu), ('--external', args.external)):
+        for item in items:
+            topic, sep, sensor = item.partition('=')
+            if not sep or not topic or not sensor:
+                raise ValueError(f'{flag}: expected TOPIC=SENSOR, got {item!r}')
+            if flag == '--external':
+                _external_kind(args, sensor)
+            topics.append(topic)
+            sensors.append(sensor)
     if topics:
         monitor.update(external_imu_topics=topics, external_imu_sensors=sensors)
     if args.record:

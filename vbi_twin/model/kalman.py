@@ -686,6 +686,19 @@ class ModalKalmanFilter:
             st.fused += 1
             st.nis_sum += nu * nu / S
 
+    def start_event(self, load: LoadInput) -> None:
+        """A new vehicle event from the next step on: its load input replaces the current one and the load
+        scales restart from their prior (a new vehicle's weight owes nothing to the last one's); the deck's
+        modal state and the sensor biases carry on. One event's vehicles at a time: an earlier event's load
+        still on the deck is dropped (the live twin runs its events one after another)."""
+        m, nv = self.model.m, self.model.n_vehicles
+        s = slice(2 * m, 2 * m + nv)
+        self.load = load
+        self.x[s] = self.model.x0[s]
+        self.P[s, :] = 0.0
+        self.P[:, s] = 0.0
+        self.P[s, s] = self.model.P0[s, s]
+
     def outputs(self, w: np.ndarray, w_var: np.ndarray, a: np.ndarray, a_var: np.ndarray) -> None:
         """Deflection (m, up) and acceleration (m/s², up) at the output points now, with variances."""
         point_outputs(self.model, self.load, self.k, self.x, self.P, self.H_w, self.H_a, w, w_var, a, a_var,
@@ -745,14 +758,19 @@ class FilterRecord:
 
 
 def filter_record(model: ModalFilterModel, load: LoadInput, z: np.ndarray, r: np.ndarray,
-                  k0: int = 0) -> FilterRecord:
-    """Run the filter over measurements z (N, n_s) at steps k0 .. k0+N-1 (NaN = missing)."""
+                  k0: int = 0, events: dict[int, LoadInput] | None = None) -> FilterRecord:
+    """Run the filter over measurements z (N, n_s) at steps k0 .. k0+N-1 (NaN = missing); ``events``: step →
+    the load input of a vehicle event starting there (:meth:`ModalKalmanFilter.start_event`), as the live
+    node applies them."""
     z = np.asarray(z, float)
     N, n = z.shape[0], model.n
     kf = ModalKalmanFilter(model, load, r, k_start=k0)
     rec = FilterRecord(k0, np.zeros((N, n)), np.zeros((N, n, n)), np.zeros((N, n)), np.zeros((N, n, n)),
                        np.full(z.shape, np.nan), np.full(z.shape, np.nan), kf.stats)
+    events = events or {}
     for i in range(N):
+        if i and k0 + i in events:
+            kf.start_event(events[k0 + i])
         kf.step(z[i])
         rec.x_pred[i], rec.P_pred[i] = kf.x_pred, kf.P_pred
         rec.x_filt[i], rec.P_filt[i] = kf.x, kf.P
@@ -775,15 +793,19 @@ def smooth_record(model: ModalFilterModel, load: LoadInput, rec: FilterRecord) -
     return rec
 
 
-def record_outputs(model: ModalFilterModel, load: LoadInput, rec: FilterRecord, smoothed: bool = True
-                   ) -> dict[str, np.ndarray]:
-    """Point deflection / acceleration histories with variances: ``w, w_var, a, a_var`` (N, n_out)."""
+def record_outputs(model: ModalFilterModel, load: LoadInput, rec: FilterRecord, smoothed: bool = True,
+                   events: dict[int, LoadInput] | None = None) -> dict[str, np.ndarray]:
+    """Point deflection / acceleration histories with variances: ``w, w_var, a, a_var`` (N, n_out) (``events``
+    as for :func:`filter_record`)."""
     x, P = (rec.x_smooth, rec.P_smooth) if smoothed and rec.x_smooth is not None else (rec.x_filt, rec.P_filt)
     N, npts = rec.n_steps, len(model.point_names)
     out = {key: np.zeros((N, npts)) for key in ('w', 'w_var', 'a', 'a_var')}
     H_w, H_a = model.deflection_rows(), model.acceleration_rows(model.phi_points)
     w_fixed, a_fixed = np.zeros(npts), np.zeros(npts)
+    events = events or {}
     for i in range(N):
+        if i and rec.k0 + i in events:
+            load = events[rec.k0 + i]
         point_outputs(model, load, rec.k0 + i, x[i], P[i], H_w, H_a, out['w'][i], out['w_var'][i], out['a'][i],
                       out['a_var'][i], w_fixed, a_fixed)
     return out

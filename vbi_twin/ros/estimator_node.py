@@ -22,6 +22,16 @@ Publishes, every ``publish_decimation`` steps, stamped with the step's ROS time,
   the start) against its 95 % χ² bounds: OK inside, WARN above (model–bridge mismatch), STALE when the
   sensor has been silent for ``stale_after`` s.
 Points: every scenario sensor and ``daf`` (the DAF reference point).
+
+Vehicle events (``events_from``): each ``bridge/crossing_start`` (event index ≥ 0; its stamp is the crossing's
+twin time 0 in ROS time) or each ``live/trigger`` (its stamp the instant the front contact enters x = 0)
+starts a new load input — the scenario's crossing at that entry placed on the filter's step grid (within
+half a step: the first crossing's input shifted, exact and without a simulation that would stall the
+executor), on the filter's model — from its first step (or the next step to be fused, if that has passed),
+with the load scales back at their prior
+(:meth:`ModalKalmanFilter.start_event`); the deck state and the biases carry on, so the node runs through
+any number of events. Time is the header stamps' only: a sample goes to step round((stamp − offset)/dt), the
+rate (``imu_rate`` 0) is the median spacing of the first stamps, never a count of samples.
 """
 
 from __future__ import annotations
@@ -36,7 +46,8 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import AccelWithCovarianceStamped, PoseWithCovarianceStamped
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from sensor_msgs.msg import Imu
+from sensor_msgs.msg import Imu, JointState
+from std_msgs.msg import Header
 
 from vbi_twin.errors import FieldError
 from vbi_twin.model import kalman
@@ -77,6 +88,10 @@ ESTIMATOR = parameter_table(
     NodeParameter('publish_decimation', 1, 'publish the estimates every N filter steps', 1, 1_000_000),
     NodeParameter('nis_window', 500, 'fused samples per sensor in the windowed NIS on /diagnostics', 10, 1_000_000),
     NodeParameter('stale_after', 1.0, 'wall time without samples after which a sensor is STALE, s', 0.01, 600.0),
+    NodeParameter('events_from', 'crossing_start', 'vehicle events that restart the load: bridge/crossing_start '
+                  '(stamp = the crossing\'s twin time 0), live/trigger (stamp = the front contact entering x = 0) '
+                  'or none (the scenario\'s crossing at external_time_offset only)',
+                  choices=('crossing_start', 'trigger', 'none')),
 )
 
 
@@ -88,12 +103,16 @@ def launch_values(monitor: dict, replay_bag: str | None = None) -> dict:
     if not imu_topics:
         raise FieldError('--estimate', 'needs IMUs to fuse: give --external-imu TOPIC=SENSOR or --replay BAG')
     values = {k: monitor[k] for k in ('scenario', 'speed', 'overrides') if k in monitor}
-    if replay_bag:
-        from vbi_twin.bags import bag_info, imu_topic
+    if replay_bag:          # the rate from the IMU's own stamps (a count over the bag's span is not its rate)
+        from vbi_twin.bags import bag_info, imu_topic, iter_imu_blocks
         info = bag_info(replay_bag)
         topic = imu_topic(string_list(monitor['external_imu_sensors'])[0])
-        if topic in info.topics and info.topics[topic].count > 1 and info.duration_s > 0:
-            values['imu_rate'] = float(round((info.topics[topic].count - 1) / info.duration_s, 6))
+        if topic in info.topics and info.topics[topic].count > 1:
+            _, block = next(iter_imu_blocks(replay_bag, [topic], block_size=RATE_SAMPLES * 4))
+            spacing = np.diff(np.sort(block.stamp_ns))
+            spacing = spacing[spacing > 0]
+            if spacing.size:
+                values['imu_rate'] = float(round(1e9 / float(np.median(spacing)), 6))
     return {**values, 'imu_topics': imu_topics, 'imu_sensors': string_list(monitor['external_imu_sensors']),
             'external_time_offset': float(monitor.get('external_time_offset', 0.0)), **(
                 {'external_gravity': monitor['external_gravity']} if 'external_gravity' in monitor else {})}
@@ -154,6 +173,13 @@ class EstimatorNode(TwinNodeMixin, Node):
         from .node_support import wall_timer
         wall_timer(self, float(v['diagnostics_period']), self._publish_diagnostics)
         self.imu_topics = imu_topics
+        self.events: list[tuple[int, float]] = []          # (first step, entry s on the filter's time base) applied
+        self.scheduled: dict[int, kalman.LoadInput] = {}   # first step -> the load input of a coming event
+        self.waiting_events: list[float] = []              # entries (s) received before the filter was set up
+        if str(v['events_from']) == 'crossing_start':
+            self.create_subscription(JointState, topics.CROSSING_START, self._on_crossing_start, topics.START_QOS)
+        elif str(v['events_from']) == 'trigger':
+            self.create_subscription(Header, topics.TRIGGER, self._on_trigger, topics.EXCHANGE_QOS)
         if float(v['imu_rate']) > 0:
             self._configure(1.0 / float(v['imu_rate']))
         # subscribed last: samples that arrive before the executor spins are handed over in one burst per topic,
@@ -180,9 +206,55 @@ class EstimatorNode(TwinNodeMixin, Node):
         self.latency_steps = max(1, math.ceil(float(v['max_latency']) / dt))
         self.get_logger().info(f'estimator: fusing {dict(zip(self.imu_topics, self.sensors, strict=True))} at '
                                f'{1 / dt:g} Hz, {self.setup.model.m} dynamic modes, points {self.point_names}')
+        self.opts = opts
+        waiting, self.waiting_events = self.waiting_events, []
+        for entry in waiting:
+            self._schedule_event(entry)
         early, self.early = self.early, []
         for j, stamp, value in sorted(early, key=lambda e: e[1]):
             self._accept(j, stamp, value)
+
+    # ------------------------------------------------------------------ vehicle events
+    def _entry_of_stamp(self, stamp_ns: int, at_twin_zero: bool) -> float:
+        """Filter time (s) at which the front contact of vehicle 0 enters x = 0, from an event stamp (ROS ns)."""
+        t = (stamp_ns - self.offset_ns) * 1e-9
+        if at_twin_zero:
+            base = self.base
+            t += base.traffic.paths[0].time_at(-float(np.max(base.traffic.vehicles[0].contact_x)))
+        return t
+
+    def _on_crossing_start(self, msg: JointState) -> None:
+        from .conversions import ns_from_time, read_crossing_start
+        try:
+            event, _ = read_crossing_start(msg)
+        except RejectedMessageError:
+            self.counts['rejected_layout'] += 1
+            return
+        if event >= 0:
+            self._event(self._entry_of_stamp(ns_from_time(msg.header.stamp), True))
+
+    def _on_trigger(self, msg: Header) -> None:
+        from .conversions import ns_from_time
+        self._event(self._entry_of_stamp(ns_from_time(msg.stamp), False))
+
+    def _event(self, entry_s: float) -> None:
+        if self.setup is None:
+            self.waiting_events.append(entry_s)
+        else:
+            self._schedule_event(entry_s)
+
+    def _schedule_event(self, entry_s: float) -> None:
+        """The load input of a vehicle entering at ``entry_s`` (filter time), from its first step on."""
+        from vbi_twin.analysis.estimate import Crossing, event_load
+        v, base = self.values, self.base
+        speed = float(v['speed']) or float(base.traffic.paths[0].speed)
+        load = event_load(str(v['scenario']), self.setup, Crossing(entry_s, speed, 1.0, 'event'), self.opts,
+                          on_grid=True)
+        first = load.k0 if self.kf is None else max(load.k0, self.kf.k + 1)
+        self.scheduled[first] = load
+        self.events.append((first, entry_s))
+        self.get_logger().info(f'estimator: vehicle event {len(self.events)} enters at {entry_s:.4f} s (twin time), '
+                               f'its load from step {first}')
 
     def _detect_rate(self) -> None:
         """imu_rate 0: the rate is the median stamp spacing of the first RATE_SAMPLES samples of a sensor."""
@@ -302,6 +374,9 @@ class EstimatorNode(TwinNodeMixin, Node):
             row = self.pending.pop(k, None)
             if row is None and horizon is None and not self.pending:
                 break
+            load = self.scheduled.pop(k, None)
+            if load is not None:
+                kf.start_event(load)
             kf.step(row if row is not None else self._no_samples)
             if row is None:
                 self.counts['predict_only_steps'] += 1
@@ -372,7 +447,8 @@ class EstimatorNode(TwinNodeMixin, Node):
             statuses.append(status(f'vbi_twin/estimator/{name}', level, message, values, node_id))
         scale = self.kf.load_scale if self.kf is not None else np.ones(len(self.base.traffic.vehicles))
         statuses.append(status('vbi_twin/estimator', OK, 'running' if self.kf is not None else 'waiting for IMUs',
-                               {**self.counts, 'step': self.kf.k if self.kf is not None else -1,
+                               {**self.counts, 'events': len(self.events),
+                                'step': self.kf.k if self.kf is not None else -1,
                                 'load_scale': ', '.join(f'{x:.4f}' for x in scale)}, node_id))
         self.pub_diag.publish(diagnostic_array(self.get_clock().now().to_msg(), statuses))
 
