@@ -205,3 +205,32 @@ def test_twin_external_takes_the_kind_from_the_scenario(tmp_path):
         with pytest.raises(FieldError, match=text) as err:
             options_from_args(parser.parse_args(['twin', path, '--external', f'/site/g={sensor}']))
         assert err.value.field == '--external'
+
+
+def test_modes_file_curvature_shapes_at_the_gauges(tmp_path):
+    """A modes file may give each mode's mass-normalised curvature at the gauges (``curvature_x``,
+    ``curvature_shapes``, in its own units): read there exactly (mm and t here), the spline elsewhere."""
+    import yaml
+    beam = build_beam([L], [28], SEC, ['pinned', 'roller'], torsion=False)
+    basis = modal_analysis(beam, 6)
+    path = export_modes(basis, tmp_path / 'girder.modes.yaml', y_lines=(0.0,))
+    data = yaml.safe_load(path.read_text())
+    gauges_x = np.array([7.0, 14.0])
+    exact = basis.shapes.curvatures(gauges_x) * basis.dmx                 # mass-normalised, 1/(m²·sqrt(kg))
+    data['units'] = {'length': 'mm', 'mass': 't', 'frequency': 'Hz'}
+    data['x'] = (np.asarray(data['x']) * 1e3).tolist()
+    data['support_x'] = (np.asarray(data['support_x']) * 1e3).tolist()
+    data['mode_shapes'] = (np.asarray(data['mode_shapes']) * np.sqrt(1e3)).tolist()
+    data['curvature_x'] = (gauges_x * 1e3).tolist()
+    data['curvature_shapes'] = (exact.T * 1e-6 * np.sqrt(1e3)).tolist()   # per mm², per sqrt(t)
+    path.write_text(yaml.safe_dump(data))
+    imported = load_modes(path)
+    np.testing.assert_allclose(imported.shapes.curvatures(gauges_x), basis.shapes.curvatures(gauges_x),
+                               rtol=1e-9, atol=1e-12)
+    kept = imported.shapes.select([0, 2])
+    np.testing.assert_allclose(kept.curvatures(gauges_x), basis.shapes.curvatures(gauges_x)[:, [0, 2]],
+                               rtol=1e-9, atol=1e-12)
+    data['curvature_shapes'] = data['curvature_shapes'][:3]
+    path.write_text(yaml.safe_dump(data))
+    with pytest.raises(FieldError, match='curvature_shapes: must have shape'):
+        load_modes(path)

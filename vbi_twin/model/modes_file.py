@@ -8,7 +8,9 @@ Format (fully documented in docs/modes_file.md): a mapping with the keys
 - ``frequencies_hz``: (n_modes,) natural frequencies, > 0;
 - ``mode_shapes``: (n_modes, n_nodes) mass-normalised vertical ordinates (1/sqrt(mass unit)), + up;
 - optional ``damping_ratios`` (n_modes,), ``kind`` (n_modes labels), ``support_x`` (x of the supports:
-  the spline is split there so that slopes may jump), ``description``.
+  the spline is split there so that slopes may jump), ``description``, and ``curvature_x`` (n_c,) with
+  ``curvature_shapes`` (n_modes, n_c): the mass-normalised centreline curvature ∂²w/∂x² of each mode at
+  those x (the strain gauges'), used there instead of the spline's second derivative.
 
 Stored as YAML (``.yaml``/``.yml``), JSON (``.json``) or NumPy ``.npz`` (same keys; ``units`` as
 ``units_length``/``units_mass``/``units_frequency`` strings, or a JSON string under ``units``).
@@ -78,6 +80,8 @@ class ImportedModeShapes:
     line_y: np.ndarray
     ordinates: np.ndarray
     support_x: np.ndarray
+    curvature_x: np.ndarray | None = None        # (n_c,) m: points whose curvature the file gives
+    curvature_values: np.ndarray | None = None   # (n_c, m) unity-scaled curvature there, 1/m²
     _hermite: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -155,11 +159,18 @@ class ImportedModeShapes:
         return np.asarray(self._matrix(x, y, 1) @ self._hermite)
 
     def curvatures(self, x: np.ndarray) -> np.ndarray:
-        """(n, m) curvature w″ (1/m²) on the centreline (y = 0, linear between lines): the splines' second
-        derivative, continuous within a span; at a support the mean of both sides. 0 off the deck."""
+        """(n, m) curvature w″ (1/m²) on the centreline (y = 0, linear between lines): the file's
+        ``curvature_shapes`` at its ``curvature_x`` (within 1e-9 of the deck length), elsewhere the splines'
+        second derivative (continuous within a span; at a support the mean of both sides). 0 off the deck."""
         x = snap_to_nodes(self.node_x, np.atleast_1d(np.asarray(x, dtype=float)).ravel())
         both = self._matrix(x, 0.0, 2, 'right') + self._matrix(x, 0.0, 2, 'left')
-        return 0.5 * np.asarray(both @ self._hermite)
+        out = 0.5 * np.asarray(both @ self._hermite)
+        if self.curvature_x is not None:
+            tol = 1e-9 * max(1.0, float(self.node_x[-1] - self.node_x[0]))
+            gap = np.abs(x[:, None] - self.curvature_x[None, :])
+            hit = gap.min(axis=1) <= tol
+            out[hit] = self.curvature_values[np.argmin(gap[hit], axis=1)]
+        return out
 
     def node_values(self, y: float = 0.0) -> np.ndarray:
         """(n_x, m) ordinates at the node x positions on line y (linear between lines, clamped)."""
@@ -168,7 +179,9 @@ class ImportedModeShapes:
     def select(self, indices: Sequence[int]) -> ImportedModeShapes:
         """Shapes of the given modes only."""
         idx = np.asarray(indices, dtype=int).ravel()
-        return ImportedModeShapes(self.node_x, self.line_y, self.ordinates[:, :, idx], self.support_x)
+        return ImportedModeShapes(self.node_x, self.line_y, self.ordinates[:, :, idx], self.support_x,
+                                  self.curvature_x,
+                                  None if self.curvature_values is None else self.curvature_values[:, idx])
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -299,8 +312,31 @@ def modes_from_mapping(data: Mapping, path: str | Path | None = None,
             zeta = ratios
     else:
         zeta = damping_ratios(damping, omega, kind)
-    shapes = ImportedModeShapes(node_x=node_x, line_y=line_y, ordinates=unity, support_x=breaks)
+    curvature_x, curvature_values = _curvature_shapes(data, path, to_m, to_kg, n_modes, node_x, sign / dmx)
+    shapes = ImportedModeShapes(node_x=node_x, line_y=line_y, ordinates=unity, support_x=breaks,
+                                curvature_x=curvature_x, curvature_values=curvature_values)
     return ModalBasis(omega=omega, zeta=zeta, dmx=dmx, shapes=shapes, kind=kind)
+
+
+def _curvature_shapes(data: Mapping, path, to_m: float, to_kg: float, n_modes: int, node_x: np.ndarray,
+                      scale: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The optional ``curvature_x`` (n_c,) and ``curvature_shapes`` (n_modes, n_c) of a modes file: x (m) and
+    the unity-scaled centreline curvature there (n_c, n_modes), 1/m² (``scale``: sign / DMX per mode)."""
+    cx = _array(data, 'curvature_x', path, 1, required=False)
+    cs = _array(data, 'curvature_shapes', path, 2, required=False)
+    if cx is None and cs is None:
+        return None, None
+    if cx is None or cs is None:
+        missing = 'curvature_x' if cx is None else 'curvature_shapes'
+        raise _file_error(missing, 'is required with curvature_shapes / curvature_x (both or neither)', path)
+    if cs.shape != (n_modes, cx.size):
+        raise _file_error('curvature_shapes', f'must have shape (n_modes, n_curvature_x) = ({n_modes}, {cx.size}), '
+                                              f'got {cs.shape}', path)
+    cx = cx * to_m
+    if np.any((cx < node_x[0]) | (cx > node_x[-1])):
+        raise _file_error('curvature_x', f'must lie on the deck [{node_x[0]:g}, {node_x[-1]:g}] m', path)
+    # mass-normalised curvature per length unit² and sqrt(mass unit) → 1/(m²·sqrt(kg)), then unity-scaled
+    return cx, (cs / (to_m**2 * np.sqrt(to_kg))).T * scale[None, :]
 
 
 def _read(path: Path) -> Mapping:
