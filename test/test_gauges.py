@@ -234,3 +234,32 @@ def test_modes_file_curvature_shapes_at_the_gauges(tmp_path):
     path.write_text(yaml.safe_dump(data))
     with pytest.raises(FieldError, match='curvature_shapes: must have shape'):
         load_modes(path)
+
+
+def test_bag_compare_takes_the_strain_gauge_and_displacement_sensor(tmp_path):
+    """``bag compare``: the gauges are compared beside the IMUs, in their own units; the twin's own bag
+    matches them (correlation > 0.999), and a truck 30 % heavier reads a strain peak 1.3× the twin's
+    (the quasi-static strain is proportional to the weight)."""
+    from vbi_twin.analysis.compare import CompareOptions, compare_bag
+    from vbi_twin.analysis.synth import SynthOptions, synth_bag
+    from vbi_twin.analysis.twin import twin_signals
+    from vbi_twin.scenario.loader import write_scenario
+
+    nominal = write_scenario(_scenario(speed=20.0), tmp_path / 'nominal.yaml')
+    heavy_data = _scenario(speed=20.0)
+    heavy_data['vehicles'][0]['loads'] = [1.3 * P]
+    heavy = write_scenario(heavy_data, tmp_path / 'heavy.yaml')
+    twin = twin_signals(nominal, tail_s=2.0)
+    opts = SynthOptions(rate_hz=100.0, noise_std=1e-3, strain_noise_std=2e-7, displacement_noise_std=1e-5,
+                        delay_s=1.0, include_vehicle=False, seed=2)
+    results = {}
+    for label, path in (('same', nominal), ('heavy', heavy)):
+        synth_bag(twin_signals(path, tail_s=2.0), tmp_path / label, opts)
+        results[label] = compare_bag(tmp_path / label, twin, CompareOptions(align='xcorr', lowpass_hz=None))
+    same = results['same'].to_json()['sensors']
+    assert same['midspan_strain']['kind'] == 'strain' and same['midspan_strain']['unit'] == 'm/m'
+    assert same['midspan_disp']['kind'] == 'displacement' and 'rest_level' in same['midspan_disp']
+    for name in ('midspan_strain', 'midspan_disp'):
+        assert same[name]['correlation'] > 0.999, name
+        assert same[name]['peak_ratio'] == pytest.approx(1.0, abs=0.02), name
+        assert results['heavy'].sensors[name].peak_ratio == pytest.approx(1.3, rel=0.02), name

@@ -37,14 +37,15 @@ from typing import Any
 import numpy as np
 
 from vbi_twin.analysis.twin import TwinSignals
-from vbi_twin.bags.cdr import ImuBlock, decode_imu_batch, decode_point_stamped
+from vbi_twin.bags.cdr import ImuBlock, SensorBlock, decode_imu_batch, decode_point_stamped, decode_sensor_batch
 from vbi_twin.bags.errors import BagCorruptError, BagError, BagQualityError
-from vbi_twin.bags.reader import BagInfo, bag_info, iter_imu_blocks, iter_raw
+from vbi_twin.bags.reader import BagInfo, bag_info, iter_raw, iter_sensor_blocks
 from vbi_twin.bags.topics import (
-    IMU_TYPE,
+    SENSOR_KINDS,
     VEHICLE_IMU_TOPIC,
     VEHICLE_POSITION_TOPIC,
     bridge_imu_sensors,
+    bridge_sensors,
     find_topic,
     imu_topic,
     normalise_msgtype,
@@ -152,6 +153,7 @@ class SensorComparison:
     xcorr_peak: float | None = None
     quality: TopicQuality | None = None
     excluded_s: float = 0.0          # time of the compared window left out (gaps and filter settling), s
+    kind: str = 'imu'                # imu | strain | displacement: the unit of the values (m/s², m/m, m)
     psd_freqs: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
     psd_bag: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
     psd_twin: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
@@ -160,7 +162,14 @@ class SensorComparison:
     plot_twin: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
 
     def to_json(self) -> dict[str, Any]:
-        """The JSON entry of this sensor (NaN → null)."""
+        """The JSON entry of this sensor (NaN → null); a gauge's levels are in its own unit."""
+        entry = self._json()
+        if self.kind != 'imu':
+            entry['rest_level'] = entry.pop('rest_level_m_s2')
+            entry['bias'] = entry.pop('bias_m_s2')
+        return {'kind': self.kind, 'unit': SENSOR_KINDS[self.kind].unit, **entry}
+
+    def _json(self) -> dict[str, Any]:
         return {
             'topic': self.topic, 'rate_hz': _num(self.rate_hz), 'samples': self.samples,
             'correlation': _num(self.correlation), 'rms_error': _num(self.rms_error), 'nrmse': _num(self.nrmse),
@@ -258,7 +267,7 @@ class _Probe:
 _PROBE_SECONDS = 1.0
 
 
-def _stamps(block: ImuBlock) -> np.ndarray:
+def _stamps(block: ImuBlock | SensorBlock) -> np.ndarray:
     """Header stamps, the log time where a stamp is 0 (drivers that do not stamp), ns."""
     stamps = block.stamp_ns.copy()
     zero = stamps == 0
@@ -274,8 +283,10 @@ _PROBE_MAX_MESSAGES = 20000
 
 
 def _probe(bag: Path, topics: dict[str, str], salvage: bool,
-           damage: list[BagCorruptError]) -> dict[str, _Probe]:
-    """First stamp, rate, rest level and log-time offset of each IMU topic (reads only the start)."""
+           damage: list[BagCorruptError], kinds: dict[str, str] | None = None) -> dict[str, _Probe]:
+    """First stamp, rate, rest level and log-time offset of each sensor topic (reads only the start); ``kinds``
+    (name → imu | strain | displacement, default imu) the reading each carries."""
+    kinds = kinds or {}
     wanted = {topic: name for name, topic in topics.items()}
     datas: dict[str, list[bytes]] = {t: [] for t in wanted}
     logs: dict[str, list[int]] = {t: [] for t in wanted}
@@ -283,8 +294,9 @@ def _probe(bag: Path, topics: dict[str, str], salvage: bool,
     for msg in iter_raw(bag, wanted, salvage=salvage, damage=damage):
         if msg.topic in done:
             continue
-        if normalise_msgtype(msg.msgtype) != IMU_TYPE:
-            raise BagError(msg.topic, f'has type {msg.msgtype}, expected {IMU_TYPE}')
+        expected = SENSOR_KINDS[kinds.get(wanted[msg.topic], 'imu')].msgtype
+        if normalise_msgtype(msg.msgtype) != expected:
+            raise BagError(msg.topic, f'has type {msg.msgtype}, expected {expected}')
         datas[msg.topic].append(msg.data)
         logs[msg.topic].append(msg.timestamp_ns)
         n = len(logs[msg.topic])
@@ -297,10 +309,16 @@ def _probe(bag: Path, topics: dict[str, str], salvage: bool,
     for topic, name in wanted.items():
         if not datas[topic]:
             raise BagError(topic, 'no readable messages')
-        block = decode_imu_batch(datas[topic], logs[topic], topic)
+        kind = kinds.get(name, 'imu')
+        if kind == 'imu':
+            block = decode_imu_batch(datas[topic], logs[topic], topic)
+            vectors = block.linear_acceleration
+        else:                    # a gauge: its reading as the z of a vector with no other component
+            block = decode_sensor_batch(datas[topic], logs[topic], kind, topic)
+            vectors = np.column_stack([np.zeros((block.value.size, 2)), block.value])
         stamps = _stamps(block)
         order = np.argsort(stamps, kind='stable')
-        stamps, acc = stamps[order], block.linear_acceleration[order]
+        stamps, acc = stamps[order], vectors[order]
         plausible = np.isfinite(acc).all(axis=1) & (np.abs(np.nan_to_num(acc)) <= MAX_ABS_ACCELERATION_M_S2).all(axis=1)
         steps = np.diff(stamps)
         steps = steps[steps > 0]
@@ -402,6 +420,7 @@ class _Channel:
     window: tuple[float, float] = (0.0, 0.0)  # compared bag-time window, s
     quality: TopicQuality | None = None       # what the content checks found (step 2)
     excluded: Exclusions = field(default_factory=lambda: Exclusions([]))
+    kind: str = 'imu'                         # imu | strain | displacement
 
     def checker(self, t0_ns: int) -> QualityChecker:
         """A fresh content checker for a pass over the channel's topic: it drops the same samples."""
@@ -424,6 +443,17 @@ class _Source:
     warnings: list[str] = field(default_factory=list)
     damage: list[BagCorruptError] = field(default_factory=list)
     t0_ns: int = 0                            # first IMU stamp of the compared bridge sensors
+    kinds: dict[str, str] = field(default_factory=dict)   # channel name -> sensor kind (imu when absent)
+
+    def kind(self, name: str) -> str:
+        """The sensor kind of channel ``name``."""
+        return self.kinds.get(name, 'imu')
+
+    def blocks(self, topics, block_size: int, **kw):
+        """(topic, SensorBlock) of the channels' ``topics``, each topic's reading of its kind."""
+        kind_of_topic = {topic: self.kind(name) for name, topic in self.topics.items()}
+        return iter_sensor_blocks(self.path, {t: kind_of_topic[t] for t in topics}, block_size,
+                                  salvage=self.salvage, damage=self.damage, **kw)
 
     @property
     def end_s(self) -> float:
@@ -455,12 +485,12 @@ class _SensorStream:
         self.excluded_points = 0
         self._after_exclusion = False     # the last grid point fed was excluded
 
-    def feed(self, block: ImuBlock) -> None:
+    def feed(self, block: SensorBlock) -> None:
         """Resample a block's usable samples onto the grid, filter both signals, accumulate the grid points
         inside the window that no gap excludes."""
         ch = self.channel
         stamps = _stamps(block)
-        z = block.linear_acceleration[:, 2]
+        z = block.value
         usable = self.checker.push(stamps, z)
         ks, values = self.grid((stamps[usable] - self.t0_ns) * 1e-9, z[usable])
         if ks.size == 0:
@@ -520,15 +550,29 @@ def _open_source(path: Path, twin: TwinSignals, opts: CompareOptions) -> _Source
             raise BagError(str(path), f'bag has {what} ({", ".join(imu_topic(m) for m in missing)}); the bag '
                                       f'has: {bag_topics}. Compare only some sensors with --sensor NAME '
                                       '(repeatable)')
+    wanted_gauges = [name for name in wanted if name in twin.gauges]
+    wanted = [name for name in wanted if name not in twin.gauges]
     for name in wanted:
         if name not in twin.sensors:
             raise BagError(f'--sensor {name}', f'not a scenario sensor; scenario sensors: '
-                                               f'{", ".join(sorted(twin.sensors))}')
+                                               f'{", ".join(sorted([*twin.sensors, *twin.gauges]))}')
         if name not in in_bag:
             resolve_topic(imu_topic(name), info.topics)   # raises, listing the bag's topics
     for name in sorted(set(twin.sensors) - set(wanted)):
         source.warnings.append(f'scenario sensor {name!r} not compared (restricted by --sensor)')
+    if opts.sensors and not wanted and wanted_gauges:
+        raise BagError('--sensor', 'compare at least one IMU: the alignment and the time base are the IMUs\'')
     source.topics = {name: in_bag[name] for name in wanted}
+    for name in sorted(twin.gauges):       # strain gauges and displacement sensors the bag has
+        kind = twin.gauge_kinds[name]
+        topic = bridge_sensors(info.topics, kind).get(name)
+        if opts.sensors and name not in opts.sensors:
+            source.warnings.append(f'scenario sensor {name!r} not compared (restricted by --sensor)')
+        elif topic is None:
+            source.warnings.append(f'scenario {kind} sensor {name!r} not compared: the bag has no '
+                                   f'{SENSOR_KINDS[kind].prefix}{name}')
+        else:
+            source.topics[name], source.kinds[name] = topic, kind
     vehicle_topic = find_topic(VEHICLE_IMU_TOPIC, info.topics)
     if opts.include_vehicle and vehicle_topic is not None and twin.vehicle_az is not None:
         source.topics[_VEHICLE] = vehicle_topic
@@ -538,11 +582,13 @@ def _open_source(path: Path, twin: TwinSignals, opts: CompareOptions) -> _Source
 def _time_base(source: _Source, twin: TwinSignals) -> list[_Channel]:
     """Step 2 (time base): each channel's rate and first stamp from the start of its topic, the bag's t0
     (first IMU stamp of the bridge sensors), and the twin anti-aliased for the channel's rate."""
-    probes = _probe(source.path, source.topics, source.salvage, source.damage)
-    source.t0_ns = min(probes[name].first_ns for name in source.topics if name != _VEHICLE)
-    values = {name: twin.vehicle_az if name == _VEHICLE else twin.sensors[name] for name in source.topics}
-    return [_Channel(name, topic, probes[name], _twin_on_grid(values[name], twin, probes[name].rate_hz))
-            for name, topic in source.topics.items()]
+    probes = _probe(source.path, source.topics, source.salvage, source.damage, source.kinds)
+    source.t0_ns = min(probes[name].first_ns for name in source.topics
+                       if name != _VEHICLE and source.kind(name) == 'imu')
+    values = {name: twin.vehicle_az if name == _VEHICLE else twin.gauges[name] if name in source.kinds
+              else twin.sensors[name] for name in source.topics}
+    return [_Channel(name, topic, probes[name], _twin_on_grid(values[name], twin, probes[name].rate_hz),
+                     kind=source.kind(name)) for name, topic in source.topics.items()]
 
 
 def _check_content(source: _Source, channels: list[_Channel], opts: CompareOptions) -> None:
@@ -552,9 +598,8 @@ def _check_content(source: _Source, channels: list[_Channel], opts: CompareOptio
     filter's settling time after each, are excluded from every metric and reported."""
     by_topic = {ch.topic: ch for ch in channels}
     checkers = {ch.topic: ch.checker(source.t0_ns) for ch in channels}
-    for topic, block in iter_imu_blocks(source.path, by_topic, opts.block_size, salvage=source.salvage,
-                                        damage=source.damage):
-        checkers[topic].push(_stamps(block), block.linear_acceleration[:, 2])
+    for topic, block in source.blocks(by_topic, opts.block_size):
+        checkers[topic].push(_stamps(block), block.value)
     settle = settling_time_s(opts.lowpass_hz, opts.highpass_hz, opts.filter_order)
     for topic, checker in checkers.items():
         ch = by_topic[topic]
@@ -608,7 +653,8 @@ def _align(source: _Source, channels: list[_Channel], twin: TwinSignals, opts: C
         method = 'xcorr'
     if method == 'event':
         from vbi_twin.analysis.events import align_to_event
-        found = align_to_event(source.path, twin, [ch.name for ch in channels if ch.name != _VEHICLE],
+        found = align_to_event(source.path, twin, [ch.name for ch in channels
+                                                   if ch.name != _VEHICLE and source.kind(ch.name) == 'imu'],
                                opts.lowpass_hz, opts.highpass_hz, opts.gravity, source.salvage)
         if found is not None:
             for ch in channels:
@@ -672,9 +718,8 @@ def _xcorr_lag(source: _Source, ch: _Channel, opts: CompareOptions) -> tuple[flo
     filt = StreamFilter(ch.sos, steady_start=True)
     checker = ch.checker(source.t0_ns)
     first_k: int | None = None
-    for _, block in iter_imu_blocks(source.path, [ch.topic], opts.block_size, salvage=source.salvage,
-                                    damage=source.damage):
-        stamps, z = _stamps(block), block.linear_acceleration[:, 2]
+    for _, block in source.blocks([ch.topic], opts.block_size):
+        stamps, z = _stamps(block), block.value
         usable = checker.push(stamps, z)
         ks, values = grid((stamps[usable] - source.t0_ns) * 1e-9, z[usable])
         if ks.size:
@@ -733,9 +778,7 @@ def _measure(source: _Source, channels: list[_Channel], twin: TwinSignals,
         start_s = max(0.0, min(ch.window[0] for ch in channels) - _WARMUP_S)
         start_ns = source.t0_ns + min(offsets) + int((start_s - 1.0) * 1e9)
         stop_ns = source.t0_ns + max(offsets) + int((max(ch.window[1] for ch in channels) + 1.0) * 1e9)
-    for topic, block in iter_imu_blocks(source.path, source.topics.values(), opts.block_size,
-                                        salvage=source.salvage, damage=source.damage, start_ns=start_ns,
-                                        stop_ns=stop_ns):
+    for topic, block in source.blocks(source.topics.values(), opts.block_size, start_ns=start_ns, stop_ns=stop_ns):
         streams[topic].feed(block)
     return streams
 
@@ -769,7 +812,7 @@ def _sensor_result(stream: _SensorStream, opts: CompareOptions, warnings: list[s
         dominant_frequencies_hz=peaks(psd_bag), twin_dominant_frequencies_hz=peaks(psd_twin),
         gravity_convention=ch.convention, rest_level=ch.probe.rest_level,
         bias=fitted if ch.fit_bias else ch.bias, xcorr_peak=ch.xcorr_peak,
-        quality=ch.quality, excluded_s=stream.excluded_points / stream.fs,
+        quality=ch.quality, excluded_s=stream.excluded_points / stream.fs, kind=ch.kind,
         psd_freqs=f, psd_bag=psd_bag, psd_twin=psd_twin,
         plot_t=np.concatenate([x[0] for x in plot]) if plot else np.zeros(0),
         plot_bag=np.concatenate([x[1] for x in plot]) - fitted if plot else np.zeros(0),
@@ -792,7 +835,11 @@ def compare_bag(bag: str | os.PathLike[str], twin: TwinSignals, opts: CompareOpt
     channels = _time_base(source, twin)                              # 2. time base
     _check_content(source, channels, opts)                           # 2. ... and what it holds
     for ch in channels:
-        _gravity_and_sign(ch, twin.gravity, opts, source.warnings)   # 1. gravity and sign
+        if source.kind(ch.name) == 'imu':
+            _gravity_and_sign(ch, twin.gravity, opts, source.warnings)   # 1. gravity and sign
+        else:                    # a gauge: no gravity; its zero offset is the rest level (step 1, below)
+            ch.offset, ch.sign, ch.level_from_rest = 0.0, 1.0, True
+            ch.convention = f'{source.kind(ch.name)} gauge: zero offset from the rest period'
         _design_filter(ch, opts)                                     # 4. filtering (design)
     alignment = _align(source, channels, twin, opts)                 # 3. alignment
     for ch in channels:
