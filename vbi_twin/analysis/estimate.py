@@ -393,8 +393,11 @@ def event_load(scenario: str | os.PathLike[str], setup: FilterSetup, crossing: C
     built, result = twin.built, twin.result
     xy = np.array(list(setup.points.values()), float)
     phi_all = built.bridge.shapes.values(xy[:, 0], xy[:, 1])
+    names = list(setup.model.gauge_names)
+    gauges = built.gauges.subset(names, built.bridge, built.all_modes, built.beam) if names else None
     return kalman.twin_load_input(setup.model, result, [v.n_contacts for v in built.traffic.vehicles], twin.substeps,
-                                  twin.k0, phi_all, built.traffic.combined.static_load, opts.noise.contact_noise_rel)
+                                  twin.k0, phi_all, built.traffic.combined.static_load, opts.noise.contact_noise_rel,
+                                  gauges)
 
 
 # ----------------------------------------------------------------------------------------------- estimate

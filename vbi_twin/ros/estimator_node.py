@@ -43,7 +43,7 @@ from collections.abc import Sequence
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import AccelWithCovarianceStamped, PoseWithCovarianceStamped
+from geometry_msgs.msg import AccelWithCovarianceStamped, PointStamped, PoseWithCovarianceStamped, Vector3Stamped
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Imu, JointState
@@ -65,6 +65,11 @@ ESTIMATOR = parameter_table(
     *(p for p in COMMON if p.name in ('scenario', 'speed', 'overrides', 'diagnostics_period', 'exit_when_done')),
     NodeParameter('imu_topics', [], 'external sensor_msgs/Imu topics to fuse (REP 145: +g on z)'),
     NodeParameter('imu_sensors', [], 'scenario sensor name of each IMU topic (same order)'),
+    NodeParameter('gauge_topics', [], 'external strain gauge (geometry_msgs/Vector3Stamped, vector.x m/m) and '
+                  'displacement sensor (geometry_msgs/PointStamped, point.z m) topics to fuse'),
+    NodeParameter('gauge_sensors', [], 'scenario strain / displacement sensor of each gauge topic (same order)'),
+    NodeParameter('strain_noise_std', 1e-6, 'noise std of every fused strain gauge, m/m', 1e-15, 1.0),
+    NodeParameter('displacement_noise_std', 1e-4, 'noise std of every fused displacement sensor, m', 1e-15, 10.0),
     NodeParameter('imu_rate', 0.0, 'IMU sample rate = filter rate, Hz (0: from the first stamps)', 0.0, 100_000.0),
     NodeParameter('external_time_offset', 0.0, 'subtracted from IMU stamps (and ROS time) to get twin time, s',
                   -1e10, 1e10),
@@ -138,17 +143,27 @@ class EstimatorNode(TwinNodeMixin, Node):
         if bad:
             raise FieldError('estimator_node.imu_sensors', f'unknown sensor(s) {bad}; scenario sensors: '
                                                            f'{sorted(base.sensors)}')
+        gauge_topics, gauge_names = string_list(v['gauge_topics']), string_list(v['gauge_sensors'])
+        kinds = dict(zip(base.gauges.names, (str(k) for k in base.gauges.kind), strict=True)) if base.gauges else {}
+        if len(gauge_topics) != len(gauge_names) or any(g not in kinds for g in gauge_names):
+            raise FieldError('estimator_node.gauge_sensors', f'needs one scenario strain / displacement sensor per '
+                                                             f'gauge topic (the scenario has {sorted(kinds)}), got '
+                                                             f'{gauge_names} for {len(gauge_topics)} topics')
         self.base, self.built, self.sensors = base, base, sensors
+        self.gauge_names, self.gauge_kinds = gauge_names, [kinds[g] for g in gauge_names]
+        self.measured = sensors + gauge_names          # the filter's measurements: the IMUs, then the gauges
         self.point_names = list(base.sensors) + ['daf']
         self.points = {**base.sensors, 'daf': base.daf_point}
         self.offset_ns = int(round(float(v['external_time_offset']) * 1e9))
         self.gravity = float(v['external_gravity'])
-        ns, npts = len(sensors), len(self.point_names)
+        ns, npts = len(self.measured), len(self.point_names)
         self.setup = None                                  # the filter model, once the IMU rate is known
         self.dt = 0.0
         self.clock_mismatch = False
         self.early: list[tuple[int, int, float]] = []      # (sensor, stamp ns, value) before the rate is known
         self.r = np.full(ns, np.nan)                       # measurement variances, from the first message
+        for g, kind in enumerate(self.gauge_kinds):
+            self.r[len(sensors) + g] = float(v[f'{kind}_noise_std'])**2
         self.kf: kalman.ModalKalmanFilter | None = None
         self.pending: dict[int, np.ndarray] = {}           # step -> (ns,) samples, NaN = none yet
         self.newest = -(2**62)                             # newest step any sensor delivered
@@ -168,7 +183,7 @@ class EstimatorNode(TwinNodeMixin, Node):
         self.pub_bias = [self.create_publisher(AccelWithCovarianceStamped, f'estimator/{s}/bias', topics.STATE_QOS)
                          for s in sensors]
         self._msg_bias = [self._accel_template() for _ in sensors]
-        self.bias, self.bias_var = np.zeros(ns), np.zeros(ns)
+        self.bias, self.bias_var = np.zeros(len(sensors)), np.zeros(len(sensors))
         self.create_timer(0.02, self._on_timer)              # on ROS time: fuses the steps of dead sensors
         from .node_support import wall_timer
         wall_timer(self, float(v['diagnostics_period']), self._publish_diagnostics)
@@ -187,6 +202,11 @@ class EstimatorNode(TwinNodeMixin, Node):
         for j, topic in enumerate(imu_topics):       # a deep queue: a busy moment does not drop samples
             self.create_subscription(Imu, topic, lambda data, j=j: self._on_imu(j, data), topics.SENSOR_STREAM_QOS,
                                      raw=True)         # CDR bytes: read_imu takes what is fused off them
+        for g, (topic, kind) in enumerate(zip(gauge_topics, self.gauge_kinds, strict=True)):
+            index = len(sensors) + g
+            self.create_subscription(Vector3Stamped if kind == 'strain' else PointStamped, topic,
+                                     lambda msg, j=index, kind=kind: self._on_gauge(j, kind, msg),
+                                     topics.SENSOR_STREAM_QOS)
 
     def _configure(self, dt: float) -> None:
         """Build the filter for IMU period ``dt`` (s): the twin's crossing on a step dividing it."""
@@ -201,7 +221,7 @@ class EstimatorNode(TwinNodeMixin, Node):
         opts = EstimateOptions(noise=noise, dynamic_band=float(v['dynamic_band']), overrides=tuple(v['overrides']))
         twin = twin_input(str(v['scenario']), Crossing(entry, speed, 1.0, 'scenario'), dt, tuple(v['overrides']))
         self.dt = dt
-        self.setup = filter_setup(twin, self.sensors, opts)
+        self.setup = filter_setup(twin, self.sensors, opts, self.gauge_names)
         self.built = twin.built
         self.latency_steps = max(1, math.ceil(float(v['max_latency']) / dt))
         self.get_logger().info(f'estimator: fusing {dict(zip(self.imu_topics, self.sensors, strict=True))} at '
@@ -258,7 +278,7 @@ class EstimatorNode(TwinNodeMixin, Node):
 
     def _detect_rate(self) -> None:
         """imu_rate 0: the rate is the median stamp spacing of the first RATE_SAMPLES samples of a sensor."""
-        for j in range(len(self.sensors)):
+        for j in range(len(self.measured)):
             stamps = np.sort([st for s, st, _ in self.early if s == j])
             if stamps.size >= RATE_SAMPLES:
                 spacing = np.diff(stamps)
@@ -308,6 +328,22 @@ class EstimatorNode(TwinNodeMixin, Node):
             if self.kf is not None:
                 self.kf.r[j] = self.r[j]
         stamp = sample.stamp_ns
+        if self.setup is None:
+            self.early.append((j, stamp, value))
+            self._detect_rate()
+            return
+        self._accept(j, stamp, value)
+
+    def _on_gauge(self, j: int, kind: str, msg) -> None:
+        """One strain gauge (vector.x, m/m) or displacement sensor (point.z, m) sample; no zero offset is
+        removed (live there is no rest period to take it from)."""
+        from .conversions import ns_from_time
+        self.counts['received'] += 1
+        value = float(msg.vector.x if kind == 'strain' else msg.point.z)
+        if not math.isfinite(value):
+            self.counts['rejected_non_finite'] += 1
+            return
+        stamp = ns_from_time(msg.header.stamp)
         if self.setup is None:
             self.early.append((j, stamp, value))
             self._detect_rate()
@@ -382,7 +418,7 @@ class EstimatorNode(TwinNodeMixin, Node):
                 self.counts['predict_only_steps'] += 1
             else:
                 self.counts['fused_steps'] += 1
-            for s in range(len(self.sensors)):
+            for s in range(len(self.measured)):
                 nu, S = kf.innovation[s], kf.innovation_var[s]
                 if math.isfinite(nu):
                     self.windows[s].append(nu * nu / S)
@@ -425,12 +461,12 @@ class EstimatorNode(TwinNodeMixin, Node):
             self._publish_bias()
         now = time.monotonic()
         stale_after = float(self.values['stale_after'])
-        for s, name in enumerate(self.sensors):
+        for s, name in enumerate(self.measured):
             window = self.windows[s]
             total = self.kf.stats[s] if self.kf is not None else kalman.InnovationStats()
             values: dict[str, object] = {'fused': total.fused, 'missing': total.missing,
                                          'nis_mean': total.nis_mean}
-            if self.kf is not None and self.setup.model.n_bias:
+            if self.kf is not None and self.setup.model.n_bias and s < len(self.sensors):
                 values.update(bias_m_s2=float(self.bias[s]), bias_sigma_m_s2=math.sqrt(self.bias_var[s]))
             level, message = OK, 'consistent'
             if window:
