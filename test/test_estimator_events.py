@@ -24,7 +24,7 @@ from vbi_twin.ros.exit_codes import domain_id_from_pid  # noqa: E402
 from vbi_twin.ros.launcher import stop_processes  # noqa: E402
 from vbi_twin.ros.node_support import level_int  # noqa: E402
 
-pytestmark = [pytest.mark.ros]
+pytestmark = [pytest.mark.ros, pytest.mark.slow]     # 30–50 s each: real-time streams of 5.8 s
 SPEED = 2.0
 EVENTS_S = (0.0, 1.8, 3.6)        # twin time 0 of each crossing (the front contact enters then), filter time
 LEAD = 64                         # samples of rest before the first event

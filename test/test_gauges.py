@@ -236,6 +236,7 @@ def test_modes_file_curvature_shapes_at_the_gauges(tmp_path):
         load_modes(path)
 
 
+@pytest.mark.slow          # 11 s: four crossings simulated, two bags compared
 def test_bag_compare_takes_the_strain_gauge_and_displacement_sensor(tmp_path):
     """``bag compare``: the gauges are compared beside the IMUs, in their own units; the twin's own bag
     matches them (correlation > 0.999), and a truck 30 % heavier reads a strain peak 1.3× the twin's
