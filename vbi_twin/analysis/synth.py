@@ -121,7 +121,8 @@ class SynthOptions:
     limit: a constant offset of the sensor, as a MEMS zero-g offset); temperature_c: records only, the deck
     temperature written on ``bridge/temperature`` (sensor_msgs/Temperature, °C) at 1 Hz, or None (no topic);
     strain_noise_std (m/m) and displacement_noise_std (m): white noise on each strain gauge / displacement
-    sensor (scenario sensors of kind strain / displacement, on ``bridge/strain/<name>`` and ``bridge/displacement/<name>``).
+    sensor (scenario sensors of kind strain / displacement, on ``bridge/strain/<name>``
+    and ``bridge/displacement/<name>``).
     """
 
     rate_hz: float = 128.0
