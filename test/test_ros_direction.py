@@ -134,3 +134,27 @@ def test_reverse_truck_position_runs_down_the_deck_and_the_state_is_the_in_proce
     k = np.array([s for s, _ in states])
     xi = np.array([v for _, v in states])
     assert k.size > 2 and np.max(np.abs(xi - ref.xi[k])) <= 1e-9 * np.max(np.abs(ref.xi))
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize('direction', ['forward', 'reverse'])
+def test_replay_starts_where_the_bag_position_says_the_crossing_starts_in_either_direction(tmp_path, direction):
+    """`twin --replay BAG` aligns the bag with the twin from its `vehicle/position`: for a vehicle driving
+    −x (positions decreasing) as for +x, the offset is the bag time of the twin's time 0 (the bag's first
+    stamp + the synth delay) and the replay skips the delay, not the bag start."""
+    from vbi_twin.analysis.synth import SynthOptions, synth_bag
+    from vbi_twin.analysis.twin import twin_signals
+    from vbi_twin.ros.launcher import replay_setup
+
+    lab = str(Path(__file__).resolve().parents[1] / 'config' / 'lab_beam.yaml')
+    overrides = [f'vehicles[0].direction={direction}']
+    epoch_ns, delay = 1_765_000_000 * 10**9, 1.25
+    signals = twin_signals(lab, overrides=overrides)
+    assert np.sign(signals.vehicle_x[-1] - signals.vehicle_x[0]) == (1 if direction == 'forward' else -1)
+    bag = tmp_path / 'bag'
+    synth_bag(signals, bag, SynthOptions(delay_s=delay, epoch_ns=epoch_ns))
+    built = build(load_scenario(lab, overrides))
+    monitor, replay = replay_setup(TwinOptions(scenario=lab, overrides=overrides, replay=str(bag)), built)
+    # float seconds since 1970 resolve 0.24 µs; the positions are the twin's, interpolated at 128 Hz
+    assert monitor['external_time_offset'] == pytest.approx(epoch_ns * 1e-9 + delay, abs=1e-6)
+    assert replay['skip'] == pytest.approx(delay, abs=1e-6)

@@ -215,3 +215,16 @@ def test_tractor_semitrailer_is_two_bodies_and_a_hinge():
     with pytest.raises(FieldError) as err:
         vm.tractor_semitrailer(P5, s5, 2, 3.3, 20000.0, mw5, ks5, kt5)
     assert err.value.field == "tractor_mass"
+
+
+def test_twin_time_at_position_inverts_a_reverse_path():
+    """The twin's time at a recorded position (how a bag is aligned by vehicle/position) for a vehicle
+    driving −x: the path's own times back, and nan beyond its travel."""
+    from vbi_twin.analysis.twin import signals_from_result
+    built = build(scenario_from_mapping(_reverse(SCENARIO)))
+    signals = signals_from_result(built, run(built).result)
+    path = built.traffic.paths[0]
+    t = np.array([0.05, 0.4, 1.1])
+    assert signals.time_at_position(path.position(t)) == pytest.approx(t, abs=1e-9)
+    far = np.array([signals.vehicle_x[0] + 1.0, signals.vehicle_x[-1] - 1.0])
+    assert np.isnan(signals.time_at_position(far)).all()

@@ -59,11 +59,13 @@ class TwinSignals:
         return np.arange(self.n) * self.dt
 
     def time_at_position(self, x: np.ndarray) -> np.ndarray:
-        """Twin time (s) at which vehicle 0's reference point is at x (m); nan outside its travel."""
-        xs = self.vehicle_x
+        """Twin time (s) at which vehicle 0's reference point is at x (m); nan outside its travel (either
+        way: +x forward, −x reverse)."""
+        sign = -1.0 if self.vehicle_x[-1] < self.vehicle_x[0] else 1.0
+        xs = sign * self.vehicle_x
         moving = np.concatenate([[True], np.diff(xs) > 0])
         xs_m, ts_m = xs[moving], self.t[moving]
-        x = np.asarray(x, dtype=float)
+        x = sign * np.asarray(x, dtype=float)
         out = np.interp(x, xs_m, ts_m)
         return np.where((x >= xs_m[0]) & (x <= xs_m[-1]), out, np.nan)
 
@@ -126,8 +128,8 @@ def continue_free(signals: TwinSignals, built: Any, result: Any, until_s: float,
     for name, (x, y) in signals.sensor_positions.items():
         phi = bridge.shapes.values(np.array([x]), y)[0]
         sensors[name] = np.concatenate([signals.sensors[name], xidd[1:] @ phi])
-    speed = float(built.traffic.paths[0].speed)
-    x_more = signals.vehicle_x[-1] + speed * signals.dt * np.arange(1, extra + 1)
+    velocity = float(built.traffic.paths[0].sign * built.traffic.paths[0].speed)     # dx/dt, m/s
+    x_more = signals.vehicle_x[-1] + velocity * signals.dt * np.arange(1, extra + 1)
     pad = np.zeros(extra)
     from dataclasses import replace
     return replace(signals, sensors=sensors, vehicle_x=np.concatenate([signals.vehicle_x, x_more]),

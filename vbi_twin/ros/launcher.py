@@ -164,7 +164,6 @@ def replay_setup(options: TwinOptions, built) -> tuple[dict[str, ParamValue], di
     one (median of stamp − twin time at the recorded position), else from the bag's first vehicle event
     (``vbi_twin.analysis.events.twin_start_in_bag``), else the bag start.
     """
-    import numpy as np
 
     from vbi_twin import bags as bag_io
 
@@ -180,12 +179,9 @@ def replay_setup(options: TwinOptions, built) -> tuple[dict[str, ParamValue], di
     position_topic = next((t for t in info.topics if t.endswith('/' + bag_io.VEHICLE_POSITION_TOPIC)), None)
     if position_topic:
         stamps, xs = bag_io.read_positions(options.replay, position_topic)
-        path = built.traffic.paths[0]
-        moving = np.concatenate([[False], np.diff(xs) > 1e-12])
-        t_twin = np.array([path.time_at(float(x)) for x in xs[moving]])
-        ok = np.isfinite(t_twin)
-        if ok.sum() >= 2:
-            offset = float(np.median(stamps[moving][ok] * 1e-9 - t_twin[ok]))
+        found = position_offset_s(stamps, xs, built.traffic.paths[0])
+        if found is not None:
+            offset = found
     else:                       # no vehicle/position: the twin's start from the first vehicle event
         from vbi_twin.analysis.events import twin_start_in_bag
         found = twin_start_in_bag(options.replay, built, list(sensors))
@@ -200,6 +196,21 @@ def replay_setup(options: TwinOptions, built) -> tuple[dict[str, ParamValue], di
               'prefix': prefix, 'publish_clock': bool(options.bag_clock), 'skip': skip,
               'wait_topics': list(sensors.values())}
     return monitor, replay
+
+
+def position_offset_s(stamps_ns, xs, path) -> float | None:
+    """Bag time (s) of the twin's time 0 from recorded reference positions ``xs`` (m) at ``stamps_ns``:
+    the median of stamp − ``path.time_at(x)`` over the samples where the vehicle has moved its own way
+    (+x forward, −x reverse) since the previous one; None with fewer than two such samples."""
+    import numpy as np
+
+    xs = np.asarray(xs, float)
+    moving = np.concatenate([[False], path.sign * np.diff(xs) > 1e-12])
+    t_twin = np.array([path.time_at(float(x)) for x in xs[moving]])
+    ok = np.isfinite(t_twin)
+    if ok.sum() < 2:
+        return None
+    return float(np.median(np.asarray(stamps_ns)[moving][ok] * 1e-9 - t_twin[ok]))
 
 
 def validate_inputs(options: TwinOptions, namespace: str) -> None:
