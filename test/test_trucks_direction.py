@@ -228,3 +228,41 @@ def test_twin_time_at_position_inverts_a_reverse_path():
     assert signals.time_at_position(path.position(t)) == pytest.approx(t, abs=1e-9)
     far = np.array([signals.vehicle_x[0] + 1.0, signals.vehicle_x[-1] - 1.0])
     assert np.isnan(signals.time_at_position(far)).all()
+
+
+def test_synth_record_reverse_event_mirrors_the_forward_one(tmp_path):
+    """`bag synth --event T,V,S,reverse`: on a symmetric deck (smooth road, vehicle on the centreline) a
+    3-axle truck driving −x gives at x the record the same truck driving +x gives at L − x (an entry at
+    the wrong end, a contact order not mirrored or a wrong road rate sign would break it); its
+    vehicle/position runs down from L + the front overhang, and the truth says reverse."""
+    from vbi_twin.analysis.synth import SynthOptions, VehicleEvent, record_settings, synth_record
+    from vbi_twin.bags import read_imu, read_positions
+    data = copy.deepcopy(SCENARIO)
+    data["bridge"]["torsion"] = False
+    data["sensors"] = [{"name": "a", "x": 6.0}, {"name": "b", "x": 18.0}]
+    data["simulation"] = {"dt": 2e-3}
+    data["vehicles"] = [{"type": "truck", "name": "t3", "axle_loads": [60e3, 95e3, 95e3], "axle_spacing": [4.2, 1.3],
+                         "wheel_masses": 700.0, "k_suspension": 1e6, "c_suspension": 2e4, "k_tyre": 3.5e6,
+                         "speed": 20.0}]
+    built = build(scenario_from_mapping(data))
+    opts = SynthOptions(rate_hz=100.0)
+    acc = {}
+    for direction in ("forward", "reverse"):
+        report = synth_record(built, [VehicleEvent(0.5, 20.0, 1.2, direction)], tmp_path / direction, opts, 3.5)
+        assert report.events[0]["direction"] == direction
+        assert record_settings(tmp_path / direction)["events"][0]["direction"] == direction
+        acc[direction] = {s: read_imu(tmp_path / direction, f"/bridge/imu/{s}").linear_acceleration[:, 2] - G
+                          for s in ("a", "b")}
+    scale = np.abs(acc["forward"]["a"]).max()
+    assert scale > 1e-3
+    assert np.allclose(acc["reverse"]["b"], acc["forward"]["a"], rtol=0, atol=1e-9 * scale)
+    assert np.allclose(acc["reverse"]["a"], acc["forward"]["b"], rtol=0, atol=1e-9 * scale)
+    assert not np.allclose(acc["reverse"]["a"], acc["forward"]["a"], rtol=0, atol=0.05 * scale)
+    pos = read_positions(tmp_path / "reverse")
+    front = float(np.max(built.traffic.vehicles[0].contact_x))
+    t = (pos.stamp_ns - pos.stamp_ns[0]) * 1e-9
+    assert np.all(np.diff(pos.x) < 0)
+    assert np.interp(0.5, t, pos.x) == pytest.approx(24.0 + front, abs=1e-9)
+    with pytest.raises(FieldError) as err:
+        VehicleEvent.parse("1,20,1,backwards", 20.0)
+    assert err.value.field == "event[0].direction"

@@ -79,6 +79,7 @@ from vbi_twin.bags.topics import (
     imu_topic,
 )
 from vbi_twin.errors import FieldError
+from vbi_twin.model.kinematics import DIRECTIONS
 from vbi_twin.signals.dsp import UniformSignal, antialias
 
 AMBIENT_BAND = 0.4        # ambient vibration: modes below this fraction of the bag rate
@@ -195,31 +196,40 @@ class SensorBias:
 @dataclass(frozen=True)
 class VehicleEvent:
     """One vehicle of a synthetic record: vehicle 0 of the scenario with its masses × ``mass_scale``,
-    whose front contact enters the deck at x = 0 at ``t_enter_s`` (s after the first IMU stamp) and
-    crosses at ``speed_m_s`` (m/s)."""
+    whose front contact enters the deck at ``t_enter_s`` (s after the first IMU stamp) and crosses at
+    ``speed_m_s`` (m/s), ``direction`` ``forward`` (entering at x = 0, driving +x) or ``reverse``
+    (entering at x = L, driving −x); None: the scenario vehicle's own direction."""
 
     t_enter_s: float
     speed_m_s: float
     mass_scale: float = 1.0
+    direction: str | None = None
 
     @classmethod
     def parse(cls, text: str, default_speed: float, index: int = 0) -> VehicleEvent:
-        """``T_ENTER[,SPEED[,MASS_SCALE]]`` (s, m/s, −), e.g. ``12.5,22,1.3``."""
+        """``T_ENTER[,SPEED[,MASS_SCALE[,DIRECTION]]]`` (s, m/s, −, forward|reverse), e.g. ``12.5,22,1.3`` or
+        ``40,25,1,reverse``."""
         field = f'event[{index}]'
         parts = [p.strip() for p in text.split(',')]
+        direction = parts.pop() if len(parts) == 4 else None
         if not 1 <= len(parts) <= 3 or not all(parts):
-            raise FieldError(field, f'must be T_ENTER[,SPEED[,MASS_SCALE]] (s, m/s, -), got {text!r}')
+            raise FieldError(field, f'must be T_ENTER[,SPEED[,MASS_SCALE[,DIRECTION]]] (s, m/s, -, forward|reverse), '
+                                    f'got {text!r}')
         try:
             values = [float(p) for p in parts]
         except ValueError:
-            raise FieldError(field, f'must be numbers T_ENTER[,SPEED[,MASS_SCALE]], got {text!r}') from None
+            raise FieldError(field, f'must be numbers T_ENTER[,SPEED[,MASS_SCALE]], then forward|reverse, got '
+                                    f'{text!r}') from None
         t, v, s = (values + [default_speed, 1.0][len(values) - 1:])[:3]
-        event = cls(t, v, s)
+        event = cls(t, v, s, direction)
         event.validate(field)
         return event
 
     def validate(self, field: str = 'event') -> None:
-        """Raise FieldError for a negative entry time, a speed ≤ 0 or a mass scale outside (0, 100]."""
+        """Raise FieldError for a negative entry time, a speed ≤ 0, a mass scale outside (0, 100] or a
+        direction other than forward/reverse."""
+        if self.direction is not None and self.direction not in DIRECTIONS:
+            raise FieldError(f'{field}.direction', f'must be one of {", ".join(DIRECTIONS)}, got {self.direction!r}')
         if not (math.isfinite(self.t_enter_s) and self.t_enter_s >= 0):
             raise FieldError(f'{field}.t_enter_s', f'must be ≥ 0 s, got {self.t_enter_s}')
         if not (math.isfinite(self.speed_m_s) and 0 < self.speed_m_s <= 1000):
@@ -404,21 +414,31 @@ def modal_response(bridge: Any, dt: float, p: np.ndarray, xi0: np.ndarray | None
     return xi, xid, xidd
 
 
+def event_path(built: Any, event: VehicleEvent, t_start: float) -> Any:
+    """The path of ``event``'s vehicle (vehicle 0 of ``built``, its lateral offset), moving from ``t_start``
+    (s, at most its entry) so that its front contact reaches the entering end at ``t_enter_s``."""
+    from vbi_twin.model.kinematics import VehiclePath, direction_sign
+    base = built.traffic.paths[0]
+    direction = event.direction or base.direction
+    sign = direction_sign(direction)
+    entry_end = float(built.deck_length) if sign < 0 else 0.0
+    x0 = entry_end - sign * (float(np.max(built.traffic.vehicles[0].contact_x))
+                             + event.speed_m_s * (event.t_enter_s - t_start))
+    return VehiclePath(x0=x0, speed=event.speed_m_s, y=base.y, t_start=float(t_start), direction=direction)
+
+
 def _coupled_stretch(built: Any, vehicle: Any, event: VehicleEvent, k0: int, k1: int, xi0: np.ndarray,
                      xid0: np.ndarray, phi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Deck accelerations (k1 − k0 + 1, n_sensors) at steps k0..k1 while ``vehicle`` crosses, from the deck
     state (ξ0, ξ'0) at step k0, and the state at k1. The vehicle starts off the deck in quasi-static
-    equilibrium on the road (its front contact reaches x = 0 at t_enter)."""
+    equilibrium on the road (its front contact reaches the entering end at t_enter)."""
     from vbi_twin.model.coupling import BridgeStepper, VehicleStepper
-    from vbi_twin.model.kinematics import VehiclePath
     dt = built.dt
     sim = built.scenario.simulation
     t = np.arange(k0, k1 + 1) * dt
-    x0 = -float(np.max(vehicle.contact_x)) - event.speed_m_s * (event.t_enter_s - t[0])
-    path = VehiclePath(x0=x0, speed=event.speed_m_s, y=built.traffic.paths[0].y, t_start=float(t[0]))
-    xs = path.position(t)[:, None] + vehicle.contact_x[None, :]
-    ys = path.y + vehicle.contact_y
-    speeds = np.full_like(xs, event.speed_m_s)
+    path = event_path(built, event, float(t[0]))
+    xs, ys = path.contact_positions(t, vehicle.contact_x, vehicle.contact_y)
+    speeds = np.broadcast_to(path.velocity(t)[:, None], xs.shape)      # dx/dt, signed
     road = built.traffic.road
     if road.is_smooth:
         r = rd = np.zeros_like(xs)
@@ -562,12 +582,15 @@ def synth_record(built: Any, events: Sequence[VehicleEvent], out: str | os.PathL
     if opts.include_vehicle and opts.include_position and ordered:
         enters = np.array([e.t_enter_s for e in ordered])
         current = np.clip(np.searchsorted(enters, t_bag, side='right') - 1, 0, None)
-        speeds = np.array([e.speed_m_s for e in ordered])[current]
-        x = speeds * (t_bag - enters[current]) - float(np.max(base.contact_x))
+        x = np.empty(n)
+        for i, event in enumerate(ordered):
+            rows = current == i
+            x[rows] = event_path(built, event, 0.0).position(t_bag[rows])
         channels[absolute_topic(VEHICLE_POSITION_TOPIC)] = (POINT_STAMPED_TYPE, _position_encoder(stamps, x))
     nominal = vehicle_mass_kg(base, g)
+    own = built.traffic.paths[0].direction
     truth = tuple({'t_enter_s': e.t_enter_s, 'speed_m_s': e.speed_m_s, 'mass_scale': e.mass_scale,
-                   'mass_kg': e.mass_scale * nominal} for e in ordered)
+                   'mass_kg': e.mass_scale * nominal, 'direction': e.direction or own} for e in ordered)
     settings = {'scenario': str(built.scenario.name), **asdict(opts), 'duration_s': duration_s,
                 'events': list(truth), 'ambient': 'white-noise modal loads, RMS at the DAF reference point '
                                                   f'x = {built.daf_point[0]:g} m'}

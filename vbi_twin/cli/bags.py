@@ -155,10 +155,12 @@ def register(subparsers: Any) -> None:
                    help='omit vehicle/position (as a field record: nobody publishes it)')
     p.add_argument('--epoch', default='0', metavar='NS|now',
                    help='stamp of the first sample: integer ns since 1970, or "now" (wall clock); default 0')
-    p.add_argument('--event', dest='events', action='append', default=None, metavar='T_ENTER[,SPEED[,MASS_SCALE]]',
+    p.add_argument('--event', dest='events', action='append', default=None,
+                   metavar='T_ENTER[,SPEED[,MASS_SCALE[,DIRECTION]]]',
                    help='a record: vehicle 0 of the scenario enters the deck at T_ENTER s (after the first '
                         'stamp), at SPEED m/s (default --speed or the scenario\'s) with its masses × MASS_SCALE '
-                        '(default 1); repeatable, one vehicle on the deck at a time')
+                        '(default 1), driving DIRECTION forward (+x, from x = 0) or reverse (-x, from x = L; '
+                        'default the scenario vehicle\'s); repeatable, one vehicle on the deck at a time')
     p.add_argument('--ambient-rms', type=_non_negative_float('--ambient-rms'), default=None, metavar='M_S2',
                    help='a record: ambient vibration (white-noise modal loads on the selected modes below '
                         '0.4 × rate), scaled to this RMS deck acceleration at the DAF reference point, m/s²')
