@@ -4,8 +4,13 @@ ambient, encoding and writing, without vehicles) timed in the same run, and a 6 
 not grow with the length: generation and writing are block-wise).
 
     python bench/bench_synth_traffic.py [--minutes 60] [--arrival-rate 120] [--pair-fraction 0.1]
+                                        [--write-minutes 10]
 
-Each case runs in its own process (peak RSS per case); best of --repeats.
+Each case runs in its own process (peak RSS per case); best of --repeats. Then the write path alone, in
+this process: --write-minutes of four 128 Hz IMUs (CDR rows from ``cdr.encode_imu_rows``) written in
+8192-sample blocks, one ``BagRecorder.write`` per message in stamp order (what the traffic record did
+before) against ``BagRecorder.write_rows`` (what it does now; the same bag byte for byte), interleaved,
+best of --repeats, per storage, as a ratio.
 """
 
 from __future__ import annotations
@@ -59,17 +64,68 @@ def run(minutes: float, rate: float, pairs: float, repeats: int) -> dict:
     return best
 
 
+def write_paths(minutes: float, repeats: int) -> None:
+    """Per-message writes against write_rows, interleaved in this process: best wall time and ratio."""
+    import numpy as np
+
+    from bench.timing import best_of
+    from vbi_twin.bags.cdr import encode_imu_rows
+    from vbi_twin.bags.recorder import BagRecorder
+    from vbi_twin.bags.topics import IMU_TYPE
+
+    rng = np.random.default_rng(0)
+    n = int(minutes * 60 * 128)
+    names = ('midspan', 'quarter_span', 'three_quarter_span', 'support')
+    blocks = []
+    for lo in range(0, n, 8192):
+        k = np.arange(lo, min(n, lo + 8192))
+        parts = []
+        for name in names:
+            stamps = 10**18 + np.rint(k * 1e9 / 128 + rng.normal(0, 2e6, k.size)).astype(np.int64)
+            stamps = np.maximum.accumulate(stamps)
+            parts.append((f'/bridge/imu/{name}', stamps, encode_imu_rows(stamps, rng.normal(size=(k.size, 3)),
+                                                                         f'{name}_imu')))
+        blocks.append(parts)
+
+    def one_by_one(storage: str) -> None:
+        with tempfile.TemporaryDirectory() as tmp, BagRecorder(Path(tmp) / 'bag', storage) as rec:
+            for parts in blocks:
+                msgs = [(int(s), t, r.tobytes()) for t, ss, rr in parts for s, r in zip(ss, rr, strict=True)]
+                msgs.sort(key=lambda m: m[0])
+                for stamp, topic, payload in msgs:
+                    rec.write(topic, IMU_TYPE, stamp, payload)
+
+    def batched(storage: str) -> None:
+        with tempfile.TemporaryDirectory() as tmp, BagRecorder(Path(tmp) / 'bag', storage) as rec:
+            for parts in blocks:
+                rec.write_rows(IMU_TYPE, parts)
+
+    for storage in ('mcap', 'sqlite3'):
+        old = new = float('inf')
+        for _ in range(repeats):                       # interleaved: a change of load hits both alike
+            old = min(old, best_of(lambda s=storage: one_by_one(s), 1))
+            new = min(new, best_of(lambda s=storage: batched(s), 1))
+        print(f'write path, {storage:7s} {4 * n:8d} messages: one write per message {old:6.2f} s, write_rows '
+              f'{new:6.2f} s: {old / new:4.1f}x faster')
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument('--minutes', type=float, default=60.0)
     ap.add_argument('--arrival-rate', type=float, default=120.0, help='vehicles per hour')
     ap.add_argument('--pair-fraction', type=float, default=0.1)
     ap.add_argument('--repeats', type=int, default=1)
+    ap.add_argument('--write-minutes', type=float, default=10.0, help='length of the write-path comparison')
+    ap.add_argument('--write-only', action='store_true', help='only the write-path comparison')
     args = ap.parse_args()
     header('bench_synth_traffic: realistic traffic record, 4 IMUs at 128 Hz, 12-mode 28 m girder')
     cases = {'traffic': (args.minutes, args.arrival_rate, args.pair_fraction),
              'ambient only (baseline)': (args.minutes, 0.0, 0.0),
              'traffic, 1/10 the length': (args.minutes / 10, args.arrival_rate, args.pair_fraction)}
+    if args.write_only:
+        write_paths(args.write_minutes, max(args.repeats, 3))
+        footer()
+        return
     results = {name: run(*c, args.repeats) for name, c in cases.items()}
     base = results['ambient only (baseline)']['wall_s']
     for name, r in results.items():
@@ -77,6 +133,7 @@ def main() -> None:
               f'{r["vehicles"]:4d} vehicles, {r["overlapping"]:3d} overlapping, {r["coupled_steps"]:8d} coupled steps, '
               f'{r["messages"]:8d} messages, encode+write {r["timings"]["encode_write"]:.1f} s, '
               f'peak RSS {r["peak_rss_mb"]:.0f} MB')
+    write_paths(args.write_minutes, max(args.repeats, 3))
     footer()
 
 

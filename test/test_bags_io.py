@@ -288,3 +288,45 @@ def test_verify_reports_the_first_damaged_record_offset(tmp_path):
     assert problem is not None and 'byte offset' in problem
     first = int(problem.split('byte offset ')[1].split()[0])
     assert offset <= first < offset + 500                     # the first record header inside the damage
+
+
+@pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
+def test_write_rows_makes_the_bag_of_one_write_per_message(tmp_path, storage):
+    """Batched writing (numpy-assembled mcap chunks, one sqlite executemany) is the bag that one
+    ``write`` per message in stamp order makes: mcap byte for byte (across several 1 MiB chunks, two
+    calls, ties between topics, frame ids of different lengths), sqlite3 message for message."""
+    from vbi_twin.bags.cdr import encode_imu_rows
+    from vbi_twin.bags.recorder import BagRecorder
+    from vbi_twin.bags.topics import IMU_TYPE, STRING_TYPE
+
+    (tmp_path / 'rows').mkdir()
+    (tmp_path / 'one').mkdir()
+    rng = np.random.default_rng(5)
+    parts = []
+    for j, name in enumerate(('a', 'quarter_span_long_name')):
+        stamps = np.sort(rng.integers(0, 10**10, 3500)) + 10**18
+        stamps[::7] = (np.arange(3500)[::7] * 2_000_000 + 10**18)             # ties with the other topic
+        stamps = np.sort(stamps)
+        parts.append((f'/bridge/imu/{name}', stamps, encode_imu_rows(stamps, rng.normal(size=(3500, 3)), name + '_f')))
+    halves = [[(t, s[:k], r[:k]) for t, s, r in parts] for k in (1200,)] + \
+        [[(t, s[1200:], r[1200:]) for t, s, r in parts]]
+    with BagRecorder(tmp_path / 'rows' / 'bag', storage) as rec:
+        rec.write('/synthetic', STRING_TYPE, 10**18, bags.encode_string('x'))
+        for half in halves:
+            rec.write_rows(IMU_TYPE, half)
+    with BagRecorder(tmp_path / 'one' / 'bag', storage) as rec:
+        rec.write('/synthetic', STRING_TYPE, 10**18, bags.encode_string('x'))
+        for half in halves:
+            msgs = [(int(s), t, r.tobytes()) for t, ss, rr in half for s, r in zip(ss, rr, strict=True)]
+            msgs.sort(key=lambda m: m[0])
+            for s, t, payload in msgs:
+                rec.write(t, IMU_TYPE, s, payload)
+    assert rec.count == 7001
+    got = [(m.topic, m.timestamp_ns, m.data) for m in bags.iter_raw(tmp_path / 'rows' / 'bag')]
+    want = [(m.topic, m.timestamp_ns, m.data) for m in bags.iter_raw(tmp_path / 'one' / 'bag')]
+    assert len(got) == 7001 and got == want
+    meta = [(tmp_path / d / 'bag' / 'metadata.yaml').read_text() for d in ('rows', 'one')]
+    assert meta[0] == meta[1]
+    if storage == 'mcap':
+        data = (tmp_path / 'rows' / 'bag' / 'bag.mcap').read_bytes()
+        assert len(data) > 2 * 2**20 and data == (tmp_path / 'one' / 'bag' / 'bag.mcap').read_bytes()

@@ -59,7 +59,7 @@ import numpy as np
 
 from vbi_twin.analysis.synth import SynthOptions, _step_matrices
 from vbi_twin.atomic import atomic_write_text
-from vbi_twin.bags.cdr import encode_imu_batch, encode_string
+from vbi_twin.bags.cdr import encode_imu_rows, encode_string
 from vbi_twin.bags.recorder import BagRecorder
 from vbi_twin.bags.topics import IMU_TYPE, STRING_TYPE, SYNTHETIC_KEY, SYNTHETIC_TOPIC, absolute_topic, imu_topic
 from vbi_twin.errors import FieldError
@@ -717,7 +717,7 @@ def synth_traffic_record(built: Any, traffic: Sequence[TrafficVehicle], out: str
             if opts.noise_std > 0:
                 total = total + noise_rng.normal(0.0, opts.noise_std, total.shape)
             t0w = time.perf_counter()
-            msgs: list[tuple[int, str, bytes]] = []
+            parts: list[tuple[str, np.ndarray, np.ndarray]] = []
             for j, name in enumerate(names):
                 z = total[:, j] + g + sum(b.value_m_s2 + b.drift_m_s3 * t for b in opts.bias if b.sensor == name)
                 theta = tilt.get(name, 0.0)
@@ -741,13 +741,10 @@ def synth_traffic_record(built: Any, traffic: Sequence[TrafficVehicle], out: str
                     stamps = np.maximum.accumulate(stamps)
                     stamps[1:] = np.maximum(stamps[1:], stamps[:-1] + 1)
                     last_stamp[name] = int(stamps[-1])
-                payloads = encode_imu_batch(stamps, acc, f'{name}_imu_synthetic')
                 topic = topics[name]
-                counts[topic] += len(payloads)
-                msgs.extend((int(s), topic, pl) for s, pl in zip(stamps, payloads, strict=True))
-            msgs.sort(key=lambda m: m[0])
-            for stamp, topic, payload in msgs:
-                rec.write(topic, IMU_TYPE, stamp, payload)
+                counts[topic] += int(stamps.size)
+                parts.append((topic, stamps, encode_imu_rows(stamps, acc, f'{name}_imu_synthetic')))
+            rec.write_rows(IMU_TYPE, parts)            # merged by stamp, the block's messages at once
             t_write += time.perf_counter() - t0w
             i0 += n
     counts[absolute_topic(SYNTHETIC_TOPIC)] = 1

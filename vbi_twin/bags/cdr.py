@@ -19,7 +19,7 @@ from .topics import IMU_TYPE, POINT_STAMPED_TYPE, STRING_TYPE
 
 __all__ = [
     'TYPESTORE', 'ImuBlock', 'PositionSample', 'decode_imu_batch', 'decode_imu_rows', 'decode_point_stamped',
-    'decode_string', 'encode_imu_batch', 'encode_point_stamped', 'encode_string',
+    'decode_string', 'encode_imu_batch', 'encode_imu_rows', 'encode_point_stamped', 'encode_string',
 ]
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
@@ -72,7 +72,15 @@ def _imu_layout(frame_id_len: int) -> tuple[int, int]:
 
 def encode_imu_batch(stamps_ns: np.ndarray, linear_acceleration: np.ndarray, frame_id: str,
                      angular_velocity: np.ndarray | None = None) -> list[bytes]:
-    """Serialise sensor_msgs/Imu messages (CDR, little endian), vectorised.
+    """Serialise sensor_msgs/Imu messages (CDR, little endian), vectorised: one ``bytes`` per message
+    (the rows of :func:`encode_imu_rows`)."""
+    return [row.tobytes() for row in encode_imu_rows(stamps_ns, linear_acceleration, frame_id, angular_velocity)]
+
+
+def encode_imu_rows(stamps_ns: np.ndarray, linear_acceleration: np.ndarray, frame_id: str,
+                    angular_velocity: np.ndarray | None = None) -> np.ndarray:
+    """Serialise sensor_msgs/Imu messages (CDR, little endian), vectorised: (n, size) uint8, one message a
+    row (all of one size for one frame_id), as ``BagRecorder.write_rows`` takes them.
 
     stamps_ns (n,) int ns; linear_acceleration (n, 3) m/s² (REP 145: include +g on z);
     angular_velocity (n, 3) rad/s or None (then covariance[0] = -1 marks it not provided).
@@ -104,7 +112,7 @@ def encode_imu_batch(stamps_ns: np.ndarray, linear_acceleration: np.ndarray, fra
     if angular_velocity is not None:
         vals[:, _ANG_VEL] = np.asarray(angular_velocity, dtype=np.float64)
     buf[:, start:size] = vals.view(np.uint8)
-    return [row.tobytes() for row in buf]
+    return buf
 
 
 def decode_imu_rows(rows: np.ndarray, log_ns: np.ndarray, topic: str = '') -> ImuBlock | None:

@@ -144,6 +144,77 @@ class BagRecorder:
             self._writer.write(conn, int(stamp), data)
             self.count += 1
 
+    def write_rows(self, msgtype: str, parts: Sequence[tuple[str, Any, Any]]) -> None:
+        """Write pre-serialised messages of several topics of one type, merged by log time: ``parts`` are
+        (topic, stamps_ns (n,) int ns, rows (n, size) uint8 CDR, one message a row), e.g. from
+        ``cdr.encode_imu_rows``. The bag is the one :meth:`write` would make message by message in that
+        order (stable on equal stamps: earlier parts first), written block-wise: an mcap chunk's message
+        records are assembled with numpy (``_McapRows``), sqlite3 inserts with one ``executemany``."""
+        import numpy as np
+
+        if self._closed:
+            raise BagError(str(self.out), 'BagRecorder closed')
+        stamps = [np.asarray(st, np.int64).reshape(-1) for _, st, _ in parts]
+        rows = [np.ascontiguousarray(r, np.uint8) for _, _, r in parts]
+        for (topic, _, _), st, r in zip(parts, stamps, rows, strict=True):
+            if r.ndim != 2 or r.shape[0] != st.size:
+                raise ValueError(f'{topic}: rows must be (n, size) with n = {st.size} stamps, got {r.shape}')
+        all_stamps = np.concatenate(stamps) if stamps else np.zeros(0, np.int64)
+        part = np.concatenate([np.full(st.size, i) for i, st in enumerate(stamps)]) if stamps else all_stamps
+        index = np.concatenate([np.arange(st.size) for st in stamps]) if stamps else all_stamps
+        order = np.argsort(all_stamps, kind='stable')
+        all_stamps, part, index = all_stamps[order], part[order], index[order]
+        # a topic met for the first time gets its connection just before its first message, as message-by-
+        # message writing gives it (mcap: the channel record sits there in the chunk); the messages between
+        # are written at once; a topic without a message here is registered at the end
+        present, first_at = np.unique(part, return_index=True)
+        conns: list[Any] = [None] * len(parts)
+        cuts: list[tuple[int, int]] = []
+        for i, at in sorted(zip(present.tolist(), first_at.tolist(), strict=True), key=lambda c: c[1]):
+            if (absolute_topic(parts[i][0]), normalise_msgtype(msgtype)) in self._connections:
+                conns[i] = self._connection(parts[i][0], msgtype)
+            else:
+                cuts.append((at, i))
+        lo = 0
+        for at, i in [*cuts, (all_stamps.size, -1)]:
+            if at > lo:
+                self._write_segment([c.id if c is not None else -1 for c in conns], all_stamps[lo:at], part[lo:at],
+                                    index[lo:at], rows, conns)
+            if i >= 0:
+                conns[i] = self._connection(parts[i][0], msgtype)
+            lo = at
+        for i, (topic, _, _) in enumerate(parts):
+            if conns[i] is None:
+                conns[i] = self._connection(topic, msgtype)
+
+    def _write_segment(self, channel_ids: list[int], stamps: Any, part: Any, index: Any, rows: Sequence[Any],
+                       conns: list[Any]) -> None:
+        """Messages (stamps, which part, row index) of ``write_rows``, all of topics already connected."""
+        import numpy as np
+
+        writer = self._writer
+        assert writer is not None
+        storage = writer.storage
+        if writer.compression_mode.name != 'MESSAGE' and _McapRows.fits(storage):
+            _McapRows(storage).write(channel_ids, stamps, part, index, rows)
+        elif writer.compression_mode.name != 'MESSAGE' and hasattr(storage, 'cursor'):
+            ids = np.asarray(channel_ids)[part].tolist()
+            blobs = [rows[p][i].tobytes() for p, i in zip(part.tolist(), index.tolist(), strict=True)]
+            storage.cursor.executemany('INSERT INTO messages (topic_id, timestamp, data) VALUES(?, ?, ?)',
+                                       zip(ids, stamps.tolist(), blobs, strict=True))
+        else:                                   # compressed messages: rosbags' own path
+            for p, i, stamp in zip(part.tolist(), index.tolist(), stamps.tolist(), strict=True):
+                writer.write(conns[p], stamp, rows[p][i].tobytes())
+            self.count += stamps.size
+            self._last_ns = int(stamps[-1])
+            return
+        for p in np.unique(part).tolist():      # what rosbags' Writer.write keeps per message
+            writer.counts[channel_ids[p]] += int(np.count_nonzero(part == p))
+        writer.min_timestamp = min(writer.min_timestamp, int(stamps[0]))
+        writer.max_timestamp = max(writer.max_timestamp, int(stamps.max()))
+        self.count += stamps.size
+        self._last_ns = int(stamps[-1])
+
     def close(self) -> Path:
         """Finish the bag (an empty one if nothing was written) and move it to ``out``; returns ``out``."""
         if self._closed:
@@ -186,3 +257,63 @@ class BagRecorder:
             self.close()
         else:
             self.abort()
+
+
+class _McapRows:
+    """Message records of rosbags' mcap writer (rosbags 0.11: ``McapWriter.write``) assembled with numpy,
+    chunk by chunk: the same bytes, chunk boundaries (a chunk is closed after the message that takes it past
+    ``CHUNK_BYTES``), message indexes and statistics as one ``write`` per message."""
+
+    CHUNK_BYTES = 2**20
+    HEADER = 31                 # opcode u8, record length u64, channel u16, sequence u32, log and publish time u64
+
+    def __init__(self, storage: Any) -> None:
+        self.storage = storage
+
+    @staticmethod
+    def fits(storage: Any) -> bool:
+        """Whether ``storage`` is the mcap writer whose state this class keeps up to date."""
+        return type(storage).__name__ == 'McapWriter' and all(
+            hasattr(storage, a) for a in ('chunk', 'close_chunk', 'channel_stats', 'message_start_time',
+                                          'message_end_time'))
+
+    def write(self, channel_ids: Sequence[int], stamps: Any, part: Any, index: Any, rows: Sequence[Any]) -> None:
+        import numpy as np
+
+        st = self.storage
+        sizes = np.array([r.shape[1] for r in rows], np.int64)[part] + self.HEADER
+        cids = np.asarray(channel_ids, np.int64)[part]
+        header = np.zeros(stamps.size, np.dtype([('op', 'u1'), ('length', '<u8'), ('channel', '<u2'),
+                                                 ('sequence', '<u4'), ('log', '<u8'), ('publish', '<u8')]))
+        header['op'], header['length'], header['channel'] = 0x05, sizes - 1 - 8, cids
+        header['log'] = header['publish'] = stamps
+        head = header.view(np.uint8).reshape(-1, self.HEADER)
+        lo = 0
+        while lo < stamps.size:
+            start = st.chunk.bio.tell()
+            ends = start + np.cumsum(sizes[lo:])
+            over = np.flatnonzero(ends > self.CHUNK_BYTES)
+            hi = lo + (int(over[0]) + 1 if over.size else ends.size)   # the message that fills the chunk ends it
+            offsets = np.concatenate([[start], ends[:hi - lo - 1]])
+            buf = np.empty(int(ends[hi - lo - 1] - start), np.uint8)
+            rel = offsets - start
+            for p in np.unique(part[lo:hi]).tolist():
+                sel = np.flatnonzero(part[lo:hi] == p)
+                width = rows[p].shape[1]
+                at = rel[sel][:, None] + np.arange(self.HEADER + width)
+                buf[at] = np.concatenate([head[lo + sel], rows[p][index[lo + sel]]], axis=1)
+            st.chunk.bio.write(buf.tobytes())
+            seg = stamps[lo:hi]
+            first, last = int(seg.min()), int(seg.max())
+            st.message_start_time = min(first, st.message_start_time)
+            st.message_end_time = max(last, st.message_end_time)
+            st.chunk.message_start_time = min(first, st.chunk.message_start_time)
+            st.chunk.message_end_time = max(last, st.chunk.message_end_time)
+            present, first_at = np.unique(cids[lo:hi], return_index=True)
+            for cid in present[np.argsort(first_at)].tolist():      # the chunk's index in first-message order
+                sel = np.flatnonzero(cids[lo:hi] == cid)
+                st.channel_stats[cid] += sel.size
+                st.chunk.msgs[cid].extend(zip(seg[sel].tolist(), offsets[sel].tolist(), strict=True))
+            if st.chunk.bio.tell() > self.CHUNK_BYTES:
+                st.close_chunk()
+            lo = hi
