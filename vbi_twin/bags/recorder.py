@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import contextlib
 import os
+from collections import defaultdict
 from collections.abc import Sequence
 from contextlib import ExitStack
+from io import BytesIO
 from pathlib import Path
 from typing import Any
 
@@ -274,8 +276,8 @@ class _McapRows:
     def fits(storage: Any) -> bool:
         """Whether ``storage`` is the mcap writer whose state this class keeps up to date."""
         return type(storage).__name__ == 'McapWriter' and all(
-            hasattr(storage, a) for a in ('chunk', 'close_chunk', 'channel_stats', 'message_start_time',
-                                          'message_end_time'))
+            hasattr(storage, a) for a in ('chunk', 'chunks', 'bio', 'compressor', 'compression', 'channel_stats',
+                                          'message_start_time', 'message_end_time'))
 
     def write(self, channel_ids: Sequence[int], stamps: Any, part: Any, index: Any, rows: Sequence[Any]) -> None:
         import numpy as np
@@ -291,18 +293,18 @@ class _McapRows:
         lo = 0
         while lo < stamps.size:
             start = st.chunk.bio.tell()
-            ends = start + np.cumsum(sizes[lo:])
+            ends = start + np.cumsum(sizes[lo:lo + self.CHUNK_BYTES // self.HEADER + 1])   # enough to fill it
             over = np.flatnonzero(ends > self.CHUNK_BYTES)
             hi = lo + (int(over[0]) + 1 if over.size else ends.size)   # the message that fills the chunk ends it
             offsets = np.concatenate([[start], ends[:hi - lo - 1]])
-            buf = np.empty(int(ends[hi - lo - 1] - start), np.uint8)
-            rel = offsets - start
+            pieces: list[Any] = [None] * (hi - lo)      # each message's record, a view of its part's records
             for p in np.unique(part[lo:hi]).tolist():
                 sel = np.flatnonzero(part[lo:hi] == p)
-                width = rows[p].shape[1]
-                at = rel[sel][:, None] + np.arange(self.HEADER + width)
-                buf[at] = np.concatenate([head[lo + sel], rows[p][index[lo + sel]]], axis=1)
-            st.chunk.bio.write(buf.tobytes())
+                width = self.HEADER + rows[p].shape[1]
+                records = memoryview(np.concatenate([head[lo + sel], rows[p][index[lo + sel]]], axis=1).tobytes())
+                for j, at in enumerate(sel.tolist()):
+                    pieces[at] = records[j * width:(j + 1) * width]
+            st.chunk.bio.write(b''.join(pieces))
             seg = stamps[lo:hi]
             first, last = int(seg.min()), int(seg.max())
             st.message_start_time = min(first, st.message_start_time)
@@ -315,5 +317,49 @@ class _McapRows:
                 st.channel_stats[cid] += sel.size
                 st.chunk.msgs[cid].extend(zip(seg[sel].tolist(), offsets[sel].tolist(), strict=True))
             if st.chunk.bio.tell() > self.CHUNK_BYTES:
-                st.close_chunk()
+                self.close_chunk()
             lo = hi
+
+    def close_chunk(self) -> None:
+        """``McapWriter.close_chunk`` with its per-message index written by numpy: the same records (chunk,
+        one message index per channel, the chunk index kept for the summary)."""
+        import numpy as np
+        from rosbags.rosbag2.storage_mcap import PendingChunk, write_record, write_string, write_uint32, write_uint64
+
+        st = self.storage
+        chunk = st.chunk
+        rec = BytesIO()
+        write_uint64(rec, chunk.message_start_time)
+        write_uint64(rec, chunk.message_end_time)
+        write_uint64(rec, chunk.bio.tell())
+        write_uint32(rec, 0)
+        compressed = st.compressor(chunk.bio.getvalue())
+        write_string(rec, st.compression)
+        write_uint64(rec, len(compressed))
+        rec.write(compressed)
+        chunk_start = st.bio.tell()
+        write_record(st.bio, 0x06, rec)
+        chunk_end = st.bio.tell()
+        offsets: list[tuple[int, int]] = []
+        for cid, msgs in chunk.msgs.items():
+            offsets.append((cid, st.bio.tell()))
+            rec = BytesIO()
+            rec.write(int(cid).to_bytes(2, 'little'))
+            rec.write((len(msgs) * 16).to_bytes(4, 'little'))
+            rec.write(np.array(msgs, '<u8').reshape(-1, 2).tobytes())
+            write_record(st.bio, 0x07, rec)
+        rec = BytesIO()
+        write_uint64(rec, chunk.message_start_time)
+        write_uint64(rec, chunk.message_end_time)
+        write_uint64(rec, chunk_start)
+        write_uint64(rec, chunk_end - chunk_start)
+        write_uint32(rec, len(offsets) * 10)
+        for cid, offset in offsets:
+            rec.write(int(cid).to_bytes(2, 'little'))
+            write_uint64(rec, offset)
+        write_uint64(rec, st.bio.tell() - chunk_end)
+        write_string(rec, st.compression)
+        write_uint64(rec, len(compressed))
+        write_uint64(rec, chunk.bio.tell())
+        st.chunks.append(rec)
+        st.chunk = PendingChunk(2**63 - 1, 0, BytesIO(), defaultdict(list))
