@@ -83,14 +83,14 @@ def write_paths(minutes: float, repeats: int) -> None:
         for name in names:
             stamps = 10**18 + np.rint(k * 1e9 / 128 + rng.normal(0, 2e6, k.size)).astype(np.int64)
             stamps = np.maximum.accumulate(stamps)
-            parts.append((f'/bridge/imu/{name}', stamps, encode_imu_rows(stamps, rng.normal(size=(k.size, 3)),
+            parts.append((f'/bridge/imu/{name}', IMU_TYPE, stamps, encode_imu_rows(stamps, rng.normal(size=(k.size, 3)),
                                                                          f'{name}_imu')))
         blocks.append(parts)
 
     def one_by_one(storage: str) -> None:
         with tempfile.TemporaryDirectory() as tmp, BagRecorder(Path(tmp) / 'bag', storage) as rec:
             for parts in blocks:
-                msgs = [(int(s), t, r.tobytes()) for t, ss, rr in parts for s, r in zip(ss, rr, strict=True)]
+                msgs = [(int(s), t, r.tobytes()) for t, _, ss, rr in parts for s, r in zip(ss, rr, strict=True)]
                 msgs.sort(key=lambda m: m[0])
                 for stamp, topic, payload in msgs:
                     rec.write(topic, IMU_TYPE, stamp, payload)
@@ -98,7 +98,7 @@ def write_paths(minutes: float, repeats: int) -> None:
     def batched(storage: str) -> None:
         with tempfile.TemporaryDirectory() as tmp, BagRecorder(Path(tmp) / 'bag', storage) as rec:
             for parts in blocks:
-                rec.write_rows(IMU_TYPE, parts)
+                rec.write_rows(parts)
 
     for storage in ('mcap', 'sqlite3'):
         old = new = float('inf')

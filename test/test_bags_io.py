@@ -307,17 +307,18 @@ def test_write_rows_makes_the_bag_of_one_write_per_message(tmp_path, storage):
         stamps = np.sort(rng.integers(0, 10**10, 3500)) + 10**18
         stamps[::7] = (np.arange(3500)[::7] * 2_000_000 + 10**18)             # ties with the other topic
         stamps = np.sort(stamps)
-        parts.append((f'/bridge/imu/{name}', stamps, encode_imu_rows(stamps, rng.normal(size=(3500, 3)), name + '_f')))
-    halves = [[(t, s[:k], r[:k]) for t, s, r in parts] for k in (1200,)] + \
-        [[(t, s[1200:], r[1200:]) for t, s, r in parts]]
+        parts.append((f'/bridge/imu/{name}', IMU_TYPE, stamps,
+                      encode_imu_rows(stamps, rng.normal(size=(3500, 3)), name + '_f')))
+    halves = [[(t, m, s[:1200], r[:1200]) for t, m, s, r in parts],
+              [(t, m, s[1200:], r[1200:]) for t, m, s, r in parts]]
     with BagRecorder(tmp_path / 'rows' / 'bag', storage) as rec:
         rec.write('/synthetic', STRING_TYPE, 10**18, bags.encode_string('x'))
         for half in halves:
-            rec.write_rows(IMU_TYPE, half)
+            rec.write_rows(half)
     with BagRecorder(tmp_path / 'one' / 'bag', storage) as rec:
         rec.write('/synthetic', STRING_TYPE, 10**18, bags.encode_string('x'))
         for half in halves:
-            msgs = [(int(s), t, r.tobytes()) for t, ss, rr in half for s, r in zip(ss, rr, strict=True)]
+            msgs = [(int(s), t, r.tobytes()) for t, _, ss, rr in half for s, r in zip(ss, rr, strict=True)]
             msgs.sort(key=lambda m: m[0])
             for s, t, payload in msgs:
                 rec.write(t, IMU_TYPE, s, payload)

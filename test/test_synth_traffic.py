@@ -236,3 +236,33 @@ def test_nominal_scenario_differs_from_the_generator_where_it_should():
     assert nominal.bridge == gen.bridge and nominal.sensors == gen.sensors
     assert nominal.modes.damping != gen.modes.damping
     assert nominal.vehicles[0].type not in ('truck', 'tractor_semitrailer') and nominal.road.type == 'smooth'
+
+
+def test_position_of_a_chosen_reverse_vehicle(built, tmp_path):
+    """``position_vehicle`` (``--position-vehicle I``) writes vehicle/position of that vehicle only, from its
+    run-up to its exit: decreasing at −speed for a reverse truck, its front axle at x = L at its entry;
+    the IMU messages are those of the record without it, byte for byte."""
+    from vbi_twin.bags.reader import iter_raw, read_positions
+    traffic = [st.TrafficVehicle(4.0, 22.0, vehicle='truck2'),
+               st.TrafficVehicle(5.0, 18.0, 'reverse', vehicle='truck3')]
+    opts = SynthOptions(noise_std=1e-3, ambient_rms=2e-3, seed=4)
+    logger = st.LoggerOptions(jitter_ms=1.0, drop_fraction=0.02)
+    plain = st.synth_traffic_record(built, traffic, tmp_path / 'plain', opts, 12.0, logger)
+    report = st.synth_traffic_record(built, traffic, tmp_path / 'pos', opts, 12.0, logger, position_vehicle=1)
+    truth = st.read_truth(report.truth_path)
+    rev = truth['vehicles'][1]
+    assert rev['direction'] == 'reverse' and truth['position_vehicle'] == 1
+    pos = read_positions(tmp_path / 'pos')
+    t = (pos.stamp_ns - truth['epoch_ns']) * 1e-9
+    assert report.topics['/vehicle/position'] == pos.x.size
+    assert t[0] == pytest.approx(rev['t_enter_s'] - 3.0, abs=1 / 128) and t[-1] <= rev['t_exit_s']
+    assert np.all(np.diff(pos.x) < 0)
+    assert np.polyfit(t, pos.x, 1)[0] == pytest.approx(-18.0, rel=1e-9)
+    front = float(np.max(_model(built, 'truck3').contact_x))
+    assert np.interp(rev['t_enter_s'], t, pos.x) == pytest.approx(built.deck_length + front, abs=1e-6)
+    imu = [[(m.topic, m.timestamp_ns, m.data) for m in iter_raw(tmp_path / b) if m.topic.startswith('/bridge')]
+           for b in ('plain', 'pos')]
+    assert imu[0] == imu[1] and len(imu[0]) == sum(v for k, v in plain.topics.items() if k.startswith('/bridge'))
+    with pytest.raises(FieldError) as err:
+        st.synth_traffic_record(built, traffic, tmp_path / 'bad', opts, 12.0, position_vehicle=2)
+    assert err.value.field == 'position_vehicle'

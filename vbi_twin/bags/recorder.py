@@ -146,9 +146,9 @@ class BagRecorder:
             self._writer.write(conn, int(stamp), data)
             self.count += 1
 
-    def write_rows(self, msgtype: str, parts: Sequence[tuple[str, Any, Any]]) -> None:
-        """Write pre-serialised messages of several topics of one type, merged by log time: ``parts`` are
-        (topic, stamps_ns (n,) int ns, rows (n, size) uint8 CDR, one message a row), e.g. from
+    def write_rows(self, parts: Sequence[tuple[str, str, Any, Any]]) -> None:
+        """Write pre-serialised messages of several topics, merged by log time: ``parts`` are (topic, msgtype,
+        stamps_ns (n,) int ns, rows (n, size) uint8 CDR, one message a row), e.g. from
         ``cdr.encode_imu_rows``. The bag is the one :meth:`write` would make message by message in that
         order (stable on equal stamps: earlier parts first), written block-wise: an mcap chunk's message
         records are assembled with numpy (``_McapRows``), sqlite3 inserts with one ``executemany``."""
@@ -156,9 +156,9 @@ class BagRecorder:
 
         if self._closed:
             raise BagError(str(self.out), 'BagRecorder closed')
-        stamps = [np.asarray(st, np.int64).reshape(-1) for _, st, _ in parts]
-        rows = [np.ascontiguousarray(r, np.uint8) for _, _, r in parts]
-        for (topic, _, _), st, r in zip(parts, stamps, rows, strict=True):
+        stamps = [np.asarray(st, np.int64).reshape(-1) for _, _, st, _ in parts]
+        rows = [np.ascontiguousarray(r, np.uint8) for _, _, _, r in parts]
+        for (topic, _, _, _), st, r in zip(parts, stamps, rows, strict=True):
             if r.ndim != 2 or r.shape[0] != st.size:
                 raise ValueError(f'{topic}: rows must be (n, size) with n = {st.size} stamps, got {r.shape}')
         all_stamps = np.concatenate(stamps) if stamps else np.zeros(0, np.int64)
@@ -173,8 +173,8 @@ class BagRecorder:
         conns: list[Any] = [None] * len(parts)
         cuts: list[tuple[int, int]] = []
         for i, at in sorted(zip(present.tolist(), first_at.tolist(), strict=True), key=lambda c: c[1]):
-            if (absolute_topic(parts[i][0]), normalise_msgtype(msgtype)) in self._connections:
-                conns[i] = self._connection(parts[i][0], msgtype)
+            if (absolute_topic(parts[i][0]), normalise_msgtype(parts[i][1])) in self._connections:
+                conns[i] = self._connection(parts[i][0], parts[i][1])
             else:
                 cuts.append((at, i))
         lo = 0
@@ -183,9 +183,9 @@ class BagRecorder:
                 self._write_segment([c.id if c is not None else -1 for c in conns], all_stamps[lo:at], part[lo:at],
                                     index[lo:at], rows, conns)
             if i >= 0:
-                conns[i] = self._connection(parts[i][0], msgtype)
+                conns[i] = self._connection(parts[i][0], parts[i][1])
             lo = at
-        for i, (topic, _, _) in enumerate(parts):
+        for i, (topic, msgtype, _, _) in enumerate(parts):
             if conns[i] is None:
                 conns[i] = self._connection(topic, msgtype)
 

@@ -206,6 +206,9 @@ def register(subparsers: Any) -> None:
                    help='truth sidecar of every vehicle (default <out>.truth.json)')
     t.add_argument('--runup', type=_non_negative_float('--runup'), default=3.0, metavar='S',
                    help='seconds each vehicle drives on the approach before the deck (default 3)')
+    t.add_argument('--position-vehicle', type=int, default=None, metavar='I',
+                   help='write vehicle/position of vehicle I (its truth index, in entry order) from its run-up '
+                        'to its exit (default: no position topic, as a field record)')
     _add_common(p)
     p.set_defaults(func=_synth)
 
@@ -361,7 +364,8 @@ def _synth_traffic(args: argparse.Namespace, opts: Any, out: Path) -> int:
                            tilt=tuple(SensorTilt.parse(text, i) for i, text in enumerate(args.tilts)))
     _log(f'traffic record: {len(traffic)} vehicles over {args.duration:g} s on {args.scenario} ...')
     report = synth_traffic_record(built, traffic, out, opts, args.duration, logger, lanes, args.road_seed,
-                                  args.truth, args.runup, overwrite=args.overwrite)
+                                  args.truth, args.runup, overwrite=args.overwrite,
+                                  position_vehicle=args.position_vehicle)
     _log(f'wrote SYNTHETIC traffic bag {report.path} ({report.storage}, {report.rate_hz:g} Hz, '
          f'{report.duration_s:.3f} s, {len(report.vehicles)} vehicles, {report.timings_s["total"]:.1f} s); '
          f'truth: {report.truth_path}')
