@@ -266,3 +266,22 @@ def test_synth_record_reverse_event_mirrors_the_forward_one(tmp_path):
     with pytest.raises(FieldError) as err:
         VehicleEvent.parse("1,20,1,backwards", 20.0)
     assert err.value.field == "event[0].direction"
+
+
+def test_bag_compare_aligns_a_reverse_crossing_by_its_position(tmp_path):
+    """`bag compare` of a bag whose vehicle drives −x (vehicle/position decreasing) with its twin: aligned by
+    the position topic (not a fallback) at the injected delay, and the record is the twin's."""
+    from pathlib import Path
+
+    from vbi_twin.analysis.compare import compare_bag
+    from vbi_twin.analysis.synth import SynthOptions, synth_bag
+    from vbi_twin.analysis.twin import twin_signals
+    lab = Path(__file__).resolve().parent.parent / "config" / "lab_beam.yaml"
+    twin = twin_signals(lab, overrides=["vehicles[0].direction=reverse"])
+    assert twin.direction_sign == -1.0
+    delay = 1.37                                       # s; not a whole number of 128 Hz samples
+    synth_bag(twin, tmp_path / "bag", SynthOptions(rate_hz=128.0, noise_std=5e-4, seed=3, delay_s=delay))
+    result = compare_bag(tmp_path / "bag", twin)
+    assert result.alignment["method"] == "vehicle_position"
+    assert result.alignment["lag_s"] == pytest.approx(delay, abs=1e-6)
+    assert all(s.correlation > 0.99 for s in result.sensors.values())

@@ -626,13 +626,15 @@ def _align(source: _Source, channels: list[_Channel], twin: TwinSignals, opts: C
 
 def _position_lag(bag: Path, topic: str, t0_ns: int, twin: TwinSignals, salvage: bool,
                   damage: list[BagCorruptError]) -> float | None:
-    """Median of t_bag − t_twin(x) over the first crossing in the bag (None if none usable).
+    """Median of t_bag − t_twin(x) over the first crossing in the bag (None if none usable); the crossing
+    runs the twin vehicle's way (x increasing forward, decreasing reverse).
 
     Non-finite positions and stamps that repeat or go backwards are not used; stamps going backwards in
     more than 1 % of the messages read are refused (BagQualityError naming the topic), as for the IMUs.
     """
     lags: list[float] = []
-    x_prev = -math.inf
+    sign = twin.direction_sign
+    u_prev = -math.inf                               # sign · x: increasing along the crossing
     started = False
     latest, seen, backward = -1, 0, 0
     for msg in iter_raw(bag, [topic], salvage=salvage, damage=damage):
@@ -645,11 +647,12 @@ def _position_lag(bag: Path, topic: str, t0_ns: int, twin: TwinSignals, salvage:
         latest = stamp
         if not math.isfinite(x):
             continue
-        if started and x < x_prev - 1e-9:
+        u = sign * x
+        if started and u < u_prev - 1e-9:
             break                                    # the next crossing starts
         t_twin = float(twin.time_at_position(np.array([x]))[0])
-        moving = x > x_prev + 1e-12
-        x_prev = x
+        moving = u > u_prev + 1e-12
+        u_prev = u
         if math.isfinite(t_twin) and moving:
             started = True
             lags.append((stamp - t0_ns) * 1e-9 - t_twin)

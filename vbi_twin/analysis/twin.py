@@ -58,10 +58,15 @@ class TwinSignals:
         """Sample times k·dt, s."""
         return np.arange(self.n) * self.dt
 
+    @property
+    def direction_sign(self) -> float:
+        """+1 when vehicle 0 drives +x (forward), −1 when it drives −x (reverse)."""
+        return -1.0 if self.vehicle_x[-1] < self.vehicle_x[0] else 1.0
+
     def time_at_position(self, x: np.ndarray) -> np.ndarray:
         """Twin time (s) at which vehicle 0's reference point is at x (m); nan outside its travel (either
         way: +x forward, −x reverse)."""
-        sign = -1.0 if self.vehicle_x[-1] < self.vehicle_x[0] else 1.0
+        sign = self.direction_sign
         xs = sign * self.vehicle_x
         moving = np.concatenate([[True], np.diff(xs) > 0])
         xs_m, ts_m = xs[moving], self.t[moving]
