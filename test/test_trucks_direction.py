@@ -285,3 +285,26 @@ def test_bag_compare_aligns_a_reverse_crossing_by_its_position(tmp_path):
     assert result.alignment["method"] == "vehicle_position"
     assert result.alignment["lag_s"] == pytest.approx(delay, abs=1e-6)
     assert all(s.correlation > 0.99 for s in result.sensors.values())
+
+
+@pytest.mark.parametrize("direction", ["forward", "reverse"])
+def test_estimate_takes_entry_and_speed_from_a_position_topic_either_way(tmp_path, direction):
+    """`bag estimate` without --speed/--entry-time reads the crossing off vehicle/position: for a vehicle
+    driving −x as for +x, the front contact's entry (the twin's entry time + the synth delay) and the speed."""
+    from pathlib import Path
+
+    from vbi_twin.analysis.estimate import EstimateOptions, identify_crossing
+    from vbi_twin.analysis.synth import SynthOptions, synth_bag
+    from vbi_twin.analysis.twin import load_built, twin_signals
+    from vbi_twin.bags import bag_info
+    from vbi_twin.model.kinematics import entry_time
+    lab = Path(__file__).resolve().parent.parent / "config" / "lab_beam.yaml"
+    overrides = [f"vehicles[0].direction={direction}"]
+    delay = 1.37
+    synth_bag(twin_signals(lab, overrides=overrides), tmp_path / "bag", SynthOptions(rate_hz=128.0, delay_s=delay))
+    built = load_built(lab, None, overrides)
+    found = identify_crossing(tmp_path / "bag", built, bag_info(tmp_path / "bag").start_ns, EstimateOptions())
+    assert found.source == "vehicle/position"
+    want = delay + entry_time(built.traffic.paths[0], built.traffic.vehicles[0].contact_x, built.deck_length)
+    assert found.t_enter_s == pytest.approx(want, abs=1e-6)
+    assert found.speed_m_s == pytest.approx(0.5, rel=1e-9)

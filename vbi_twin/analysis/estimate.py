@@ -171,19 +171,20 @@ class Crossing:
 
 
 def _position_crossing(bag: str | os.PathLike[str], topic: str, t0_ns: int, front_x: float,
-                       speed: float | None) -> Crossing | None:
-    """Entry time and speed from vehicle/position (reference point x; front contact = x + front_x)."""
+                       speed: float | None, sign: float = 1.0, entry_x: float = 0.0) -> Crossing | None:
+    """Entry time and speed from vehicle/position (reference point x; front contact = x + sign·front_x, at
+    the entering end ``entry_x`` m at the entry; sign +1 forward, −1 reverse: the positions decrease)."""
     pos = reader.read_positions(bag, topic)
     t = (pos.stamp_ns - t0_ns) * 1e-9
-    moving = np.concatenate([[False], np.diff(pos.x) > 1e-12])
+    moving = np.concatenate([[False], sign * np.diff(pos.x) > 1e-12])
     if moving.sum() < 2:
         return None
     tm, xm = t[moving], pos.x[moving]
-    v = float(np.polyfit(tm, xm, 1)[0]) if speed is None else float(speed)
-    if not v > 0:
+    v = float(np.polyfit(tm, xm, 1)[0]) if speed is None else sign * float(speed)    # dx/dt, m/s
+    if not sign * v > 0:
         return None
-    t_enter = float(np.median(tm - (xm + front_x) / v))
-    return Crossing(t_enter, v, 1.0, 'vehicle/position')
+    t_enter = float(np.median(tm - (xm + sign * front_x - entry_x) / v))
+    return Crossing(t_enter, abs(v), 1.0, 'vehicle/position')
 
 
 def _events_crossing(bag: str | os.PathLike[str], built: Any, sensors: tuple[str, ...] | None) -> Crossing:
@@ -216,7 +217,9 @@ def identify_crossing(bag: str | os.PathLike[str], built: Any, t0_ns: int, opts:
     position = topics.find_topic(topics.VEHICLE_POSITION_TOPIC, reader.bag_info(bag).topics)
     if position is not None:
         front = float(np.max(built.traffic.vehicles[0].contact_x))
-        found = _position_crossing(bag, position, t0_ns, front, speed)
+        path = built.traffic.paths[0]
+        found = _position_crossing(bag, position, t0_ns, front, speed, path.sign,
+                                   float(built.deck_length) if path.sign < 0 else 0.0)
         if found is not None:
             if opts.entry_time_s is not None:
                 found = Crossing(opts.entry_time_s, found.speed_m_s, 1.0, 'vehicle/position (entry time given)')
