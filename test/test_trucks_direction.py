@@ -308,3 +308,40 @@ def test_estimate_takes_entry_and_speed_from_a_position_topic_either_way(tmp_pat
     want = delay + entry_time(built.traffic.paths[0], built.traffic.vehicles[0].contact_x, built.deck_length)
     assert found.t_enter_s == pytest.approx(want, abs=1e-6)
     assert found.speed_m_s == pytest.approx(0.5, rel=1e-9)
+
+
+def test_off_deck_and_past_position_either_way():
+    from vbi_twin.model.kinematics import off_deck_position, past_position
+    cx = np.array([2.0, -3.0])
+    fwd = entering_path(cx, 20.0, deck_length=30.0)
+    rev = entering_path(cx, 20.0, direction="reverse", deck_length=30.0)
+    assert off_deck_position(fwd, cx, 30.0) == 33.0 and off_deck_position(rev, cx, 30.0) == -3.0
+    t = np.linspace(0.0, 3.0, 61)
+    for path in (fwd, rev):       # the rear contact is off the deck from the first index past it on
+        x = path.position(t)
+        past = past_position(np.where(t == 0.5, np.nan, x), off_deck_position(path, cx, 30.0))
+        rear = path.contact_positions(t, cx, np.zeros(2))[0][:, 1]
+        assert np.array_equal(past, np.flatnonzero((rear >= 30.0) if path.sign > 0 else (rear <= 0.0)))
+
+
+@pytest.mark.slow
+def test_calibrate_uses_the_free_vibration_after_a_reverse_vehicle(tmp_path, capsys):
+    """`calibrate --bag` of a reverse crossing with 10 s of free vibration: it sees the vehicle leave the
+    deck at x = 0 in vehicle/position (decreasing) and fits the free vibration only, recovering the bag's
+    k_rot = 700 N·m/rad from the shipped 1656 (as for a forward crossing, test_calibrate)."""
+    import json
+    from pathlib import Path
+
+    from vbi_twin.cli import main
+    lab = Path(__file__).resolve().parent.parent / "config" / "lab_beam.yaml"
+    reverse = ["--set", "vehicles[0].direction=reverse"]
+    truth = ["--set", "bridge.supports.0.k_rot=700", "--set", "bridge.supports.1.k_rot=700",
+             "--set", "road={type: smooth}", *reverse]
+    bag = tmp_path / "bag"
+    assert main(["bag", "synth", str(lab), *truth, "--out", str(bag), "--noise", "0.001", "--seed", "3",
+                 "--tail", "10"]) == 0
+    capsys.readouterr()
+    assert main(["calibrate", str(lab), *reverse, "--bag", str(bag), "--json"]) == 0
+    captured = capsys.readouterr()
+    assert "using the free vibration only" in captured.err
+    assert json.loads(captured.out)["fitted"]["k_rot"] == pytest.approx(700.0, rel=0.02)

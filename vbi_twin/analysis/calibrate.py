@@ -365,7 +365,8 @@ def bag_frequencies(bag: str | Path, model_hz: Sequence[float], tolerance: float
     if after_position_m is not None:
         stamps, xs = read_positions(bag, resolve_topic(VEHICLE_POSITION_TOPIC, info.topics), salvage=allow_partial,
                                     damage=damage)
-        beyond = np.flatnonzero(np.isfinite(xs) & (xs >= after_position_m))
+        from vbi_twin.model.kinematics import past_position
+        beyond = past_position(xs, after_position_m)           # either way: a reverse vehicle's x decreases
         if beyond.size == 0:
             top = np.nanmax(xs) if np.isfinite(xs).any() else float('nan')
             raise BagError(VEHICLE_POSITION_TOPIC, f'never reaches x = {after_position_m:.4g} m (the vehicle does '

@@ -614,19 +614,20 @@ def _parse_frequencies(text: str) -> list[float]:
 
 
 def _off_deck_position(mapping: dict[str, Any], base_dir: Path) -> float:
-    """Reference position (m) of vehicle 0 when its rearmost contact leaves the deck."""
+    """Reference position (m) of vehicle 0 when its rearmost contact leaves the deck (either direction)."""
+    from vbi_twin.model.kinematics import off_deck_position
     from vbi_twin.scenario import build, scenario_from_mapping
     built = build(scenario_from_mapping(mapping, base_dir))
-    vehicle = built.traffic.vehicles[0]
-    return float(built.deck_length - min(vehicle.contact_x))
+    return off_deck_position(built.traffic.paths[0], built.traffic.vehicles[0].contact_x, built.deck_length)
 
 
 def _free_vibration_s(bag: str, info: BagInfo, x_off: float, salvage: bool) -> tuple[float | None, str]:
     """(seconds of record after vehicle/position first reaches x_off, or None; the position topic)."""
     from vbi_twin.bags.reader import read_positions
+    from vbi_twin.model.kinematics import past_position
     topic = resolve_topic(VEHICLE_POSITION_TOPIC, info.topics)
     stamps, xs = read_positions(bag, topic, salvage=salvage, damage=[])
-    beyond = np.flatnonzero(np.isfinite(xs) & (xs >= x_off))
+    beyond = past_position(xs, x_off)
     if beyond.size == 0:
         return None, topic
     return max(0.0, (info.end_ns - int(stamps[beyond[0]])) * 1e-9), topic
@@ -653,12 +654,12 @@ def _choose_record(args: argparse.Namespace, info: BagInfo, mapping: dict[str, A
     free_s, topic = _free_vibration_s(args.bag, info, x_off, args.allow_partial)
     if free_s is not None and free_s >= MIN_FREE_VIBRATION_S:
         _log(f'using the free vibration only: {free_s:.2f} s of record after {topic} shows the vehicle has left '
-             f'the deck (x ≥ {x_off:.4g} m); --whole-record uses everything')
+             f'the deck (past x = {x_off:.4g} m); --whole-record uses everything')
         return x_off, 'free vibration'
     if free_s is None:
-        why = f'{topic} never shows the vehicle leaving the deck (x ≥ {x_off:.4g} m)'
+        why = f'{topic} never shows the vehicle leaving the deck (past x = {x_off:.4g} m)'
     else:
-        why = (f'only {free_s:.2f} s of record follow the vehicle leaving the deck (x ≥ {x_off:.4g} m; '
+        why = (f'only {free_s:.2f} s of record follow the vehicle leaving the deck (past x = {x_off:.4g} m; '
                f'at least {MIN_FREE_VIBRATION_S:g} s are needed)')
     _log(f'warning: {why}: the PSD holds the frequencies of the bridge loaded by the vehicle (lower than the '
          'empty bridge\'s), so the fitted parameters are biased; record the free vibration after the '

@@ -135,3 +135,18 @@ def crossing_duration(path: VehiclePath, contact_x: np.ndarray, deck_length: flo
     if not np.isfinite(t):
         raise FieldError("accel", "the vehicle stops on the deck; give simulation.duration explicitly")
     return t
+
+
+def off_deck_position(path: VehiclePath, contact_x: np.ndarray, deck_length: float) -> float:
+    """Reference position (m) at which the rearmost contact leaves the far end (x = L forward, 0 reverse)."""
+    exit_x = deck_length if path.sign > 0 else 0.0
+    return float(exit_x - path.sign * float(np.min(contact_x)))
+
+
+def past_position(xs: np.ndarray, x: float) -> np.ndarray:
+    """Indices of the recorded reference positions ``xs`` (m) at or past ``x`` in the direction they run
+    (increasing: xs ≥ x; decreasing, a reverse vehicle: xs ≤ x); non-finite samples never."""
+    xs = np.asarray(xs, float)
+    finite = np.flatnonzero(np.isfinite(xs))
+    sign = -1.0 if finite.size > 1 and xs[finite[-1]] < xs[finite[0]] else 1.0
+    return np.flatnonzero(np.isfinite(xs) & (sign * xs >= sign * x))
