@@ -324,7 +324,6 @@ def test_off_deck_and_past_position_either_way():
         assert np.array_equal(past, np.flatnonzero((rear >= 30.0) if path.sign > 0 else (rear <= 0.0)))
 
 
-@pytest.mark.slow
 def test_calibrate_uses_the_free_vibration_after_a_reverse_vehicle(tmp_path, capsys):
     """`calibrate --bag` of a reverse crossing with 10 s of free vibration: it sees the vehicle leave the
     deck at x = 0 in vehicle/position (decreasing) and fits the free vibration only, recovering the bag's
