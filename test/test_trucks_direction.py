@@ -215,3 +215,132 @@ def test_tractor_semitrailer_is_two_bodies_and_a_hinge():
     with pytest.raises(FieldError) as err:
         vm.tractor_semitrailer(P5, s5, 2, 3.3, 20000.0, mw5, ks5, kt5)
     assert err.value.field == "tractor_mass"
+
+
+def test_twin_time_at_position_inverts_a_reverse_path():
+    """The twin's time at a recorded position (how a bag is aligned by vehicle/position) for a vehicle
+    driving −x: the path's own times back, and nan beyond its travel."""
+    from vbi_twin.analysis.twin import signals_from_result
+    built = build(scenario_from_mapping(_reverse(SCENARIO)))
+    signals = signals_from_result(built, run(built).result)
+    path = built.traffic.paths[0]
+    t = np.array([0.05, 0.4, 1.1])
+    assert signals.time_at_position(path.position(t)) == pytest.approx(t, abs=1e-9)
+    far = np.array([signals.vehicle_x[0] + 1.0, signals.vehicle_x[-1] - 1.0])
+    assert np.isnan(signals.time_at_position(far)).all()
+
+
+def test_synth_record_reverse_event_mirrors_the_forward_one(tmp_path):
+    """`bag synth --event T,V,S,reverse`: on a symmetric deck (smooth road, vehicle on the centreline) a
+    3-axle truck driving −x gives at x the record the same truck driving +x gives at L − x (an entry at
+    the wrong end, a contact order not mirrored or a wrong road rate sign would break it); its
+    vehicle/position runs down from L + the front overhang, and the truth says reverse."""
+    from vbi_twin.analysis.synth import SynthOptions, VehicleEvent, record_settings, synth_record
+    from vbi_twin.bags import read_imu, read_positions
+    data = copy.deepcopy(SCENARIO)
+    data["bridge"]["torsion"] = False
+    data["sensors"] = [{"name": "a", "x": 6.0}, {"name": "b", "x": 18.0}]
+    data["simulation"] = {"dt": 2e-3}
+    data["vehicles"] = [{"type": "truck", "name": "t3", "axle_loads": [60e3, 95e3, 95e3], "axle_spacing": [4.2, 1.3],
+                         "wheel_masses": 700.0, "k_suspension": 1e6, "c_suspension": 2e4, "k_tyre": 3.5e6,
+                         "speed": 20.0}]
+    built = build(scenario_from_mapping(data))
+    opts = SynthOptions(rate_hz=100.0)
+    acc = {}
+    for direction in ("forward", "reverse"):
+        report = synth_record(built, [VehicleEvent(0.5, 20.0, 1.2, direction)], tmp_path / direction, opts, 3.5)
+        assert report.events[0]["direction"] == direction
+        assert record_settings(tmp_path / direction)["events"][0]["direction"] == direction
+        acc[direction] = {s: read_imu(tmp_path / direction, f"/bridge/imu/{s}").linear_acceleration[:, 2] - G
+                          for s in ("a", "b")}
+    scale = np.abs(acc["forward"]["a"]).max()
+    assert scale > 1e-3
+    assert np.allclose(acc["reverse"]["b"], acc["forward"]["a"], rtol=0, atol=1e-9 * scale)
+    assert np.allclose(acc["reverse"]["a"], acc["forward"]["b"], rtol=0, atol=1e-9 * scale)
+    assert not np.allclose(acc["reverse"]["a"], acc["forward"]["a"], rtol=0, atol=0.05 * scale)
+    pos = read_positions(tmp_path / "reverse")
+    front = float(np.max(built.traffic.vehicles[0].contact_x))
+    t = (pos.stamp_ns - pos.stamp_ns[0]) * 1e-9
+    assert np.all(np.diff(pos.x) < 0)
+    assert np.interp(0.5, t, pos.x) == pytest.approx(24.0 + front, abs=1e-9)
+    with pytest.raises(FieldError) as err:
+        VehicleEvent.parse("1,20,1,backwards", 20.0)
+    assert err.value.field == "event[0].direction"
+
+
+def test_bag_compare_aligns_a_reverse_crossing_by_its_position(tmp_path):
+    """`bag compare` of a bag whose vehicle drives −x (vehicle/position decreasing) with its twin: aligned by
+    the position topic (not a fallback) at the injected delay, and the record is the twin's."""
+    from pathlib import Path
+
+    from vbi_twin.analysis.compare import compare_bag
+    from vbi_twin.analysis.synth import SynthOptions, synth_bag
+    from vbi_twin.analysis.twin import twin_signals
+    lab = Path(__file__).resolve().parent.parent / "config" / "lab_beam.yaml"
+    twin = twin_signals(lab, overrides=["vehicles[0].direction=reverse"])
+    assert twin.direction_sign == -1.0
+    delay = 1.37                                       # s; not a whole number of 128 Hz samples
+    synth_bag(twin, tmp_path / "bag", SynthOptions(rate_hz=128.0, noise_std=5e-4, seed=3, delay_s=delay))
+    result = compare_bag(tmp_path / "bag", twin)
+    assert result.alignment["method"] == "vehicle_position"
+    assert result.alignment["lag_s"] == pytest.approx(delay, abs=1e-6)
+    assert all(s.correlation > 0.99 for s in result.sensors.values())
+
+
+@pytest.mark.parametrize("direction", ["forward", "reverse"])
+def test_estimate_takes_entry_and_speed_from_a_position_topic_either_way(tmp_path, direction):
+    """`bag estimate` without --speed/--entry-time reads the crossing off vehicle/position: for a vehicle
+    driving −x as for +x, the front contact's entry (the twin's entry time + the synth delay) and the speed."""
+    from pathlib import Path
+
+    from vbi_twin.analysis.estimate import EstimateOptions, identify_crossing
+    from vbi_twin.analysis.synth import SynthOptions, synth_bag
+    from vbi_twin.analysis.twin import load_built, twin_signals
+    from vbi_twin.bags import bag_info
+    from vbi_twin.model.kinematics import entry_time
+    lab = Path(__file__).resolve().parent.parent / "config" / "lab_beam.yaml"
+    overrides = [f"vehicles[0].direction={direction}"]
+    delay = 1.37
+    synth_bag(twin_signals(lab, overrides=overrides), tmp_path / "bag", SynthOptions(rate_hz=128.0, delay_s=delay))
+    built = load_built(lab, None, overrides)
+    found = identify_crossing(tmp_path / "bag", built, bag_info(tmp_path / "bag").start_ns, EstimateOptions())
+    assert found.source == "vehicle/position"
+    want = delay + entry_time(built.traffic.paths[0], built.traffic.vehicles[0].contact_x, built.deck_length)
+    assert found.t_enter_s == pytest.approx(want, abs=1e-6)
+    assert found.speed_m_s == pytest.approx(0.5, rel=1e-9)
+
+
+def test_off_deck_and_past_position_either_way():
+    from vbi_twin.model.kinematics import off_deck_position, past_position
+    cx = np.array([2.0, -3.0])
+    fwd = entering_path(cx, 20.0, deck_length=30.0)
+    rev = entering_path(cx, 20.0, direction="reverse", deck_length=30.0)
+    assert off_deck_position(fwd, cx, 30.0) == 33.0 and off_deck_position(rev, cx, 30.0) == -3.0
+    t = np.linspace(0.0, 3.0, 61)
+    for path in (fwd, rev):       # the rear contact is off the deck from the first index past it on
+        x = path.position(t)
+        past = past_position(np.where(t == 0.5, np.nan, x), off_deck_position(path, cx, 30.0))
+        rear = path.contact_positions(t, cx, np.zeros(2))[0][:, 1]
+        assert np.array_equal(past, np.flatnonzero((rear >= 30.0) if path.sign > 0 else (rear <= 0.0)))
+
+
+def test_calibrate_uses_the_free_vibration_after_a_reverse_vehicle(tmp_path, capsys):
+    """`calibrate --bag` of a reverse crossing with 10 s of free vibration: it sees the vehicle leave the
+    deck at x = 0 in vehicle/position (decreasing) and fits the free vibration only, recovering the bag's
+    k_rot = 700 N·m/rad from the shipped 1656 (as for a forward crossing, test_calibrate)."""
+    import json
+    from pathlib import Path
+
+    from vbi_twin.cli import main
+    lab = Path(__file__).resolve().parent.parent / "config" / "lab_beam.yaml"
+    reverse = ["--set", "vehicles[0].direction=reverse"]
+    truth = ["--set", "bridge.supports.0.k_rot=700", "--set", "bridge.supports.1.k_rot=700",
+             "--set", "road={type: smooth}", *reverse]
+    bag = tmp_path / "bag"
+    assert main(["bag", "synth", str(lab), *truth, "--out", str(bag), "--noise", "0.001", "--seed", "3",
+                 "--tail", "10"]) == 0
+    capsys.readouterr()
+    assert main(["calibrate", str(lab), *reverse, "--bag", str(bag), "--json"]) == 0
+    captured = capsys.readouterr()
+    assert "using the free vibration only" in captured.err
+    assert json.loads(captured.out)["fitted"]["k_rot"] == pytest.approx(700.0, rel=0.02)

@@ -160,10 +160,12 @@ def register(subparsers: Any) -> None:
                    help='omit vehicle/position (as a field record: nobody publishes it)')
     p.add_argument('--epoch', default='0', metavar='NS|now',
                    help='stamp of the first sample: integer ns since 1970, or "now" (wall clock); default 0')
-    p.add_argument('--event', dest='events', action='append', default=None, metavar='T_ENTER[,SPEED[,MASS_SCALE]]',
+    p.add_argument('--event', dest='events', action='append', default=None,
+                   metavar='T_ENTER[,SPEED[,MASS_SCALE[,DIRECTION]]]',
                    help='a record: vehicle 0 of the scenario enters the deck at T_ENTER s (after the first '
                         'stamp), at SPEED m/s (default --speed or the scenario\'s) with its masses × MASS_SCALE '
-                        '(default 1); repeatable, one vehicle on the deck at a time')
+                        '(default 1), driving DIRECTION forward (+x, from x = 0) or reverse (-x, from x = L; '
+                        'default the scenario vehicle\'s); repeatable, one vehicle on the deck at a time')
     p.add_argument('--ambient-rms', type=_non_negative_float('--ambient-rms'), default=None, metavar='M_S2',
                    help='a record: ambient vibration (white-noise modal loads on the selected modes below '
                         '0.4 × rate), scaled to this RMS deck acceleration at the DAF reference point, m/s²')
@@ -212,6 +214,9 @@ def register(subparsers: Any) -> None:
                    help='truth sidecar of every vehicle (default <out>.truth.json)')
     t.add_argument('--runup', type=_non_negative_float('--runup'), default=3.0, metavar='S',
                    help='seconds each vehicle drives on the approach before the deck (default 3)')
+    t.add_argument('--position-vehicle', type=int, default=None, metavar='I',
+                   help='write vehicle/position of vehicle I (its truth index, in entry order) from its run-up '
+                        'to its exit (default: no position topic, as a field record)')
     _add_common(p)
     p.set_defaults(func=_synth)
 
@@ -375,7 +380,8 @@ def _synth_traffic(args: argparse.Namespace, opts: Any, out: Path) -> int:
                            tilt=tuple(SensorTilt.parse(text, i) for i, text in enumerate(args.tilts)))
     _log(f'traffic record: {len(traffic)} vehicles over {args.duration:g} s on {args.scenario} ...')
     report = synth_traffic_record(built, traffic, out, opts, args.duration, logger, lanes, args.road_seed,
-                                  args.truth, args.runup, overwrite=args.overwrite)
+                                  args.truth, args.runup, overwrite=args.overwrite,
+                                  position_vehicle=args.position_vehicle)
     _log(f'wrote SYNTHETIC traffic bag {report.path} ({report.storage}, {report.rate_hz:g} Hz, '
          f'{report.duration_s:.3f} s, {len(report.vehicles)} vehicles, {report.timings_s["total"]:.1f} s); '
          f'truth: {report.truth_path}')
@@ -627,19 +633,20 @@ def _parse_frequencies(text: str) -> list[float]:
 
 
 def _off_deck_position(mapping: dict[str, Any], base_dir: Path) -> float:
-    """Reference position (m) of vehicle 0 when its rearmost contact leaves the deck."""
+    """Reference position (m) of vehicle 0 when its rearmost contact leaves the deck (either direction)."""
+    from vbi_twin.model.kinematics import off_deck_position
     from vbi_twin.scenario import build, scenario_from_mapping
     built = build(scenario_from_mapping(mapping, base_dir))
-    vehicle = built.traffic.vehicles[0]
-    return float(built.deck_length - min(vehicle.contact_x))
+    return off_deck_position(built.traffic.paths[0], built.traffic.vehicles[0].contact_x, built.deck_length)
 
 
 def _free_vibration_s(bag: str, info: BagInfo, x_off: float, salvage: bool) -> tuple[float | None, str]:
     """(seconds of record after vehicle/position first reaches x_off, or None; the position topic)."""
     from vbi_twin.bags.reader import read_positions
+    from vbi_twin.model.kinematics import past_position
     topic = resolve_topic(VEHICLE_POSITION_TOPIC, info.topics)
     stamps, xs = read_positions(bag, topic, salvage=salvage, damage=[])
-    beyond = np.flatnonzero(np.isfinite(xs) & (xs >= x_off))
+    beyond = past_position(xs, x_off)
     if beyond.size == 0:
         return None, topic
     return max(0.0, (info.end_ns - int(stamps[beyond[0]])) * 1e-9), topic
@@ -666,12 +673,12 @@ def _choose_record(args: argparse.Namespace, info: BagInfo, mapping: dict[str, A
     free_s, topic = _free_vibration_s(args.bag, info, x_off, args.allow_partial)
     if free_s is not None and free_s >= MIN_FREE_VIBRATION_S:
         _log(f'using the free vibration only: {free_s:.2f} s of record after {topic} shows the vehicle has left '
-             f'the deck (x ≥ {x_off:.4g} m); --whole-record uses everything')
+             f'the deck (past x = {x_off:.4g} m); --whole-record uses everything')
         return x_off, 'free vibration'
     if free_s is None:
-        why = f'{topic} never shows the vehicle leaving the deck (x ≥ {x_off:.4g} m)'
+        why = f'{topic} never shows the vehicle leaving the deck (past x = {x_off:.4g} m)'
     else:
-        why = (f'only {free_s:.2f} s of record follow the vehicle leaving the deck (x ≥ {x_off:.4g} m; '
+        why = (f'only {free_s:.2f} s of record follow the vehicle leaving the deck (past x = {x_off:.4g} m; '
                f'at least {MIN_FREE_VIBRATION_S:g} s are needed)')
     _log(f'warning: {why}: the PSD holds the frequencies of the bridge loaded by the vehicle (lower than the '
          'empty bridge\'s), so the fitted parameters are biased; record the free vibration after the '
