@@ -89,11 +89,14 @@ def compare_window(twin: TwinSeries, measured: SampleBuffer, t0: float, t1: floa
 
 
 def refine_entry(buffers: list[SampleBuffer], template: np.ndarray, template_dt: float, guess: float,
-                 rate_hz: float, search: tuple[float, float] = (-0.75, 0.25), after_s: float = 3.0) -> float:
+                 rate_hz: float, search: tuple[float, float] = (-0.75, 0.25), after_s: float = 3.0,
+                 amplitude: tuple[float, float] | None = (0.5, 2.0)) -> float:
     """Entry instant (s) of a detected vehicle, refined from the detector's ``guess``: the twin's crossing
     response from rest (``template`` (n_sensors, nt) at ``template_dt``, entry at its t = 0) placed at each
     whole-sample lag within ``guess + search`` that minimises the misfit to the measured samples (rest
-    level removed), as the offline alignment does (``vbi_twin.analysis.identify.lag_misfits``)."""
+    level removed), as the offline alignment does (``vbi_twin.analysis.identify.lag_misfits``), scaled by the
+    best amplitude within ``amplitude`` (a heavier or lighter vehicle than the scenario's); ``after_s`` s of
+    data after the latest lag are used (1 s: the first refinement, live, as soon as that second is in)."""
     from vbi_twin.analysis.identify import lag_misfits
 
     fs = float(rate_hz)
@@ -111,5 +114,5 @@ def refine_entry(buffers: list[SampleBuffer], template: np.ndarray, template_dt:
     t_tpl = np.arange(template.shape[1]) * template_dt
     tpl = np.array([np.interp(np.arange(n) / fs, t_tpl, row, right=0.0) for row in template])
     lags = np.arange(0, int(round((search[1] - search[0]) * fs)) + 1)
-    misfit, _ = lag_misfits(measured, tpl, lags)
+    misfit, _ = lag_misfits(measured, tpl, lags, amplitude)
     return float(t_lo + lags[int(np.argmin(misfit))] / fs)
