@@ -13,7 +13,7 @@ setup(
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
-        ('share/' + package_name + '/config', glob('config/*.yaml') + glob('config/*.csv')),
+        ('share/' + package_name + '/config', glob('config/*.yaml') + glob('config/*.csv') + glob('config/*.json')),
         ('share/' + package_name + '/launch', glob('launch/*.launch.py')),
         ('share/' + package_name + '/config/modes', glob('config/modes/*')),
         ('share/' + package_name + '/data/lab_beam_synthetic_128hz', glob('data/lab_beam_synthetic_128hz/*')),
@@ -48,6 +48,7 @@ setup(
             'monitor_node = vbi_twin.ros.monitor_node:main',
             'replay_node = vbi_twin.ros.replay_node:main',
             'estimator_node = vbi_twin.ros.estimator_node:main',
+            'live_events_node = vbi_twin.ros.live_events:main',
         ],
     },
 )

@@ -22,7 +22,7 @@ from vbi_twin.scenario import build, load_scenario
 from vbi_twin.warmup import exchange
 
 ROOT = Path(__file__).resolve().parents[1]
-SCENARIOS = sorted(p.name for p in (ROOT / 'config').glob('*.yaml') if p.name != 'twin.params.yaml')
+SCENARIOS = sorted(p.name for p in (ROOT / 'config').glob('*.yaml') if not p.name.endswith('.params.yaml'))
 FIELDS = ('xi', 'xi_dot', 'xi_ddot', 'vehicle_d', 'vehicle_v', 'contact_force', 'contact_deck_w', 'iterations')
 MAX_STEPS = 1500      # interpreted steps per scenario (the first ones of the crossing: entry, lift-off, roads)
 

@@ -96,7 +96,7 @@ def test_vehicle_killed_mid_crossing_bridge_goes_free_and_launcher_fails(tmp_pat
     def on_diag(msg: DiagnosticArray) -> None:
         for st in msg.status:
             levels[st.name] = max(levels.get(st.name, 0), level_int(st.level))
-            if st.name == 'vbi_twin/bridge_node':       # live: no /clock; the bridge reports its simulation time
+            if st.name.endswith('/bridge_node'):          # live: no /clock; the bridge reports its simulation time
                 values = {kv.key: kv.value for kv in st.values}
                 sim_time[0] = max(sim_time[0], float(values.get('sim_time_s', 0.0)))
 
@@ -129,9 +129,10 @@ def test_vehicle_killed_mid_crossing_bridge_goes_free_and_launcher_fails(tmp_pat
     assert summary['vehicle_lost'] is True and summary['complete'] is False and summary['daf_partial'] is True
     assert summary['missing_steps'] == 0 and summary['last_loaded_step'] < summary['n_steps']
     assert summary['fault'].startswith('vehicle_node lost')
-    assert summary["diagnostics"]["levels"]["vbi_twin/monitor: vehicle input"] == "ERROR", json.dumps(summary)[:6000]
-    assert levels.get('vbi_twin/monitor: vehicle input', 0) >= 1          # seen live on /diagnostics
-    assert levels.get('vbi_twin/bridge_node', 0) == 2                      # bridge: ERROR, free vibration
+    ns = summary['twin']['namespace'].strip('/')                           # status names carry the namespace
+    assert summary["diagnostics"]["levels"][f"{ns}/monitor: vehicle input"] == "ERROR", json.dumps(summary)[:6000]
+    assert levels.get(f'{ns}/monitor: vehicle input', 0) >= 1             # seen live on /diagnostics
+    assert levels.get(f'{ns}/bridge_node', 0) == 2                         # bridge: ERROR, free vibration
 
 
 @pytest.mark.timeout(60)
@@ -157,9 +158,9 @@ def test_monitor_judges_the_vehicle_on_the_loads_the_bridge_applied():
                                                       rows[loaded:])))
         assert monitor.rejected.total == 0 and monitor.last_loads_step == loaded - 1
         levels = {name: (level, message) for name, level, message, *_ in monitor._levels()}
-        level, message = levels['vbi_twin/monitor: vehicle input']
+        level, message = levels['unit_dead_vehicle/monitor: vehicle input']
         assert level == 2, message                     # lag 2000·dt = 1.29 s ≥ stale_error (1 s)
-        assert levels['vbi_twin/monitor: bridge input'][0] == 0            # the bridge's batches are fresh
+        assert levels['unit_dead_vehicle/monitor: bridge input'][0] == 0            # the bridge's batches are fresh
     finally:
         if monitor is not None:
             monitor.destroy_node()
@@ -268,7 +269,7 @@ def test_bad_messages_rejected_counted_and_state_not_corrupted(tmp_path):
         assert counts['rejected_non_finite'] == 2 and counts['rejected_wheel_count'] == 1
         assert counts['rejected_stale_stamp'] == 1 and counts['rejected_total'] == 4
         assert bridge.other_session == 2 and bridge.block_steps == 24
-        bridge_status = [st for msg in injector.diag for st in msg.status if st.name == 'vbi_twin/bridge_node']
+        bridge_status = [st for msg in injector.diag for st in msg.status if st.name.endswith('/bridge_node')]
         final = {kv.key: kv.value for kv in bridge_status[-1].values}
         assert final['rejected_total'] == '4' and final['rejected[vehicle/wheel_loads:non_finite]'] == '1'
         assert final['ignored_other_session'] == '2'

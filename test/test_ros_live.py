@@ -83,10 +83,10 @@ def test_replay_through_real_nodes_compares_measured_and_virtual_imus(bag, tmp_p
         # every sample of the crossing pairs (one may sit a rounding outside it at t = 0), none lost
         assert ext['pairs'] >= crossing_samples(built) - 1, ext
         assert ext['correlation'] > 0.9                # the bag is this scenario plus 1 mm/s² noise
-        assert ext['nrmse'] < 0.5
+        assert ext['nrmse_raw'] < 0.5
         assert abs(ext['bias_m_s2']) < 1e-3            # gravity handled: REP 145 +g on z in both
         # the replay starts with the crossing: not stale before its first sample (the summary's worst level)
-        assert s['diagnostics']['levels'][f'vbi_twin/monitor: {sensor} measured vs twin'] != 'STALE'
+        assert s['diagnostics']['levels'][f'{s["namespace"].strip("/")}/monitor: {sensor} measured vs twin'] != 'STALE'
     info = bag_io.bag_info(record)          # topics recorded under their fully qualified names
     ns = outcome.namespace
     assert f'{ns}/replay/bridge/imu/midspan' in info.topics and f'{ns}/bridge/state_batch' in info.topics
@@ -239,7 +239,7 @@ def test_an_external_imu_is_not_late_before_the_crossing_but_silent_through_it_i
     published is counted STALE."""
     monitor = _monitor(context, lab, '/unit_pending', external_imu_topics=['site/imu/midspan'],
                        external_imu_sensors=['midspan'])
-    name = 'vbi_twin/monitor: midspan measured vs twin'
+    name = 'unit_pending/monitor: midspan measured vs twin'
     try:
         levels = {n: level for n, level, *_ in monitor._levels()}
         assert levels[name] == STALE                      # never OK without a sample

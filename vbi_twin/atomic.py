@@ -1,7 +1,8 @@
 """The project's one atomic-write helper: a file is either complete and in place, or absent.
 
 Every writer of the project (scenarios, summaries, tables, plots, bags, sweep parts) goes through
-:func:`atomic_write` or :func:`atomic_directory`. The result gets the usual permissions: 0666 (files) or
+:func:`atomic_write` or :func:`atomic_directory`; an append-only log (the live twin's ``events.jsonl``)
+through :func:`append_line`. The result gets the usual permissions: 0666 (files) or
 0777 (directories) less the process umask, like any file a program creates with ``open``.
 """
 
@@ -15,7 +16,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import BinaryIO
 
-__all__ = ['atomic_directory', 'atomic_write', 'atomic_write_bytes', 'atomic_write_text', 'current_umask']
+__all__ = ['append_line', 'atomic_directory', 'atomic_write', 'atomic_write_bytes', 'atomic_write_text',
+           'current_umask']
 
 
 def current_umask() -> int:
@@ -78,3 +80,31 @@ def atomic_directory(path: str | os.PathLike[str], *, overwrite: bool = False) -
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def append_line(path: str | os.PathLike[str], line: str) -> None:
+    """Append one line (a newline added) to the log ``path``: one ``write`` on an ``O_APPEND`` descriptor,
+    then ``fsync``, so a line is on disk once this returns and a process killed meanwhile leaves at most its
+    own line partial (no newline: :func:`read_lines` drops it; a later append starts on a new line, so the
+    partial one stays a line of its own). Parent folders are made."""
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    data = (line.rstrip('\n') + '\n').encode()
+    fd = os.open(target, os.O_RDWR | os.O_APPEND | os.O_CREAT, 0o666)
+    try:
+        size = os.fstat(fd).st_size
+        if size and os.pread(fd, 1, size - 1) != b'\n':
+            data = b'\n' + data          # after a partial line (a killed writer): this line stays whole
+        written = os.write(fd, data)
+        while written < len(data):
+            written += os.write(fd, data[written:])
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def read_lines(path: str | os.PathLike[str]) -> list[str]:
+    """The complete lines of a log written by :func:`append_line` (a last line without newline dropped)."""
+    text = Path(path).read_text()
+    lines = text.split('\n')
+    return [ln for ln in lines[:-1] if ln]

@@ -49,7 +49,7 @@ TWIN_TIMEOUT_S = 300.0  # wall-time limit of the twin workload, s
 
 def shipped_scenarios() -> list[Path]:
     """The scenario files shipped in ``config/`` (the ROS parameter file aside)."""
-    return sorted(p for p in Path(CONFIG_DIR).glob('*.yaml') if p.name != 'twin.params.yaml')
+    return sorted(p for p in Path(CONFIG_DIR).glob('*.yaml') if not p.name.endswith('.params.yaml'))
 
 
 def crossing(path: Path) -> None:

@@ -66,6 +66,9 @@ def register(subparsers) -> None:
                    help='also run estimator_node: fuse the external (or replayed) IMUs into the twin and publish the '
                         'estimated deflection and acceleration at every point (docs/estimation.md)')
     p.add_argument('--record', metavar='BAG', help='record the twin outputs and sensor topics to a rosbag2')
+    p.add_argument('-p', '--param', dest='params', action='append', default=[], metavar='[NODE.]NAME:=VALUE',
+                   help='a node parameter (as ros2 run -p; VALUE read as YAML): NAME for every node that has it, '
+                        'NODE.NAME for one; applied after --params-file and the other options, the later -p wins')
     p.add_argument('--executor', choices=('events', 'single'), default='events',
                    help='executor of the one-process run (default: the rclpy EventsExecutor)')
     p.add_argument('--timeout', type=float, default=None, metavar='S',
@@ -115,6 +118,9 @@ def options_from_args(args: argparse.Namespace):
         monitor.update(external_imu_topics=topics, external_imu_sensors=sensors)
     if args.record:
         monitor['record_bag'] = str(args.record)
+    node_params: dict[str, dict[str, Any]] = {'monitor_node': monitor} if monitor else {}
+    for name, values in param_overrides(args.params).items():
+        node_params.setdefault(name, {}).update(values)
     namespace = None
     if args.namespace is not None:
         namespace = '/' + args.namespace.strip('/')
@@ -132,8 +138,39 @@ def options_from_args(args: argparse.Namespace):
                        executor=args.executor,
                        timeout_s=float(args.timeout) if args.timeout is not None else
                        (math.inf if args.trigger else 600.0),
-                       node_params={'monitor_node': monitor} if monitor else {}, estimate=bool(args.estimate),
+                       node_params=node_params, estimate=bool(args.estimate),
                        replay=args.replay, bag_clock=bool(args.bag_clock), namespace=namespace)
+
+
+def param_overrides(items: list[str]) -> dict[str, dict[str, Any]]:
+    """``-p [NODE.]NAME:=VALUE`` items → {node: {name: value}} (VALUE parsed as YAML, as rcl does); ValueError
+    naming the item for a bad form, an unknown node or a parameter no node has."""
+    import yaml
+
+    from vbi_twin.ros.launcher import NODE_NAMES
+    from vbi_twin.ros.params import NODE_SPECS, ROS_BUILTIN
+
+    out: dict[str, dict[str, Any]] = {}
+    for item in items:
+        key, sep, text = item.partition(':=')
+        if not sep or not key:
+            raise ValueError(f'-p: expected [NODE.]NAME:=VALUE, got {item!r}')
+        node, _, name = key.rpartition('.')
+        try:
+            value = yaml.safe_load(text) if text else ''
+        except yaml.YAMLError:
+            value = text
+        if node:
+            if node not in NODE_NAMES:
+                raise ValueError(f'-p {item}: unknown node {node!r}, expected one of {list(NODE_NAMES)}')
+            targets = [node]
+        else:
+            targets = [n for n in NODE_NAMES if name in NODE_SPECS[n] or name in ROS_BUILTIN]
+        if not targets or any(name not in NODE_SPECS[n] and name not in ROS_BUILTIN for n in targets):
+            raise ValueError(f'-p {item}: no twin node has a parameter {name!r}')
+        for n in targets:
+            out.setdefault(n, {})[name] = value
+    return out
 
 
 def handle_twin(args: argparse.Namespace) -> int:

@@ -587,6 +587,8 @@ class BridgeNode(TwinNodeMixin, Node):
             hint = 'start vehicle_node/monitor_node' + (' and the subscribers of await_subscribers'
                                                         if self.await_subscribers else '')
             self.await_peers(missing, 'the co-simulation peers', hint, self._on_peers)
+            if self.phase == Phase.DONE:         # gave up: tell whoever came (the vehicle) that the run is over
+                self.pub_start.publish(self.tpl_start.fill(0, np.array([-1.0, 0.0])))
             return
         if self.start_on_clock and self._ros_now_ns() > 0:
             self.start_on_clock = False

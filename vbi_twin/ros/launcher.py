@@ -55,6 +55,7 @@ LAUNCH_PARAMS = 'launch.params.yaml'   # the launcher's parameters of the run, i
 STOP_GRACE_S = 1.0            # wall s a node gets to stop after the stop signal, before SIGKILL
 VEHICLE_GRACE_S = 3.0         # after the bridge and monitor are done, wall s for the vehicle to finish
 POLL_S = 0.02
+FAILURE_GRACE_S = 1.0         # wall s the others get after the bridge or monitor failed, before they are stopped
 
 
 @dataclass
@@ -145,6 +146,8 @@ def node_values(options: TwinOptions, out_dir: Path, session: str) -> dict[str, 
         'monitor_node': {**common, 'use_sim_time': sim_time, 'summary_path': str(out_dir / 'summary.json'),
                          'plot_path': str(out_dir / 'summary.png'), 'history_path': str(out_dir / 'history.npz')},
     }
+    if options.trigger:
+        values['monitor_node']['events_path'] = str(out_dir / 'events.jsonl')     # append-only, one line per vehicle
     for node, extra in options.node_params.items():
         if node not in values:
             raise FieldError(node, f'unknown node, expected one of {list(NODE_NAMES)}')
@@ -373,7 +376,10 @@ def run_in_process(options: TwinOptions, run: TwinRun, built=None) -> TwinOutcom
             settled = Future()      # the bridge and the monitor are done (the crossing is over, or failed)
 
             def check(_future=None) -> None:
-                if all(name in nodes and nodes[name].done.done() for name in ('bridge_node', 'monitor_node')) \
+                # done: the bridge and the monitor; or any node that failed (the twin comes down with it)
+                failed = any(n.done.done() and n.fault for name, n in nodes.items() if name != 'replay_node')
+                if (failed or all(name in nodes and nodes[name].done.done() for name in ('bridge_node',
+                                                                                         'monitor_node'))) \
                         and not settled.done():
                     settled.set_result(True)
 
@@ -511,7 +517,7 @@ def stop_processes(procs: Mapping[str, subprocess.Popen], signum: int = signal.S
 def _exit_reason(code: int) -> str:
     """How a node process ended, in words (``killed by signal 9``, ``interrupted by SIGINT``, ...)."""
     if code < 0:
-        return f'killed by signal {-code}'
+        return f'killed by signal {-code} ({signal_name(-code)})'
     if code in (exit_code_for_signal(signal.SIGINT), exit_code_for_signal(signal.SIGTERM)):
         return f'interrupted by {signal_name(code - 128)}'
     return f'exited with code {code}'
@@ -531,6 +537,8 @@ def run_processes(options: TwinOptions, run: TwinRun) -> TwinOutcome:
     procs: dict[str, subprocess.Popen] = {}
     stopped_by: int | None = None
     still_running: list[str] | None = None       # at the time limit
+    failed_since: float | None = None
+    first_failure: tuple[str, int] | None = None     # the first node that exited non-zero, and its exit code
     with StopSignals() as stop:
         try:
             for name in run.nodes:
@@ -548,10 +556,16 @@ def run_processes(options: TwinOptions, run: TwinRun) -> TwinOutcome:
                             time.monotonic() < vehicle_end:
                         time.sleep(POLL_S)
                     break
-                if codes['bridge_node'] not in (None, 0) and codes['monitor_node'] is None:
-                    # the bridge gave up (e.g. peers never came): the monitor has nothing more to wait for
-                    time.sleep(0.5)
-                    break
+                # the bridge or the monitor failed or gave up (e.g. its peers never came): the twin comes down
+                # with it, the others get a moment to see it themselves (the monitor writes its summary); a lost
+                # vehicle is the bridge's to handle (it runs the crossing out in free vibration)
+                failed = [name for name in ('bridge_node', 'monitor_node') if codes[name] not in (None, 0)]
+                if failed:
+                    first_failure = first_failure or (failed[0], codes[failed[0]])
+                    if failed_since is None:
+                        failed_since = time.monotonic()
+                    elif time.monotonic() - failed_since >= FAILURE_GRACE_S:
+                        break
                 time.sleep(POLL_S)
             stopped_by = stop.received
         finally:
@@ -569,6 +583,16 @@ def run_processes(options: TwinOptions, run: TwinRun) -> TwinOutcome:
                 still_running is not None:
             continue
         faults.setdefault(name, _exit_reason(code))
+    if first_failure is not None and summary is not None and stopped_by is None:
+        # the monitor was stopped by the launcher because another node failed: say which, and how
+        name, code = first_failure
+        summary['failed_node'] = {'node': name, 'exit_code': code, 'reason': _exit_reason(code)}
+        if summary.get('interrupted') and name != 'monitor_node':
+            summary['interrupted_by_launcher'] = f'{summary["interrupted"]} from the launcher after {name} ' \
+                                                 f'{_exit_reason(code)}'
+        from vbi_twin.atomic import atomic_write_text
+
+        atomic_write_text(run.out_dir / 'summary.json', json.dumps(summary, indent=2) + '\n')
     outcome = _outcome(run, summary, faults, codes, time.monotonic() - t0, stopped_by)
     outcome.node_pids = {name: p.pid for name, p in procs.items()}
     return outcome

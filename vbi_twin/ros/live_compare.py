@@ -2,13 +2,17 @@
 
 - :class:`SampleBuffer`: a bounded, time-ordered buffer of (stamp s, value) samples of one signal;
 - :func:`compare_window`: measured samples against the twin's per-step series over a time window
-  (linear in time between steps, the mean offset removed as in the monitor): correlation, NRMSE, pairs.
+  (linear in time between steps, the mean offset removed as in the monitor): correlation, ``nrmse_raw``,
+  pairs. **One name, one metric:** ``nrmse_raw`` is unfiltered with the mean offset removed; ``bag compare``'s
+  ``nrmse`` is low-passed (32 Hz) with the rest level removed, so the live metric has its own name;
+- :class:`EventLog`: the append-only ``events.jsonl`` of a live twin (one line per vehicle).
 
 Times are seconds on ROS time, accelerations m/s² (z up, gravity removed).
 """
 
 from __future__ import annotations
 
+import json
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -16,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from vbi_twin.atomic import append_line, read_lines
 from vbi_twin.signals.dsp import PairStatistics
 
 
@@ -69,12 +74,13 @@ class TwinSeries:
 
 
 def pair_summary(stats: PairStatistics) -> dict[str, Any]:
-    """Correlation, NRMSE, RMS error, peak ratio (mean offset removed) and bias of paired samples."""
+    """Correlation, NRMSE (``nrmse_raw``: unfiltered), RMS error, peak ratio (mean offset removed) and bias of
+    paired samples."""
     def num(value: float) -> float | None:
         return float(value) if math.isfinite(value) else None
 
     bias = stats.bias
-    return {'pairs': stats.n, 'correlation': num(stats.correlation), 'nrmse': num(stats.nrmse_at(bias)),
+    return {'pairs': stats.n, 'correlation': num(stats.correlation), 'nrmse_raw': num(stats.nrmse_at(bias)),
             'rms_error_m_s2': num(stats.rms_error_at(bias)), 'peak_ratio': num(stats.peak_ratio_at(bias)),
             'bias_m_s2': num(bias)}
 
@@ -116,3 +122,43 @@ def refine_entry(buffers: list[SampleBuffer], template: np.ndarray, template_dt:
     lags = np.arange(0, int(round((search[1] - search[0]) * fs)) + 1)
     misfit, _ = lag_misfits(measured, tpl, lags, amplitude)
     return float(t_lo + lags[int(np.argmin(misfit))] / fs)
+
+
+class EventLog:
+    """The append-only event log of a live twin (``events.jsonl``): one JSON object per line, one line per
+    vehicle, appended and fsync'd as each event closes (``vbi_twin.atomic.append_line``), so a killed twin
+    loses at most the event in progress. Lines of earlier runs stay (each carries its ``session``)."""
+
+    def __init__(self, path: str) -> None:
+        self.path = str(path)
+        self.lines = 0
+
+    def append(self, record: dict[str, Any]) -> None:
+        """One event (plain JSON values; NaN/inf written as null)."""
+        append_line(self.path, json.dumps(_finite(record), separators=(',', ':')))
+        self.lines += 1
+
+    @staticmethod
+    def read(path: str) -> list[dict[str, Any]]:
+        """Every complete event of a log: a partial last line (a kill mid-write) and a partial line that a later
+        run's append closed are dropped."""
+        events = []
+        for line in read_lines(path):
+            try:
+                events.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue
+        return events
+
+
+def _finite(value: Any) -> Any:
+    """``value`` with every non-finite float replaced by None (JSON has no NaN)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(v) for v in value]
+    if isinstance(value, np.generic):
+        return _finite(value.item())
+    return value

@@ -18,14 +18,12 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections import deque
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import PointStamped
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Imu, JointState, PointCloud2
@@ -44,7 +42,6 @@ from .conversions import (
     OtherSessionError,
     RejectedMessageError,
     StepClock,
-    header_stamp_ns,
     ns_from_time,
     read_imu,
 )
@@ -65,6 +62,7 @@ from .node_support import (
     wall_timer,
 )
 from .params import MONITOR, check_thresholds, declare, external_imus, string_list
+from .recording import TwinRecording, output_topics, subscribe_raw
 from .state_batch import StateBatchLayout
 from .twin_model import load_built, static_flexibility, wheel_names
 
@@ -153,17 +151,16 @@ class MonitorNode(TwinNodeMixin, Node):
         self._no_values = np.zeros(0)
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS)
         self.create_subscription(JointState, topics.CROSSING_START, self._on_crossing_start, topics.START_QOS)
-        self.recorder = self._make_recorder()
-        self.recorded_before_start = 0            # messages before the twin's step 0 (or its time base), not recorded
+        self.recording = (TwinRecording(str(v['record_bag']), 'monitor_node', b.scenario.name)
+                          if v['record_bag'] else None)
         self.time_base_known = False              # the crossing start (or the first state batch) has arrived
-        self._unplaced: deque = deque(maxlen=100_000)   # messages to record once the time base is known
         self.batch_subscription = None            # bridge/state_batch, which the bridge's step 0 waits for
         self.batch_reader = CloudReader(self.session, self.batch_layout.columns)
         self._connect_inputs()
         wall_timer(self, float(v['diagnostics_period']), self._publish_diagnostics)
         wall_timer(self, 0.1, self._watchdog)
-        if self.recorder is not None:
-            self._subscribe_for_recording()
+        if self.recording is not None:
+            subscribe_raw(self, self.recording, output_topics(b, clock=True))
         ext_names = [e['sensor'] for e in self.external.values()] or 'none'
         self.get_logger().info(f'monitor: DAF at {names}, external IMUs {ext_names}')
 
@@ -219,7 +216,7 @@ class MonitorNode(TwinNodeMixin, Node):
         daf = self.raw_daf.encode(self.clock.ns(self.last_modal_step), self.running_daf, self._no_values,
                                   self._no_values)
         self.send_daf(daf)
-        if self.recorder is not None:
+        if self.recording is not None:
             self._record(topics.STATE_BATCH, 'sensor_msgs/msg/PointCloud2', data, topics.STATE_QOS)
             self._record(topics.DAF, 'sensor_msgs/msg/JointState', daf, topics.STATE_QOS)
         if self.last_modal_step >= self.last_step:
@@ -274,7 +271,7 @@ class MonitorNode(TwinNodeMixin, Node):
                 ext['spacing_s'] = stamp_s - ext['newest_s']
             ext['newest_s'] = stamp_s
         ext['pending'].append((stamp_s, a))
-        if self.recorder is not None:
+        if self.recording is not None:
             # on the time base of the twin's own outputs (k·dt, or t0 + k·dt on ROS time live)
             self._record(topic, 'sensor_msgs/msg/Imu', data, topics.SENSOR_QOS, external=True)
         self._drain_external()
@@ -340,7 +337,7 @@ class MonitorNode(TwinNodeMixin, Node):
         level = level_for(worst, v['daf_warn'], v['daf_error']) if math.isfinite(worst) else OK
         text = f'max running DAF {worst:.4f}' if math.isfinite(worst) else 'no DAF yet'
         values = {n: f'{d:.6f}' for n, d in zip(self.point_names, self.running_daf, strict=True)}
-        out.append(('vbi_twin/monitor: DAF', level, text, values, True))
+        out.append((self.status_name('monitor: DAF'), level, text, values, True))
         # stale inputs: simulation-time lag behind the bridge, or wall time without any message; the vehicle's input
         # is the loads the bridge applied (state batches), so no vehicle topic is taken at its output rate
         done = self.summary is not None
@@ -356,7 +353,7 @@ class MonitorNode(TwinNodeMixin, Node):
                 level, msg = OK, 'waiting for the first message'
             else:
                 msg = f'{name} input {level.name.lower() if level else "fresh"}: lag {lag:.3f} s'
-            out.append((f'vbi_twin/monitor: {name} input', level, msg,
+            out.append((self.status_name(f'monitor: {name} input'), level, msg,
                         {'last_step': last_step, 'lag_sim_s': f'{lag_sim:.6f}', 'wall_gap_s': f'{gap:.3f}'}, True))
         # external IMUs: staleness and model–measurement mismatch
         for topic, ext in self.external.items():
@@ -366,7 +363,7 @@ class MonitorNode(TwinNodeMixin, Node):
             gap = 0.0 if ext['last_wall'] is None or done else now - ext['last_wall']
             level = max(level, level_for(gap, v['stale_warn'], v['stale_error']))
             text = f'NRMSE {nrmse:.3f}, {stats.n} pairs' if stats.n else 'no pairs yet'
-            name = f'vbi_twin/monitor: {ext["sensor"]} measured vs twin'
+            name = self.status_name(f'monitor: {ext["sensor"]} measured vs twin')
             counted = True
             if ext['last_wall'] is None:
                 level = STALE                   # never published since the monitor started: never OK
@@ -377,7 +374,7 @@ class MonitorNode(TwinNodeMixin, Node):
                 counted = self.phase == Phase.DONE or running_s >= float(v['stale_warn'])
                 text = f'no sample {running_s:.1f} s into the crossing' if counted else 'no sample yet'
             out.append((name, level, text,
-                        {'topic': topic, 'pairs': stats.n, 'nrmse': f'{nrmse:.6f}',
+                        {'topic': topic, 'pairs': stats.n, 'nrmse_raw': f'{nrmse:.6f}',
                          'correlation': f'{stats.correlation:.6f}', 'bias_m_s2': f'{stats.bias:.6f}',
                          'peak_ratio': f'{_metric(stats, "peak_ratio"):.6f}',
                          'wall_gap_s': f'{gap:.3f}', 'messages': ext['count']}, counted))
@@ -392,9 +389,9 @@ class MonitorNode(TwinNodeMixin, Node):
                 self.worst_levels[name] = max(self.worst_levels.get(name, OK), level)
             statuses.append(status(name, level, message, values, hardware_id=self.twin_id))
         rej = self.rejected.as_dict()
-        statuses.append(status('vbi_twin/monitor: input validation', WARN if self.rejected.total else OK,
+        statuses.append(status(self.status_name('monitor: input validation'), WARN if self.rejected.total else OK,
                                f'{self.rejected.total} messages rejected', rej, self.twin_id))
-        self.pub_diag.publish(diagnostic_array(self.clock.stamp(max(self.last_modal_step, 0)), statuses))
+        self.pub_diag.publish(diagnostic_array(self.diagnostics_stamp(max(self.last_modal_step, 0)), statuses))
 
     def _connect_inputs(self) -> None:
         """Subscribe to ``bridge/state_batch``, the subscription the bridge waits for before its step 0, once the
@@ -494,7 +491,7 @@ class MonitorNode(TwinNodeMixin, Node):
         missing = int(self.last_step + 1 - int(self.have_modal.sum()))
         vehicle_lost = bool(self.last_loads_step < self.last_step)
         complete = missing == 0 and not vehicle_lost and self.fault is None and self.stop_signal is None
-        daf_level = levels.get('vbi_twin/monitor: DAF', 'OK')
+        daf_level = levels.get(self.status_name('monitor: DAF'), 'OK')
         return {
             'scenario': b.scenario.name,
             'namespace': self.get_namespace(),
@@ -524,8 +521,7 @@ class MonitorNode(TwinNodeMixin, Node):
             'diagnostics': {'worst_level': worst.name, 'levels': levels},
             'rejected': self.rejected.as_dict(),
             'ignored_other_session': self.other_session,
-            'record_bag': {'path': str(self.values['record_bag']), 'messages': self.recorded_count,
-                           'skipped_before_start': self.recorded_before_start} if self.values['record_bag'] else None,
+            'record_bag': self.recording.summary() if self.recording is not None else None,
             'external': {ext['sensor']: _pair_summary(topic, ext['stats']) for topic, ext in self.external.items()},
             'wall_time_s': wall,
             'steps_per_s': float(timed_steps / wall) if wall > 0 and timed_steps > 0 else None,
@@ -559,85 +555,34 @@ class MonitorNode(TwinNodeMixin, Node):
                       point_displacement=self.point_history if self.point_history is not None else np.zeros((0, 0)))
         atomic_write(path, lambda handle: np.savez(handle, **arrays))
 
-    @property
-    def recorded_count(self) -> int:
-        """Messages written to the bag so far."""
-        return self.recorder.count if self.recorder is not None else self._recorded_final
-
-    _recorded_final = 0
-
-    def _make_recorder(self):
-        """The bags module's BagRecorder on ``record_bag`` (mcap), or None."""
-        path = str(self.values['record_bag'])
-        if not path:
-            return None
-        from vbi_twin.bags import BagError, BagRecorder
-
-        try:
-            return BagRecorder(path, custom_data={'vbi_twin.recorded_by': 'monitor_node',
-                                                  'vbi_twin.scenario': self.built.scenario.name}).open()
-        except BagError as exc:
-            raise FieldError('monitor_node.record_bag', str(exc)) from None
-
     def destroy_node(self) -> None:
         """Close the recording (what arrived is kept) before the node goes."""
         self._close_recorder()
         super().destroy_node()
 
     def _close_recorder(self) -> None:
-        if self.recorder is not None:
-            recorder, self.recorder = self.recorder, None
-            self._recorded_final = recorder.count
-            recorder.close()
+        if self.recording is not None:
+            self.recording.close()
 
-    def _subscribe_for_recording(self) -> None:
-        """Raw subscriptions (CDR bytes, not deserialised) to the twin's outputs the monitor does not read
-        otherwise: virtual IMUs, modal and contact state, deck field, every vehicle's topics, /diagnostics."""
-        wanted = [(topics.virtual_imu_topic(s), Imu, topics.STATE_QOS) for s in self.built.sensors]
-        wanted += [(topics.MODAL_STATE, JointState, topics.STATE_QOS), (topics.CONTACT_STATE, JointState,
-                   topics.STATE_QOS), (topics.DECK_FIELD, PointCloud2, topics.STATE_QOS),
-                   (topics.DIAGNOSTICS, DiagnosticArray, topics.DIAGNOSTICS_QOS)]
-        for i, vehicle in enumerate(self.built.traffic.vehicles):
-            wanted.append((topics.vehicle_topic(topics.VEHICLE_POSITION, i, vehicle.name), PointStamped,
-                           topics.STATE_QOS))
-            wanted.append((topics.vehicle_topic(topics.VEHICLE_IMU, i, vehicle.name), Imu, topics.STATE_QOS))
-        for topic, msg_type, qos in wanted:
-            msgtype = f'{msg_type.__module__.split(".")[0]}/msg/{msg_type.__name__}'
-            self.create_subscription(msg_type, topic, lambda data, t=topic, ty=msgtype, q=qos: self._record(
-                t, ty, data, q), qos, raw=True)
-
-    def _record(self, topic: str, msgtype: str, msg, qos, external: bool = False) -> None:
-        """Append one message (rclpy message or raw CDR bytes) to the bag under its fully qualified topic,
-        with the publisher's QoS, logged on the time base of the twin's outputs: its header stamp, moved by the
-        monitor's alignment for an external sensor. Until the time base is known (the crossing start) messages
-        wait in a bounded buffer; one before the twin's step 0 is counted, not kept."""
-        if self.recorder is None:
-            return
-        if not self.time_base_known:
-            if len(self._unplaced) == self._unplaced.maxlen:
-                self.recorded_before_start += 1
-            self._unplaced.append((topic, msgtype, msg, qos, external))
-            return
-        stamp_ns = header_stamp_ns(msg) if isinstance(msg, bytes) else ns_from_time(msg.header.stamp)
-        if external:
-            stamp_ns -= round(self._external_offset_s() * 1e9) - self.clock.epoch_ns
-        if stamp_ns < self.clock.epoch_ns:
-            self.recorded_before_start += 1
-            return
-        self.recorder.write(self.resolve_topic_name(topic), msgtype, stamp_ns, msg, qos=[topics.bag_qos(qos)])
+    def _record(self, topic: str, msgtype: str, data: bytes, qos, external: bool = False) -> None:
+        """One message the monitor reads (or sends) itself, to the recording (``recording.TwinRecording``)."""
+        self.recording.write(self.resolve_topic_name(topic), msgtype, data, [topics.bag_qos(qos)], external)
 
     def _time_base_known(self) -> None:
-        """The twin's time base is known: record what waited for it."""
+        """The twin's time base is known: the recording places what waited for it (a co-simulation's stamps
+        k·dt are logged from the wall-clock instant of the crossing start)."""
         if self.time_base_known:
             return
         self.time_base_known = True
-        while self._unplaced:
-            self._record(*self._unplaced.popleft())
+        if self.recording is not None:
+            epoch = self.clock.epoch_ns
+            self.recording.set_time_base(epoch, external_shift_ns=round(self._external_offset_s() * 1e9) - epoch,
+                                         log_offset_ns=time.time_ns() if epoch == 0 else 0)
 
 
 def _pair_summary(topic: str, stats: PairStatistics) -> dict[str, Any]:
     """Measured-vs-twin metrics of one external IMU (offset removed: ``bias`` = mean(measured − twin))."""
-    return {'topic': topic, 'pairs': stats.n, 'nrmse': _num(_metric(stats, 'nrmse')),
+    return {'topic': topic, 'pairs': stats.n, 'nrmse_raw': _num(_metric(stats, 'nrmse')),
             'rms_error_m_s2': _num(_metric(stats, 'rms_error')), 'correlation': _num(stats.correlation),
             'peak_ratio': _num(_metric(stats, 'peak_ratio')), 'bias_m_s2': _num(stats.bias)}
 

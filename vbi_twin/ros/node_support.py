@@ -259,7 +259,7 @@ class TwinNodeMixin:
             self.finish(msg)
 
     def publish_node_status(self, step: int, values: dict[str, object]) -> None:
-        """``vbi_twin/<node>`` on /diagnostics: ERROR with the fault, WARN after rejections, else OK."""
+        """``<namespace>/<node>`` on /diagnostics: ERROR with the fault, WARN after rejections, else OK."""
         level, message = OK, str(self.phase)
         ignored = getattr(self, 'other_session', 0)
         if self.rejected.total or ignored:
@@ -269,8 +269,25 @@ class TwinNodeMixin:
             level, message = ERROR, self.fault
         values = {'phase': str(self.phase), 'step': step, **values, **self.rejected.as_dict(),
                   **({'ignored_other_session': ignored} if hasattr(self, 'other_session') else {})}
-        self.pub_diag.publish(diagnostic_array(getattr(self, 'out_clock', self.clock).stamp(step), [
-            status(f'vbi_twin/{self.get_name()}', level, message, values, hardware_id=self.twin_id)]))
+        self.pub_diag.publish(diagnostic_array(self.diagnostics_stamp(step), [
+            status(self.status_name(self.get_name()), level, message, values, hardware_id=self.twin_id)]))
+
+    def diagnostics_stamp(self, step: int):
+        """Stamp of a /diagnostics message in the twin's time: the crossing's step ``step`` (``k·dt`` in a
+        co-simulation, ``t0 + k·dt`` live), or, live before the first crossing has started (its epoch still
+        0), ROS time now: a live twin never stamps 1970."""
+        from .conversions import time_from_ns
+
+        clock = getattr(self, 'out_clock', self.clock)
+        live = bool(getattr(self, 'live', False)) or bool(self.values.get('trigger'))
+        if live and clock.epoch_ns == 0:
+            return time_from_ns(int(self.get_clock().now().nanoseconds))
+        return clock.stamp(step)
+
+    def status_name(self, what: str) -> str:
+        """A /diagnostics status name carrying the twin's namespace, ``<namespace>/<what>`` (``lab_beam/monitor:
+        DAF``), so two twins never collide in an aggregator; ``vbi_twin/<what>`` at the root namespace."""
+        return f'{self.get_namespace().strip("/") or "vbi_twin"}/{what}'
 
     @property
     def twin_id(self) -> str:

@@ -194,6 +194,8 @@ MONITOR = parameter_table(
     NodeParameter('history_path', '', 'end-of-crossing NPZ of the received histories (empty = none)', dynamic=True),
     NodeParameter('plot_path', '', 'end-of-crossing plot PNG file (empty = none)', dynamic=True),
     NodeParameter('record_bag', '', 'record twin outputs and external sensors to this rosbag2 directory'),
+    NodeParameter('events_path', '', 'live with a trigger: append-only event log, one JSON line per vehicle '
+                  '(empty = none)'),
 )
 
 THRESHOLD_PAIRS = (('daf_warn', 'daf_error'), ('stale_warn', 'stale_error'), ('mismatch_warn', 'mismatch_error'))
@@ -241,6 +243,7 @@ def declare(node: Node, specs: Mapping[str, NodeParameter],
     """
     values: dict[str, ParamValue] = {}
     where = f'{node.get_name()}.'
+    _integers_as_doubles(node, specs)
     for spec in specs.values():
         try:
             if isinstance(spec.default, list):
@@ -458,3 +461,15 @@ def _quoted_string(dumper: yaml.SafeDumper, value: str) -> yaml.ScalarNode:
 
 
 _QuotedStringDumper.add_representer(str, _quoted_string)
+
+
+def _integers_as_doubles(node: Node, specs: Mapping[str, NodeParameter]) -> None:
+    """A YAML or command-line integer given for a double parameter (``daf_warn: 1``) taken as that double:
+    rcl types ``1`` as an integer, and rclpy would refuse it for a parameter declared double."""
+    overrides = getattr(node, '_parameter_overrides', None)
+    if not isinstance(overrides, dict):
+        return
+    for spec in specs.values():
+        given = overrides.get(spec.name)
+        if isinstance(spec.default, float) and given is not None and given.type_ == Parameter.Type.INTEGER:
+            overrides[spec.name] = Parameter(spec.name, Parameter.Type.DOUBLE, float(given.value))

@@ -132,6 +132,9 @@ class VehicleNode(TwinNodeMixin, Node):
         self.last_send_wall = 0.0
         self.out_clock = StepClock(b.dt)           # output stamps: the crossing's epoch (ROS time live) + k·dt
         self.in_crossing = False
+        self.crossings_done = 0                    # crossings started so far
+        self.bridge_checked_wall = 0.0             # between crossings: last graph check for the bridge ...
+        self.bridge_gone_wall: float | None = None  # ... and since when it has been missing
         self.more_crossings = False                # live with a trigger: go back to waiting after this one
         self.last_loads: tuple[int, bytes] | None = None   # first step and bytes of the last loads sent
         self.last_horizon = None                   # the last wheel_positions message sent
@@ -209,6 +212,9 @@ class VehicleNode(TwinNodeMixin, Node):
             self.reject(topics.CROSSING_START, exc)
             return
         if event < 0:
+            if self.step < 0 and not self.in_crossing and not self.crossings_done:
+                self.fault = self.fault or 'bridge_node ended the run before any crossing (it gave up at start-up)'
+                self.get_logger().error(self.fault)
             if self.in_crossing and self.phase == Phase.RUNNING:
                 self.fault = self.fault or f'bridge_node ended the run with this crossing at step {self.step} ' \
                                            f'of {self.last_step}'
@@ -226,6 +232,7 @@ class VehicleNode(TwinNodeMixin, Node):
         self.more_crossings = bool(more)
         self.step, self.sent_until = -1, -1
         self.in_crossing = True
+        self.crossings_done += 1
         self._start()
 
     def _start(self) -> None:
@@ -385,6 +392,22 @@ class VehicleNode(TwinNodeMixin, Node):
         self._publish_diagnostics()
         self.finish(self.fault)
 
+    def _check_bridge_present(self, now: float) -> None:
+        """Between crossings: a bridge gone from the graph (killed, or given up without a word) for
+        ``peer_timeout`` ends this node with a fault; it never waits for a crossing that cannot come."""
+        if now - self.bridge_checked_wall < 1.0:
+            return
+        self.bridge_checked_wall = now
+        if missing_peers(self, publishers=[(topics.CROSSING_START, 'bridge_node')], subscribers=[]):
+            self.bridge_gone_wall = self.bridge_gone_wall or now
+            if now - self.bridge_gone_wall > float(self.values['peer_timeout']):
+                self.fault = f'bridge_node lost: gone from the graph for {self.values["peer_timeout"]:g} s ' \
+                             f'while waiting for a crossing'
+                self.get_logger().error(self.fault)
+                self._complete(final=True)
+        else:
+            self.bridge_gone_wall = None
+
     def _watchdog(self) -> None:
         now = time.monotonic()
         v = self.values
@@ -398,6 +421,7 @@ class VehicleNode(TwinNodeMixin, Node):
             return
         if not self.in_crossing:                   # waiting for the bridge to start a crossing
             self.last_send_wall = now
+            self._check_bridge_present(now)
             return
         if self.phase == Phase.RUNNING and now - max(self.last_send_wall, self.last_resend_wall) > topics.RESEND_S:
             self._resend()

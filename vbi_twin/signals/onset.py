@@ -10,7 +10,9 @@ The seismic trigger (STA/LTA) on the band-limited response energy, fed one stamp
 - **band-limited energy** — a causal Butterworth band-pass (``band_hz``, the upper edge at most
   0.4 × ``grid_hz``) removes g, the bias and drift; its square is averaged over ``sta_s`` (STA, sliding);
 - **ambient floor (LTA)** — the mean STA of the quiet frames (non-overlapping ``sta_s`` frames) of the last
-  ``lta_s`` s, with their variance;
+  ``lta_s`` s, taken as their median / ln 2 (the exponential model's mean, below; robust to the frames of
+  a deck still ringing from the previous vehicle, which inflated a plain mean until arrivals 4.5 s apart
+  reached only 12–13 × it);
 - **false-alarm rate set against the floor** — a lightly damped deck's ambient response is narrow-band:
   within ``sta_s`` (shorter than its envelope's correlation time 1/(ζω)) the STA is its envelope's energy,
   exponential (a gamma variable of shape 1), so P(STA > x · floor) = e^(−x) per frame. The threshold is the
@@ -231,9 +233,10 @@ class OnsetDetector:
         if t - self._t_start < tu.warmup_s or len(self._frames) < 8:
             return
         frames = np.fromiter(self._frames, float, len(self._frames))
-        mean = max(float(np.mean(frames)), tu.floor_min)
-        var = float(np.var(frames))
-        self.floor = mean
+        # the mean of the exponential model from its median (ln 2 × mean): a deck still ringing from the last
+        # vehicle in some of the frames moves it far less than it would move the mean
+        self.floor = max(float(np.median(frames)) / math.log(2.0), tu.floor_min)
+        mean, var = float(np.mean(frames)), float(np.var(frames))
         self.shape = min(max(mean * mean / var, 0.2), 1.0) if var > 0 else 1.0
         p = min(tu.false_alarms_per_hour * tu.sta_s / 3600.0, 0.5)
         self.threshold = max(float(stats.gamma.isf(p, a=self.shape, scale=1.0 / self.shape)), tu.min_ratio)
