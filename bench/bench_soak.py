@@ -5,7 +5,8 @@
 A synthetic field stream (the 25 m beam of ``config/ss25_sprung_mass.yaml`` with IMUs at 1/8, 1/4, 1/2 and
 3/4 span; a truck every ``--spacing`` s, its mass × 0.8–1.3 and speed 22–28 m/s; ambient deck vibration and
 3 mm/s² noise; stamps on ROS time from 1.8e9 s with 1 ms jitter and 2 % drops) is generated a minute at a
-time and fed, as fast as the machine goes (the accelerated soak), through exactly the objects the
+time (in a process of its own, so its allocations are not in the measured RSS) and fed, as fast as the
+machine goes (the accelerated soak), through exactly the objects the
 ``live_events`` node runs per sample and per event: the onset trigger
 (:class:`vbi_twin.signals.onset.OnsetDetector`) on the first IMU, a :class:`SampleBuffer` per IMU, the entry
 refined from the first second and again after the vehicle has left (``refine_entry``), the per-event
@@ -50,6 +51,30 @@ def rss_kb() -> int:
     return pages * 4
 
 
+def _generate(scenario: str, args: argparse.Namespace, queue) -> None:
+    """The stream, a minute at a time, in its own process (its allocations never count in the measured RSS):
+    (entries s, stamps s, kept mask, values (n, n_imus) m/s²) per chunk, then None."""
+    built = build(load_scenario(scenario))
+    names = sorted(built.sensors)
+    rng = np.random.default_rng(args.seed)
+    for c in range(int(math.ceil(args.hours * 3600 / CHUNK_S))):
+        start = c * CHUNK_S
+        entries = np.arange(start + 5.0, start + CHUNK_S - 3.0, args.spacing) + rng.uniform(0, 1)
+        events = [VehicleEvent(float(t - start), float(rng.uniform(22, 28)), float(rng.uniform(0.8, 1.3)))
+                  for t in entries]
+        acc = vehicle_record(built, events, CHUNK_S)
+        n = int(CHUNK_S * args.rate)
+        ambient = ambient_record(built, n, args.rate, 0.004, rng)
+        t_local = np.arange(n) / args.rate
+        keep = rng.random(n) >= 0.02
+        stamps = T0 + start + t_local + rng.normal(0, 1e-3, n)
+        grid = np.arange(acc.shape[0]) * built.dt
+        values = np.stack([np.interp(t_local, grid, acc[:, j]) + ambient[:, j] + 3e-3 * rng.standard_normal(n)
+                           for j in range(len(names))], axis=1)
+        queue.put((T0 + entries, stamps, keep, values))
+    queue.put(None)
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument('--hours', type=float, default=4.0)
@@ -72,29 +97,22 @@ def main() -> int:
         template = run(built).result.acceleration(xy[:, 0], xy[:, 1]).T
         crossing_s = built.n_steps * built.dt
         log = EventLog(str(Path(tmp) / 'events.jsonl'))
-        rng = np.random.default_rng(args.seed)
         detector = OnsetDetector(OnsetTuning(hold_s=crossing_s + 0.5))
         buffers = [SampleBuffer(120.0) for _ in names]
         detector_index = names.index('imu_0')
         pending, closing, truth = [], [], []
         rss, stats = [], {'events': 0, 'latency': [], 'error': [], 'false': 0}
-        n_chunks = int(math.ceil(args.hours * 3600 / CHUNK_S))
+        import multiprocessing
+
+        ctx = multiprocessing.get_context('spawn')
+        queue = ctx.Queue(maxsize=2)
+        worker = ctx.Process(target=_generate, args=(str(scenario), args, queue), daemon=True)
+        worker.start()
         wall0 = time.perf_counter()
-        for c in range(n_chunks):
-            start = c * CHUNK_S
-            entries = np.arange(start + 5.0, start + CHUNK_S - 3.0, args.spacing) + rng.uniform(0, 1)
-            events = [VehicleEvent(float(t - start), float(rng.uniform(22, 28)), float(rng.uniform(0.8, 1.3)))
-                      for t in entries]
-            truth += [T0 + t for t in entries]
-            acc = vehicle_record(built, events, CHUNK_S)
-            n = int(CHUNK_S * args.rate)
-            ambient = ambient_record(built, n, args.rate, 0.004, rng)
-            t_local = np.arange(n) / args.rate
-            keep = rng.random(n) >= 0.02
-            stamps = T0 + start + t_local + rng.normal(0, 1e-3, n)
-            grid = np.arange(acc.shape[0]) * built.dt
-            values = np.stack([np.interp(t_local, grid, acc[:, j]) + ambient[:, j] + 3e-3 * rng.standard_normal(n)
-                               for j in range(len(names))], axis=1)
+        c = 0
+        while (chunk := queue.get()) is not None:
+            chunk_entries, stamps, keep, values = chunk
+            truth += list(chunk_entries)
             for i in np.flatnonzero(keep):
                 t = float(stamps[i])
                 row = values[i]
@@ -120,10 +138,12 @@ def main() -> int:
                         stats['error'].append(final - nearest)
                     stats['events'] += 1
                     log.append({'index': stats['events'], 't_enter_s': final, 'onset': onset.to_json(), **metrics})
-            if c % 10 == 9 or c == n_chunks - 1:
-                rss.append({'stream_h': round((c + 1) * CHUNK_S / 3600, 3), 'rss_kb': rss_kb(),
+            c += 1
+            if c % 10 == 0:
+                rss.append({'stream_h': round(c * CHUNK_S / 3600, 3), 'rss_kb': rss_kb(),
                             'wall_s': round(time.perf_counter() - wall0, 1)})
                 print(f'  {rss[-1]}', file=sys.stderr)
+        worker.join()
         lines = len(EventLog.read(log.path))
     warm = [r for r in rss if r['stream_h'] >= 1 / 3]
     growth = (np.polyfit([r['stream_h'] for r in warm], [r['rss_kb'] for r in warm], 1)[0] / 1024

@@ -116,3 +116,21 @@ def test_bad_tuning_names_the_field():
         OnsetDetector(OnsetTuning(sta_s=-1.0))
     with pytest.raises(FieldError, match='onset.lta_s'):
         OnsetDetector(OnsetTuning(lta_s=1.0))
+
+
+@pytest.mark.slow
+def test_the_grid_keeps_the_stamps_time_over_a_long_stream():
+    """Grid instants are t_start + k / grid_hz, not a running sum: after 2000 s of 100 Hz stamps at ROS time
+    1.8e9 s the grid is still on the stamps (a running sum of 0.01 s is off by more than 1 ms by then)."""
+    detector = OnsetDetector()
+    rng = np.random.default_rng(2)
+    n = 200_000
+    stamps = T0 + np.arange(n) / 100.0
+    for t, a in zip(stamps, 1e-3 * rng.standard_normal(n), strict=True):
+        detector.push(t, a)
+    next_grid = detector._t_start + detector._k * detector.dt
+    assert next_grid - stamps[-1] == pytest.approx(0.01, abs=1e-6)
+    total = T0
+    for _ in range(n):
+        total += 0.01
+    assert abs(total - (T0 + n * 0.01)) > 1e-3

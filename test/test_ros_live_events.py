@@ -21,6 +21,7 @@ Each test runs on its own ROS_DOMAIN_ID (derived from the pid) and destroys its 
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import subprocess
@@ -138,8 +139,15 @@ def _run_live(tmp_path: Path, driver: FieldDriver, trigger: str, timeout_s: floa
     """The driver in this process, ``vbi-twin twin --trigger`` beside it; (JSON, stderr, /diagnostics seen)."""
     watcher = Node('diag_watcher', context=driver.context)
     statuses: dict[str, int] = {}
-    watcher.create_subscription(DiagnosticArray, '/diagnostics', lambda m: statuses.update(
-        {st.name: max(statuses.get(st.name, 0), level_int(st.level)) for st in m.status}), topics.DIAGNOSTICS_QOS)
+    stamps: dict[str, float] = {}       # the earliest /diagnostics stamp of each status, s
+
+    def on_diag(msg: DiagnosticArray) -> None:
+        for st in msg.status:
+            statuses[st.name] = max(statuses.get(st.name, 0), level_int(st.level))
+            stamps[st.name] = min(stamps.get(st.name, math.inf), msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9)
+
+    watcher.create_subscription(DiagnosticArray, '/diagnostics', on_diag, topics.DIAGNOSTICS_QOS)
+    driver.diagnostics_stamps = stamps
     executor = SingleThreadedExecutor(context=driver.context)
     executor.add_node(driver)
     executor.add_node(watcher)
@@ -230,6 +238,7 @@ def test_header_trigger_zero_stamp_record_diagnostics_and_foxglove_layout(tmp_pa
     assert not [n for n in statuses if n.startswith('vbi_twin/')]
     for name in twin_statuses:
         assert len(_aggregated(name, analyzers)) == 1, name
+        assert driver.diagnostics_stamps[name] > started - 60     # the twin's time (ROS time) from the first one
     # the bag: every output on ROS time (not 1970), the trigger, events, crossing starts; the layout's topics
     with Reader(record) as reader:
         bag_topics = {c.topic for c in reader.connections}

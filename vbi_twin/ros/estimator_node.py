@@ -369,10 +369,9 @@ class EstimatorNode(TwinNodeMixin, Node):
             last = self.last_wall[s]
             if last is None or now - last > stale_after:
                 level, message = STALE, 'no samples' if last is None else f'silent for {now - last:.1f} s'
-            statuses.append(status(self.status_name(f'estimator/{name}'), level, message, values, node_id))
+            statuses.append(status(f'vbi_twin/estimator/{name}', level, message, values, node_id))
         scale = self.kf.load_scale if self.kf is not None else np.ones(len(self.base.traffic.vehicles))
-        state = 'running' if self.kf is not None else 'waiting for IMUs'
-        statuses.append(status(self.status_name('estimator'), OK, state,
+        statuses.append(status('vbi_twin/estimator', OK, 'running' if self.kf is not None else 'waiting for IMUs',
                                {**self.counts, 'step': self.kf.k if self.kf is not None else -1,
                                 'load_scale': ', '.join(f'{x:.4f}' for x in scale)}, node_id))
         self.pub_diag.publish(diagnostic_array(self.get_clock().now().to_msg(), statuses))

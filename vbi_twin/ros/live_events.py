@@ -45,7 +45,6 @@ from std_msgs.msg import Header
 
 from vbi_twin.atomic import atomic_write_text
 from vbi_twin.errors import FieldError
-from vbi_twin.model import response
 from vbi_twin.scenario import BuiltScenario
 from vbi_twin.signals.onset import OnsetDetector, OnsetTuning
 
@@ -62,6 +61,7 @@ from .conversions import (
     time_from_ns,
 )
 from .live_compare import EventLog, SampleBuffer, TwinSeries, compare_window, refine_entry
+from .monitor_session import CrossingHistory
 from .node_support import (
     ERROR,
     OK,
@@ -127,11 +127,9 @@ class LiveEventsNode(TwinNodeMixin, Node):
         # DAF points: the scenario's reference point and the sensors (as the monitor)
         available = {REFERENCE_POINT: b.daf_point, **b.sensors}
         self.point_names = [n for n in (list(v['daf_points']) or list(available)) if n in available]
-        points = np.array([available[n] for n in self.point_names], float)
-        self.point_phi = b.bridge.shapes.values(points[:, 0], points[:, 1])
-        t_steps = np.arange(self.last_step + 1) * b.dt
-        static = np.abs(response.quasi_static_response(static_flexibility(b, points), b.traffic, t_steps))
-        self.static_running = np.maximum.accumulate(static, axis=0)   # (nt, n_pts): quasi-static peak so far
+        self.points = np.array([available[n] for n in self.point_names], float)
+        self.flex = static_flexibility(b, self.points)
+        self.n_wheels = len(wheel_names(b.traffic))
         self.running_daf = np.full(len(self.point_names), np.nan)
         self.event_dafs: list[float] = []
 
@@ -267,8 +265,8 @@ class LiveEventsNode(TwinNodeMixin, Node):
         """auto: the detector IMU's sample through the onset trigger; each onset waits for its first second."""
         for onset in self.detector.push(t, value):
             self.pending.append({'onset': onset, 'detected_at_ns': self._now_ns()})
-            self.get_logger().info(f'onset at {onset.t_trigger_s:.3f} s (picked {onset.t_pick_s:.3f} s, '
-                                   f'STA/LTA {onset.ratio:.1f} > {onset.threshold:.1f})')
+            self.get_logger().debug(f'onset at {onset.t_trigger_s:.3f} s (picked {onset.t_pick_s:.3f} s, '
+                                    f'STA/LTA {onset.ratio:.1f} > {onset.threshold:.1f})')
         self._refine_pending()
 
     def _refine_pending(self) -> None:
@@ -315,12 +313,11 @@ class LiveEventsNode(TwinNodeMixin, Node):
             self._close_event(self.current)
         n = self.last_step + self.tail_steps + 1
         source = self.triggers.pop(0) if self.triggers else {'trigger': self.trigger}
-        npts = len(self.point_names)
+        # the crossing's histories and DAF, as the co-simulation monitor keeps them (monitor_session)
         self.current = {'index': int(index), 'epoch_ns': ns_from_time(msg.header.stamp), 'source': source,
                         'acc': np.zeros((n, len(self.external))), 'have': np.zeros(n, bool), 'twin_done': None,
-                        'w': np.zeros((self.last_step + 1, npts)), 'w_dot': np.zeros((self.last_step + 1, npts)),
-                        'dyn_peak': np.zeros(npts)}
-        self.running_daf = np.full(npts, np.nan)
+                        'crossing': CrossingHistory(self.built, self.points, self.flex, self.n_wheels)}
+        self.running_daf = np.full(len(self.point_names), np.nan)
 
     def _on_batch(self, data: bytes) -> None:
         """The twin's modal state per step (received raw): its acceleration at each external sensor and the
@@ -343,16 +340,15 @@ class LiveEventsNode(TwinNodeMixin, Node):
         ok = (steps >= 0) & (steps < ev['have'].size)
         ev['acc'][steps[ok]] = rows.xi_ddot[ok] @ self.ext_phi.T
         ev['have'][steps[ok]] = True
-        crossing = ok & (steps <= self.last_step)
-        if np.any(crossing):
-            k = steps[crossing]
-            w = rows.xi[crossing] @ self.point_phi.T
-            ev['w'][k] = w
-            ev['w_dot'][k] = rows.xi_dot[crossing] @ self.point_phi.T
-            ev['dyn_peak'] = np.maximum(ev['dyn_peak'], np.max(np.abs(w), axis=0))
-            self.running_daf = response.daf(ev['dyn_peak'], self.static_running[int(k.max())])
-            daf = self.raw_daf.encode(StepClock(self.clock.dt, ev['epoch_ns']).ns(int(k.max())), self.running_daf,
-                                      np.zeros(0), np.zeros(0))
+        history = ev['crossing']
+        crossing = ok & (steps <= self.last_step) & (steps > history.last_modal_step)
+        if np.any(crossing) and steps[crossing][0] == history.last_modal_step + 1:
+            c = crossing
+            history.store(steps[c], rows.xi[c], rows.xi_dot[c], rows.xi_ddot[c], rows.contact_x[c],
+                          rows.contact_load[c], rows.vehicle_loads[c])
+            self.running_daf = history.running_daf
+            daf = self.raw_daf.encode(StepClock(self.clock.dt, ev['epoch_ns']).ns(history.last_modal_step),
+                                      self.running_daf, np.zeros(0), np.zeros(0))
             self.send_daf(daf)
             self._record_own(topics.DAF, 'sensor_msgs/msg/JointState', daf, topics.STATE_QOS)
         if ev['have'].all() and ev['twin_done'] is None:
@@ -396,11 +392,8 @@ class LiveEventsNode(TwinNodeMixin, Node):
         for i, (topic, ext) in enumerate(self.external.items()):
             metrics = compare_window(TwinSeries(epoch + shift, dt, ev['acc'][:, i]), ext['buffer'], t0, t1)
             external[ext['sensor']] = {'topic': topic, **metrics}
-        t_steps = np.arange(self.last_step + 1) * dt
-        have = ev['have'][:self.last_step + 1]
-        dyn = response.refined_peak_abs(t_steps[have], ev['w'][have], ev['w_dot'][have]) if have.sum() > 1 \
-            else np.full(len(self.point_names), np.nan)
-        dafs = response.daf(dyn, self.static_running[-1])
+        history = ev['crossing']
+        dafs = history.final_daf()[2] if history.last_modal_step > 0 else np.full(len(self.point_names), np.nan)
         source = dict(ev['source'])
         detected_ns = source.pop('detected_at_ns', None)
         source.pop('entry_ns', None)

@@ -45,6 +45,7 @@ from .conversions import (
     ns_from_time,
     read_imu,
 )
+from .monitor_session import CrossingHistory
 from .node_support import (
     OK,
     STALE,
@@ -97,11 +98,11 @@ class MonitorNode(TwinNodeMixin, Node):
             raise FieldError('monitor_node.daf_points', f'unknown point(s) {unknown}; allowed: {sorted(available)}')
         self.point_names = names
         self.points = np.array([available[n] for n in names], float)
-        self.point_phi = b.bridge.shapes.values(self.points[:, 0], self.points[:, 1])       # (n_pts, m)
         self.flex = static_flexibility(b, self.points)
-        self.static_load = b.traffic.combined.static_load
         self.wheels = wheel_names(b.traffic)
-        _, self.wheel_y, _ = b.traffic.contact_kinematics(np.zeros(1))
+        # the crossing's received histories and running DAF (no rclpy: monitor_session.CrossingHistory)
+        self.crossing = CrossingHistory(b, self.points, self.flex, len(self.wheels))
+        self.point_phi = self.crossing.point_phi                                        # (n_pts, m)
         self.n_modes = b.bridge.n_modes
         self.batch_layout = StateBatchLayout(self.n_modes, self.wheels)
         # expected quasi-static peak of the crossing, for gating the DAF level early in the crossing
@@ -109,20 +110,6 @@ class MonitorNode(TwinNodeMixin, Node):
         self.expected_static_peak = np.max(np.abs(response.quasi_static_response(self.flex, b.traffic, t_dense)),
                                            axis=0)
 
-        # histories (every step of the crossing)
-        m = b.bridge.n_modes
-        self.xi = np.zeros((nt, m))
-        self.xi_dot = np.zeros((nt, m))
-        self.xi_ddot = np.zeros((nt, m))
-        self.have_modal = np.zeros(nt, bool)
-        self.contact_x = np.zeros((nt, len(self.wheels)))
-        self.contact_q = np.zeros((nt, len(self.wheels)))
-        self.have_loads = np.zeros(nt, bool)
-        self.dyn_peak = np.zeros(len(names))
-        self.sta_peak = np.zeros(len(names))
-        self.running_daf = np.full(len(names), np.nan)
-        self.last_modal_step = -1
-        self.last_loads_step = -1
         self.last_modal_wall: float | None = None
         self.last_loads_wall: float | None = None
         self.worst_levels: dict[str, int] = {}
@@ -133,7 +120,6 @@ class MonitorNode(TwinNodeMixin, Node):
         self.commit_wall_s = (0.0, 0.0)          # the bridge's commit clock at that step and at the last step received
         self.last_step_wall: float | None = None  # wall time the crossing's last step arrived
         self.summary: dict[str, Any] | None = None
-        self.point_history: np.ndarray | None = None
 
         # external IMUs
         self.external: dict[str, dict[str, Any]] = {}
@@ -197,21 +183,10 @@ class MonitorNode(TwinNodeMixin, Node):
             self.commit_wall_s = (float(rows.commit_wall_s[-1]),) * 2
         self.commit_wall_s = (self.commit_wall_s[0], float(rows.commit_wall_s[-1]))
         self.last_modal_wall = now
-        sl = slice(int(steps[0]), int(steps[-1]) + 1)
-        self.xi[sl] = rows.xi
-        self.xi_dot[sl] = rows.xi_dot
-        self.xi_ddot[sl] = rows.xi_ddot
-        self.contact_x[sl] = rows.contact_x
-        self.contact_q[sl] = rows.contact_load
-        loaded = rows.vehicle_loads
-        self.have_modal[sl] = True
-        self.have_loads[sl] = loaded
-        if np.any(loaded):                        # the vehicle's input: the loads the bridge applied
-            self.last_loads_step = max(self.last_loads_step, int(steps[loaded][-1]))
+        # the vehicle's input: the loads the bridge applied
+        if self.crossing.store(steps, rows.xi, rows.xi_dot, rows.xi_ddot, rows.contact_x, rows.contact_load,
+                               rows.vehicle_loads):
             self.last_loads_wall = now
-        prev = self.last_modal_step
-        self.last_modal_step = int(steps[-1])
-        self._update_daf(prev, self.last_modal_step)
         self._drain_external()
         daf = self.raw_daf.encode(self.clock.ns(self.last_modal_step), self.running_daf, self._no_values,
                                   self._no_values)
@@ -223,22 +198,20 @@ class MonitorNode(TwinNodeMixin, Node):
             self.last_step_wall = now
             self._finish_when_paired()
 
-    def _update_daf(self, prev: int, last: int) -> None:
-        """Running peaks at the DAF points over the new steps prev+1..last (prev = -1 at the start)."""
-        lo = max(prev, 0)
-        sl = slice(lo, last + 1)
-        t = np.arange(lo, last + 1) * self.clock.dt
-        w = self.xi[sl] @ self.point_phi.T
-        wd = self.xi_dot[sl] @ self.point_phi.T
-        self.dyn_peak = np.maximum(self.dyn_peak, response.refined_peak_abs(t, w, wd))
-        new = np.arange(prev + 1, last + 1)
-        new = new[self.have_loads[new]]
-        if new.size:
-            G = self.flex.at(self.contact_x[new].ravel(), np.broadcast_to(self.wheel_y, (new.size, self.wheel_y.size))
-                             .ravel())                                  # (n·nc, n_pts) per unit upward force
-            sta = np.einsum('snp,n->sp', G.reshape(new.size, self.wheel_y.size, -1), self.static_load)
-            self.sta_peak = np.maximum(self.sta_peak, np.max(np.abs(sta), axis=0))
-        self.running_daf = response.daf(self.dyn_peak, self.sta_peak)
+    # the crossing's state, read where the node reports it (kept in ``self.crossing``)
+    xi = property(lambda self: self.crossing.xi)
+    xi_dot = property(lambda self: self.crossing.xi_dot)
+    xi_ddot = property(lambda self: self.crossing.xi_ddot)
+    have_modal = property(lambda self: self.crossing.have_modal)
+    have_loads = property(lambda self: self.crossing.have_loads)
+    contact_x = property(lambda self: self.crossing.contact_x)
+    contact_q = property(lambda self: self.crossing.contact_q)
+    running_daf = property(lambda self: self.crossing.running_daf)
+    sta_peak = property(lambda self: self.crossing.sta_peak)
+    dyn_peak = property(lambda self: self.crossing.dyn_peak)
+    last_modal_step = property(lambda self: self.crossing.last_modal_step)
+    last_loads_step = property(lambda self: self.crossing.last_loads_step)
+    point_history = property(lambda self: self.crossing.point_history)
 
     # ------------------------------------------------------------------ external sensors (live twin)
     def _on_crossing_start(self, msg: JointState) -> None:
@@ -478,9 +451,7 @@ class MonitorNode(TwinNodeMixin, Node):
         failed or interrupted the run; otherwise ``daf_partial`` is true and ``fault`` says why.
         """
         b = self.built
-        point = response.point_response(self.received_result(), self.flex, self.points[:, 0], self.points[:, 1])
-        self.point_history = point.history
-        dyn, sta, dafs = point.max_dynamic, point.max_static, point.daf
+        dyn, sta, dafs = self.crossing.final_daf()
         ref = self.point_names.index(REFERENCE_POINT) if REFERENCE_POINT in self.point_names else 0
         # the twin's pace on the bridge's clock (the batches' commit times), not on this node's: across processes
         # the monitor may take the batches in bursts (one quiet run's arrivals gave RTF 169 for a bridge at 17)
@@ -488,8 +459,8 @@ class MonitorNode(TwinNodeMixin, Node):
         timed_steps = self.last_modal_step - self.first_batch_step
         levels = {name: Level(level).name for name, level in self.worst_levels.items()}
         worst = Level(max(self.worst_levels.values(), default=OK))
-        missing = int(self.last_step + 1 - int(self.have_modal.sum()))
-        vehicle_lost = bool(self.last_loads_step < self.last_step)
+        missing = self.crossing.missing_steps
+        vehicle_lost = self.crossing.vehicle_lost
         complete = missing == 0 and not vehicle_lost and self.fault is None and self.stop_signal is None
         daf_level = levels.get(self.status_name('monitor: DAF'), 'OK')
         return {
@@ -529,30 +500,12 @@ class MonitorNode(TwinNodeMixin, Node):
         }
 
     def received_result(self) -> SimulationResult:
-        """The received histories (steps 0..last received) as the engine's SimulationResult, so the summary
-        uses ``response.point_response`` exactly as ``vbi-twin simulate`` does."""
-        b = self.built
-        n = max(self.last_modal_step + 1, 1)
-        nc = len(self.wheels)
-        t = np.arange(n) * self.clock.dt
-        x = self.contact_x[:n]
-        empty = np.zeros((n, 0))
-        return SimulationResult(
-            t=t, xi=self.xi[:n], xi_dot=self.xi_dot[:n], xi_ddot=self.xi_ddot[:n], vehicle_d=empty,
-            vehicle_v=empty, vehicle_a=empty, contact_x=x, contact_y=np.asarray(self.wheel_y, float),
-            contact_speed=np.zeros((n, nc)), contact_force=self.contact_q[:n], contact_deck_w=np.zeros((n, nc)),
-            on_deck=b.bridge.shapes.on_deck(x.ravel()).reshape(n, nc), iterations=np.zeros(n, dtype=np.int64),
-            bridge=b.bridge, traffic=b.traffic, dt=b.dt)
+        """The received histories as the engine's SimulationResult (``CrossingHistory.received_result``)."""
+        return self.crossing.received_result()
 
     def write_history(self, path: Path) -> None:
-        """Received time histories as NPZ, atomically: t, xi, xi_dot, xi_ddot, contact_x, contact_force and
-        point_displacement (nt, n_points: the dynamic displacement the DAF uses, omitted-mode correction
-        included) with point_names."""
-        n = self.last_step + 1
-        arrays = dict(t=np.arange(n) * self.clock.dt, xi=self.xi, xi_dot=self.xi_dot, xi_ddot=self.xi_ddot,
-                      contact_x=self.contact_x, contact_force=self.contact_q, have_modal=self.have_modal,
-                      have_loads=self.have_loads, point_names=np.array(self.point_names),
-                      point_displacement=self.point_history if self.point_history is not None else np.zeros((0, 0)))
+        """Received time histories as NPZ, atomically (``CrossingHistory.history_arrays``)."""
+        arrays = self.crossing.history_arrays(self.point_names)
         atomic_write(path, lambda handle: np.savez(handle, **arrays))
 
     def destroy_node(self) -> None:

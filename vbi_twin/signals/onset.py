@@ -144,8 +144,9 @@ class OnsetDetector:
         self._frame_fill = 0
         self._t_last: float | None = None
         self._v_last = 0.0
-        self._t_grid: float | None = None      # next grid instant, s
         self._t_start: float | None = None     # start of the current grid, s
+        self._k = 0                            # index of the next grid instant: t_start + k / grid_hz (never a
+                                               # running sum: 0.01 s added 8.6 M times a day to 1.8e9 s drifts)
         self._armed_at = -math.inf
         self.floor = math.nan
         self.shape = math.nan
@@ -171,11 +172,13 @@ class OnsetDetector:
         else:
             t0, v0 = self._t_last, self._v_last
             slope = (value - v0) / (t_s - t0)
-            while self._t_grid <= t_s:
-                onset = self._grid_sample(self._t_grid, v0 + slope * (self._t_grid - t0))
+            t_grid = self._t_start + self._k * self.dt
+            while t_grid <= t_s:
+                onset = self._grid_sample(t_grid, v0 + slope * (t_grid - t0))
                 if onset is not None:
                     out.append(onset)
-                self._t_grid += self.dt
+                self._k += 1
+                t_grid = self._t_start + self._k * self.dt
         self._t_last, self._v_last = t_s, value
         return out
 
@@ -189,9 +192,8 @@ class OnsetDetector:
         self._pick.clear()
         self._frame_fill = 0
         self._t_start = t_s
-        self._t_grid = t_s
         self._grid_sample(t_s, value)
-        self._t_grid = t_s + self.dt
+        self._k = 1
 
     # ------------------------------------------------------------------ grid
     def _grid_sample(self, t: float, value: float) -> Onset | None:
