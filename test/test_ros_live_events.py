@@ -324,3 +324,41 @@ def test_silent_external_imu_is_stale_or_error_never_ok(tmp_path):
     assert levels and all(level >= 2 for level in levels), (levels, names, err[-2000:])   # STALE/ERROR
     assert summary['diagnostics']['levels'][name] in ('STALE', 'ERROR')
     assert summary['external']['midspan']['pairs'] == 0
+
+
+@pytest.mark.timeout(120)
+def test_a_trigger_topic_without_a_header_shows_error_and_brings_the_twin_down(tmp_path):
+    from std_msgs.msg import String
+
+    context = Context()
+    rclpy.init(context=context)
+    talker = Node('not_a_detector', context=context)
+    pub = talker.create_publisher(String, '/site/words', 10)
+    talker.create_timer(0.2, lambda: pub.publish(String(data='a vehicle, maybe')))
+    seen: dict[str, int] = {}
+    talker.create_subscription(DiagnosticArray, '/diagnostics', lambda m: seen.update(
+        {st.name: max(seen.get(st.name, 0), level_int(st.level)) for st in m.status}), topics.DIAGNOSTICS_QOS)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(talker)
+    twin = subprocess.Popen(CLI + ['twin', SS25, '--trigger', '/site/words', '--namespace', 'words', '--json',
+                                   '--out', str(tmp_path / 'out'), '--timeout', '90'],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
+    try:
+        deadline = time.monotonic() + 100
+        while twin.poll() is None and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+        out, err = twin.communicate(timeout=20)
+        t_end = time.monotonic() + 1.0
+        while time.monotonic() < t_end:
+            executor.spin_once(timeout_sec=0.05)
+    finally:
+        if twin.poll() is None:
+            stop_processes({'twin': twin})
+        executor.shutdown()
+        talker.destroy_node()
+        rclpy.try_shutdown(context=context)
+    assert twin.returncode == 1, err[-2000:]
+    assert 'which is no std_msgs/Header and has none first' in err
+    assert 'timed out' not in err                              # it came down at once, not at the time limit
+    assert seen.get('words/monitor: trigger') == 2             # ERROR on /diagnostics
+    assert json.loads(out)['fault'].startswith('trigger topic /site/words carries std_msgs/msg/String')
