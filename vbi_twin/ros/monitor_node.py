@@ -18,14 +18,12 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections import deque
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import PointStamped
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Imu, JointState, PointCloud2
@@ -44,10 +42,10 @@ from .conversions import (
     OtherSessionError,
     RejectedMessageError,
     StepClock,
-    header_stamp_ns,
     ns_from_time,
     read_imu,
 )
+from .monitor_session import CrossingHistory
 from .node_support import (
     OK,
     STALE,
@@ -65,6 +63,7 @@ from .node_support import (
     wall_timer,
 )
 from .params import MONITOR, check_thresholds, declare, external_imus, string_list
+from .recording import TwinRecording, output_topics, subscribe_raw
 from .state_batch import StateBatchLayout
 from .twin_model import load_built, static_flexibility, wheel_names
 
@@ -99,11 +98,11 @@ class MonitorNode(TwinNodeMixin, Node):
             raise FieldError('monitor_node.daf_points', f'unknown point(s) {unknown}; allowed: {sorted(available)}')
         self.point_names = names
         self.points = np.array([available[n] for n in names], float)
-        self.point_phi = b.bridge.shapes.values(self.points[:, 0], self.points[:, 1])       # (n_pts, m)
         self.flex = static_flexibility(b, self.points)
-        self.static_load = b.traffic.combined.static_load
         self.wheels = wheel_names(b.traffic)
-        _, self.wheel_y, _ = b.traffic.contact_kinematics(np.zeros(1))
+        # the crossing's received histories and running DAF (no rclpy: monitor_session.CrossingHistory)
+        self.crossing = CrossingHistory(b, self.points, self.flex, len(self.wheels))
+        self.point_phi = self.crossing.point_phi                                        # (n_pts, m)
         self.n_modes = b.bridge.n_modes
         self.batch_layout = StateBatchLayout(self.n_modes, self.wheels)
         # expected quasi-static peak of the crossing, for gating the DAF level early in the crossing
@@ -111,20 +110,6 @@ class MonitorNode(TwinNodeMixin, Node):
         self.expected_static_peak = np.max(np.abs(response.quasi_static_response(self.flex, b.traffic, t_dense)),
                                            axis=0)
 
-        # histories (every step of the crossing)
-        m = b.bridge.n_modes
-        self.xi = np.zeros((nt, m))
-        self.xi_dot = np.zeros((nt, m))
-        self.xi_ddot = np.zeros((nt, m))
-        self.have_modal = np.zeros(nt, bool)
-        self.contact_x = np.zeros((nt, len(self.wheels)))
-        self.contact_q = np.zeros((nt, len(self.wheels)))
-        self.have_loads = np.zeros(nt, bool)
-        self.dyn_peak = np.zeros(len(names))
-        self.sta_peak = np.zeros(len(names))
-        self.running_daf = np.full(len(names), np.nan)
-        self.last_modal_step = -1
-        self.last_loads_step = -1
         self.last_modal_wall: float | None = None
         self.last_loads_wall: float | None = None
         self.worst_levels: dict[str, int] = {}
@@ -135,7 +120,6 @@ class MonitorNode(TwinNodeMixin, Node):
         self.commit_wall_s = (0.0, 0.0)          # the bridge's commit clock at that step and at the last step received
         self.last_step_wall: float | None = None  # wall time the crossing's last step arrived
         self.summary: dict[str, Any] | None = None
-        self.point_history: np.ndarray | None = None
 
         # external IMUs
         self.external: dict[str, dict[str, Any]] = {}
@@ -157,17 +141,16 @@ class MonitorNode(TwinNodeMixin, Node):
         self._no_values = np.zeros(0)
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS)
         self.create_subscription(JointState, topics.CROSSING_START, self._on_crossing_start, topics.START_QOS)
-        self.recorder = self._make_recorder()
-        self.recorded_before_start = 0            # messages before the twin's step 0 (or its time base), not recorded
+        self.recording = (TwinRecording(str(v['record_bag']), 'monitor_node', b.scenario.name)
+                          if v['record_bag'] else None)
         self.time_base_known = False              # the crossing start (or the first state batch) has arrived
-        self._unplaced: deque = deque(maxlen=100_000)   # messages to record once the time base is known
         self.batch_subscription = None            # bridge/state_batch, which the bridge's step 0 waits for
         self.batch_reader = CloudReader(self.session, self.batch_layout.columns)
         self._connect_inputs()
         wall_timer(self, float(v['diagnostics_period']), self._publish_diagnostics)
         wall_timer(self, 0.1, self._watchdog)
-        if self.recorder is not None:
-            self._subscribe_for_recording()
+        if self.recording is not None:
+            subscribe_raw(self, self.recording, output_topics(b, clock=True))
         ext_names = [e['sensor'] for e in self.external.values()] or 'none'
         self.get_logger().info(f'monitor: DAF at {names}, external IMUs {ext_names}')
 
@@ -204,48 +187,35 @@ class MonitorNode(TwinNodeMixin, Node):
             self.commit_wall_s = (float(rows.commit_wall_s[-1]),) * 2
         self.commit_wall_s = (self.commit_wall_s[0], float(rows.commit_wall_s[-1]))
         self.last_modal_wall = now
-        sl = slice(int(steps[0]), int(steps[-1]) + 1)
-        self.xi[sl] = rows.xi
-        self.xi_dot[sl] = rows.xi_dot
-        self.xi_ddot[sl] = rows.xi_ddot
-        self.contact_x[sl] = rows.contact_x
-        self.contact_q[sl] = rows.contact_load
-        loaded = rows.vehicle_loads
-        self.have_modal[sl] = True
-        self.have_loads[sl] = loaded
-        if np.any(loaded):                        # the vehicle's input: the loads the bridge applied
-            self.last_loads_step = max(self.last_loads_step, int(steps[loaded][-1]))
+        # the vehicle's input: the loads the bridge applied
+        if self.crossing.store(steps, rows.xi, rows.xi_dot, rows.xi_ddot, rows.contact_x, rows.contact_load,
+                               rows.vehicle_loads):
             self.last_loads_wall = now
-        prev = self.last_modal_step
-        self.last_modal_step = int(steps[-1])
-        self._update_daf(prev, self.last_modal_step)
         self._drain_external()
         daf = self.raw_daf.encode(self.clock.ns(self.last_modal_step), self.running_daf, self._no_values,
                                   self._no_values)
         self.send_daf(daf)
-        if self.recorder is not None:
+        if self.recording is not None:
             self._record(topics.STATE_BATCH, 'sensor_msgs/msg/PointCloud2', data, topics.STATE_QOS)
             self._record(topics.DAF, 'sensor_msgs/msg/JointState', daf, topics.STATE_QOS)
         if self.last_modal_step >= self.last_step:
             self.last_step_wall = now
             self._finish_when_paired()
 
-    def _update_daf(self, prev: int, last: int) -> None:
-        """Running peaks at the DAF points over the new steps prev+1..last (prev = -1 at the start)."""
-        lo = max(prev, 0)
-        sl = slice(lo, last + 1)
-        t = np.arange(lo, last + 1) * self.clock.dt
-        w = self.xi[sl] @ self.point_phi.T
-        wd = self.xi_dot[sl] @ self.point_phi.T
-        self.dyn_peak = np.maximum(self.dyn_peak, response.refined_peak_abs(t, w, wd))
-        new = np.arange(prev + 1, last + 1)
-        new = new[self.have_loads[new]]
-        if new.size:
-            G = self.flex.at(self.contact_x[new].ravel(), np.broadcast_to(self.wheel_y, (new.size, self.wheel_y.size))
-                             .ravel())                                  # (n·nc, n_pts) per unit upward force
-            sta = np.einsum('snp,n->sp', G.reshape(new.size, self.wheel_y.size, -1), self.static_load)
-            self.sta_peak = np.maximum(self.sta_peak, np.max(np.abs(sta), axis=0))
-        self.running_daf = response.daf(self.dyn_peak, self.sta_peak)
+    # the crossing's state, read where the node reports it (kept in ``self.crossing``)
+    xi = property(lambda self: self.crossing.xi)
+    xi_dot = property(lambda self: self.crossing.xi_dot)
+    xi_ddot = property(lambda self: self.crossing.xi_ddot)
+    have_modal = property(lambda self: self.crossing.have_modal)
+    have_loads = property(lambda self: self.crossing.have_loads)
+    contact_x = property(lambda self: self.crossing.contact_x)
+    contact_q = property(lambda self: self.crossing.contact_q)
+    running_daf = property(lambda self: self.crossing.running_daf)
+    sta_peak = property(lambda self: self.crossing.sta_peak)
+    dyn_peak = property(lambda self: self.crossing.dyn_peak)
+    last_modal_step = property(lambda self: self.crossing.last_modal_step)
+    last_loads_step = property(lambda self: self.crossing.last_loads_step)
+    point_history = property(lambda self: self.crossing.point_history)
 
     # ------------------------------------------------------------------ external sensors (live twin)
     def _on_crossing_start(self, msg: JointState) -> None:
@@ -280,7 +250,7 @@ class MonitorNode(TwinNodeMixin, Node):
         ext['pending'].append((stamp_s, a))
         if self.oma is not None:
             self.oma.push(ext['sensor'], stamp_s, a)
-        if self.recorder is not None:
+        if self.recording is not None:
             # on the time base of the twin's own outputs (k·dt, or t0 + k·dt on ROS time live)
             self._record(topic, 'sensor_msgs/msg/Imu', data, topics.SENSOR_QOS, external=True)
         self._drain_external()
@@ -346,7 +316,7 @@ class MonitorNode(TwinNodeMixin, Node):
         level = level_for(worst, v['daf_warn'], v['daf_error']) if math.isfinite(worst) else OK
         text = f'max running DAF {worst:.4f}' if math.isfinite(worst) else 'no DAF yet'
         values = {n: f'{d:.6f}' for n, d in zip(self.point_names, self.running_daf, strict=True)}
-        out.append(('vbi_twin/monitor: DAF', level, text, values, True))
+        out.append((self.status_name('monitor: DAF'), level, text, values, True))
         # stale inputs: simulation-time lag behind the bridge, or wall time without any message; the vehicle's input
         # is the loads the bridge applied (state batches), so no vehicle topic is taken at its output rate
         done = self.summary is not None
@@ -362,7 +332,7 @@ class MonitorNode(TwinNodeMixin, Node):
                 level, msg = OK, 'waiting for the first message'
             else:
                 msg = f'{name} input {level.name.lower() if level else "fresh"}: lag {lag:.3f} s'
-            out.append((f'vbi_twin/monitor: {name} input', level, msg,
+            out.append((self.status_name(f'monitor: {name} input'), level, msg,
                         {'last_step': last_step, 'lag_sim_s': f'{lag_sim:.6f}', 'wall_gap_s': f'{gap:.3f}'}, True))
         # external IMUs: staleness and model–measurement mismatch
         for topic, ext in self.external.items():
@@ -372,7 +342,7 @@ class MonitorNode(TwinNodeMixin, Node):
             gap = 0.0 if ext['last_wall'] is None or done else now - ext['last_wall']
             level = max(level, level_for(gap, v['stale_warn'], v['stale_error']))
             text = f'NRMSE {nrmse:.3f}, {stats.n} pairs' if stats.n else 'no pairs yet'
-            name = f'vbi_twin/monitor: {ext["sensor"]} measured vs twin'
+            name = self.status_name(f'monitor: {ext["sensor"]} measured vs twin')
             counted = True
             if ext['last_wall'] is None:
                 level = STALE                   # never published since the monitor started: never OK
@@ -383,7 +353,7 @@ class MonitorNode(TwinNodeMixin, Node):
                 counted = self.phase == Phase.DONE or running_s >= float(v['stale_warn'])
                 text = f'no sample {running_s:.1f} s into the crossing' if counted else 'no sample yet'
             out.append((name, level, text,
-                        {'topic': topic, 'pairs': stats.n, 'nrmse': f'{nrmse:.6f}',
+                        {'topic': topic, 'pairs': stats.n, 'nrmse_raw': f'{nrmse:.6f}',
                          'correlation': f'{stats.correlation:.6f}', 'bias_m_s2': f'{stats.bias:.6f}',
                          'peak_ratio': f'{_metric(stats, "peak_ratio"):.6f}',
                          'wall_gap_s': f'{gap:.3f}', 'messages': ext['count']}, counted))
@@ -400,9 +370,9 @@ class MonitorNode(TwinNodeMixin, Node):
                 self.worst_levels[name] = max(self.worst_levels.get(name, OK), level)
             statuses.append(status(name, level, message, values, hardware_id=self.twin_id))
         rej = self.rejected.as_dict()
-        statuses.append(status('vbi_twin/monitor: input validation', WARN if self.rejected.total else OK,
+        statuses.append(status(self.status_name('monitor: input validation'), WARN if self.rejected.total else OK,
                                f'{self.rejected.total} messages rejected', rej, self.twin_id))
-        self.pub_diag.publish(diagnostic_array(self.clock.stamp(max(self.last_modal_step, 0)), statuses))
+        self.pub_diag.publish(diagnostic_array(self.diagnostics_stamp(max(self.last_modal_step, 0)), statuses))
 
     def _connect_inputs(self) -> None:
         """Subscribe to ``bridge/state_batch``, the subscription the bridge waits for before its step 0, once the
@@ -489,9 +459,7 @@ class MonitorNode(TwinNodeMixin, Node):
         failed or interrupted the run; otherwise ``daf_partial`` is true and ``fault`` says why.
         """
         b = self.built
-        point = response.point_response(self.received_result(), self.flex, self.points[:, 0], self.points[:, 1])
-        self.point_history = point.history
-        dyn, sta, dafs = point.max_dynamic, point.max_static, point.daf
+        dyn, sta, dafs = self.crossing.final_daf()
         ref = self.point_names.index(REFERENCE_POINT) if REFERENCE_POINT in self.point_names else 0
         # the twin's pace on the bridge's clock (the batches' commit times), not on this node's: across processes
         # the monitor may take the batches in bursts (one quiet run's arrivals gave RTF 169 for a bridge at 17)
@@ -499,10 +467,10 @@ class MonitorNode(TwinNodeMixin, Node):
         timed_steps = self.last_modal_step - self.first_batch_step
         levels = {name: Level(level).name for name, level in self.worst_levels.items()}
         worst = Level(max(self.worst_levels.values(), default=OK))
-        missing = int(self.last_step + 1 - int(self.have_modal.sum()))
-        vehicle_lost = bool(self.last_loads_step < self.last_step)
+        missing = self.crossing.missing_steps
+        vehicle_lost = self.crossing.vehicle_lost
         complete = missing == 0 and not vehicle_lost and self.fault is None and self.stop_signal is None
-        daf_level = levels.get('vbi_twin/monitor: DAF', 'OK')
+        daf_level = levels.get(self.status_name('monitor: DAF'), 'OK')
         return {
             'scenario': b.scenario.name,
             'namespace': self.get_namespace(),
@@ -532,8 +500,7 @@ class MonitorNode(TwinNodeMixin, Node):
             'diagnostics': {'worst_level': worst.name, 'levels': levels},
             'rejected': self.rejected.as_dict(),
             'ignored_other_session': self.other_session,
-            'record_bag': {'path': str(self.values['record_bag']), 'messages': self.recorded_count,
-                           'skipped_before_start': self.recorded_before_start} if self.values['record_bag'] else None,
+            'record_bag': self.recording.summary() if self.recording is not None else None,
             'external': {ext['sensor']: _pair_summary(topic, ext['stats']) for topic, ext in self.external.items()},
             'wall_time_s': wall,
             'steps_per_s': float(timed_steps / wall) if wall > 0 and timed_steps > 0 else None,
@@ -541,51 +508,13 @@ class MonitorNode(TwinNodeMixin, Node):
         }
 
     def received_result(self) -> SimulationResult:
-        """The received histories (steps 0..last received) as the engine's SimulationResult, so the summary
-        uses ``response.point_response`` exactly as ``vbi-twin simulate`` does."""
-        b = self.built
-        n = max(self.last_modal_step + 1, 1)
-        nc = len(self.wheels)
-        t = np.arange(n) * self.clock.dt
-        x = self.contact_x[:n]
-        empty = np.zeros((n, 0))
-        return SimulationResult(
-            t=t, xi=self.xi[:n], xi_dot=self.xi_dot[:n], xi_ddot=self.xi_ddot[:n], vehicle_d=empty,
-            vehicle_v=empty, vehicle_a=empty, contact_x=x, contact_y=np.asarray(self.wheel_y, float),
-            contact_speed=np.zeros((n, nc)), contact_force=self.contact_q[:n], contact_deck_w=np.zeros((n, nc)),
-            on_deck=b.bridge.shapes.on_deck(x.ravel()).reshape(n, nc), iterations=np.zeros(n, dtype=np.int64),
-            bridge=b.bridge, traffic=b.traffic, dt=b.dt)
+        """The received histories as the engine's SimulationResult (``CrossingHistory.received_result``)."""
+        return self.crossing.received_result()
 
     def write_history(self, path: Path) -> None:
-        """Received time histories as NPZ, atomically: t, xi, xi_dot, xi_ddot, contact_x, contact_force and
-        point_displacement (nt, n_points: the dynamic displacement the DAF uses, omitted-mode correction
-        included) with point_names."""
-        n = self.last_step + 1
-        arrays = dict(t=np.arange(n) * self.clock.dt, xi=self.xi, xi_dot=self.xi_dot, xi_ddot=self.xi_ddot,
-                      contact_x=self.contact_x, contact_force=self.contact_q, have_modal=self.have_modal,
-                      have_loads=self.have_loads, point_names=np.array(self.point_names),
-                      point_displacement=self.point_history if self.point_history is not None else np.zeros((0, 0)))
+        """Received time histories as NPZ, atomically (``CrossingHistory.history_arrays``)."""
+        arrays = self.crossing.history_arrays(self.point_names)
         atomic_write(path, lambda handle: np.savez(handle, **arrays))
-
-    @property
-    def recorded_count(self) -> int:
-        """Messages written to the bag so far."""
-        return self.recorder.count if self.recorder is not None else self._recorded_final
-
-    _recorded_final = 0
-
-    def _make_recorder(self):
-        """The bags module's BagRecorder on ``record_bag`` (mcap), or None."""
-        path = str(self.values['record_bag'])
-        if not path:
-            return None
-        from vbi_twin.bags import BagError, BagRecorder
-
-        try:
-            return BagRecorder(path, custom_data={'vbi_twin.recorded_by': 'monitor_node',
-                                                  'vbi_twin.scenario': self.built.scenario.name}).open()
-        except BagError as exc:
-            raise FieldError('monitor_node.record_bag', str(exc)) from None
 
     def destroy_node(self) -> None:
         """Close the recording (what arrived is kept) before the node goes."""
@@ -593,59 +522,28 @@ class MonitorNode(TwinNodeMixin, Node):
         super().destroy_node()
 
     def _close_recorder(self) -> None:
-        if self.recorder is not None:
-            recorder, self.recorder = self.recorder, None
-            self._recorded_final = recorder.count
-            recorder.close()
+        if self.recording is not None:
+            self.recording.close()
 
-    def _subscribe_for_recording(self) -> None:
-        """Raw subscriptions (CDR bytes, not deserialised) to the twin's outputs the monitor does not read
-        otherwise: virtual IMUs, modal and contact state, deck field, every vehicle's topics, /diagnostics."""
-        wanted = [(topics.virtual_imu_topic(s), Imu, topics.STATE_QOS) for s in self.built.sensors]
-        wanted += [(topics.MODAL_STATE, JointState, topics.STATE_QOS), (topics.CONTACT_STATE, JointState,
-                   topics.STATE_QOS), (topics.DECK_FIELD, PointCloud2, topics.STATE_QOS),
-                   (topics.DIAGNOSTICS, DiagnosticArray, topics.DIAGNOSTICS_QOS)]
-        for i, vehicle in enumerate(self.built.traffic.vehicles):
-            wanted.append((topics.vehicle_topic(topics.VEHICLE_POSITION, i, vehicle.name), PointStamped,
-                           topics.STATE_QOS))
-            wanted.append((topics.vehicle_topic(topics.VEHICLE_IMU, i, vehicle.name), Imu, topics.STATE_QOS))
-        for topic, msg_type, qos in wanted:
-            msgtype = f'{msg_type.__module__.split(".")[0]}/msg/{msg_type.__name__}'
-            self.create_subscription(msg_type, topic, lambda data, t=topic, ty=msgtype, q=qos: self._record(
-                t, ty, data, q), qos, raw=True)
-
-    def _record(self, topic: str, msgtype: str, msg, qos, external: bool = False) -> None:
-        """Append one message (rclpy message or raw CDR bytes) to the bag under its fully qualified topic,
-        with the publisher's QoS, logged on the time base of the twin's outputs: its header stamp, moved by the
-        monitor's alignment for an external sensor. Until the time base is known (the crossing start) messages
-        wait in a bounded buffer; one before the twin's step 0 is counted, not kept."""
-        if self.recorder is None:
-            return
-        if not self.time_base_known:
-            if len(self._unplaced) == self._unplaced.maxlen:
-                self.recorded_before_start += 1
-            self._unplaced.append((topic, msgtype, msg, qos, external))
-            return
-        stamp_ns = header_stamp_ns(msg) if isinstance(msg, bytes) else ns_from_time(msg.header.stamp)
-        if external:
-            stamp_ns -= round(self._external_offset_s() * 1e9) - self.clock.epoch_ns
-        if stamp_ns < self.clock.epoch_ns:
-            self.recorded_before_start += 1
-            return
-        self.recorder.write(self.resolve_topic_name(topic), msgtype, stamp_ns, msg, qos=[topics.bag_qos(qos)])
+    def _record(self, topic: str, msgtype: str, data: bytes, qos, external: bool = False) -> None:
+        """One message the monitor reads (or sends) itself, to the recording (``recording.TwinRecording``)."""
+        self.recording.write(self.resolve_topic_name(topic), msgtype, data, [topics.bag_qos(qos)], external)
 
     def _time_base_known(self) -> None:
-        """The twin's time base is known: record what waited for it."""
+        """The twin's time base is known: the recording places what waited for it (a co-simulation's stamps
+        k·dt are logged from the wall-clock instant of the crossing start)."""
         if self.time_base_known:
             return
         self.time_base_known = True
-        while self._unplaced:
-            self._record(*self._unplaced.popleft())
+        if self.recording is not None:
+            epoch = self.clock.epoch_ns
+            self.recording.set_time_base(epoch, external_shift_ns=round(self._external_offset_s() * 1e9) - epoch,
+                                         log_offset_ns=time.time_ns() if epoch == 0 else 0)
 
 
 def _pair_summary(topic: str, stats: PairStatistics) -> dict[str, Any]:
     """Measured-vs-twin metrics of one external IMU (offset removed: ``bias`` = mean(measured − twin))."""
-    return {'topic': topic, 'pairs': stats.n, 'nrmse': _num(_metric(stats, 'nrmse')),
+    return {'topic': topic, 'pairs': stats.n, 'nrmse_raw': _num(_metric(stats, 'nrmse')),
             'rms_error_m_s2': _num(_metric(stats, 'rms_error')), 'correlation': _num(stats.correlation),
             'peak_ratio': _num(_metric(stats, 'peak_ratio')), 'bias_m_s2': _num(stats.bias)}
 

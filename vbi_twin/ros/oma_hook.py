@@ -21,7 +21,7 @@ from vbi_twin.errors import FieldError
 from . import topics
 from .node_support import ERROR, OK, WARN
 
-STATUS_NAME = 'vbi_twin/monitor: modes'
+STATUS_WHAT = 'monitor: modes'      # the status name is <namespace>/monitor: modes (TwinNodeMixin.status_name)
 
 
 def reference_chart(path: str) -> Any:
@@ -72,9 +72,9 @@ class OmaHook:
         """The /diagnostics entry: OK / WARN / ERROR from the chart (OK with a note before the first window)."""
         u = self.last
         if u is None:
-            return STATUS_NAME, OK, 'no window analysed yet', {}, True
+            return self.node.status_name(STATUS_WHAT), OK, 'no window analysed yet', {}, True
         level = {'OK': OK, 'WARN': WARN, 'ERROR': ERROR}[u.level]
         values = {f'f{i + 1}_hz': f'{f:.6f}' for i, f in enumerate(u.frequencies_hz)}
         values.update(novelty=f'{u.novelty:.4f}' if math.isfinite(u.novelty) else 'nan',
                       ambient_s=f'{u.ambient_s:.1f}', t_end_s=f'{u.t_end_s:.3f}')
-        return STATUS_NAME, level, u.message, values, True
+        return self.node.status_name(STATUS_WHAT), level, u.message, values, True
