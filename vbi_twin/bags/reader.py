@@ -24,6 +24,7 @@ from typing import NamedTuple
 import numpy as np
 from rosbags.rosbag2 import Reader
 
+from ..bounded import checked_file
 from .batchread import iter_payload_batches
 from .cdr import ImuBlock, decode_imu_batch, decode_point_stamped
 from .errors import BagCorruptError, BagError
@@ -111,17 +112,29 @@ def _storage_files(path: Path) -> list[Path]:
     return sorted([*path.glob('*.mcap'), *path.glob('*.db3')])
 
 
+def _regular(storage: Path) -> None:
+    """Refuse a storage file that is a device, pipe or folder (it would be read without end or block)."""
+    if not storage.is_file():
+        raise BagError(str(storage), 'not a regular file (a device, pipe or folder); a bag\'s storage is a file')
+
+
 def _reader_target(path: Path) -> tuple[Path, list[str]]:
     """The path to give rosbags' Reader and notes about how it was chosen."""
     if not path.exists():
         raise BagError(str(path), 'bag does not exist')
-    if path.is_file():
+    if not path.is_dir():
         if path.suffix not in ('.mcap', '.db3'):
             raise BagError(str(path), 'bag file storage must be .mcap or .db3')
+        _regular(path)
         return path, []
     if (path / 'metadata.yaml').exists():
+        checked_file(path / 'metadata.yaml', str(path), 'bag metadata')
+        for storage in _storage_files(path):
+            _regular(storage)
         return path, []
     files = _storage_files(path)
+    for storage in files:
+        _regular(storage)
     if len(files) == 1:
         return files[0], [f'metadata.yaml missing, {files[0].name} read directly']
     raise BagError(str(path), f'not a rosbag2 directory: no metadata.yaml and {len(files)} storage files '

@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from vbi_twin.bounded import checked_file
 from vbi_twin.errors import FieldError
 from vbi_twin.sweep.grid import (
     DEFAULT_CHUNK_SIZE,
@@ -85,8 +86,9 @@ def _parse_vehicle_items(text: str | None) -> tuple[tuple[str | None, ...], dict
         if item is not None and '=' in item:
             name, _, file = item.partition('=')
             name, path = name.strip(), Path(file.strip())
-            if not name or not path.is_file():
+            if not name or not path.exists():
                 raise FieldError('--vehicles', f'{item!r}: need NAME=FILE.yaml with an existing file')
+            checked_file(path, '--vehicles', 'vehicles')
             files[name] = str(path.resolve())
             plain.append(name)
         else:

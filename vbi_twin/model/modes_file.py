@@ -37,6 +37,7 @@ import scipy.sparse as sp
 import yaml
 from scipy.interpolate import CubicSpline
 
+from vbi_twin.bounded import checked_file, checked_npz, read_text
 from vbi_twin.errors import FieldError
 from vbi_twin.model.modes import (
     BeamModeShapes,
@@ -298,9 +299,9 @@ def _read(path: Path) -> Mapping:
     if suffix == '.npz':
         if not zipfile.is_zipfile(path):    # np.load would take other bytes for a pickle and say so
             raise _file_error('', 'not an .npz archive (a zip of .npy arrays, as numpy.savez writes)', path)
-        with np.load(path, allow_pickle=False) as z:
+        with np.load(checked_npz(path, str(path), 'modes'), allow_pickle=False) as z:
             return {k: (z[k].item() if z[k].dtype.kind in 'US' and z[k].ndim == 0 else z[k]) for k in z.files}
-    text = path.read_text(encoding='utf-8')
+    text = read_text(path, str(path), 'modes')
     if suffix == '.json':
         return json.loads(text)
     if suffix in ('.yaml', '.yml'):
@@ -313,8 +314,9 @@ def load_modes(path: str | Path, damping: Damping | float | Sequence[float] | No
 
     Raises FieldError (a ValueError; ``.field`` = ``'<path>:<offending key>'``) on invalid content."""
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise _file_error('', 'file not found', path)
+    checked_file(path, str(path), 'modes')
     try:
         data = _read(path)
     except (yaml.YAMLError, json.JSONDecodeError, OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:

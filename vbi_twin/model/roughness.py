@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ..bounded import checked_file
 from ..errors import FieldError
 
 if TYPE_CHECKING:   # scipy.interpolate is imported only when a rough road is built (start-up time)
@@ -193,6 +194,6 @@ def profile_from_samples(x: np.ndarray, elevations: np.ndarray, tracks_y: Sequen
 def profile_from_file(path: str | Path, tracks_y: Sequence[float] = (0.0,), interpolation: str = 'linear'
                       ) -> RoadProfile:
     """CSV with a header line: column 1 x (m), then one elevation column (m) per track."""
-    data = np.loadtxt(path, delimiter=',', skiprows=1, ndmin=2)
+    data = np.loadtxt(checked_file(path, 'road.file', 'road'), delimiter=',', skiprows=1, ndmin=2)
     return profile_from_samples(data[:, 0], data[:, 1:], tracks_y, label=f'file {Path(path).name}',
                                 interpolation=interpolation)

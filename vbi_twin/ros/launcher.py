@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from vbi_twin.bounded import read_text
 from vbi_twin.errors import FieldError
 
 from .node_support import (
@@ -521,7 +522,7 @@ def read_summary(path: Path, session: str) -> dict[str, Any] | None:
     """The monitor's summary at ``path`` if it is this run's (same session id), else None."""
     if not path.is_file():
         return None
-    summary = json.loads(path.read_text())
+    summary = json.loads(read_text(path, 'summary', 'summary'))
     return summary if summary.get('session') == session else None
 
 

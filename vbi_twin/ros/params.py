@@ -35,6 +35,7 @@ from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
+from vbi_twin.bounded import read_text
 from vbi_twin.errors import FieldError
 
 ParamValue = bool | int | float | str | list[str]
@@ -358,10 +359,9 @@ def _flatten(params: Mapping[Any, Any], prefix: str = '') -> Iterator[tuple[str,
 def read_params_file(path: str | Path) -> list[tuple[str, dict[str, Any]]]:
     """The sections of a ROS 2 params file in order: ``[(node key, {parameter: value})]``."""
     path = Path(path)
+    text = read_text(path, 'params_file', 'params')
     try:
-        data = yaml.safe_load(path.read_text())
-    except OSError as exc:
-        raise FieldError('params_file', f'cannot read {path}: {exc.strerror}') from None
+        data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, 'problem_mark', None)
         where = f' (line {mark.line + 1})' if mark is not None else ''

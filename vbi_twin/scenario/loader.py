@@ -11,6 +11,7 @@ from typing import Any
 import yaml
 
 from ..atomic import atomic_write, atomic_write_text
+from ..bounded import read_text
 from ..errors import FieldError
 from .overrides import apply_overrides
 from .schema import Scenario, validate
@@ -23,14 +24,7 @@ def read_mapping(path: str | Path) -> dict[str, Any]:
     """The YAML mapping in ``path``; unreadable files, YAML syntax errors, duplicate keys and documents past
     the nesting or alias limits (``yaml_input``) are FieldErrors."""
     path = Path(path)
-    try:
-        if path.stat().st_size > MAX_BYTES:
-            raise FieldError('scenario', f'{path}: larger than {MAX_BYTES // 2**20} MB')
-        text = path.read_text(encoding='utf-8')
-    except FileNotFoundError:
-        raise FieldError('scenario', f'no such file: {path}') from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise FieldError('scenario', f'cannot read {path}: {exc}') from None
+    text = read_text(path, 'scenario', 'scenario', MAX_BYTES)
     data = load_yaml(text, 'scenario', str(path))
     if not isinstance(data, dict):
         raise FieldError('scenario', f'{path}: must hold a mapping (bridge, vehicles, ...), got '

@@ -12,6 +12,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+from ..bounded import checked_file
 from ..errors import FieldError
 
 __all__ = ['MIN_ROWS', 'RoadFileInfo', 'check_road_coverage', 'inspect_road_file']
@@ -46,6 +47,9 @@ def inspect_road_file(path: Path) -> RoadFileInfo:
     name = path.name
     n_rows, n_columns = 0, 0
     x_first = x_prev = math.nan
+    if not path.exists():
+        raise FieldError(FIELD, f'no such file: {path} (relative to the scenario file)')
+    checked_file(path, FIELD, 'road')
     try:
         with path.open(encoding='utf-8', newline='') as handle:
             header = next((line for line in handle if line.strip() and not line.lstrip().startswith('#')), None)

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from ..bounded import checked_file
 from ..errors import FieldError
 from .fields import Fields, as_integer, as_number, join, show
 from .road_file import RoadFileInfo, check_road_coverage, inspect_road_file
@@ -475,8 +476,9 @@ def _bridge(data: Any, base_dir: Path) -> BeamSpec | ImportedSpec:
     if kind == 'imported':
         f = Fields(data, 'bridge', ('type', 'file'))
         path = (base_dir / f.string('file')).resolve()
-        if not path.is_file():
+        if not path.exists():
             raise FieldError('bridge.file', f'no such file: {path} (paths are relative to the scenario file)')
+        checked_file(path, 'bridge.file', 'modes')
         return ImportedSpec(file=path)
     f = Fields(data, 'bridge', ('type', 'spans', 'elements_per_span', 'section', 'supports', 'added_mass',
                                 'point_masses', 'e_scale', 'torsion'))

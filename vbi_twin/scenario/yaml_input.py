@@ -21,6 +21,7 @@ from typing import Any
 import yaml
 from yaml.nodes import MappingNode, Node, ScalarNode, SequenceNode
 
+from ..bounded import LIMITS
 from ..errors import FieldError
 from .fields import join
 
@@ -28,7 +29,7 @@ __all__ = ['ALIAS_BUDGET', 'MAX_BYTES', 'MAX_DEPTH', 'BoundedLoader', 'describe_
 
 MAX_DEPTH = 50                 # nesting levels of mappings and lists (the scenario schema needs 5)
 ALIAS_BUDGET = 10_000          # nodes that alias expansion may add to one document
-MAX_BYTES = 64 * 1024 * 1024   # a scenario with 100,000 sensors is about 4 MB
+MAX_BYTES = LIMITS['scenario']  # a scenario with 100,000 sensors is about 4 MB
 _MERGE_TAG = 'tag:yaml.org,2002:merge'
 
 

@@ -34,9 +34,12 @@ def _base_mapping(scenario_path: str, overrides: tuple[str, ...], fingerprint: s
 @functools.lru_cache(maxsize=16)
 def _vehicle_file(path: str, fingerprint: str = '') -> tuple[dict[str, Any], ...]:
     import yaml
+
+    from vbi_twin.bounded import read_text
+    text = read_text(path, '--vehicles', 'vehicles')
     try:
-        data = yaml.safe_load(Path(path).read_text(encoding='utf-8'))
-    except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
         raise FieldError('--vehicles', f'{path}: cannot read a vehicle from it ({type(exc).__name__})') \
             from None
     items = data if isinstance(data, list) else [data]

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from vbi_twin.bounded import read_bytes
 from vbi_twin.errors import FieldError
 
 from .backends import Backend, run_tasks
@@ -68,11 +69,11 @@ def sweep_fingerprint(scenario_path: str | Path, overrides: Sequence[str],
                       vehicle_files: Sequence[tuple[str, str]] = ()) -> str:
     """sha256 of the scenario file, the overrides and any vehicle variant files (16 hex digits)."""
     digest = hashlib.sha256()
-    digest.update(Path(scenario_path).read_bytes())
+    digest.update(read_bytes(scenario_path, 'scenario', 'scenario'))
     digest.update(json.dumps(list(overrides)).encode())
     for name, path in vehicle_files:
         digest.update(name.encode())
-        digest.update(Path(path).read_bytes())
+        digest.update(read_bytes(path, '--vehicles', 'vehicles'))
     return digest.hexdigest()[:16]
 
 

@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from vbi_twin.atomic import atomic_directory, atomic_write_bytes
+from vbi_twin.bounded import read_bytes
 from vbi_twin.errors import FieldError
 
 TABLE_SUFFIXES = ('.csv', '.parquet')
@@ -156,8 +157,10 @@ class TableStore:
 
     def _read_json(self, path: Path, recover: str) -> Any:
         try:
-            return json.loads(path.read_bytes().decode('utf-8'))
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            return json.loads(read_bytes(path, '--out', 'sweep_part').decode('utf-8'))
+        except FieldError as exc:
+            raise StoreError(f'{exc.message}; {recover}') from None
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise StoreError(f'{path}: unreadable ({type(exc).__name__}); {recover}') from None
 
     def _read_manifest(self) -> dict[str, Any] | None:
@@ -190,9 +193,9 @@ class TableStore:
         checksum the manifest recorded just before the table was written)."""
         recover = 'restore it, or move it away (or pass --fresh) to recompute'
         try:
-            data = self.out.read_bytes()
-        except OSError as exc:
-            raise StoreError(f'{self.out}: unreadable ({exc.strerror}); {recover}') from None
+            data = read_bytes(self.out, '--out', 'sweep_table')
+        except FieldError as exc:
+            raise StoreError(f'{exc.message}; {recover}') from None
         digest = hashlib.sha256(data).hexdigest()
         if manifest is None or manifest.get('table_sha256') != digest:
             if not self.meta_path.is_file():
@@ -327,8 +330,8 @@ def read_table(path: Path) -> list[dict[str, Any]]:
     """Read a table written by :func:`write_table` back into row dicts with the documented types."""
     path = Path(path)
     try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise StoreError(f'{path}: unreadable ({exc.strerror})') from None
+        data = read_bytes(path, '--out', 'sweep_table')
+    except FieldError as exc:
+        raise StoreError(exc.message) from None
     return decode_table(path, data)
 
