@@ -281,19 +281,34 @@ def vehicle_commit(yp, Pv1, F, y):
 def run_steps(co, inputs, state, out, settings, buf):
     """Advance B independent crossings by up to ``inputs.Phi.shape[1]`` steps (member b stops after
     ``inputs.n_active[b]``): ``state`` is updated in place, every step is written to ``out``, and
-    ``buf`` is the only scratch used."""
+    ``buf`` is the only scratch used.
+
+    When there are no vehicle DOFs and no contact springs or dashpots (moving forces only, as in the MPS
+    pre-run), the contact
+    forces are the static loads: the contact system (identity, zero right-hand side) is not built or
+    solved, and a step costs O(nc·m) instead of O(nc²·m + nc³); the numbers are the same bit for bit
+    (the solver would return F = 0 after one iteration)."""
     B, n, nc, m = inputs.Phi.shape
     Q = buf.Q
+    coupled = co.Tv.shape[0] > 0          # a vehicle with DOFs
+    for j in range(nc):
+        if co.k_contact[j] != 0.0 or co.c_contact[j] != 0.0:
+            coupled = True
     for b in range(B):
         xi, xid, y, F, p = state.xi[b], state.xi_dot[b], state.y[b], state.F[b], state.p[b]
         for i in range(min(n, inputs.n_active[b])):
             Phi = inputs.Phi[b, i]
             bridge_predict(co.T, co.g0, xi, xid, p, buf.xp, buf.vp)
-            contact_response(Phi, inputs.Phix[b, i], inputs.speed[b, i], co.g1, co.dmx2, buf.xp, buf.vp,
-                             buf.w, buf.wd, buf.Aw, buf.Av)
-            vehicle_predict(co.Tv, co.Pv0, co.Pv1, co.L, y, F, buf.yp, buf.z, buf.zd, buf.Bd, buf.Bv)
-            it = solve_contact(buf.w, buf.wd, buf.Aw, buf.Av, buf.z, buf.zd, buf.Bd, buf.Bv, co.k_contact,
-                               co.c_contact, co.static_load, inputs.r[b, i], inputs.rd[b, i], F, settings, buf)
+            if coupled:
+                contact_response(Phi, inputs.Phix[b, i], inputs.speed[b, i], co.g1, co.dmx2, buf.xp, buf.vp,
+                                 buf.w, buf.wd, buf.Aw, buf.Av)
+                vehicle_predict(co.Tv, co.Pv0, co.Pv1, co.L, y, F, buf.yp, buf.z, buf.zd, buf.Bd, buf.Bv)
+                it = solve_contact(buf.w, buf.wd, buf.Aw, buf.Av, buf.z, buf.zd, buf.Bd, buf.Bv, co.k_contact,
+                                   co.c_contact, co.static_load, inputs.r[b, i], inputs.rd[b, i], F, settings, buf)
+            else:
+                for j in range(nc):
+                    F[j] = 0.0
+                it = 1
             for j in range(nc):
                 Q[j] = co.static_load[j] + F[j]
             bridge_commit(buf.xp, buf.vp, co.g1, co.dmx2, Phi, Q, xi, xid, p)
