@@ -5,8 +5,8 @@
   step per block) as in one block.
 - ``validate``'s estimate is an upper bound of the measured peak RSS of ``simulate`` (a fresh process,
   the compiled kernels cached), and not looser than a factor of 3.
-- A scenario that needed about 24 GB (200 modes at the default step rule: 3 million steps) is refused by
-  ``validate`` naming a field, within a small, measured peak RSS, before anything large is allocated.
+- A scenario that needed about 24 GB (200 modes at the default step rule: 3 million steps) is refused
+  held whole, naming a field, before anything large is allocated; streamed (``simulate``) it fits.
 """
 
 from __future__ import annotations
@@ -90,17 +90,21 @@ def test_estimate_bounds_the_measured_peak(overrides):
         assert estimate <= 3 * measured, (measured, estimate)
 
 
-def test_a_24_gb_scenario_is_refused_early_naming_a_field():
+def test_a_24_gb_scenario_is_refused_early_in_memory_and_streams_within_the_limit():
     # 200 modes of the lab beam at the default step rule: 3.0 million steps; the histories alone were
-    # 3 × 4.8 GB (the machine swapped at 23.7 GB)
+    # 3 × 4.8 GB (the machine swapped at 23.7 GB). A crossing held whole (the bag commands) is refused
+    # before anything large is allocated; simulate streams it (validate gives its estimate).
     overrides = ['bridge.elements_per_span=100', 'modes={count: 200, selection: all}']
-    code, out, err, measured = _child_peak(['validate', str(LAB), *_sets(overrides)])
-    assert code == 2 and out == ''
-    line = err.strip().splitlines()[0]
-    assert line.startswith('error: simulation.steps_per_period: the crossing needs about '), line
-    needed = float(line.split('needs about ')[1].split(' GB')[0])
-    assert needed > 20 and 'above simulation.memory_limit_gb = 2' in line
-    assert measured < 0.5, measured                        # refused before any large allocation
+    with pytest.raises(FieldError) as info:
+        build(load_scenario(LAB, overrides))
+    assert info.value.field == 'simulation.steps_per_period'
+    needed = float(info.value.message.split('needs about ')[1].split(' GB')[0])
+    assert needed > 20 and 'above simulation.memory_limit_gb = 2' in info.value.message
+    code, out, err, measured = _child_peak(['validate', str(LAB), '--json', *_sets(overrides)])
+    assert code == 0, err[-500:]
+    report = json.loads(out.splitlines()[0])
+    assert report['n_steps'] > 2_900_000 and report['memory_estimate_gb'] < 2.0, report['memory_estimate_gb']
+    assert measured < 0.5, measured                        # validate allocates nothing of the crossing
 
 
 def test_the_limit_is_a_scenario_field():
@@ -113,16 +117,3 @@ def test_the_limit_is_a_scenario_field():
     assert set(built.memory.parts) == {'modal analysis', 'crossing', 'DAF field and peaks'}
     with pytest.raises(FieldError, match=r'simulation.memory_limit_gb: must be in \[0.1, 10000\] GB'):
         load_scenario(LT, ['simulation.memory_limit_gb=0'])
-
-
-def test_writing_many_sensor_histories_is_refused_before_the_run(tmp_path, capsys):
-    # 20,000 sensors × 3 histories × 6,939 samples: about 6.7 GB of columns for --out
-    from vbi_twin.cli import main
-    from vbi_twin.scenario import read_mapping, write_scenario
-    data = read_mapping(LAB)
-    data['sensors'] = [{'name': f's{i}', 'x': 2.16 * i / 20_000} for i in range(20_000)]
-    path = write_scenario(data, tmp_path / 'many_sensors.yaml')
-    code = main(['simulate', str(path), '--out', str(tmp_path / 'histories.csv')])
-    err = capsys.readouterr().err
-    assert code == 2 and err.strip().splitlines()[-1].startswith('error: --out: the crossing needs about ')
-    assert 'writing --out: time histories' in err and not (tmp_path / 'histories.csv').exists()

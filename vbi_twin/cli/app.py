@@ -123,28 +123,28 @@ def scenario_from_args(args: argparse.Namespace) -> Scenario:
 # simulate
 
 def _histories(outcome) -> dict[str, np.ndarray]:
-    """Named time histories of one crossing (SI units)."""
-    built, res = outcome.built, outcome.result
-    cols: dict[str, np.ndarray] = {'t_s': res.t, 'w_reference_m': outcome.dynamic_history,
-                                   'w_static_reference_m': outcome.static_history}
-    for name, (x, y) in built.sensors.items():
-        cols[f'w_{name}_m'] = res.displacement([x], y)[:, 0]
-        cols[f'v_{name}_m_s'] = res.velocity([x], y)[:, 0]
-        cols[f'a_{name}_m_s2'] = res.acceleration([x], y)[:, 0]
-    names = built.traffic.combined.contact_names
-    for j, name in enumerate(names):
-        cols[f'x_{name}_m'] = res.contact_x[:, j]
-        cols[f'force_{name}_N'] = res.contact_force[:, j]
-    for j, name in enumerate(built.traffic.combined.dof_names):
-        cols[f'd_{name}'] = res.vehicle_d[:, j]
-        cols[f'v_{name}'] = res.vehicle_v[:, j]
-        cols[f'a_{name}'] = res.vehicle_a[:, j]
-    cols['iterations'] = res.iterations.astype(float)
-    return cols
+    """Named time histories of one crossing held whole (SI units), as a streamed run writes them."""
+    from vbi_twin.scenario.builder import crossing_segments, segment_of
+    from vbi_twin.scenario.streamed import history_columns
+
+    parts = [history_columns(outcome.built, segment_of(outcome.result, sl), outcome.dynamic_history[sl],
+                             outcome.static_history[sl])
+             for sl in crossing_segments(outcome.built, outcome.result.t.size)]
+    return {name: np.concatenate([p[name] for p in parts]) for name in parts[0]}
+
+
+def _npz_extra(outcome) -> dict[str, np.ndarray]:
+    """The arrays an NPZ holds besides the histories: modes, deck nodes and the DAF field."""
+    shapes = outcome.built.bridge.shapes
+    return {'frequencies_hz': outcome.built.bridge.frequencies_hz,
+            'node_x_m': shapes.node_x, 'mode_shapes_at_nodes': shapes.node_values(),
+            'field_x_m': outcome.field.x, 'field_daf': outcome.field.daf,
+            'field_corrected_daf': outcome.field.corrected_daf, 'field_dac': outcome.field.dac}
 
 
 def write_histories(outcome, path: Path) -> Path:
-    """Time histories to CSV (header with units in the names) or NPZ (plus the modal coordinates)."""
+    """Time histories of a crossing held whole to CSV (header with units in the names) or NPZ (plus the
+    modal coordinates); ``simulate`` streams the same files (:func:`run_to_file`)."""
     cols = _histories(outcome)
     suffix = path.suffix.lower()
     if suffix == '.csv':
@@ -153,34 +153,58 @@ def write_histories(outcome, path: Path) -> Path:
         return atomic_write(path, lambda out: np.savetxt(out, table, delimiter=',', header=','.join(names),
                                                           comments='', fmt='%.10g'))
     if suffix == '.npz':
-        shapes = outcome.built.bridge.shapes
         extra = {'xi': outcome.result.xi, 'xi_dot': outcome.result.xi_dot, 'xi_ddot': outcome.result.xi_ddot,
-                 'frequencies_hz': outcome.built.bridge.frequencies_hz,
-                 'node_x_m': shapes.node_x, 'mode_shapes_at_nodes': shapes.node_values(),
-                 'field_x_m': outcome.field.x, 'field_daf': outcome.field.daf,
-                 'field_corrected_daf': outcome.field.corrected_daf, 'field_dac': outcome.field.dac}
+                 **_npz_extra(outcome)}
         safe = {k.replace('.', '_'): v for k, v in {**cols, **extra}.items()}
         return atomic_write(path, lambda out: np.savez_compressed(out, **safe))
     raise FieldError('--out', f'must end in .csv or .npz (got {path.name})')
 
 
+def run_to_file(built, path: Path | None, decimate: int = 1, progress: bool = False):
+    """Run the crossing streamed (``scenario.streamed.run_streamed``), its histories at every
+    ``decimate``-th step written to ``path`` (.csv or .npz, atomic) as they are computed; the outcome."""
+    import tempfile
+
+    from vbi_twin.scenario.streamed import CsvSink, NpzSink, run_streamed
+
+    if path is None:
+        return run_streamed(built, decimate=decimate, progress=progress)
+    npz = path.suffix.lower() == '.npz'
+    done: list[Any] = []
+
+    def writer(handle) -> None:
+        with tempfile.TemporaryDirectory(prefix='.histories-', dir=path.parent) as scratch:
+            sink = NpzSink(handle, scratch) if npz else CsvSink(handle)
+            outcome = run_streamed(built, sink, decimate=decimate, modal=npz, progress=progress)
+            sink.close(_npz_extra(outcome) if npz else None)
+            done.append(outcome)
+
+    atomic_write(path, writer)
+    return done[0]
+
+
+def _decimate(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'must be an integer >= 1 (got {text!r})') from None
+    if not 1 <= value <= 10**9:
+        raise argparse.ArgumentTypeError(f'must be in [1, 1e9] (got {text})')
+    return value
+
+
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    from vbi_twin.scenario import build, run
+    from vbi_twin.scenario import build
 
     scenario = scenario_from_args(args)
     if args.out is not None and Path(args.out).suffix.lower() not in ('.csv', '.npz'):
         raise FieldError('--out', f'must end in .csv or .npz (got {Path(args.out).name})')
     log(f'building {scenario.name} ...')
-    built = build(scenario)
+    built = build(scenario, streamed=True)
     log(f'{built.bridge.n_modes} modes (of {built.all_modes.n_modes}), dt = {built.dt:.4g} s, '
         f'{built.n_steps} steps, duration {built.duration:.4g} s')
-    if args.out is not None and built.memory is not None:   # the histories to write, before running
-        from vbi_twin.scenario.memory import check_memory, with_histories_output
-        vehicle = built.traffic.combined
-        columns = 4 + 3 * len(built.sensors) + 2 * vehicle.n_contacts + 3 * vehicle.n_dof
-        check_memory(with_histories_output(built.memory, columns, Path(args.out).suffix.lower() == '.npz'),
-                     scenario.simulation.memory_limit_gb)
-    outcome = run(built, progress=not args.json and sys.stderr.isatty())
+    out = Path(args.out) if args.out is not None else None
+    outcome = run_to_file(built, out, args.decimate, progress=not args.json and sys.stderr.isatty())
     summary = outcome.summary()
     if summary['coupling']['lift_off_steps']:
         log(f'warning: a wheel would pull on the deck (contact force < 0, lift-off) in '
@@ -189,14 +213,14 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     if summary['coupling']['not_converged_steps']:
         log(f'warning: the contact iteration did not converge in {summary["coupling"]["not_converged_steps"]} '
             f'step(s) (simulation.tol {scenario.simulation.tol:g}, max_iter {scenario.simulation.max_iter})')
-    if args.out is not None:
-        path = write_histories(outcome, Path(args.out))
-        log(f'time histories -> {path}')
-        summary['out'] = str(path)
+    if out is not None:
+        log(f'time histories -> {out}' + (f' (every {args.decimate}th step)' if args.decimate > 1 else ''))
+        summary['out'] = str(out)
+        summary['decimate'] = args.decimate
     if args.plot is not None:
         from vbi_twin import plots  # matplotlib only when a plot is asked for (start-up time)
         title = f'{scenario.name}: reference point x = {built.daf_point[0]:.4g} m, DAF = {outcome.daf:.4f}'
-        path = plots.save_crossing(args.plot, outcome.result.t, outcome.dynamic_history, outcome.static_history,
+        path = plots.save_crossing(args.plot, outcome.history_t, outcome.dynamic_history, outcome.static_history,
                                    outcome.field.x, outcome.field.daf, outcome.field.corrected_daf,
                                    outcome.field.dac, built.deck_length, title)
         log(f'plot -> {path}')
@@ -312,7 +336,7 @@ def _cmd_validate(args: argparse.Namespace) -> int:
     built_info: dict[str, Any] = {}
     if not args.no_build:
         from vbi_twin.scenario import build
-        built = build(scenario)
+        built = build(scenario, streamed=True)      # the estimate of simulate, which streams the crossing
         memory = built.memory
         built_info = {'modes_selected': [int(i) + 1 for i in built.selected],
                       'frequencies_hz': built.bridge.frequencies_hz.round(6).tolist(), 'dt_s': built.dt,
@@ -483,7 +507,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--speed', type=float, metavar='V',
                    help="speed of every vehicle, m/s: shorthand for --set 'vehicles.*.speed=V'")
     p.add_argument('--plot', metavar='PNG', help='write histories and the DAF field to this PNG')
-    p.add_argument('--out', metavar='FILE', help='write time histories to FILE.csv or FILE.npz')
+    p.add_argument('--out', metavar='FILE', help='write time histories to FILE.csv or FILE.npz, streamed as the '
+                   'crossing runs (memory does not grow with its length)')
+    p.add_argument('--decimate', type=_decimate, default=1, metavar='N',
+                   help='write every N-th step to --out (default 1: every step)')
     p.set_defaults(func=_cmd_simulate)
 
     p = sub.add_parser('modes', help='frequencies, modal masses, DMX and the MPS/MPN table')

@@ -12,7 +12,7 @@ the same jitted pieces. This module re-exports the names callers use.
 from __future__ import annotations
 
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -38,8 +38,8 @@ from .vehicles import VehicleModel
 if TYPE_CHECKING:
     from .modes import ModalBasis
 
-__all__ = ['BridgeStepper', 'ContactPrediction', 'SimulationResult', 'Traffic', 'VehicleStepper', 'simulate',
-           'simulate_batch']
+__all__ = ['BridgeStepper', 'ContactPrediction', 'SimulationResult', 'Traffic', 'VehicleStepper', 'segments',
+           'simulate', 'simulate_batch', 'simulate_segments']
 
 CHUNK_BYTES = 64 * 2**20  # mode ordinates and slopes under the contacts evaluated per chunk of steps
 
@@ -139,32 +139,46 @@ def _initial_state(vehicle: VehicleModel, co: kern.StepCoefficients, Phi0: np.nd
     return kern.BatchState(xi=np.zeros((n_members, m)), xi_dot=np.zeros((n_members, m)), y=y, F=F, p=p)
 
 
+def segments(nt: int, n_members: int, n_contacts: int, n_modes: int) -> list[slice]:
+    """The crossing's samples in the order the kernel fills them: [0, 1) (the initial state), then chunks
+    of mode-shape evaluation (CHUNK_BYTES of ordinates and slopes under the contacts)."""
+    chunk = max(1, CHUNK_BYTES // max(1, n_members * n_contacts * n_modes * 8 * 4))   # Phi, Phix and scratch
+    return [slice(0, 1)] + [slice(lo, min(nt, lo + chunk)) for lo in range(1, nt, chunk)]
+
+
+def _advance_segment(co: kern.StepCoefficients, shapes_at: ShapesAt, S: np.ndarray, R: np.ndarray,
+                     RD: np.ndarray, n_samples: np.ndarray, state: kern.BatchState, out: kern.StepOutputs,
+                     settings: kern.SolverSettings, buf: kern.StepBuffers, sl: slice) -> None:
+    """Steps sl.start … sl.stop−1 of every member through the fused kernel; ``out`` holds those rows."""
+    Phi, Phix = shapes_at(sl.start, sl.stop)
+    inputs = kern.StepInputs(Phi=Phi, Phix=Phix, speed=np.ascontiguousarray(S[:, sl]),
+                             r=np.ascontiguousarray(R[:, sl]), rd=np.ascontiguousarray(RD[:, sl]),
+                             n_active=np.maximum(n_samples - sl.start, 0))
+    kern.run_steps(co, inputs, state, out, settings, buf)
+
+
 def _advance(co: kern.StepCoefficients, shapes_at: ShapesAt, S: np.ndarray, R: np.ndarray, RD: np.ndarray,
              n_samples: np.ndarray, state: kern.BatchState, out: kern.StepOutputs, settings: kern.SolverSettings,
              progress: bool) -> None:
     """Steps 1 … nt−1 of every member through the fused kernel, in chunks of mode-shape evaluation."""
     n_members, nt, nc = S.shape
     buf = kern.step_buffers(co.dmx2.size, nc, co.Tv.shape[0])
-    chunk = max(1, CHUNK_BYTES // max(1, n_members * nc * co.dmx2.size * 8 * 4))   # Phi, Phix and scratch
-    for lo in range(1, nt, chunk):
-        hi = min(nt, lo + chunk)
-        Phi, Phix = shapes_at(lo, hi)
-        sl = slice(lo, hi)
-        inputs = kern.StepInputs(Phi=Phi, Phix=Phix, speed=np.ascontiguousarray(S[:, sl]),
-                                 r=np.ascontiguousarray(R[:, sl]), rd=np.ascontiguousarray(RD[:, sl]),
-                                 n_active=np.maximum(n_samples - lo, 0))
-        kern.run_steps(co, inputs, state, kern.StepOutputs(*(a[:, sl] for a in out)), settings, buf)
+    for sl in segments(nt, n_members, nc, co.dmx2.size)[1:]:
+        _advance_segment(co, shapes_at, S, R, RD, n_samples, state, kern.StepOutputs(*(a[:, sl] for a in out)),
+                         settings, buf, sl)
         if progress:
-            print(f"\rstep {hi - 1}/{nt - 1}", end="", file=sys.stderr)
+            print(f"\rstep {sl.stop - 1}/{nt - 1}", end="", file=sys.stderr)
     if progress:
         print(file=sys.stderr)
 
 
-def _check_finite(out: kern.StepOutputs, dt: float) -> None:
-    """FloatingPointError naming the first member and step whose state is not finite."""
+def _check_finite(out: kern.StepOutputs, dt: float, first_step: int = 0) -> None:
+    """FloatingPointError naming the first member and step whose state is not finite (``out`` starts at
+    step ``first_step``)."""
     bad = ~np.isfinite(out.xi).all(axis=2) | ~np.isfinite(out.Q).all(axis=2)
     if bad.any():
         b, k = np.argwhere(bad)[0]
+        k += first_step
         raise FloatingPointError(f"simulation diverged (non-finite state) in scenario {b} at step {k}, "
                                  f"t = {k * dt:.6g} s: check dt, stiffness and damping inputs")
 
@@ -178,46 +192,92 @@ def simulate_batch(bridge: ModalBasis, traffics: list[Traffic], dt: float, durat
     The traffics may differ in paths (speed, acceleration, entry) and road profiles only.
     """
     check_time_step(dt)
-    settings = solver_settings(method, tol, max_iter, relax)
-    vehicle = _shared_vehicle(traffics)
-    n_samples = _step_counts(durations, dt, len(traffics))
-    t = np.arange(int(n_samples.max())) * dt
-    vs = vehicle_step_matrices(vehicle, dt)
-    co = _coefficients(bridge, vehicle, vs, dt)
-    X, y, S = batch_contact_kinematics(traffics, t)
-    Y = np.broadcast_to(y[:, None, :], X.shape)
-    R, RD = _road_under_contacts(traffics, X, Y, S)
-    on_deck = bridge.shapes.on_deck(X.ravel()).reshape(X.shape)
-    active = np.arange(t.size)[None, :] < n_samples[:, None]          # (B, nt) steps each member really runs
-    shapes_at = _contact_shapes(bridge, X, Y, on_deck & active[:, :, None])
-    out = _allocate_outputs(len(traffics), t.size, bridge.omega.size, 2 * vehicle.n_dof, vehicle.n_contacts)
-    jit.plan(jit.crossing_work(int(n_samples.max()) - 1, vehicle.n_contacts, bridge.omega.size, 2 * vehicle.n_dof,
-                               len(traffics)))
-    state = _initial_state(vehicle, co, shapes_at(0, 1)[0][:, 0], R, RD, out)
-    _advance(co, shapes_at, S, R, RD, n_samples, state, out, settings, progress)
+    run = _Setup(bridge, traffics, dt, durations, method, tol, max_iter, relax)
+    out = _allocate_outputs(len(traffics), run.t.size, bridge.omega.size, 2 * run.vehicle.n_dof,
+                            run.vehicle.n_contacts)
+    state = _initial_state(run.vehicle, run.co, run.shapes_at(0, 1)[0][:, 0], run.R, run.RD, out)
+    _advance(run.co, run.shapes_at, run.S, run.R, run.RD, run.n_samples, state, out, run.settings, progress)
     _check_finite(out, dt)
-    return [_member_result(b, int(n_samples[b]), t, bridge, vehicle, vs.Minv, traffics[b], X, y, S, on_deck, out,
-                           dt, method) for b in range(len(traffics))]
+    return [run.result(b, slice(0, int(run.n_samples[b])), out) for b in range(len(traffics))]
 
 
-def _member_result(b: int, n: int, t: np.ndarray, bridge: ModalBasis, vehicle: VehicleModel, Minv: np.ndarray,
-                   traffic: Traffic, X: np.ndarray, y: np.ndarray, S: np.ndarray, on_deck: np.ndarray,
-                   out: kern.StepOutputs, dt: float, method: str) -> SimulationResult:
-    """The first n samples of member b as a SimulationResult, with the modal and vehicle accelerations."""
-    xi, xi_dot = out.xi[b, :n], out.xi_dot[b, :n]
-    xi_ddot = out.p[b, :n] - 2 * bridge.zeta * bridge.omega * xi_dot - bridge.omega**2 * xi
-    nd = vehicle.n_dof
-    d, v = out.y[b, :n, :nd], out.y[b, :n, nd:]
-    if nd:
-        F = out.Q[b, :n] - vehicle.static_load
-        a = (F @ vehicle.L - v @ vehicle.C.T - d @ vehicle.K.T) @ Minv.T
-    else:
-        a = np.zeros((n, 0))
-    return SimulationResult(
-        t=t[:n].copy(), xi=xi, xi_dot=xi_dot, xi_ddot=xi_ddot, vehicle_d=d, vehicle_v=v, vehicle_a=a,
-        contact_x=X[b, :n], contact_y=y[b].copy(), contact_speed=S[b, :n], contact_force=out.Q[b, :n],
-        contact_deck_w=out.deck_w[b, :n], on_deck=on_deck[b, :n], iterations=out.iterations[b, :n],
-        bridge=bridge, traffic=traffic, dt=float(dt), method=method)
+class _Setup:
+    """What a batch of crossings needs before its first step: settings, step coefficients, the contact
+    paths and the road under them (whole crossings: (B, nt, nc) each), and the mode-shape evaluator."""
+
+    def __init__(self, bridge: ModalBasis, traffics: list[Traffic], dt: float, durations: Sequence[float] | np.ndarray,
+                 method: str, tol: float, max_iter: int, relax: float) -> None:
+        self.bridge, self.traffics, self.dt, self.method = bridge, traffics, float(dt), method
+        self.settings = solver_settings(method, tol, max_iter, relax)
+        self.vehicle = vehicle = _shared_vehicle(traffics)
+        self.n_samples = _step_counts(durations, dt, len(traffics))
+        self.t = t = np.arange(int(self.n_samples.max())) * dt
+        self.vs = vehicle_step_matrices(vehicle, dt)
+        self.co = _coefficients(bridge, vehicle, self.vs, dt)
+        self.X, self.y, self.S = batch_contact_kinematics(traffics, t)
+        Y = np.broadcast_to(self.y[:, None, :], self.X.shape)
+        self.R, self.RD = _road_under_contacts(traffics, self.X, Y, self.S)
+        self.on_deck = bridge.shapes.on_deck(self.X.ravel()).reshape(self.X.shape)
+        active = np.arange(t.size)[None, :] < self.n_samples[:, None]      # (B, nt) steps each member really runs
+        self.shapes_at = _contact_shapes(bridge, self.X, Y, self.on_deck & active[:, :, None])
+        jit.plan(jit.crossing_work(int(self.n_samples.max()) - 1, vehicle.n_contacts, bridge.omega.size,
+                                   2 * vehicle.n_dof, len(traffics)))
+
+    def segments(self) -> list[slice]:
+        """The sample segments the kernel fills in turn (see :func:`segments`)."""
+        return segments(self.t.size, len(self.traffics), self.vehicle.n_contacts, self.bridge.omega.size)
+
+    def result(self, b: int, sl: slice, out: kern.StepOutputs, offset: int = 0) -> SimulationResult:
+        """Samples ``sl`` of member b (``out``'s rows start at sample ``offset``) as a SimulationResult
+        with the modal and vehicle accelerations; the vehicle accelerations are evaluated segment by
+        segment (:meth:`segments`), so a whole crossing and its segments give the same numbers bit for bit."""
+        bridge, vehicle = self.bridge, self.vehicle
+        rows = slice(sl.start - offset, sl.stop - offset)
+        xi, xi_dot = out.xi[b, rows], out.xi_dot[b, rows]
+        xi_ddot = out.p[b, rows] - 2 * bridge.zeta * bridge.omega * xi_dot - bridge.omega**2 * xi
+        nd = vehicle.n_dof
+        d, v = out.y[b, rows, :nd], out.y[b, rows, nd:]
+        a = np.zeros((d.shape[0], nd))
+        if nd:
+            F = out.Q[b, rows] - vehicle.static_load
+            for seg in self.segments():
+                lo, hi = max(seg.start, sl.start) - sl.start, min(seg.stop, sl.stop) - sl.start
+                if lo < hi:
+                    a[lo:hi] = (F[lo:hi] @ vehicle.L - v[lo:hi] @ vehicle.C.T - d[lo:hi] @ vehicle.K.T) @ self.vs.Minv.T
+        return SimulationResult(
+            t=self.t[sl].copy(), xi=xi, xi_dot=xi_dot, xi_ddot=xi_ddot, vehicle_d=d, vehicle_v=v, vehicle_a=a,
+            contact_x=self.X[b, sl], contact_y=self.y[b].copy(), contact_speed=self.S[b, sl],
+            contact_force=out.Q[b, rows], contact_deck_w=out.deck_w[b, rows], on_deck=self.on_deck[b, sl],
+            iterations=out.iterations[b, rows], bridge=bridge, traffic=self.traffics[b], dt=self.dt,
+            method=self.method)
+
+
+def simulate_segments(bridge: ModalBasis, traffic: Traffic, dt: float, duration: float, method: str = "newton",
+                      tol: float = 1e-10, max_iter: int = 20, relax: float = 0.5,
+                      progress: bool = False) -> Iterator[SimulationResult]:
+    """One crossing as :func:`simulate` computes it, yielded segment by segment (consecutive samples
+    [lo, hi): the initial state, then the kernel's chunks; ``t`` holds the segment's times), so the modal
+    and vehicle histories never exist whole: memory is one segment (CHUNK_BYTES of mode ordinates) plus
+    the contact paths. Concatenated, the segments equal :func:`simulate`'s result bit for bit."""
+    check_time_step(dt)
+    run = _Setup(bridge, [traffic], dt, [duration], method, tol, max_iter, relax)
+    m, ns, nc = bridge.omega.size, 2 * run.vehicle.n_dof, run.vehicle.n_contacts
+    first = _allocate_outputs(1, 1, m, ns, nc)
+    state = _initial_state(run.vehicle, run.co, run.shapes_at(0, 1)[0][:, 0], run.R, run.RD, first)
+    _check_finite(first, dt)
+    yield run.result(0, slice(0, 1), first)
+    buf = kern.step_buffers(m, nc, ns)
+    nt = run.t.size
+    for sl in run.segments()[1:]:
+        out = _allocate_outputs(1, sl.stop - sl.start, m, ns, nc)
+        _advance_segment(run.co, run.shapes_at, run.S, run.R, run.RD, run.n_samples, state, out, run.settings,
+                         buf, sl)
+        _check_finite(out, dt, sl.start)
+        if progress:
+            print(f"\rstep {sl.stop - 1}/{nt - 1}", end="", file=sys.stderr)
+        yield run.result(0, sl, out, sl.start)
+    if progress:
+        print(file=sys.stderr)
 
 
 def simulate(bridge: ModalBasis, traffic: Traffic, dt: float, duration: float, method: str = "newton",

@@ -208,35 +208,65 @@ def point_response(result: SimulationResult, flexibility, x, y=0.0, static_sampl
     Both peaks are running maxima over blocks of steps (BLOCK_BYTES of scratch), so memory does not grow
     with steps × points; ``history`` keeps the dynamic displacement of the first ``history_points`` points
     (all when None)."""
-    x = np.atleast_1d(np.asarray(x, float))
-    y = np.broadcast_to(np.asarray(y, float), x.shape)
-    t, nt, n = result.t, result.t.size, x.size
-    phi = result.bridge.shapes.values(x, y)                                  # (n, m)
-    residual = None
-    if static_correction:
-        retained = ModalStaticFlexibility(result.bridge, x, y)
-        residual = lambda xl, yl: flexibility.at(xl, yl) - retained.at(xl, yl)  # noqa: E731
-    history = np.empty((nt, n if history_points is None else min(history_points, n)))
-    dyn = np.zeros(n)
-    nc = result.contact_x.shape[1]
-    for b in time_blocks(nt, (8 + 4 * nc) * n * 8):
+    peaks = PointPeaks(result.bridge, flexibility, x, y, result.t.size, result.contact_x.shape[1],
+                       static_correction, history_points)
+    history = np.empty((result.t.size, peaks.n_history))
+    for b, ext in peaks.blocks():
+        history[b] = peaks.block(b, ext, result.t[ext], result.xi[ext], result.xi_dot[ext], result.contact_x[ext],
+                                 result.contact_y, result.contact_force[ext])
+    return peaks.finish(result.traffic, float(result.t[0]), float(result.t[-1]), static_samples, history)
+
+
+class PointPeaks:
+    """The running peaks of :func:`point_response`, block by block (fixed blocks of steps, each with its
+    margins ``ext``: samples lo−2 … hi), so a crossing fed in segments gives the numbers of the whole."""
+
+    def __init__(self, bridge, flexibility, x, y, nt: int, nc: int, static_correction: bool = True,
+                 history_points: int | None = None) -> None:
+        self.x = np.atleast_1d(np.asarray(x, float))
+        self.y = np.broadcast_to(np.asarray(y, float), self.x.shape)
+        self.flexibility, self.nt, self.nc = flexibility, int(nt), int(nc)
+        n = self.x.size
+        self.phi = bridge.shapes.values(self.x, self.y)                            # (n, m)
+        self.residual = None
+        if static_correction:
+            retained = ModalStaticFlexibility(bridge, self.x, self.y)
+            self.residual = lambda xl, yl: flexibility.at(xl, yl) - retained.at(xl, yl)  # noqa: E731
+        self.n_history = n if history_points is None else min(history_points, n)
+        self.dyn = np.zeros(n)
+
+    def blocks(self) -> list[tuple[slice, slice]]:
+        """(block, ext) pairs: the block's samples and the samples its computation reads."""
+        return [(b, slice(max(b.start - 2, 0), min(b.stop + 1, self.nt)))
+                for b in time_blocks(self.nt, (8 + 4 * self.nc) * self.x.size * 8)]
+
+    def block(self, b: slice, ext: slice, t: np.ndarray, xi: np.ndarray, xi_dot: np.ndarray, contact_x: np.ndarray,
+              contact_y: np.ndarray, contact_force: np.ndarray) -> np.ndarray:
+        """Fold block ``b`` into the peaks (arrays: samples ``ext``); returns its history rows (first
+        ``n_history`` points, m, up)."""
+        n = self.x.size
         # samples lo-2 .. hi: the Hermite intervals from lo-1 to hi-1, with central differences at their ends
-        ext = slice(max(b.start - 2, 0), min(b.stop + 1, nt))
-        w = result.xi[ext] @ phi.T
-        w_dot = result.xi_dot[ext] @ phi.T
-        if residual is not None:
-            dw = -_loads_response(residual, n, result.contact_x[ext], result.contact_y, result.contact_force[ext])
+        w = xi @ self.phi.T
+        w_dot = xi_dot @ self.phi.T
+        if self.residual is not None:
+            dw = -_loads_response(self.residual, n, contact_x, contact_y, contact_force)
             w += dw
             if dw.shape[0] > 1:
-                w_dot += np.gradient(dw, t[ext], axis=0)
+                w_dot += np.gradient(dw, t, axis=0)
         first, stop = max(b.start - 1, 0) - ext.start, b.stop - ext.start
-        dyn = np.maximum(dyn, refined_peak_abs(t[ext][first:stop], w[first:stop], w_dot[first:stop]))
-        history[b] = w[b.start - ext.start:stop, :history.shape[1]]
-    t_dense = np.linspace(t[0], t[-1], max(static_samples, nt))
-    sta = np.zeros(n)
-    for b in time_blocks(t_dense.size, (4 * nc + 2) * n * 8):
-        sta = np.maximum(sta, np.max(np.abs(quasi_static_response(flexibility, result.traffic, t_dense[b])), axis=0))
-    return PointResponse(x=x, y=np.asarray(y), max_dynamic=dyn, max_static=sta, daf=daf(dyn, sta), history=history)
+        self.dyn = np.maximum(self.dyn, refined_peak_abs(t[first:stop], w[first:stop], w_dot[first:stop]))
+        return w[b.start - ext.start:stop, :self.n_history]
+
+    def finish(self, traffic: Traffic, t_first: float, t_last: float, static_samples: int = 4001,
+               history: np.ndarray | None = None) -> PointResponse:
+        """The PointResponse: the dynamic peaks folded so far, the quasi-static ones over a dense grid."""
+        t_dense = np.linspace(t_first, t_last, max(static_samples, self.nt))
+        sta = np.zeros(self.x.size)
+        for b in time_blocks(t_dense.size, (4 * self.nc + 2) * self.x.size * 8):
+            sta = np.maximum(sta, np.max(np.abs(quasi_static_response(self.flexibility, traffic, t_dense[b])),
+                                         axis=0))
+        return PointResponse(x=self.x, y=np.asarray(self.y), max_dynamic=self.dyn, max_static=sta,
+                             daf=daf(self.dyn, sta), history=history)
 
 
 # ----------------------------------------------------------------------------- participation
@@ -254,11 +284,14 @@ class Participation:
         return np.cumsum(self.mps if shares is None else shares)
 
 
-def modal_participation(xi: np.ndarray, node_values: np.ndarray, node_set=None) -> Participation:
-    """MPS/MPN from modal coordinates xi (nt, m) and unity-scaled ordinates at nodes (n_nodes, m)."""
-    xi = np.asarray(xi, float)
+def modal_participation(xi: np.ndarray, node_values: np.ndarray, node_set=None,
+                        mean_square: np.ndarray | None = None) -> Participation:
+    """MPS/MPN from modal coordinates xi (nt, m) and unity-scaled ordinates at nodes (n_nodes, m); or from
+    ``mean_square`` (m,), the mean of xi² over time, when the history was folded as it ran (xi ignored)."""
     phi = np.asarray(node_values, float)
-    rms = np.abs(phi) * np.sqrt(np.mean(xi**2, axis=0))[None, :]
+    if mean_square is None:
+        mean_square = np.mean(np.asarray(xi, float)**2, axis=0)
+    rms = np.abs(phi) * np.sqrt(mean_square)[None, :]
     total = rms.sum()
     if not total > 0:
         raise ValueError("modal participation: the response is identically zero")

@@ -29,7 +29,7 @@ from ..model import jit
 from ..model import response as resp
 from ..model import vehicles as veh
 from ..model.beam import BeamModel, PointMass, Section, Support, build_beam, static_influence_lines
-from ..model.coupling import SimulationResult, Traffic, simulate
+from ..model.coupling import SimulationResult, Traffic, segments, simulate
 from ..model.kinematics import VehiclePath, crossing_duration
 from ..model.modes import Damping, ModalBasis, modal_analysis
 from ..model.roughness import RoadProfile, iso8608_profile, profile_from_file, smooth_profile
@@ -122,19 +122,31 @@ class CrossingOutcome:
     static_history: np.ndarray       # (nt,) quasi-static displacement at the reference point, m
     dynamic_history: np.ndarray      # (nt,) dynamic displacement at the reference point, m
     timings: dict[str, float]
+    history_t: np.ndarray | None = None     # times of the two histories (s); None: result.t
+    streamed: dict[str, Any] | None = None  # a streamed run (result None): its running 'coupling' statistics,
+    #                                         'sensors' peaks and 'n_steps' (scenario/streamed.py)
 
     def sensor_peaks(self) -> dict[str, dict[str, float]]:
         """Largest |displacement| (m) and |acceleration| (m/s², gravity excluded) at each sensor (sampled)."""
-        res = self.result
-        return {name: {'x_m': x, 'y_m': y,
-                       'max_abs_displacement_m': float(np.max(np.abs(res.displacement([x], y)))),
-                       'max_abs_acceleration_m_s2': float(np.max(np.abs(res.acceleration([x], y))))}
-                for name, (x, y) in self.built.sensors.items()}
+        if self.result is None:
+            return self.streamed['sensors']
+        peaks = SensorPeaks(self.built)
+        for sl in crossing_segments(self.built, self.result.t.size):
+            peaks.fold(sensor_histories(self.built, segment_of(self.result, sl)))
+        return peaks.values()
 
     def summary(self) -> dict[str, Any]:
         """JSON-ready summary (plain floats / lists; NaN as None)."""
         built, res = self.built, self.result
-        stats = res.iteration_stats()
+        if res is None:
+            coupling, n_steps = self.streamed['coupling'], self.streamed['n_steps']
+        else:
+            stats = res.iteration_stats()
+            coupling = {'method': res.method, 'iterations_mean': stats['mean'],
+                        'iterations_max': int(stats['max']),
+                        'not_converged_steps': int(stats['not_converged_steps']),
+                        'lift_off_steps': res.lift_off_steps, 'converged': bool(res.converged)}
+            n_steps = int(res.t.size - 1)
         return {
             'scenario': built.scenario.name,
             'speed_m_s': [v.speed for v in built.scenario.vehicles],
@@ -147,18 +159,65 @@ class CrossingOutcome:
             'frequencies_hz': _floats(built.bridge.frequencies_hz),
             'dt_s': built.dt,
             'duration_s': built.duration,
-            'n_steps': int(res.t.size - 1),
-            'coupling': {'method': res.method, 'iterations_mean': stats['mean'],
-                         'iterations_max': int(stats['max']),
-                         'not_converged_steps': int(stats['not_converged_steps']),
-                         'lift_off_steps': res.lift_off_steps,
-                         'converged': bool(res.converged)},
+            'n_steps': n_steps,
+            'coupling': coupling,
             'sensors': self.sensor_peaks(),
             'field': {'x_m': _floats(self.field.x), 'daf': _floats(self.field.daf),
                       'dac': _floats(self.field.dac), 'corrected_daf': _floats(self.field.corrected_daf),
                       'max_corrected_daf': _nanmax(self.field.corrected_daf)},
             'timing_s': {k: round(v, 6) for k, v in {**built.timings, **self.timings}.items()},
         }
+
+
+HISTORY_BYTES = 32 * 2**20    # scratch of the sensor and vehicle histories evaluated at once
+
+
+def crossing_segments(built: BuiltScenario, nt: int) -> list[slice]:
+    """The sample segments the engine fills in turn (``coupling.segments``), each cut in pieces whose
+    per-sample histories (sensors, contacts, vehicle DOFs) take at most HISTORY_BYTES: the histories and the
+    sensor peaks are evaluated on these, so a whole crossing and a streamed one give the same numbers bit
+    for bit."""
+    vehicle = built.traffic.combined
+    columns = 4 + 3 * len(built.sensors) + 2 * vehicle.n_contacts + 3 * vehicle.n_dof
+    rows = max(1, HISTORY_BYTES // (4 * 8 * columns))
+    return [slice(lo, min(seg.stop, lo + rows))
+            for seg in segments(nt, 1, vehicle.n_contacts, built.bridge.n_modes)
+            for lo in range(seg.start, seg.stop, rows)]
+
+
+def segment_of(result: SimulationResult, sl: slice) -> SimulationResult:
+    """Samples ``sl`` of a crossing's result (views)."""
+    per_sample = ('t', 'xi', 'xi_dot', 'xi_ddot', 'vehicle_d', 'vehicle_v', 'vehicle_a', 'contact_x',
+                  'contact_speed', 'contact_force', 'contact_deck_w', 'on_deck', 'iterations')
+    return dataclasses.replace(result, **{name: getattr(result, name)[sl] for name in per_sample})
+
+
+def sensor_histories(built: BuiltScenario, seg: SimulationResult) -> dict[str, tuple[np.ndarray, ...]]:
+    """Displacement (m), velocity (m/s) and acceleration (m/s², gravity excluded) at each sensor over a
+    segment of a crossing."""
+    return {name: (seg.displacement([x], y)[:, 0], seg.velocity([x], y)[:, 0], seg.acceleration([x], y)[:, 0])
+            for name, (x, y) in built.sensors.items()}
+
+
+class SensorPeaks:
+    """Running largest |displacement| and |acceleration| at each sensor, segment by segment."""
+
+    def __init__(self, built: BuiltScenario) -> None:
+        self.sensors = built.sensors
+        self.peaks = {name: [0.0, 0.0] for name in built.sensors}
+
+    def fold(self, histories: dict[str, tuple[np.ndarray, ...]]) -> None:
+        """Fold one segment's :func:`sensor_histories` in."""
+        for name, (w, _, a) in histories.items():
+            peak = self.peaks[name]
+            peak[0] = max(peak[0], float(np.max(np.abs(w))))
+            peak[1] = max(peak[1], float(np.max(np.abs(a))))
+
+    def values(self) -> dict[str, dict[str, float]]:
+        """The peaks as :meth:`CrossingOutcome.sensor_peaks` reports them."""
+        return {name: {'x_m': x, 'y_m': y, 'max_abs_displacement_m': self.peaks[name][0],
+                       'max_abs_acceleration_m_s2': self.peaks[name][1]}
+                for name, (x, y) in self.sensors.items()}
 
 
 def _floats(values: np.ndarray) -> list[float | None]:
@@ -430,7 +489,7 @@ def _vehicles_and_duration(scenario: Scenario, deck_length: float, half_width: f
 
 def _time_step_and_traffic(scenario: Scenario, bridge: ModalBasis, models: list[veh.VehicleModel],
                            paths: list[VehiclePath], duration: float, deck_length: float, beam: BeamModel | None,
-                           all_modes: ModalBasis) -> tuple[float, Traffic, MemoryEstimate]:
+                           all_modes: ModalBasis, streamed: bool = False) -> tuple[float, Traffic, MemoryEstimate]:
     """Crossing step 2: the time step over the selected modes (refused below MIN_STEPS or past MAX_STEPS
     steps, or below 2 steps per vehicle period; warned when coarse), the memory estimate (refused above
     simulation.memory_limit_gb) and the traffic on its road."""
@@ -441,7 +500,7 @@ def _time_step_and_traffic(scenario: Scenario, bridge: ModalBasis, models: list[
         raise FieldError('simulation.dt', f'gives {n_steps} steps for {duration:g} s; at most {MAX_STEPS} '
                                           f'(use a larger dt, fewer steps_per_period or a higher speed; '
                                           f'got dt = {dt:g} s)')
-    memory = estimate_memory(_crossing_size(scenario, beam, all_modes, bridge, models, duration, dt))
+    memory = estimate_memory(_crossing_size(scenario, beam, all_modes, bridge, models, duration, dt), streamed)
     check_memory(memory, scenario.simulation.memory_limit_gb, dt_given=scenario.simulation.dt is not None)
     road = _road(scenario, models, paths, duration, deck_length)
     _warn_coarse_step(dt, models, paths, duration, np.asarray(bridge.shapes.node_x, float))
@@ -558,9 +617,11 @@ def mode_participation(built: BuiltScenario, mpn_range: tuple[float, float] | No
 
 # --------------------------------------------------------------------------------------------------
 
-def build(scenario: Scenario) -> BuiltScenario:
+def build(scenario: Scenario, streamed: bool = False) -> BuiltScenario:
     """Model objects of ``scenario`` (its speeds are its vehicles'; ``--speed`` is an override applied
-    before validation, see ``vbi_twin.scenario.speed_override``)."""
+    before validation, see ``vbi_twin.scenario.speed_override``). ``streamed``: the crossing will be run
+    by ``scenario.streamed.run_streamed`` (the memory estimate and its limit count one segment of the
+    histories, not the whole)."""
     t0 = time.perf_counter()
     beam: BeamModel | None = None
     if isinstance(scenario.bridge, BeamSpec):
@@ -588,7 +649,7 @@ def build(scenario: Scenario) -> BuiltScenario:
     bridge = all_modes.select(selected)
     t2 = time.perf_counter()
     dt, traffic, memory = _time_step_and_traffic(scenario, bridge, models, paths, duration, deck_length, beam,
-                                                 all_modes)
+                                                 all_modes, streamed)
 
     node_x = np.asarray(bridge.shapes.node_x, float)
     field_x = np.unique(np.concatenate([node_x, [ref[0]]]))

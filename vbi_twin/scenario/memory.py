@@ -111,8 +111,9 @@ def modal_analysis_bytes(n_dof: int, n_modes: int) -> int:
     return 12 * n_dof * F64 * 10 + 6 * n_dof * n_modes * F64   # banded LU factor, Lanczos basis, modes
 
 
-def estimate_memory(size: CrossingSize) -> MemoryEstimate:
-    """Peak bytes of each phase of building and running a crossing of this size, by array kind."""
+def estimate_memory(size: CrossingSize, streamed: bool = False) -> MemoryEstimate:
+    """Peak bytes of each phase of building and running a crossing of this size, by array kind;
+    ``streamed``: run segment by segment (``scenario.streamed``), the histories never whole."""
     s = size
     # FE static influence lines: the (DOFs, points) solution with its right-hand side and solve scratch
     static = {'static flexibility': 3 * s.n_dof * s.n_points * F64, 'road profile': 8 * s.road_samples * F64}
@@ -123,7 +124,18 @@ def estimate_memory(size: CrossingSize) -> MemoryEstimate:
         phases['mode selection pre-run'] = {
             'pre-run modal history': 7 * s.pre_run_samples * s.n_modes_all * F64,
             'contact paths': 10 * s.pre_run_samples * s.n_contacts * F64, 'scratch blocks': BLOCK_BYTES}
-    if s.n_samples:
+    if s.n_samples and streamed:
+        # whole-crossing arrays: times, contact paths, road and speed under the contacts, on-deck masks; one
+        # segment of the engine (CHUNK_BYTES of ordinates and slopes, the segment's histories) and of the
+        # post-processing blocks; the reference histories kept for a plot
+        from ..model.coupling import CHUNK_BYTES
+        segment = CHUNK_BYTES // max(1, s.n_contacts * s.n_modes * 8 * 4)
+        rows = min(s.n_samples, segment)
+        phases['crossing (streamed)'] = {
+            **static, 'contact paths': (6 * s.n_contacts + 3) * s.n_samples * F64,
+            'modal history': 3 * rows * (6 * s.n_modes + 2 * s.n_states + 6 * s.n_contacts) * F64,
+            'scratch blocks': CHUNK_BYTES + 3 * BLOCK_BYTES}
+    elif s.n_samples:
         phases['crossing'] = {**static,
                               'modal history': s.n_samples * (6 * s.n_modes + 2 * s.n_states) * F64,
                               'contact paths': 10 * s.n_samples * s.n_contacts * F64, 'scratch blocks': BLOCK_BYTES}
