@@ -99,7 +99,7 @@ def test_200_modes_over_700k_steps_stream_within_2_gb(tmp_path):
     # it must stay within the 2 GB default limit and within validate's estimate.
     sets = ['--set', 'bridge.elements_per_span=120', '--set',
             'modes={count: 200, selection: all, damping: {type: rayleigh, modes: [1, 2], ratios: [0.02, 0.02]}}',
-            '--set', 'simulation.dt=1e-5', '--set', 'simulation.duration=7.0']
+            '--set', 'simulation={dt: 1.0e-5, duration: 7.0}']
     scenario = load_scenario(CONFIG / 'ss25_sprung_mass.yaml', [s for s in sets if s != '--set'])
     with pytest.raises(Exception, match='needs about'):
         build(scenario)                                   # held whole: refused (> 2 GB)

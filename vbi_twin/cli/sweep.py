@@ -112,12 +112,18 @@ def build_grid(args: argparse.Namespace) -> tuple[SweepGrid, dict[str, str]]:
 
 
 def check_against_scenario(args: argparse.Namespace, grid: SweepGrid, files: dict[str, str]) -> str:
-    """Validate the scenario and every vehicle variant before any work; returns the scenario name."""
+    """Validate the scenario and every vehicle variant, and the worker processes against the memory limit,
+    before any work; returns the scenario name."""
     from vbi_twin.scenario import load_scenario, scenario_from_mapping
+    from vbi_twin.sweep.backends import backend_from_options, check_workers_memory
     from vbi_twin.sweep.crossing import _base_mapping, resolve_vehicle, road_is_random
     from vbi_twin.sweep.runner import sweep_fingerprint
 
     scenario = load_scenario(args.scenario, args.overrides)
+    groups = len(grid.road_classes) * len(grid.vehicles)        # chunks never mix (vehicle, road class)
+    n_chunks = groups * math.ceil(len(grid.speeds) * len(grid.seeds) / args.chunk_size)
+    check_workers_memory(backend_from_options(args.scheduler, args.workers), scenario.simulation.memory_limit_gb,
+                         n_chunks)
     path = str(Path(args.scenario).resolve())
     fingerprint = sweep_fingerprint(path, args.overrides, sorted(files.items()))
     base = _base_mapping(path, tuple(args.overrides), fingerprint)

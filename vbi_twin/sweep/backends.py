@@ -50,6 +50,29 @@ def backend_from_options(scheduler: str | None, workers: int) -> Backend:
     return Backend('serial', 1) if workers == 1 else Backend('processes', workers)
 
 
+WORKER_BYTES = 320 * 2**20   # one local worker process once it has run a chunk (measured 247 MB on ss25)
+
+
+def check_workers_memory(backend: Backend, limit_gb: float, n_chunks: int) -> None:
+    """FieldError on ``--workers`` when this process plus the local worker processes it would start (at
+    most one per chunk, WORKER_BYTES each, before their crossings' own arrays, which each worker's
+    ``build`` checks against the same limit) exceed ``limit_gb`` (GB, simulation.memory_limit_gb)."""
+    from vbi_twin.errors import FieldError
+    from vbi_twin.scenario.memory import process_rss_bytes
+    if backend.kind == 'serial' or (backend.kind == 'dask' and backend.address != 'local'):
+        return                   # in this process, or a cluster's own workers
+    started = min(backend.workers, max(1, n_chunks))
+    parent = process_rss_bytes()
+    need = parent + started * WORKER_BYTES
+    if need <= limit_gb * 1e9:
+        return
+    most = max(1, int((limit_gb * 1e9 - parent) // WORKER_BYTES))
+    raise FieldError('--workers', f'{started} worker processes need about {need / 1e9:.3g} GB '
+                                  f'({WORKER_BYTES // 2**20} MiB each), above simulation.memory_limit_gb = '
+                                  f'{limit_gb:g}: use at most {most} workers, or raise simulation.memory_limit_gb '
+                                  '(--set simulation.memory_limit_gb=GB)')
+
+
 def _one_thread_per_worker() -> None:
     """Workers share the cores: keep BLAS / numba to one thread each (inherited by child processes)."""
     for name in _SINGLE_THREAD_ENV:
