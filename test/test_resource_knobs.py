@@ -32,3 +32,15 @@ def test_the_worker_limit_follows_the_scenario_limit_and_the_chunks(capsys):
     code = sweep_main(['sweep', SS25, '--speeds', '10:30:200', '--workers', '8', '--no-progress',
                        '--set', 'simulation.memory_limit_gb=0.5', '--json'])
     assert code == 2 and 'simulation.memory_limit_gb = 0.5' in capsys.readouterr().err
+
+
+def test_a_synthetic_record_longer_than_memory_allows_is_refused_before_simulating(capsys, tmp_path):
+    # 24 h at 128 Hz of ss25 held 2.9 GB at 4 h (measured 188 kB per second of record): refused, naming the
+    # longest record that fits, and nothing is written
+    from vbi_twin.cli import main
+    out = tmp_path / 'day'
+    assert main(['bag', 'synth', SS25, '--out', str(out), '--duration', '86400', '--ambient-rms', '0.01']) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err.startswith('error: --duration: a record of 86400 s needs about ') and 'record at most ' in err
+    longest = float(err.split('record at most ')[1].split()[0])
+    assert 3600 < longest < 14400 and not out.exists()

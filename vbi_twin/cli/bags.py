@@ -297,6 +297,9 @@ def _synth(args: argparse.Namespace) -> int:
                 vehicle = built.traffic.vehicles[0]
                 length = built.deck_length + float(np.ptp(vehicle.contact_x))
                 duration = max(e.t_enter_s + length / e.speed_m_s for e in events) + args.tail
+            from vbi_twin.scenario.memory import check_record_memory
+            check_record_memory(duration, built.dt, opts.rate_hz, len(built.sensors), built.bridge.n_modes,
+                                built.scenario.simulation.memory_limit_gb)
             report = synth_record(built, events, out, opts, duration, overwrite=args.overwrite)
         else:
             signals = twin_signals(args.scenario, args.speed, args.overrides, tail_s=args.tail)

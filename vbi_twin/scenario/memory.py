@@ -25,8 +25,9 @@ from dataclasses import dataclass, field
 
 from ..errors import FieldError
 
-__all__ = ['BASELINE_BYTES', 'CrossingSize', 'MemoryEstimate', 'check_memory', 'estimate_memory',
-           'modal_analysis_bytes', 'process_rss_bytes', 'runtime_bytes', 'with_histories_output']
+__all__ = ['BASELINE_BYTES', 'CrossingSize', 'MemoryEstimate', 'check_memory', 'check_record_memory',
+           'estimate_memory', 'modal_analysis_bytes', 'process_rss_bytes', 'record_bytes', 'runtime_bytes',
+           'with_histories_output']
 
 F64 = 8
 BASELINE_BYTES = 300 * 2**20        # interpreter, numpy, scipy, numba and the kernels, where /proc is absent
@@ -156,6 +157,32 @@ def with_histories_output(estimate: MemoryEstimate, n_columns: int, npz: bool) -
              'contact paths': 5 * s.n_samples * s.n_contacts * F64,
              'time histories': 2 * n_columns * s.n_samples * F64}
     return MemoryEstimate({**estimate.phases, 'writing --out': phase}, baseline=estimate.baseline, size=s)
+
+
+def record_bytes(duration_s: float, dt: float, rate_hz: float, n_sensors: int, n_modes: int) -> int:
+    """Memory of a synthetic record (``bag synth --duration``, ``analysis.synth.synth_record``) beyond the
+    process: it holds whole-record arrays, about 10 float64 per sensor per twin step (the deck
+    accelerations, their anti-alias filtering and resampling) and, per bag sample, the ambient modal
+    histories (5 per mode), the sensor series with noise and bias (16 per sensor) and the stamps and
+    positions. Measured on ss25_sprung_mass (2 sensors, 4 modes, 1280 steps/s, 128 Hz): 188 kB per s of
+    record (464 MB peak at 900 s, 633 MB at 1800 s); this gives 270 kB/s."""
+    per_second = (n_sensors * 10 / dt + rate_hz * (16 * n_sensors + 5 * n_modes + 8)) * F64
+    return int(duration_s * per_second)
+
+
+def check_record_memory(duration_s: float, dt: float, rate_hz: float, n_sensors: int, n_modes: int,
+                        limit_gb: float) -> None:
+    """FieldError on ``--duration`` when this process plus a record of ``duration_s`` s (:func:`record_bytes`)
+    exceeds ``limit_gb`` (GB, simulation.memory_limit_gb), naming the longest record that fits."""
+    base = process_rss_bytes() + runtime_bytes()
+    need = base + record_bytes(duration_s, dt, rate_hz, n_sensors, n_modes)
+    if need <= limit_gb * 1e9:
+        return
+    longest = max(0.0, (limit_gb * 1e9 - base) / max(1, record_bytes(1.0, dt, rate_hz, n_sensors, n_modes)))
+    raise FieldError('--duration', f'a record of {duration_s:g} s needs about {need / 1e9:.3g} GB of memory '
+                                   f'({n_sensors} sensors, twin step {dt:.3g} s, {rate_hz:g} Hz), above '
+                                   f'simulation.memory_limit_gb = {limit_gb:g}: record at most {longest:.0f} s, '
+                                   'or raise simulation.memory_limit_gb')
 
 
 _ADVICE = {   # array kind -> (the field to change, what to do)
