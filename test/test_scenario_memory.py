@@ -117,3 +117,30 @@ def test_the_limit_is_a_scenario_field():
     assert set(built.memory.parts) == {'modal analysis', 'crossing', 'DAF field and peaks'}
     with pytest.raises(FieldError, match=r'simulation.memory_limit_gb: must be in \[0.1, 10000\] GB'):
         load_scenario(LT, ['simulation.memory_limit_gb=0'])
+
+
+_SPANS_300 = ['bridge.spans=' + '[' + ', '.join(['10.0'] * 300) + ']',
+              'bridge.supports=[pinned' + ', roller' * 300 + ']', 'bridge.elements_per_span=4',
+              'vehicles.0.speed=100', 'daf.x=1505', 'sensors=[{name: a, x: 5.0}]']
+_MODES_200 = ['bridge.elements_per_span=120',
+              'modes={count: 200, selection: all, damping: {type: rayleigh, modes: [1, 2], ratios: [0.02, 0.02]}}',
+              'simulation={dt: 1.0e-5, duration: 1.0}']
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(('config', 'overrides', 'arrays_dominate'), [
+    ('lab_beam.yaml', [], False), ('ss25_sprung_mass.yaml', [], False), ('three_span_imported.yaml', [], False),
+    ('lin_trethewey_1990_damped.yaml', [], False),
+    ('ss25_sprung_mass.yaml', _SPANS_300, True),            # 300 spans, 1200 elements, 15,000 steps
+    ('ss25_sprung_mass.yaml', _MODES_200, True),            # 200 modes over 100,000 steps, streamed
+], ids=['lab_beam', 'ss25', 'three_span', 'lin_trethewey_damped', '300_spans', '200_modes_100k_steps'])
+def test_estimate_bounds_the_measured_peak_across_shipped_and_extreme_scenarios(config, overrides, arrays_dominate):
+    # the stated factor: measured <= estimate always; estimate <= 3 × measured where the crossing's arrays
+    # dominate, else within the fixed allowances (kernels, scratch and engine segments: 0.7 GB) of it
+    path = str(CONFIG / config)
+    code, out, err, measured = _child_peak(['validate', path, '--json', *_sets(overrides)],
+                                           ['simulate', path, *_sets(overrides)])
+    assert code == 0, err[-500:]
+    estimate = json.loads(out.splitlines()[0])['memory_estimate_gb']
+    assert measured <= estimate, (measured, estimate)
+    assert estimate <= (3 * measured if arrays_dominate else measured + 0.7), (measured, estimate)
