@@ -38,9 +38,15 @@ def _same(a, b) -> bool:
     return np.array_equal(np.asarray(a, float), np.asarray(b, float), equal_nan=True)
 
 
-@pytest.mark.parametrize('name', SHIPPED)
+GAUGES = ('sensors=[{name: quarter_span, x: 6.25}, {name: midspan, x: 12.5}, '
+          '{name: strain_mid, kind: strain, x: 12.5, z: -0.6}, {name: disp_mid, kind: displacement, x: 12.0}]')
+
+
+@pytest.mark.parametrize('name', [*SHIPPED, 'ss25_sprung_mass.yaml+gauges'])
 def test_streamed_outcome_equals_the_whole_crossing_bit_for_bit(small_blocks, name):
-    built = build(load_scenario(CONFIG / name, ['simulation.duration=1.0'] if name == 'lab_beam.yaml' else []))
+    overrides = (['simulation.duration=1.0'] if name == 'lab_beam.yaml'
+                 else [GAUGES] if name.endswith('+gauges') else [])
+    built = build(load_scenario(CONFIG / name.removesuffix('+gauges'), overrides))
     whole, streamed = run(built), run_streamed(built)
     assert len(coupling.segments(whole.result.t.size, 1, built.traffic.combined.n_contacts,
                                  built.bridge.n_modes)) > 20
@@ -57,7 +63,7 @@ def test_streamed_outcome_equals_the_whole_crossing_bit_for_bit(small_blocks, na
 
 @pytest.mark.parametrize('suffix', ['csv', 'npz'])
 def test_streamed_files_equal_the_whole_histories_and_decimate_by_rows(small_blocks, tmp_path, suffix):
-    built = build(load_scenario(CONFIG / 'lab_beam.yaml', ['simulation.duration=0.8']))
+    built = build(load_scenario(CONFIG / 'ss25_sprung_mass.yaml', [GAUGES]))
     write_histories(run(built), tmp_path / f'whole.{suffix}')
     run_to_file(built, tmp_path / f'streamed.{suffix}')
     outcome = run_to_file(built, tmp_path / f'every7.{suffix}', decimate=7)

@@ -30,6 +30,7 @@ from ..model import response as resp
 from ..model import vehicles as veh
 from ..model.beam import BeamModel, PointMass, Section, Support, build_beam, static_influence_lines
 from ..model.coupling import SimulationResult, Traffic, segments, simulate
+from ..model.gauges import DeckGauges
 from ..model.kinematics import VehiclePath, crossing_duration
 from ..model.modes import Damping, ModalBasis, modal_analysis
 from ..model.roughness import RoadProfile, iso8608_profile, profile_from_file, smooth_profile
@@ -72,7 +73,7 @@ class BuiltScenario:
     dt: float
     duration: float
     gravity: float
-    sensors: dict[str, tuple[float, float]]
+    sensors: dict[str, tuple[float, float]]     # the IMUs (kind imu): name -> (x, y) m
     daf_point: tuple[float, float]          # (x, y) m, the DAF reference point (daf.x/y or mid longest span)
     deck_length: float
     half_width: float                       # m, lateral extent of the deck grid (|y| <= half_width)
@@ -81,6 +82,7 @@ class BuiltScenario:
     pre_run: SimulationResult | None = None           # the moving-force pre-run (selection mps)
     memory: MemoryEstimate | None = None              # estimated peak memory of the build and the crossing
     timings: dict[str, float] = field(default_factory=dict)
+    gauges: DeckGauges | None = None                  # strain gauges and displacement sensors (None: none)
 
     @property
     def vehicle_omega(self) -> np.ndarray:
@@ -126,14 +128,25 @@ class CrossingOutcome:
     streamed: dict[str, Any] | None = None  # a streamed run (result None): its running 'coupling' statistics,
     #                                         'sensors' peaks and 'n_steps' (scenario/streamed.py)
 
-    def sensor_peaks(self) -> dict[str, dict[str, float]]:
-        """Largest |displacement| (m) and |acceleration| (m/s², gravity excluded) at each sensor (sampled)."""
+    def sensor_peaks(self) -> dict[str, dict[str, Any]]:
+        """Largest |displacement| (m) and |acceleration| (m/s², gravity excluded) at each IMU (sampled); the
+        largest |value| of each strain gauge (m/m, ``max_abs_strain``) and displacement sensor (m)."""
         if self.result is None:
             return self.streamed['sensors']
         peaks = SensorPeaks(self.built)
         for sl in crossing_segments(self.built, self.result.t.size):
-            peaks.fold(sensor_histories(self.built, segment_of(self.result, sl)))
+            seg = segment_of(self.result, sl)
+            peaks.fold(sensor_histories(self.built, seg), gauge_values(self.built, seg))
         return peaks.values()
+
+    def gauge_history(self) -> np.ndarray:
+        """(nt, n_gauges) strain (m/m) / displacement (m) at the strain gauges and displacement sensors,
+        the omitted modes' static share included (``model.gauges``); (nt, 0) without any. Evaluated on
+        the pieces of ``crossing_segments``, as a streamed crossing evaluates them."""
+        if self.built.gauges is None:
+            return np.zeros((self.result.t.size, 0))
+        return np.concatenate([gauge_values(self.built, segment_of(self.result, sl))
+                               for sl in crossing_segments(self.built, self.result.t.size)])
 
     def summary(self) -> dict[str, Any]:
         """JSON-ready summary (plain floats / lists; NaN as None)."""
@@ -178,7 +191,9 @@ def crossing_segments(built: BuiltScenario, nt: int) -> list[slice]:
     sensor peaks are evaluated on these, so a whole crossing and a streamed one give the same numbers bit
     for bit."""
     vehicle = built.traffic.combined
-    columns = 4 + 3 * len(built.sensors) + 2 * vehicle.n_contacts + 3 * vehicle.n_dof
+    n_gauges = built.gauges.n if built.gauges is not None else 0
+    columns = 4 + 3 * len(built.sensors) + n_gauges * (1 + 4 * vehicle.n_contacts) + 2 * vehicle.n_contacts \
+        + 3 * vehicle.n_dof         # a gauge's static share takes (contacts × gauges) scratch per row
     rows = max(1, HISTORY_BYTES // (4 * 8 * columns))
     return [slice(lo, min(seg.stop, lo + rows))
             for seg in segments(nt, 1, vehicle.n_contacts, built.bridge.n_modes)
@@ -199,25 +214,49 @@ def sensor_histories(built: BuiltScenario, seg: SimulationResult) -> dict[str, t
             for name, (x, y) in built.sensors.items()}
 
 
+def gauge_values(built: BuiltScenario, seg: SimulationResult) -> np.ndarray:
+    """(rows, n_gauges) strain (m/m) / displacement (m) at the strain gauges and displacement sensors over a
+    segment of a crossing ((rows, 0) without any)."""
+    if built.gauges is None:
+        return np.zeros((seg.t.size, 0))
+    return built.gauges.values(seg.xi, seg.contact_x, seg.contact_y, seg.contact_force)
+
+
 class SensorPeaks:
-    """Running largest |displacement| and |acceleration| at each sensor, segment by segment."""
+    """Running largest |displacement| and |acceleration| at each IMU and largest |value| at each gauge,
+    segment by segment."""
 
     def __init__(self, built: BuiltScenario) -> None:
-        self.sensors = built.sensors
+        self.sensors, self.gauges = built.sensors, built.gauges
         self.peaks = {name: [0.0, 0.0] for name in built.sensors}
+        self.gauge_peaks = np.zeros(built.gauges.n if built.gauges is not None else 0)
 
-    def fold(self, histories: dict[str, tuple[np.ndarray, ...]]) -> None:
-        """Fold one segment's :func:`sensor_histories` in."""
+    def fold(self, histories: dict[str, tuple[np.ndarray, ...]], gauges: np.ndarray) -> None:
+        """Fold one segment's :func:`sensor_histories` and :func:`gauge_values` in."""
         for name, (w, _, a) in histories.items():
             peak = self.peaks[name]
             peak[0] = max(peak[0], float(np.max(np.abs(w))))
             peak[1] = max(peak[1], float(np.max(np.abs(a))))
+        if gauges.size:
+            self.gauge_peaks = np.maximum(self.gauge_peaks, np.max(np.abs(gauges), axis=0))
 
-    def values(self) -> dict[str, dict[str, float]]:
+    def values(self) -> dict[str, dict[str, Any]]:
         """The peaks as :meth:`CrossingOutcome.sensor_peaks` reports them."""
-        return {name: {'x_m': x, 'y_m': y, 'max_abs_displacement_m': self.peaks[name][0],
-                       'max_abs_acceleration_m_s2': self.peaks[name][1]}
-                for name, (x, y) in self.sensors.items()}
+        peaks: dict[str, dict[str, Any]] = {
+            name: {'kind': 'imu', 'x_m': x, 'y_m': y, 'max_abs_displacement_m': self.peaks[name][0],
+                   'max_abs_acceleration_m_s2': self.peaks[name][1]}
+            for name, (x, y) in self.sensors.items()}
+        gauges = self.gauges
+        if gauges is not None:
+            for j, name in enumerate(gauges.names):
+                entry: dict[str, Any] = {'kind': str(gauges.kind[j]), 'x_m': float(gauges.x[j]),
+                                         'y_m': float(gauges.y[j])}
+                if gauges.kind[j] == 'strain':
+                    entry.update(z_m=float(gauges.z[j]), max_abs_strain=float(self.gauge_peaks[j]))
+                else:
+                    entry['max_abs_displacement_m'] = float(self.gauge_peaks[j])
+                peaks[name] = entry
+        return peaks
 
 
 def _floats(values: np.ndarray) -> list[float | None]:
@@ -664,12 +703,24 @@ def build(scenario: Scenario, streamed: bool = False) -> BuiltScenario:
     return BuiltScenario(
         scenario=scenario, beam=beam, all_modes=all_modes, bridge=bridge, selected=np.asarray(selected),
         traffic=traffic, static=static, static_points=points, dt=float(dt), duration=float(duration),
-        gravity=scenario.simulation.gravity, sensors={s.name: (s.x, s.y) for s in scenario.sensors},
+        gravity=scenario.simulation.gravity,
+        sensors={s.name: (s.x, s.y) for s in scenario.sensors if s.kind == 'imu'},
+        gauges=deck_gauges(scenario, bridge, all_modes, beam),
         daf_point=(float(ref[0]), float(ref[1])), deck_length=float(deck_length),
         half_width=float(half_width), field_x=field_x,
         participation=participation, pre_run=pre_run, memory=memory,
         timings={'modal_analysis': t1 - t0, 'mode_selection': t2 - t1, 'build_rest': t3 - t2},
     )
+
+
+def deck_gauges(scenario: Scenario, bridge: ModalBasis, all_modes: ModalBasis, beam: BeamModel | None
+                ) -> DeckGauges | None:
+    """The scenario's strain gauges and displacement sensors on the retained modes (None without any)."""
+    specs = [s for s in scenario.sensors if s.kind != 'imu']
+    if not specs:
+        return None
+    return DeckGauges.build([s.name for s in specs], [s.kind for s in specs], [s.x for s in specs],
+                            [s.y for s in specs], [s.z for s in specs], bridge, all_modes, beam)
 
 
 def run(built: BuiltScenario, progress: bool = False) -> CrossingOutcome:

@@ -34,6 +34,7 @@ from .builder import (
     FieldResponse,
     SensorPeaks,
     crossing_segments,
+    gauge_values,
     segment_of,
     sensor_histories,
 )
@@ -52,15 +53,22 @@ class HistorySink(Protocol):
 
 def history_columns(built: BuiltScenario, seg: SimulationResult, w_reference: np.ndarray,
                     w_static: np.ndarray, modal: bool = False,
-                    sensors: dict[str, tuple[np.ndarray, ...]] | None = None) -> dict[str, np.ndarray]:
+                    sensors: dict[str, tuple[np.ndarray, ...]] | None = None,
+                    gauges: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """The named time histories of ``simulate --out`` (SI units) for one piece of a crossing
     (``crossing_segments``); with ``modal`` also the modal coordinates ``xi``, ``xi_dot``, ``xi_ddot``
-    (rows × modes); ``sensors``: the piece's ``sensor_histories`` if already evaluated."""
+    (rows × modes); ``sensors``, ``gauges``: the piece's ``sensor_histories`` and ``gauge_values`` if
+    already evaluated."""
     cols: dict[str, np.ndarray] = {'t_s': seg.t, 'w_reference_m': w_reference, 'w_static_reference_m': w_static}
     for name, (w, v, a) in (sensor_histories(built, seg) if sensors is None else sensors).items():
         cols[f'w_{name}_m'] = w
         cols[f'v_{name}_m_s'] = v
         cols[f'a_{name}_m_s2'] = a
+    if built.gauges is not None:
+        values = gauge_values(built, seg) if gauges is None else gauges
+        for j, name in enumerate(built.gauges.names):
+            unit = 'strain_{}' if built.gauges.kind[j] == 'strain' else 'w_{}_m'
+            cols[unit.format(name)] = values[:, j]
     vehicle = built.traffic.combined
     for j, name in enumerate(vehicle.contact_names):
         cols[f'x_{name}_m'] = seg.contact_x[:, j]
@@ -177,12 +185,12 @@ def run_streamed(built: BuiltScenario, sink: HistorySink | None = None, decimate
         kept_t.append(piece.t[keep])
         kept_dynamic.append(reference['w_reference_m'][keep])
         kept_static.append(reference['w_static_reference_m'][keep])
-        histories = sensor_histories(built, piece)
-        sensors.fold(histories)
+        histories, gauges = sensor_histories(built, piece), gauge_values(built, piece)
+        sensors.fold(histories, gauges)
         pick = index % decimate == 0
         if sink is not None and pick.any():
             columns = history_columns(built, piece, reference['w_reference_m'], reference['w_static_reference_m'],
-                                      modal, histories)
+                                      modal, histories, gauges)
             sink.write({k: v[pick] for k, v in columns.items()})
 
     rows = _Rows(built, nt, emit)
