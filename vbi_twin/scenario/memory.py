@@ -11,7 +11,13 @@ largest phase:
   vehicle state histories (per step and mode), the block of mode ordinates under the contacts;
 - the post-processing: the result, the DAF field (peaks as running maxima over blocks of steps, the
   reference point's histories, the modal participation), the quasi-static response;
-- a road profile (samples over the travelled length) and the FE static flexibility (DOFs × points).
+- a road profile (samples over the travelled length) and the FE static flexibility (DOFs × points);
+- streamed (``simulate``, ``scenario/streamed.py``): one phase, ``crossing (streamed)``, with the contact
+  paths per step and contact, one engine segment of the histories and the scratch blocks, instead of the
+  whole histories.
+
+:func:`check_record_memory` does the same for a synthetic record's ``--duration`` and
+``sweep.backends.check_workers_memory`` for ``--workers``.
 
 Measured against peak RSS in ``test/test_scenario_memory.py`` (the estimate is an upper bound within a
 factor of about two). :func:`check_memory` refuses a scenario above ``simulation.memory_limit_gb``,
