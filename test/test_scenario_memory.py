@@ -120,7 +120,7 @@ def test_the_limit_is_a_scenario_field():
 
 
 _SPANS_300 = ['bridge.spans=' + '[' + ', '.join(['10.0'] * 300) + ']',
-              'bridge.supports=[pinned' + ', roller' * 300 + ']', 'bridge.elements_per_span=4',
+              'bridge.supports=[pinned' + ', roller' * 300 + ']', 'bridge.elements_per_span=10',
               'vehicles.0.speed=100', 'daf.x=1505', 'sensors=[{name: a, x: 5.0}]']
 _MODES_200 = ['bridge.elements_per_span=120',
               'modes={count: 200, selection: all, damping: {type: rayleigh, modes: [1, 2], ratios: [0.02, 0.02]}}',
@@ -131,7 +131,7 @@ _MODES_200 = ['bridge.elements_per_span=120',
 @pytest.mark.parametrize(('config', 'overrides', 'arrays_dominate'), [
     ('lab_beam.yaml', [], False), ('ss25_sprung_mass.yaml', [], False), ('three_span_imported.yaml', [], False),
     ('lin_trethewey_1990_damped.yaml', [], False),
-    ('ss25_sprung_mass.yaml', _SPANS_300, True),            # 300 spans, 1200 elements, 15,000 steps
+    ('ss25_sprung_mass.yaml', _SPANS_300, True),            # 300 spans, 3000 elements, 15,000 steps
     ('ss25_sprung_mass.yaml', _MODES_200, True),            # 200 modes over 100,000 steps, streamed
 ], ids=['lab_beam', 'ss25', 'three_span', 'lin_trethewey_damped', '300_spans', '200_modes_100k_steps'])
 def test_estimate_bounds_the_measured_peak_across_shipped_and_extreme_scenarios(config, overrides, arrays_dominate):

@@ -527,6 +527,9 @@ class StaticInfluence:
         return self.lines.values(np.ravel(x_load), np.broadcast_to(np.asarray(y_load, float), np.shape(x_load)).ravel())
 
 
+SOLVE_BLOCK_BYTES = 32 * 2**20   # right-hand-side columns solved at once by static_influence_lines
+
+
 def static_influence_lines(beam: BeamModel, x_out: np.ndarray, y_out: np.ndarray | float = 0.0,
                            derivative: int = 0) -> StaticInfluence:
     """Factorise K once (splu) and solve K U = N(x_out, y_out)ᵀ for all output points (m/N); with
@@ -544,5 +547,12 @@ def static_influence_lines(beam: BeamModel, x_out: np.ndarray, y_out: np.ndarray
     except RuntimeError as exc:
         raise FieldError('supports', 'the beam is a mechanism (singular stiffness); add supports'
                              ) from exc
-    U = lu.solve(np.asarray(N.T.todense()))
-    return StaticInfluence(beam=beam, x_out=x_out, y_out=y_out, U=np.asarray(U))
+    # solved in blocks of output columns: the dense right-hand side and the solver's copy of it are one
+    # block, not (DOFs × points) each (300 spans × 20 elements: 3.1 GB peak before, the estimate 2.3 GB)
+    rhs = N.T.tocsc()
+    U = np.empty((rhs.shape[0], rhs.shape[1]))
+    width = max(1, SOLVE_BLOCK_BYTES // max(1, 8 * rhs.shape[0]))
+    for lo in range(0, rhs.shape[1], width):
+        hi = min(rhs.shape[1], lo + width)
+        U[:, lo:hi] = lu.solve(rhs[:, lo:hi].toarray())
+    return StaticInfluence(beam=beam, x_out=x_out, y_out=y_out, U=U)

@@ -122,8 +122,11 @@ def estimate_memory(size: CrossingSize, streamed: bool = False) -> MemoryEstimat
     """Peak bytes of each phase of building and running a crossing of this size, by array kind;
     ``streamed``: run segment by segment (``scenario.streamed``), the histories never whole."""
     s = size
-    # FE static influence lines: the (DOFs, points) solution with its right-hand side and solve scratch
-    static = {'static flexibility': 3 * s.n_dof * s.n_points * F64, 'road profile': 8 * s.road_samples * F64}
+    # FE static influence lines: the (DOFs, points) solution with its right-hand side and solve scratch, and
+    # their Hermite fields ([w, w', θ] at every node per point, built when first evaluated, with a copy while
+    # built): 300 spans × 20 elements (12,000 DOFs, 6,003 points) peaked at 3.10 GB, 2.34 GB estimated without
+    lines = 6 * s.n_points * s.n_points * F64 if s.n_dof else 0
+    static = {'static flexibility': 3 * s.n_dof * s.n_points * F64 + lines, 'road profile': 8 * s.road_samples * F64}
     phases: dict[str, dict[str, int]] = {}
     if s.n_dof:
         phases['modal analysis'] = {'modal analysis': modal_analysis_bytes(s.n_dof, s.n_modes_all)}
