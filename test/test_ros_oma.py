@@ -58,7 +58,7 @@ def test_monitor_publishes_the_modes_of_rolling_windows():
         status = {name: (level, message, values) for name, level, message, values, _ in monitor._levels()}
         nodes.spin_for(2.0)
         assert monitor.rejected.total == 0
-        level, message, values = status['vbi_twin/monitor: modes']
+        level, message, values = status['oma_test/monitor: modes']   # <namespace>/monitor: modes
         assert level == 0, message                         # no reference chart: modes only, OK
         assert len(got) == 2                                # windows ending at 120 s and 130 s of stream
         msg = got[-1]

@@ -390,7 +390,8 @@ def truth_path_for(out: str | os.PathLike[str]) -> Path:
 
 def read_truth(path: str | os.PathLike[str]) -> dict[str, Any]:
     """The truth sidecar of a traffic record (format TRUTH_FORMAT; see docs/bags.md)."""
-    data = json.loads(Path(path).read_text(encoding='utf-8'))
+    from vbi_twin.bounded import read_text
+    data = json.loads(read_text(path, 'truth', 'traffic'))
     if data.get('format') != TRUTH_FORMAT:
         raise FieldError('truth', f'{path}: not a {TRUTH_FORMAT} file')
     return data

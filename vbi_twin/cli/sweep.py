@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from vbi_twin.bounded import checked_file
 from vbi_twin.errors import FieldError
 from vbi_twin.sweep.grid import (
     DEFAULT_CHUNK_SIZE,
@@ -85,8 +86,9 @@ def _parse_vehicle_items(text: str | None) -> tuple[tuple[str | None, ...], dict
         if item is not None and '=' in item:
             name, _, file = item.partition('=')
             name, path = name.strip(), Path(file.strip())
-            if not name or not path.is_file():
+            if not name or not path.exists():
                 raise FieldError('--vehicles', f'{item!r}: need NAME=FILE.yaml with an existing file')
+            checked_file(path, '--vehicles', 'vehicles')
             files[name] = str(path.resolve())
             plain.append(name)
         else:
@@ -110,12 +112,18 @@ def build_grid(args: argparse.Namespace) -> tuple[SweepGrid, dict[str, str]]:
 
 
 def check_against_scenario(args: argparse.Namespace, grid: SweepGrid, files: dict[str, str]) -> str:
-    """Validate the scenario and every vehicle variant before any work; returns the scenario name."""
+    """Validate the scenario and every vehicle variant, and the worker processes against the memory limit,
+    before any work; returns the scenario name."""
     from vbi_twin.scenario import load_scenario, scenario_from_mapping
+    from vbi_twin.sweep.backends import backend_from_options, check_workers_memory
     from vbi_twin.sweep.crossing import _base_mapping, resolve_vehicle, road_is_random
     from vbi_twin.sweep.runner import sweep_fingerprint
 
     scenario = load_scenario(args.scenario, args.overrides)
+    groups = len(grid.road_classes) * len(grid.vehicles)        # chunks never mix (vehicle, road class)
+    n_chunks = groups * math.ceil(len(grid.speeds) * len(grid.seeds) / args.chunk_size)
+    check_workers_memory(backend_from_options(args.scheduler, args.workers), scenario.simulation.memory_limit_gb,
+                         n_chunks)
     path = str(Path(args.scenario).resolve())
     fingerprint = sweep_fingerprint(path, args.overrides, sorted(files.items()))
     base = _base_mapping(path, tuple(args.overrides), fingerprint)

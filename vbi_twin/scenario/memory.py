@@ -11,7 +11,13 @@ largest phase:
   vehicle state histories (per step and mode), the block of mode ordinates under the contacts;
 - the post-processing: the result, the DAF field (peaks as running maxima over blocks of steps, the
   reference point's histories, the modal participation), the quasi-static response;
-- a road profile (samples over the travelled length) and the FE static flexibility (DOFs × points).
+- a road profile (samples over the travelled length) and the FE static flexibility (DOFs × points);
+- streamed (``simulate``, ``scenario/streamed.py``): one phase, ``crossing (streamed)``, with the contact
+  paths per step and contact, one engine segment of the histories and the scratch blocks, instead of the
+  whole histories.
+
+:func:`check_record_memory` does the same for a synthetic record's ``--duration`` and
+``sweep.backends.check_workers_memory`` for ``--workers``.
 
 Measured against peak RSS in ``test/test_scenario_memory.py`` (the estimate is an upper bound within a
 factor of about two). :func:`check_memory` refuses a scenario above ``simulation.memory_limit_gb``,
@@ -25,8 +31,9 @@ from dataclasses import dataclass, field
 
 from ..errors import FieldError
 
-__all__ = ['BASELINE_BYTES', 'CrossingSize', 'MemoryEstimate', 'check_memory', 'estimate_memory',
-           'modal_analysis_bytes', 'process_rss_bytes', 'runtime_bytes', 'with_histories_output']
+__all__ = ['BASELINE_BYTES', 'CrossingSize', 'MemoryEstimate', 'check_memory', 'check_record_memory',
+           'estimate_memory', 'modal_analysis_bytes', 'process_rss_bytes', 'record_bytes', 'runtime_bytes',
+           'with_histories_output']
 
 F64 = 8
 BASELINE_BYTES = 300 * 2**20        # interpreter, numpy, scipy, numba and the kernels, where /proc is absent
@@ -111,11 +118,15 @@ def modal_analysis_bytes(n_dof: int, n_modes: int) -> int:
     return 12 * n_dof * F64 * 10 + 6 * n_dof * n_modes * F64   # banded LU factor, Lanczos basis, modes
 
 
-def estimate_memory(size: CrossingSize) -> MemoryEstimate:
-    """Peak bytes of each phase of building and running a crossing of this size, by array kind."""
+def estimate_memory(size: CrossingSize, streamed: bool = False) -> MemoryEstimate:
+    """Peak bytes of each phase of building and running a crossing of this size, by array kind;
+    ``streamed``: run segment by segment (``scenario.streamed``), the histories never whole."""
     s = size
-    # FE static influence lines: the (DOFs, points) solution with its right-hand side and solve scratch
-    static = {'static flexibility': 3 * s.n_dof * s.n_points * F64, 'road profile': 8 * s.road_samples * F64}
+    # FE static influence lines: the (DOFs, points) solution with its right-hand side and solve scratch, and
+    # their Hermite fields ([w, w', θ] at every node per point, built when first evaluated, with a copy while
+    # built): 300 spans × 20 elements (12,000 DOFs, 6,003 points) peaked at 3.10 GB, 2.34 GB estimated without
+    lines = 6 * s.n_points * s.n_points * F64 if s.n_dof else 0
+    static = {'static flexibility': 3 * s.n_dof * s.n_points * F64 + lines, 'road profile': 8 * s.road_samples * F64}
     phases: dict[str, dict[str, int]] = {}
     if s.n_dof:
         phases['modal analysis'] = {'modal analysis': modal_analysis_bytes(s.n_dof, s.n_modes_all)}
@@ -123,7 +134,18 @@ def estimate_memory(size: CrossingSize) -> MemoryEstimate:
         phases['mode selection pre-run'] = {
             'pre-run modal history': 7 * s.pre_run_samples * s.n_modes_all * F64,
             'contact paths': 10 * s.pre_run_samples * s.n_contacts * F64, 'scratch blocks': BLOCK_BYTES}
-    if s.n_samples:
+    if s.n_samples and streamed:
+        # whole-crossing arrays: times, contact paths, road and speed under the contacts, on-deck masks; one
+        # segment of the engine (CHUNK_BYTES of ordinates and slopes, the segment's histories) and of the
+        # post-processing blocks; the reference histories kept for a plot
+        from ..model.coupling import CHUNK_BYTES
+        segment = CHUNK_BYTES // max(1, s.n_contacts * s.n_modes * 8 * 4)
+        rows = min(s.n_samples, segment)
+        phases['crossing (streamed)'] = {
+            **static, 'contact paths': (6 * s.n_contacts + 3) * s.n_samples * F64,
+            'modal history': 3 * rows * (6 * s.n_modes + 2 * s.n_states + 6 * s.n_contacts) * F64,
+            'scratch blocks': CHUNK_BYTES + 3 * BLOCK_BYTES}
+    elif s.n_samples:
         phases['crossing'] = {**static,
                               'modal history': s.n_samples * (6 * s.n_modes + 2 * s.n_states) * F64,
                               'contact paths': 10 * s.n_samples * s.n_contacts * F64, 'scratch blocks': BLOCK_BYTES}
@@ -144,6 +166,32 @@ def with_histories_output(estimate: MemoryEstimate, n_columns: int, npz: bool) -
              'contact paths': 5 * s.n_samples * s.n_contacts * F64,
              'time histories': 2 * n_columns * s.n_samples * F64}
     return MemoryEstimate({**estimate.phases, 'writing --out': phase}, baseline=estimate.baseline, size=s)
+
+
+def record_bytes(duration_s: float, dt: float, rate_hz: float, n_sensors: int, n_modes: int) -> int:
+    """Memory of a synthetic record (``bag synth --duration``, ``analysis.synth.synth_record``) beyond the
+    process: it holds whole-record arrays, about 10 float64 per sensor per twin step (the deck
+    accelerations, their anti-alias filtering and resampling) and, per bag sample, the ambient modal
+    histories (5 per mode), the sensor series with noise and bias (16 per sensor) and the stamps and
+    positions. Measured on ss25_sprung_mass (2 sensors, 4 modes, 1280 steps/s, 128 Hz): 188 kB per s of
+    record (464 MB peak at 900 s, 633 MB at 1800 s); this gives 270 kB/s."""
+    per_second = (n_sensors * 10 / dt + rate_hz * (16 * n_sensors + 5 * n_modes + 8)) * F64
+    return int(duration_s * per_second)
+
+
+def check_record_memory(duration_s: float, dt: float, rate_hz: float, n_sensors: int, n_modes: int,
+                        limit_gb: float) -> None:
+    """FieldError on ``--duration`` when this process plus a record of ``duration_s`` s (:func:`record_bytes`)
+    exceeds ``limit_gb`` (GB, simulation.memory_limit_gb), naming the longest record that fits."""
+    base = process_rss_bytes() + runtime_bytes()
+    need = base + record_bytes(duration_s, dt, rate_hz, n_sensors, n_modes)
+    if need <= limit_gb * 1e9:
+        return
+    longest = max(0.0, (limit_gb * 1e9 - base) / max(1, record_bytes(1.0, dt, rate_hz, n_sensors, n_modes)))
+    raise FieldError('--duration', f'a record of {duration_s:g} s needs about {need / 1e9:.3g} GB of memory '
+                                   f'({n_sensors} sensors, twin step {dt:.3g} s, {rate_hz:g} Hz), above '
+                                   f'simulation.memory_limit_gb = {limit_gb:g}: record at most {longest:.0f} s, '
+                                   'or raise simulation.memory_limit_gb')
 
 
 _ADVICE = {   # array kind -> (the field to change, what to do)
