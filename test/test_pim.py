@@ -86,3 +86,34 @@ def test_undamped_free_vibration_exact_over_a_million_steps():
     assert abs(x - np.cos(omega * tn)) < roundoff
     assert abs(v / omega + np.sin(omega * tn)) < roundoff
     assert abs((v**2 + omega**2 * x**2) / omega**2 - 1.0) < roundoff
+
+
+def test_modal_response_is_the_closed_form_and_the_same_both_ways():
+    # two damped modes from (ξ0, ξ'0) under a ramp load p = c·t: the closed-form particular solution
+    # ξ_p = (c t − 2ζω c/ω²)/ω² plus the damped free vibration that matches the initial state
+    from types import SimpleNamespace
+
+    from vbi_twin.model import jit
+    from vbi_twin.model.steppers import modal_response
+    omega, zeta, dt, c = np.array([4.0, 11.0]), np.array([0.02, 0.05]), 0.01, np.array([3.0, -2.0])
+    basis = SimpleNamespace(omega=omega, zeta=zeta)
+    t = np.arange(400) * dt
+    p = c * t[:, None]
+    xi0, xid0 = np.array([0.1, -0.02]), np.array([0.0, 0.3])
+    with jit.way(True):
+        xi, xid, xidd = modal_response(basis, dt, p, xi0, xid0)
+    with jit.way(False):
+        xi_py, xid_py, _ = modal_response(basis, dt, p, xi0, xid0)
+    assert np.array_equal(xi, xi_py) and np.array_equal(xid, xid_py)
+    a = c / omega**2
+    b = -2 * zeta * c / omega**3
+    wd = omega * np.sqrt(1 - zeta**2)
+    A = xi0 - b
+    B = (xid0 - a + zeta * omega * A) / wd
+    decay = np.exp(-zeta * omega * t[:, None])
+    exact = a * t[:, None] + b + decay * (A * np.cos(wd * t[:, None]) + B * np.sin(wd * t[:, None]))
+    assert np.max(np.abs(xi - exact)) < 1e-12
+    sigma, cos, sin = zeta * omega, np.cos(wd * t[:, None]), np.sin(wd * t[:, None])
+    exact_d = a + decay * ((B * wd - sigma * A) * cos - (A * wd + sigma * B) * sin)
+    assert np.max(np.abs(xid - exact_d)) < 1e-11
+    assert np.max(np.abs(xidd - (p - 2 * sigma * exact_d - omega**2 * exact))) < 1e-9

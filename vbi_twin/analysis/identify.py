@@ -228,7 +228,7 @@ class CrossingModel:
         """(n, n_sensors) anti-aliased twin accelerations at t = k·dt from the entry: the crossing (coupled,
         until the vehicle has left), then the deck's free vibration (exact PIM steps from the state the
         vehicle left) to ``duration_s``."""
-        from vbi_twin.analysis.synth import modal_response
+        from vbi_twin.model.steppers import modal_response
         bridge, dt = self.bridge(variant), self.built.dt
         phi = bridge.shapes.values(self._points[:, 0], self._points[:, 1])
         acc = result.xi_ddot @ phi.T

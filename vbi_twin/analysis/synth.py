@@ -42,7 +42,6 @@ Then sensor noise, the optional band limit and g (REP 145) are added as for one 
 
 from __future__ import annotations
 
-import functools
 import json
 import math
 import os
@@ -53,7 +52,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numba import njit
 
 from vbi_twin.analysis.twin import TwinSignals
 from vbi_twin.bags.cdr import (
@@ -76,6 +74,7 @@ from vbi_twin.bags.topics import (
     imu_topic,
 )
 from vbi_twin.errors import FieldError
+from vbi_twin.model.steppers import modal_response
 from vbi_twin.signals.dsp import UniformSignal, antialias
 
 AMBIENT_BAND = 0.4        # ambient vibration: modes below this fraction of the bag rate
@@ -363,43 +362,6 @@ def synth_bag(signals: TwinSignals, out: str | os.PathLike[str], opts: SynthOpti
 
 # ------------------------------------------------------------------------------------------------
 # long records: several vehicles, ambient vibration
-
-@njit(cache=True)
-def _propagate_modal(T, g0, g1, p, xi0, xid0, xi, xid):
-    """Exact PIM steps of uncoupled modes under modal loads p (n, m) linear within each step: fills
-    xi, xid (n, m) from the state (xi0, xid0) at row 0 (rows 1.. are the later steps)."""
-    n, m = p.shape
-    for r in range(m):
-        a, b = xi0[r], xid0[r]
-        xi[0, r], xid[0, r] = a, b
-        for k in range(1, n):
-            a, b = (T[r, 0, 0] * a + T[r, 0, 1] * b + g0[r, 0] * p[k - 1, r] + g1[r, 0] * p[k, r],
-                    T[r, 1, 0] * a + T[r, 1, 1] * b + g0[r, 1] * p[k - 1, r] + g1[r, 1] * p[k, r])
-            xi[k, r], xid[k, r] = a, b
-
-
-@functools.lru_cache(maxsize=16)
-def _step_matrices(omega: bytes, zeta: bytes, dt: float) -> Any:
-    """Contiguous PIM step matrices of the modes (ω, ζ as bytes: a cache key), cached."""
-    from vbi_twin.model.pim import StepMatrices, modal_step_matrices
-    sm = modal_step_matrices(np.frombuffer(omega), np.frombuffer(zeta), dt)
-    return StepMatrices(np.ascontiguousarray(sm.T), np.ascontiguousarray(sm.g0), np.ascontiguousarray(sm.g1), dt)
-
-
-def modal_response(bridge: Any, dt: float, p: np.ndarray, xi0: np.ndarray | None = None,
-                   xid0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(ξ, ξ', ξ'') (n, m) of the bare deck (no vehicle) from the state (ξ0, ξ'0) at row 0 under modal
-    loads ``p`` (n, m; m/s² per unit modal coordinate, linear within each step of ``dt`` s): exact."""
-    sm = _step_matrices(bridge.omega.tobytes(), np.asarray(bridge.zeta, float).tobytes(), float(dt))
-    m = bridge.omega.size
-    p = np.ascontiguousarray(p, dtype=float)
-    xi, xid = np.zeros_like(p), np.zeros_like(p)
-    _propagate_modal(sm.T, sm.g0, sm.g1, p,
-                     np.zeros(m) if xi0 is None else np.asarray(xi0, float),
-                     np.zeros(m) if xid0 is None else np.asarray(xid0, float), xi, xid)
-    xidd = p - 2 * bridge.zeta * bridge.omega * xid - bridge.omega**2 * xi
-    return xi, xid, xidd
-
 
 def _coupled_stretch(built: Any, vehicle: Any, event: VehicleEvent, k0: int, k1: int, xi0: np.ndarray,
                      xid0: np.ndarray, phi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

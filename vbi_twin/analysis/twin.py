@@ -112,7 +112,7 @@ def continue_free(signals: TwinSignals, built: Any, result: Any, until_s: float,
     free vibration from the state the crossing left (exact PIM steps; it needs every contact off the deck or on
     a support, else ``signals`` is returned unchanged). The vehicle's signals are continued flat (position at its
     speed, body motion 0): the twin does not model the road beyond the deck."""
-    from vbi_twin.analysis.synth import modal_response
+    from vbi_twin.model.steppers import modal_response
     end = signals.duration
     until = min(float(until_s), end + float(max_free_s))
     extra = int(np.floor((until - end) / signals.dt + 1e-9))

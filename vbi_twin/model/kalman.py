@@ -427,20 +427,6 @@ class ModalFilterModel:
             H[:, 2 * m:2 * m + nv] = load.w_static[i].T
 
 
-@njit(cache=True)
-def _modal_response(T, g0, g1, p, out):
-    """[ξ, ξ̇] (nt, m, 2) from rest under the modal load p (nt, m), linear between samples (PIM)."""
-    nt, m = p.shape
-    for r in range(m):
-        out[0, r, 0] = 0.0
-        out[0, r, 1] = 0.0
-    for j in range(nt - 1):
-        for r in range(m):
-            a, b = out[j, r, 0], out[j, r, 1]
-            out[j + 1, r, 0] = T[r, 0, 0] * a + T[r, 0, 1] * b + g0[r, 0] * p[j, r] + g1[r, 0] * p[j + 1, r]
-            out[j + 1, r, 1] = T[r, 1, 0] * a + T[r, 1, 1] * b + g0[r, 1] * p[j, r] + g1[r, 1] * p[j + 1, r]
-
-
 def vehicle_modal_loads(result, contacts_per_vehicle: Sequence[int], forces: np.ndarray | None = None
                         ) -> np.ndarray:
     """Modal load ``p = DMX²·φᵀF`` (nt, n_vehicles, m) of each vehicle's compressive contact loads in a
@@ -469,29 +455,27 @@ def twin_load_input(model: ModalFilterModel, result, contacts_per_vehicle: Seque
     IMU's anti-alias filter would (the wheel forces carry the road's roughness far above the IMU band).
     Each contact's unmodelled force has the std ``contact_noise_rel``·static load (N).
     ``phi_points_all`` (n_out, m): every basis mode at the output points."""
-    from .steppers import modal_steps
+    from .steppers import modal_response
     basis = result.bridge
     if abs(result.dt * substeps - model.dt) > 1e-9 * model.dt:
         raise ValueError(f'twin step {result.dt} s × {substeps} is not the filter step {model.dt} s')
     total = vehicle_modal_loads(result, contacts_per_vehicle)                          # (nt, nv, m)
     scaled = vehicle_modal_loads(result, contacts_per_vehicle, static_loads)
     fixed = (total - scaled).sum(axis=1)                                               # (nt, m)
-    sm = modal_steps(basis, result.dt)
-    nt, nv, m_all = total.shape
+    nt, nv, _ = total.shape
     coarse = np.arange((nt - 1) // substeps + 1) * substeps
     dyn = model.dynamic
-    fine = np.zeros((nt, m_all, 2))
     cutoff = FEEDTHROUGH_BAND / model.dt
     sos = signal.butter(8, cutoff, btype='lowpass', fs=1.0 / result.dt, output='sos') \
         if cutoff < 0.45 / result.dt else None
 
     def sampled(p_fine: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        _modal_response(sm.T, sm.g0, sm.g1, np.ascontiguousarray(p_fine), fine)
-        state = np.concatenate([fine[coarse][:, dyn, 0], fine[coarse][:, dyn, 1]], axis=1)    # (n, 2m_d)
+        xi, xid, _ = modal_response(basis, result.dt, p_fine)
+        state = np.concatenate([xi[coarse][:, dyn], xid[coarse][:, dyn]], axis=1)              # (n, 2m_d)
         increment = np.zeros_like(state)
         increment[:-1] = state[1:] - state[:-1] @ model.T.T
         p_band = p_fine if sos is None or nt < 64 else signal.sosfiltfilt(sos, p_fine, axis=0)
-        return state, increment, p_band[coarse][:, dyn], fine[coarse][:, ~dyn, 0] @ phi_points_all[:, ~dyn].T
+        return state, increment, p_band[coarse][:, dyn], xi[coarse][:, ~dyn] @ phi_points_all[:, ~dyn].T
 
     parts = [sampled(scaled[:, i]) for i in range(nv)]
     v, u, p, w_static = (np.stack([part[j] for part in parts], axis=1) for j in range(4))

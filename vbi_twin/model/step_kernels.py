@@ -255,6 +255,20 @@ def solve_contact(w_free, wd_free, Aw, Av, z_free, zd_free, Bd, Bv, kc, cc, P0, 
 
 
 @kernel
+def propagate_modal(T, g0, g1, p, xi0, xid0, xi, xid):
+    """Exact PIM steps of uncoupled modes under modal loads p (n, m) linear within each step: fills
+    xi, xid (n, m) from the state (xi0, xid0) at row 0 (rows 1.. are the later steps)."""
+    n, m = p.shape
+    for r in range(m):
+        a, b = xi0[r], xid0[r]
+        xi[0, r], xid[0, r] = a, b
+        for k in range(1, n):
+            a, b = (T[r, 0, 0] * a + T[r, 0, 1] * b + g0[r, 0] * p[k - 1, r] + g1[r, 0] * p[k, r],
+                    T[r, 1, 0] * a + T[r, 1, 1] * b + g0[r, 1] * p[k - 1, r] + g1[r, 1] * p[k, r])
+            xi[k, r], xid[k, r] = a, b
+
+
+@kernel
 def bridge_commit(xp, vp, g1, dmx2, Phi, Q, xi, xid, p):
     """Modal state at k+1 under the compressive contact loads Q, into xi, xid, p."""
     nc, m = Phi.shape

@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..errors import FieldError
+from . import jit
 from . import step_kernels as kern
 from .pim import StepMatrices, linear_load_step, modal_step_matrices
 from .vehicles import VehicleModel
@@ -23,7 +24,8 @@ if TYPE_CHECKING:
     from .modes import ModalBasis
 
 __all__ = ['BridgeStepper', 'ContactPrediction', 'VehicleStepMatrices', 'VehicleStepper', 'check_solver',
-           'check_time_step', 'modal_steps', 'solver_settings', 'vehicle_initial_state', 'vehicle_step_matrices']
+           'check_time_step', 'modal_response', 'modal_steps', 'solver_settings', 'vehicle_initial_state',
+           'vehicle_step_matrices']
 
 
 def check_time_step(dt: float) -> None:
@@ -111,6 +113,23 @@ def modal_steps(bridge: ModalBasis, dt: float) -> StepMatrices:
             _MODAL_STEP_CACHE.clear()
         _MODAL_STEP_CACHE[key] = sm
     return sm
+
+
+def modal_response(bridge: ModalBasis, dt: float, p: np.ndarray, xi0: np.ndarray | None = None,
+                   xid0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(ξ, ξ', ξ'') (n, m) of the bare deck (no vehicle) from the state (ξ0, ξ'0) at row 0 (default rest)
+    under modal loads ``p`` (n, m; m/s² per unit modal coordinate, linear within each step of ``dt`` s):
+    exact. The one modal propagation of the project (synthesis, identification, the estimator's load input)."""
+    sm = modal_steps(bridge, dt)
+    p = np.ascontiguousarray(p, dtype=float)
+    m = p.shape[1]
+    jit.plan(8.0 * p.size)          # a long record runs compiled
+    xi, xid = np.zeros_like(p), np.zeros_like(p)
+    kern.propagate_modal(sm.T, sm.g0, sm.g1, p, np.zeros(m) if xi0 is None else np.asarray(xi0, float),
+                         np.zeros(m) if xid0 is None else np.asarray(xid0, float), xi, xid)
+    zeta = np.asarray(bridge.zeta, float)
+    xidd = p - 2 * zeta * bridge.omega * xid - bridge.omega**2 * xi
+    return xi, xid, xidd
 
 
 @dataclass(frozen=True)
