@@ -67,3 +67,30 @@ def modal_state_probe(nodes: NodeSet, dt: float, name: str = 'dashboard') -> lis
         (round(ns_from_time(m.header.stamp) / (dt * 1e9)), np.array(m.position))), topics.STATE_QOS)
     nodes.add(probe)
     return got
+
+
+def wait_for_message(topic: str, msg_type, qos, timeout_s: float = 60.0, alive=None) -> None:
+    """Block until one message on ``topic`` (fully qualified) arrives in a context of this test's own, or fail
+    after ``timeout_s`` (or as soon as ``alive()``, if given, turns False: the publisher's process died)."""
+    got: list[object] = []
+    with ros_nodes() as nodes:
+        probe = Node('test_waiter', context=nodes.context)
+        probe.create_subscription(msg_type, topic, got.append, qos, raw=True)
+        nodes.add(probe)
+        deadline = time.monotonic() + timeout_s
+        while not got:
+            assert time.monotonic() < deadline, f'no message on {topic} within {timeout_s} s'
+            assert alive is None or alive(), f'the publisher of {topic} is gone'
+            nodes.executor.spin_once(timeout_sec=0.05)
+
+
+def wait_for_graph(condition, timeout_s: float = 60.0, alive=None) -> None:
+    """Block until ``condition(node)`` holds for a probe node's view of the ROS graph (counts of publishers and
+    subscribers), or fail after ``timeout_s`` (or once ``alive()``, if given, turns False)."""
+    with ros_nodes() as nodes:
+        probe = nodes.add(Node('test_graph_probe', context=nodes.context))
+        deadline = time.monotonic() + timeout_s
+        while not condition(probe):
+            assert time.monotonic() < deadline, f'the ROS graph did not reach the condition within {timeout_s} s'
+            assert alive is None or alive(), 'a process the test waits on is gone'
+            nodes.executor.spin_once(timeout_sec=0.05)

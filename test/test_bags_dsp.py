@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from vbi_twin.analysis.compare import GridResampler
+from vbi_twin.analysis.imu_streams import GridResampler
 from vbi_twin.signals import dsp
 
 
@@ -110,6 +110,21 @@ def test_pair_statistics_match_numpy():
     assert stats.rms_error_at(c) == pytest.approx(np.sqrt(np.mean((m - c - t) ** 2)), rel=1e-10)
     assert stats.nrmse_at(c) == pytest.approx(np.sqrt(np.mean((m - c - t) ** 2)) / np.sqrt(np.mean(t**2)), rel=1e-10)
     assert stats.peak_ratio_at(c) == pytest.approx(np.max(np.abs(m - c)) / np.max(np.abs(t)), rel=1e-12)
+
+
+def test_pair_summary_removes_the_offset_and_writes_null_for_undefined_metrics():
+    # measured = 2·twin + 0.5: bias = mean(measured − twin); with it removed the error is twin − mean(twin)
+    t = np.sin(np.linspace(0.0, 20.0, 2001))
+    stats = dsp.PairStatistics()
+    stats.update(2.0 * t + 0.5, t)
+    summary = stats.summary()
+    assert summary['pairs'] == t.size and summary['correlation'] == pytest.approx(1.0, abs=1e-12)
+    assert summary['bias_m_s2'] == pytest.approx(0.5 + np.mean(t), abs=1e-12)      # mean(measured − twin)
+    assert summary['nrmse'] == pytest.approx(np.sqrt(np.mean((t - np.mean(t)) ** 2) / np.mean(t**2)), rel=1e-9)
+    assert summary['peak_ratio'] == pytest.approx(np.max(np.abs(2 * t + 0.5 - summary['bias_m_s2'])) /
+                                                  np.max(np.abs(t)), rel=1e-12)
+    empty = dsp.PairStatistics().summary()          # no pairs: every metric null, never NaN in a JSON report
+    assert empty['pairs'] == 0 and all(v is None for k, v in empty.items() if k != 'pairs')
 
 
 def test_grid_resampler_is_exact_for_linear_signals_and_jittered_stamps():

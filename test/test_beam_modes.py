@@ -13,8 +13,8 @@ from vbi_twin.model.beam import (
     Support,
     build_beam,
     shear_modulus,
-    static_influence_lines,
 )
+from vbi_twin.model.influence import static_influence_lines
 from vbi_twin.model.modes import (
     BeamModeShapes,
     Damping,
@@ -391,15 +391,29 @@ def test_torsion_offsets_and_select():
     np.testing.assert_allclose(sub.frequencies_hz, sub.omega / (2 * np.pi))
 
 
+def _best_of(fn, repeats: int = 5) -> float:
+    best = float('inf')
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+@pytest.mark.timing
 def test_shape_evaluation_is_vectorised_and_fast():
+    # 30 shapes and slopes at 10⁵ points cost no more than twice numpy's sin and cos of as many values (measured
+    # 0.1-0.25 of it under load, interleaved); a loop over the points in Python would be about 100 times slower
     beam = build_beam([20, 30, 20], 200, SEC, ['pinned', 'pinned', 'pinned', 'roller'])
     basis = modal_analysis(beam, 30)
     x = np.linspace(-5, 75, 100_000)
-    t0 = time.perf_counter()
     v = basis.shapes.values(x, 0.5)
     s = basis.shapes.slopes(x, 0.5)
     assert v.shape == s.shape == (100_000, 30)
-    assert time.perf_counter() - t0 < 2.0
+    wavenumbers = np.arange(1, 31) * np.pi / 70.0
+    shapes = _best_of(lambda: (basis.shapes.values(x, 0.5), basis.shapes.slopes(x, 0.5)))
+    closed_form = _best_of(lambda: (np.sin(np.outer(x, wavenumbers)), np.cos(np.outer(x, wavenumbers))))
+    assert shapes < 2.0 * closed_form, (shapes, closed_form)
 
 
 # ------------------------------------------------------------------------------------------ static

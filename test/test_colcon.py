@@ -34,7 +34,6 @@ def test_colcon_build_and_test_in_a_workspace(tmp_path):
     shutil.copytree(ROOT, src, ignore=lambda d, names: [n for n in names if n in EXCLUDE or n.endswith('.pyc')])
     env = dict(os.environ, PATH=f'{BIN}{os.pathsep}{os.environ.get("PATH", "")}')
     env.pop('PYTHONPATH', None)
-    env['ROS_DOMAIN_ID'] = str(os.getpid() % 101 + 1)
     build = _colcon(['build', '--base-paths', 'src'], tmp_path, env)
     assert build.returncode == 0, build.stdout + build.stderr
     install = tmp_path / 'install' / 'vbi_twin'

@@ -30,7 +30,6 @@ from vbi_twin.analysis.estimate import Crossing, EstimateOptions, filter_setup, 
 from vbi_twin.model import kalman  # noqa: E402
 from vbi_twin.ros import topics  # noqa: E402
 from vbi_twin.ros.conversions import ns_from_time, time_from_ns  # noqa: E402
-from vbi_twin.ros.exit_codes import domain_id_from_pid  # noqa: E402
 from vbi_twin.ros.launcher import stop_processes  # noqa: E402
 from vbi_twin.ros.node_support import level_int  # noqa: E402
 
@@ -156,10 +155,10 @@ class _Driver:
 
 
 @pytest.mark.timeout(120)
-def test_live_estimator_equals_offline_filter_and_reports_a_dead_imu():
+def test_live_estimator_equals_offline_filter_and_reports_a_dead_imu(ros_domain):
     n, lead, dead_from = 320, 64, 192
     z = _samples(n, lead, dead_from)
-    domain = (domain_id_from_pid() + 37) % 101 + 1
+    domain = ros_domain
     namespace = f'/est{os.getpid()}'
     t0_ns = time.time_ns() + 100 * 1_000_000_000          # stamps ahead of ROS time: only the samples pace the filter
     offset_ns = t0_ns + lead * 1_000_000_000 // 128
@@ -192,14 +191,24 @@ def test_live_estimator_equals_offline_filter_and_reports_a_dead_imu():
     assert level_int(latest['vbi_twin/estimator/quarter_span'].level) == 3   # silent now too (the stream ended)
 
 
+def _estimator_counts(diagnostics: list[DiagnosticArray]) -> dict[str, int]:
+    """The counters of the last ``vbi_twin/estimator`` status in ``diagnostics`` ({} if none)."""
+    last = [st for d in diagnostics for st in d.status if st.name == 'vbi_twin/estimator']
+    return {kv.key: int(kv.value) for kv in last[-1].values if kv.key != 'load_scale'} if last else {}
+
+
+def _layout_rejections(diagnostics: list[DiagnosticArray]) -> int:
+    return _estimator_counts(diagnostics).get('rejected_layout', 0)
+
+
 @pytest.mark.timeout(120)
-def test_a_node_joining_a_running_1khz_stream_fuses_every_sample_it_receives():
+def test_a_node_joining_a_running_1khz_stream_fuses_every_sample_it_receives(ros_domain):
     """The IMUs stream at 1 kHz before the node exists (as on a bridge): samples that reach it while it sets
     up its filter must not come in one burst per topic, which fuses steps without the other sensor and
     rejects its samples as late. Every step from the first received is fused with both sensors; a truncated
     message is rejected and counted."""
     rate, seconds = 1000.0, 1.5
-    domain = (domain_id_from_pid() + 41) % 101 + 1
+    domain = ros_domain
     namespace = f'/est_join{os.getpid()}'
     t0_ns = time.time_ns() + 100 * 1_000_000_000          # stamps ahead of ROS time: only the samples pace the filter
     driver = _Driver(domain, [namespace], t0_ns)
@@ -220,19 +229,24 @@ def test_a_node_joining_a_running_1khz_stream_fuses_every_sample_it_receives():
             driver.executor.spin_once(timeout_sec=0.0)
             while time.monotonic() < start + k / rate:
                 driver.executor.spin_once(timeout_sec=max(0.0, start + k / rate - time.monotonic()))
-        pubs[0].publish(serialize_message(msg)[:100])        # a truncated message: rejected and counted
-        driver.diagnostics.clear()
-        driver.spin(1.0)
+        # a truncated message: rejected and counted. It is best effort, like the stream, and the node may still
+        # be working through the stream's tail: wait for a report that counts it (resent if it was lost)
+        truncated, sent = serialize_message(msg)[:100], 0
+        deadline = time.monotonic() + 30
+        while _layout_rejections(driver.diagnostics) < 1:
+            assert time.monotonic() < deadline and proc.poll() is None, 'the truncated message was never counted'
+            pubs[0].publish(truncated)
+            sent += 1
+            driver.spin(2.0)
     finally:
         driver.close()
         if proc is not None:
             stop_processes({'estimator_node': proc}, signal.SIGINT, grace_s=10.0)
-    counts = {kv.key: int(kv.value) for d in driver.diagnostics for st in d.status
-              if st.name == 'vbi_twin/estimator' for kv in st.values if kv.key not in ('load_scale',)}
+    counts = _estimator_counts(driver.diagnostics)
     assert counts, 'no diagnostics'
     assert counts['received'] >= seconds * rate               # both streams reached the node
     assert counts['rejected_late'] == 0 and counts['rejected_duplicate'] == 0, counts
-    assert counts['rejected_layout'] == 1, counts
+    assert 1 <= counts['rejected_layout'] <= sent, (counts, sent)      # each counted once, none lost but by DDS
     assert counts['predict_only_steps'] == 0, counts
     assert counts['fused_steps'] >= counts['received'] // 2 - int(0.05 * rate), counts   # all but the last max_latency
 
@@ -242,7 +256,7 @@ BIAS = (0.05, 0.03)                                       # m/s² on quarter_spa
 
 
 @pytest.mark.timeout(300)
-def test_live_estimator_is_not_biased_by_a_constant_imu_bias(tmp_path):
+def test_live_estimator_is_not_biased_by_a_constant_imu_bias(tmp_path, ros_domain):
     """Three estimator nodes (own processes, one domain, three namespaces) fed a ``bag synth`` record of the
     damped lab beam (ambient vibration 2 mm/s², noise 1 mm/s²) at 128 Hz, wall-clock stamped: node ``bias``
     gets it with 0.05 / 0.03 m/s² of IMU bias, ``plain`` the same with its bias states off
@@ -267,7 +281,7 @@ def test_live_estimator_is_not_biased_by_a_constant_imu_bias(tmp_path):
         assert meas.names == list(SENSORS)
         records[name] = meas.z                               # as the IMUs report it: g (and bias) included
     n = records['clean'].shape[0]
-    domain = (domain_id_from_pid() + 43) % 101 + 1
+    domain = ros_domain
     t0_ns = time.time_ns() + 100 * 1_000_000_000          # stamps ahead of ROS time: only the samples pace the filter
     offset_ns = t0_ns + lead * 1_000_000_000 // 128
     spaces = {label: f'/bias_{label}{os.getpid()}' for label in ('bias', 'plain', 'clean')}
@@ -329,14 +343,12 @@ def test_estimate_needs_imus_and_takes_the_replayed_bag_rate():
 
 
 @pytest.mark.timeout(240)
-def test_twin_replay_with_estimate_runs_the_estimator_beside_the_twin(tmp_path, monkeypatch):
+def test_twin_replay_with_estimate_runs_the_estimator_beside_the_twin(tmp_path):
     """``twin --replay BAG --estimate``: the twin's crossing is unaffected (exit 0, complete), the estimator
     ran in its own process with the bag's IMUs and was stopped cleanly."""
     import yaml
 
     from vbi_twin.ros.launcher import LAUNCH_PARAMS, TwinOptions, run_twin
-    # its own domain for this test only (restored after it: later tests keep theirs)
-    monkeypatch.setenv('ROS_DOMAIN_ID', str((domain_id_from_pid() + 71) % 101 + 1))
     outcome = run_twin(TwinOptions(scenario=LAB, replay=str(ROOT / 'data' / 'lab_beam_synthetic_128hz'),
                                    estimate=True, out_dir=str(tmp_path), timeout_s=180))
     assert outcome.exit_code == 0, outcome.message

@@ -12,9 +12,9 @@ import yaml
 from vbi_twin.errors import FieldError
 from vbi_twin.model import vehicles as vm
 from vbi_twin.model.kinematics import VehiclePath
-from vbi_twin.model.modes_file import load_modes
 from vbi_twin.scenario import load_scenario
 from vbi_twin.scenario.builder import beam_model
+from vbi_twin.scenario.modes_file import load_modes
 
 CONFIG = Path(__file__).resolve().parent.parent / 'config'
 

@@ -1,4 +1,4 @@
-"""Imported-modes files (vbi_twin.model.modes_file): round trip against the built-in beam, validation."""
+"""Imported-modes files (vbi_twin.scenario.modes_file): round trip against the built-in beam, validation."""
 
 from pathlib import Path
 
@@ -9,7 +9,7 @@ import yaml
 from vbi_twin.errors import FieldError
 from vbi_twin.model.beam import Section, build_beam
 from vbi_twin.model.modes import ModalBasis, ModeShapes, modal_analysis
-from vbi_twin.model.modes_file import (
+from vbi_twin.scenario.modes_file import (
     FORMAT,
     ImportedModeShapes,
     export_modes,

@@ -21,9 +21,6 @@ import pytest
 
 pytest.importorskip('rclpy')
 
-from vbi_twin.ros.node_support import domain_id_from_pid  # noqa: E402
-
-os.environ['ROS_DOMAIN_ID'] = str(domain_id_from_pid())
 
 import rclpy  # noqa: E402
 from geometry_msgs.msg import PointStamped  # noqa: E402

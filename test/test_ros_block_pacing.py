@@ -10,7 +10,6 @@ the bridge's watchdog then runs the rest unpaced. Latency figures are measured i
 
 from __future__ import annotations
 
-import os
 import time
 from pathlib import Path
 
@@ -19,9 +18,6 @@ import pytest
 
 pytest.importorskip('rclpy')
 
-from vbi_twin.ros.node_support import domain_id_from_pid  # noqa: E402
-
-os.environ['ROS_DOMAIN_ID'] = str(domain_id_from_pid())
 
 import rclpy  # noqa: E402
 from rclpy.context import Context  # noqa: E402
@@ -115,6 +111,7 @@ def _run(reference, tmp_path: Path, stop_after_s: float | None, tick_ns: int = 0
 
 
 @pytest.mark.timeout(180)
+@pytest.mark.timing
 def test_replayed_clock_paces_every_block_at_its_instant(reference, tmp_path):
     built, _ = reference
     bridge, source, wall = _run(reference, tmp_path, stop_after_s=None)
@@ -129,6 +126,7 @@ def test_replayed_clock_paces_every_block_at_its_instant(reference, tmp_path):
 
 
 @pytest.mark.timeout(180)
+@pytest.mark.timing
 def test_stopped_clock_holds_the_twin_back_for_a_bounded_time(reference, tmp_path):
     built, _ = reference
     bridge, source, wall = _run(reference, tmp_path, stop_after_s=0.5)

@@ -20,9 +20,6 @@ import pytest
 
 pytest.importorskip('rclpy')
 
-from vbi_twin.ros.node_support import domain_id_from_pid  # noqa: E402
-
-os.environ['ROS_DOMAIN_ID'] = str(domain_id_from_pid())
 
 from vbi_twin.ros.launcher import TwinOptions, run_twin  # noqa: E402
 from vbi_twin.scenario import build, load_scenario, run  # noqa: E402

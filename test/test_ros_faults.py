@@ -25,10 +25,6 @@ import pytest
 
 pytest.importorskip('rclpy')
 
-from vbi_twin.ros.node_support import domain_id_from_pid, level_int  # noqa: E402
-
-os.environ['ROS_DOMAIN_ID'] = str(domain_id_from_pid())
-
 import rclpy  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from rclpy.context import Context  # noqa: E402
@@ -36,7 +32,7 @@ from rclpy.experimental.events_executor import EventsExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.serialization import serialize_message  # noqa: E402
-from rostools import ros_nodes  # noqa: E402
+from rostools import ros_nodes, wait_for_graph  # noqa: E402
 from sensor_msgs.msg import JointState, PointCloud2  # noqa: E402
 
 from vbi_twin.ros import topics  # noqa: E402
@@ -44,6 +40,7 @@ from vbi_twin.ros.bridge_node import BridgeNode  # noqa: E402
 from vbi_twin.ros.conversions import JointStateTemplate, cloud_fields, cloud_msg  # noqa: E402
 from vbi_twin.ros.launcher import start_node, stop_processes  # noqa: E402
 from vbi_twin.ros.monitor_node import MonitorNode  # noqa: E402
+from vbi_twin.ros.node_support import level_int  # noqa: E402
 from vbi_twin.ros.twin_model import wheel_names  # noqa: E402
 from vbi_twin.ros.vehicle_node import VehicleNode  # noqa: E402
 from vbi_twin.scenario import build, load_scenario, run  # noqa: E402
@@ -298,7 +295,10 @@ def test_late_vehicle_node_is_waited_for(tmp_path):
     monitor = start_node('monitor_node', _node_args(use_sim_time='true', summary_path=str(summary)))
     vehicle = None
     try:
-        time.sleep(4.0)                           # the vehicle starts late
+        # the vehicle starts late: once the bridge and the monitor see each other and wait for it
+        wait_for_graph(lambda probe: probe.count_publishers(f'/{topics.STATE_BATCH}') >= 1
+                       and probe.count_subscribers(f'/{topics.STATE_BATCH}') >= 1,
+                       alive=lambda: bridge.poll() is None and monitor.poll() is None)
         assert bridge.poll() is None and monitor.poll() is None
         vehicle = start_node('vehicle_node', _node_args(use_sim_time='true'))
         assert bridge.wait(timeout=90) == 0

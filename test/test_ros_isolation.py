@@ -1,6 +1,6 @@
 """Two twins side by side on one DDS domain, as a monitoring network runs one twin per bridge.
 
-The same command started twice, 1 s apart, on one ROS_DOMAIN_ID: each twin takes its own namespace
+The same command started twice on one ROS_DOMAIN_ID (the second once the first is up): each twin takes its own namespace
 (the scenario's, or ``<scenario>_2`` when a twin already holds it), runs its own session, and each equals
 ``vbi-twin simulate`` (the whole modal history, to round-off). A twin's monitor takes no state batch of
 another session.
@@ -12,7 +12,6 @@ import json
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -20,12 +19,20 @@ import pytest
 
 pytest.importorskip('rclpy')
 
-from vbi_twin.ros.exit_codes import domain_id_from_pid  # noqa: E402
+from rostools import wait_for_graph  # noqa: E402
+
+from vbi_twin.ros import topics  # noqa: E402
 from vbi_twin.scenario import build, load_scenario, run  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 LAB = str(ROOT / 'config' / 'lab_beam.yaml')
-ENV = dict(os.environ, PYTHONPATH=str(ROOT), ROS_DOMAIN_ID=str(domain_id_from_pid()))
+
+
+def _env() -> dict[str, str]:
+    """A subprocess's environment: this test's ROS_DOMAIN_ID (conftest.ros_domain) and the source tree."""
+    return dict(os.environ, PYTHONPATH=str(ROOT))
+
+
 pytestmark = [pytest.mark.ros]
 
 
@@ -37,9 +44,11 @@ def test_two_twins_on_one_domain_each_equal_simulate(tmp_path):
     try:
         for i in range(2):
             twins.append(subprocess.Popen([sys.executable, '-m', 'vbi_twin.cli', 'twin', LAB, '--json', '--out',
-                                           str(tmp_path / f'twin{i}')], env=ENV, stdout=subprocess.PIPE,
+                                           str(tmp_path / f'twin{i}')], env=_env(), stdout=subprocess.PIPE,
                                           stderr=subprocess.PIPE, text=True))
-            time.sleep(1.0)
+            if i == 0:      # the second starts once the first holds /lab_beam: its bridge is in the graph
+                wait_for_graph(lambda probe: probe.count_publishers(f'/lab_beam/{topics.STATE_BATCH}') >= 1,
+                               alive=lambda: twins[0].poll() is None)
         results = [twin.communicate(timeout=200) for twin in twins]
     finally:
         for twin in twins:

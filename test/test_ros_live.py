@@ -20,9 +20,6 @@ import pytest
 
 pytest.importorskip('rclpy')
 
-from vbi_twin.ros.node_support import domain_id_from_pid  # noqa: E402
-
-os.environ['ROS_DOMAIN_ID'] = str(domain_id_from_pid())
 
 import rclpy  # noqa: E402
 from rclpy.context import Context  # noqa: E402
@@ -62,6 +59,7 @@ def bag(tmp_path_factory) -> Path:
 
 
 @pytest.mark.timeout(120)
+@pytest.mark.timing
 def test_replay_through_real_nodes_compares_measured_and_virtual_imus(bag, tmp_path):
     record = tmp_path / 'recorded'
     outcome = run_twin(TwinOptions(scenario=LAB, replay=str(bag), realtime=True, realtime_factor=1.0,

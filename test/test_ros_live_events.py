@@ -28,10 +28,6 @@ import pytest
 
 pytest.importorskip('rclpy')
 
-from vbi_twin.ros.node_support import domain_id_from_pid, level_int  # noqa: E402
-
-os.environ['ROS_DOMAIN_ID'] = str(domain_id_from_pid())
-
 import rclpy  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from geometry_msgs.msg import PointStamped  # noqa: E402
@@ -44,6 +40,7 @@ from vbi_twin.analysis.synth import VehicleEvent, vehicle_record  # noqa: E402
 from vbi_twin.ros import topics  # noqa: E402
 from vbi_twin.ros.conversions import time_from_ns  # noqa: E402
 from vbi_twin.ros.launcher import stop_processes  # noqa: E402
+from vbi_twin.ros.node_support import level_int  # noqa: E402
 from vbi_twin.scenario import build, load_scenario  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -25,9 +25,6 @@ import pytest
 
 pytest.importorskip('rclpy')
 
-from vbi_twin.ros.exit_codes import domain_id_from_pid  # noqa: E402
-
-os.environ['ROS_DOMAIN_ID'] = str(domain_id_from_pid())
 
 import rclpy  # noqa: E402
 from rcl_interfaces.msg import Parameter as ParameterMsg  # noqa: E402
@@ -45,7 +42,13 @@ from vbi_twin.scenario import build, load_scenario, run  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 LAB = str(ROOT / 'config' / 'lab_beam.yaml')
 SHIPPED = str(ROOT / 'config' / 'twin.params.yaml')
-ENV = dict(os.environ, PYTHONPATH=str(ROOT))
+
+
+def _env() -> dict[str, str]:
+    """A subprocess's environment: this test's ROS_DOMAIN_ID (conftest.ros_domain) and the source tree."""
+    return dict(os.environ, PYTHONPATH=str(ROOT))
+
+
 pytestmark = [pytest.mark.ros]
 
 
@@ -128,7 +131,7 @@ def test_docs_three_node_recipe_as_written_writes_its_summary(tmp_path):
             for arg in cmd[4:]:      # the installed share folder is the source checkout here
                 arg = arg.replace('install/vbi_twin/share/vbi_twin/', f'{ROOT}/')
                 args.append(re.sub(r'summary_path:=\S+', f'summary_path:={tmp_path}/summary.json', arg))
-            procs[cmd[3]] = subprocess.Popen([sys.executable, '-m', f'vbi_twin.ros.{cmd[3]}', *args], env=ENV,
+            procs[cmd[3]] = subprocess.Popen([sys.executable, '-m', f'vbi_twin.ros.{cmd[3]}', *args], env=_env(),
                                              stderr=subprocess.PIPE, text=True, start_new_session=True)
         assert procs['bridge_node'].wait(timeout=120) == 0
         assert procs['monitor_node'].wait(timeout=30) == 0
@@ -205,7 +208,7 @@ def test_dynamic_threshold_set_mid_crossing_changes_the_daf_level(ros_node, tmp_
     out = tmp_path / 'out'
     twin = subprocess.Popen([sys.executable, '-m', 'vbi_twin.cli', 'twin', LAB, '--processes', '--realtime',
                              '--realtime-factor', '1', '--namespace', '/dyn', '--json', '--out', str(out)],
-                            env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         client = ParamClient(ros_node, '/dyn/monitor_node')
         client.wait(60)

@@ -17,11 +17,15 @@ import pytest
 
 pytest.importorskip('rclpy')
 
-from vbi_twin.ros.exit_codes import domain_id_from_pid  # noqa: E402
-
 ROOT = Path(__file__).resolve().parents[1]
 LAB = str(ROOT / 'config' / 'lab_beam.yaml')
-ENV = dict(os.environ, PYTHONPATH=str(ROOT), ROS_DOMAIN_ID=str(domain_id_from_pid()))
+
+
+def _env() -> dict[str, str]:
+    """A subprocess's environment: this test's ROS_DOMAIN_ID (conftest.ros_domain) and the source tree."""
+    return dict(os.environ, PYTHONPATH=str(ROOT))
+
+
 CLI = [sys.executable, '-m', 'vbi_twin.cli']
 EPOCH_NS = 1_797_000_000_000_000_000
 pytestmark = [pytest.mark.ros]
@@ -35,15 +39,15 @@ def test_record_holds_every_output_on_one_time_base_with_qos(tmp_path):
     synth = tmp_path / 'wall_stamped'
     made = subprocess.run(CLI + ['bag', 'synth', LAB, '--out', str(synth), '--rate', '128', '--noise', '0.001',
                                  '--seed', '2', '--delay', '1', '--epoch', str(EPOCH_NS), '--storage', 'mcap'],
-                          env=ENV, capture_output=True, text=True, timeout=100)
+                          env=_env(), capture_output=True, text=True, timeout=100)
     assert made.returncode == 0, made.stderr
     record = tmp_path / 'recorded'
     twin = subprocess.run(CLI + ['twin', LAB, '--replay', str(synth), '--rate-factor', '2', '--record', str(record),
-                                 '--json', '--out', str(tmp_path / 'out')], env=ENV, capture_output=True, text=True,
+                                 '--json', '--out', str(tmp_path / 'out')], env=_env(), capture_output=True, text=True,
                           timeout=150)
     assert twin.returncode == 0, twin.stderr
     summary = json.loads(twin.stdout)
-    info = subprocess.run(CLI + ['bag', 'info', str(record)], env=ENV, capture_output=True, text=True, timeout=60)
+    info = subprocess.run(CLI + ['bag', 'info', str(record)], env=_env(), capture_output=True, text=True, timeout=60)
     assert info.returncode == 0, info.stderr
     ns = summary['twin']['namespace']
     wanted = {f'{ns}/bridge/imu/midspan', f'{ns}/bridge/imu/quarter_span', f'{ns}/monitor/daf', '/diagnostics',

@@ -23,11 +23,20 @@ import pytest
 
 pytest.importorskip('rclpy')
 
-from vbi_twin.ros.exit_codes import domain_id_from_pid  # noqa: E402
+from rostools import wait_for_message  # noqa: E402
+from sensor_msgs.msg import PointCloud2  # noqa: E402
+
+from vbi_twin.ros import topics  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 LAB = str(ROOT / 'config' / 'lab_beam.yaml')
-ENV = dict(os.environ, PYTHONPATH=str(ROOT), ROS_DOMAIN_ID=str(domain_id_from_pid()))
+
+
+def _env() -> dict[str, str]:
+    """A subprocess's environment: this test's ROS_DOMAIN_ID (conftest.ros_domain) and the source tree."""
+    return dict(os.environ, PYTHONPATH=str(ROOT))
+
+
 CLI = [sys.executable, '-m', 'vbi_twin.cli']
 pytestmark = [pytest.mark.ros]
 
@@ -42,7 +51,7 @@ def _alive(pid: int) -> bool:
 
 
 def _start_twin(args: list[str]) -> subprocess.Popen:
-    return subprocess.Popen(CLI + ['twin', LAB, '--json', *args], env=ENV, stdout=subprocess.PIPE,
+    return subprocess.Popen(CLI + ['twin', LAB, '--json', *args], env=_env(), stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
 
 
@@ -60,7 +69,14 @@ def _wait_for(proc: subprocess.Popen, text: str, timeout: float = 60.0) -> list[
     raise AssertionError(f'{text!r} not seen; stderr so far: {"".join(lines)}')
 
 
+def _wait_for_steps(namespace: str, twin: subprocess.Popen) -> None:
+    """Until the lock-step is under way: the bridge of ``namespace`` has published a batch of steps."""
+    wait_for_message(f'{namespace}/{topics.STATE_BATCH}', PointCloud2, topics.STATE_QOS,
+                     alive=lambda: twin.poll() is None)
+
+
 @pytest.mark.timeout(120)
+@pytest.mark.timing
 @pytest.mark.parametrize(('sig', 'code', 'mode'), [(signal.SIGINT, 130, '--processes'),
                                                    (signal.SIGTERM, 143, '--processes'),
                                                    (signal.SIGINT, 130, None)])
@@ -70,7 +86,7 @@ def test_signal_stops_the_whole_twin_within_a_second(tmp_path, sig, code, mode):
     try:
         # the lock-step runs (a 4.5 s crossing in real time)
         early = _wait_for(twin, 'the co-simulation peers present after')
-        time.sleep(1.0)
+        _wait_for_steps(f'/sig{code}', twin)
         t_signal = time.monotonic()
         twin.send_signal(sig)
         stdout, rest = twin.communicate(timeout=30)
@@ -97,7 +113,7 @@ def test_signal_stops_the_whole_twin_within_a_second(tmp_path, sig, code, mode):
 @pytest.mark.timeout(60)
 def test_timeout_shorter_than_start_up_is_one_line(tmp_path):
     proc = subprocess.run(CLI + ['twin', LAB, '--processes', '--timeout', '1', '--out', str(tmp_path)],
-                          env=ENV, capture_output=True, text=True, timeout=50)
+                          env=_env(), capture_output=True, text=True, timeout=50)
     assert proc.returncode == 1
     assert 'Traceback' not in proc.stderr and 'KeyboardInterrupt' not in proc.stderr
     lines = [ln for ln in proc.stderr.splitlines() if not ln.startswith('[')]     # rcl log lines start with [
@@ -108,7 +124,7 @@ def test_timeout_shorter_than_start_up_is_one_line(tmp_path):
 @pytest.mark.timeout(150)
 def test_stale_summary_is_never_reported_as_this_run(tmp_path):
     out = tmp_path / 'out'
-    first = subprocess.run(CLI + ['twin', LAB, '--json', '--out', str(out), '--namespace', '/stale'], env=ENV,
+    first = subprocess.run(CLI + ['twin', LAB, '--json', '--out', str(out), '--namespace', '/stale'], env=_env(),
                            capture_output=True, text=True, timeout=100)
     assert first.returncode == 0, first.stderr
     old = json.loads(first.stdout)
@@ -120,7 +136,7 @@ def test_stale_summary_is_never_reported_as_this_run(tmp_path):
     twin = _start_twin(['--processes', '--realtime', '--out', str(out), '--namespace', '/stale'])
     try:
         _wait_for(twin, 'the co-simulation peers present after')
-        time.sleep(1.0)
+        _wait_for_steps('/stale', twin)
         monitor = next(pid for pid, cmd in _node_processes() if 'vbi_twin.ros.monitor_node' in cmd
                        and '__ns:=/stale' in cmd)
         os.kill(monitor, signal.SIGINT)

@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 
 from vbi_twin.model import vehicles as vm
-from vbi_twin.model.beam import Section, build_beam, static_influence_lines
+from vbi_twin.model.beam import Section, build_beam
 from vbi_twin.model.coupling import Traffic, simulate
+from vbi_twin.model.influence import static_influence_lines
 from vbi_twin.model.kinematics import crossing_duration, entering_path
 from vbi_twin.model.modes import modal_analysis
 from vbi_twin.model.response import (

@@ -353,9 +353,24 @@ def _limited_memory() -> None:
 def test_unbounded_grids_are_refused_at_once(tmp_path, args, fragment):
     command = [sys.executable, '-m', 'vbi_twin.cli.sweep', 'sweep', str(ROOT / 'config' / 'lab_beam.yaml'),
                *args, '--out', str(tmp_path / 'T.csv'), '--no-progress']
-    t0 = time.monotonic()
     proc = subprocess.run(command, cwd=ROOT, env=_child_env(), capture_output=True, text=True, timeout=60,
                           preexec_fn=_limited_memory)
     assert_refused(proc.returncode, proc.stderr, fragment)
-    assert time.monotonic() - t0 < 30
     assert not any(tmp_path.iterdir())     # nothing written
+
+
+@pytest.mark.timing
+def test_an_unbounded_grid_is_refused_in_the_time_of_a_help_text(tmp_path):
+    # refused before any work: no slower than twice the command's --help (start-up and argument parsing)
+    base = [sys.executable, '-m', 'vbi_twin.cli.sweep', 'sweep']
+    refuse = base + [str(ROOT / 'config' / 'lab_beam.yaml'), '--speeds', '0.3:0.8:1000000000', '--out',
+                     str(tmp_path / 'T.csv'), '--no-progress']
+
+    def wall(command: list[str]) -> float:
+        t0 = time.monotonic()
+        subprocess.run(command, cwd=ROOT, env=_child_env(), capture_output=True, timeout=60)
+        return time.monotonic() - t0
+
+    refused = min(wall(refuse) for _ in range(3))
+    help_text = min(wall(base + ['--help']) for _ in range(3))
+    assert refused < 2.0 * help_text, (refused, help_text)

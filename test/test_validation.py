@@ -11,8 +11,9 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from vbi_twin.model import vehicles as vm
-from vbi_twin.model.beam import Section, build_beam, static_influence_lines
+from vbi_twin.model.beam import Section, build_beam
 from vbi_twin.model.coupling import Traffic, simulate
+from vbi_twin.model.influence import static_influence_lines
 from vbi_twin.model.kinematics import crossing_duration, entering_path
 from vbi_twin.model.modes import Damping, modal_analysis
 from vbi_twin.model.newmark import newmark_modal

@@ -38,7 +38,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from vbi_twin.cli import CONFIG_DIR  # the shipped scenarios (source tree or installed share/)
+from vbi_twin.config_dir import CONFIG_DIR  # the shipped scenarios (source tree or installed share/)
 from vbi_twin.model import jit
 
 HALF_VEHICLE = 'lin_trethewey_1990_undamped.yaml'

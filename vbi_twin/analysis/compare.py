@@ -36,20 +36,24 @@ from typing import Any
 
 import numpy as np
 
+from vbi_twin.analysis.imu_streams import GridResampler
+from vbi_twin.analysis.imu_streams import ImuProbe as _Probe
+from vbi_twin.analysis.imu_streams import gravity_convention as _gravity
+from vbi_twin.analysis.imu_streams import imu_stamps as _stamps
+from vbi_twin.analysis.imu_streams import probe_imus as _probe
 from vbi_twin.analysis.twin import TwinSignals
-from vbi_twin.bags.cdr import ImuBlock, decode_imu_batch, decode_point_stamped
+from vbi_twin.bags.cdr import ImuBlock, decode_point_stamped
 from vbi_twin.bags.errors import BagCorruptError, BagError, BagQualityError
 from vbi_twin.bags.reader import BagInfo, bag_info, iter_imu_blocks, iter_raw
 from vbi_twin.bags.topics import (
-    IMU_TYPE,
     VEHICLE_IMU_TOPIC,
     VEHICLE_POSITION_TOPIC,
     bridge_imu_sensors,
     find_topic,
     imu_topic,
-    normalise_msgtype,
     resolve_topic,
 )
+from vbi_twin.numbers import finite_or_none as _num
 from vbi_twin.signals.dsp import (
     PAPER_LOWPASS_HZ,
     PairStatistics,
@@ -63,7 +67,6 @@ from vbi_twin.signals.dsp import (
     side_lobe_separation_hz,
 )
 from vbi_twin.signals.quality import (
-    MAX_ABS_ACCELERATION_M_S2,
     MAX_BACKWARD_FRACTION,
     Exclusions,
     QualityChecker,
@@ -204,159 +207,11 @@ class ComparisonResult:
         }
 
 
-def _num(value: float | None) -> float | None:
-    if value is None or not math.isfinite(value):
-        return None
-    return float(value)
-
-
 # ------------------------------------------------------------------------------------------------
 # streaming helpers
 # ------------------------------------------------------------------------------------------------
 
-class GridResampler:
-    """Linear interpolation of a stream of (t, value) onto the uniform grid t_k = k/fs (s)."""
-
-    def __init__(self, fs: float) -> None:
-        self.fs = fs
-        self._last: tuple[float, float] | None = None
-        self._next_k: int | None = None
-
-    def __call__(self, t: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(grid indices k, values) covered by the samples so far."""
-        if t.size == 0:
-            return np.zeros(0, np.int64), np.zeros(0)
-        order = np.argsort(t, kind='stable')
-        t, v = t[order], v[order]
-        if self._last is not None:
-            t = np.concatenate([[self._last[0]], t])
-            v = np.concatenate([[self._last[1]], v])
-        keep = np.concatenate([[True], np.diff(t) > 0])
-        t, v = t[keep], v[keep]
-        if self._next_k is None:
-            self._next_k = int(math.ceil(t[0] * self.fs - 1e-6))
-        k_end = int(math.floor(t[-1] * self.fs + 1e-6))
-        ks = np.arange(self._next_k, k_end + 1, dtype=np.int64)
-        self._last = (float(t[-1]), float(v[-1]))
-        if ks.size == 0:
-            return ks, np.zeros(0)
-        self._next_k = int(ks[-1]) + 1
-        return ks, np.interp(ks / self.fs, t, v)
-
-
-@dataclass
-class _Probe:
-    first_ns: int          # first header stamp
-    rate_hz: float
-    rest_level: float      # median z over the first second, m/s²
-    log_offset_ns: int     # median (log time − header stamp): maps stamp windows to log-time filters
-    rest_norm: float = 0.0                     # median |a| (all three axes) over the first second, m/s²
-    head_stamps: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64), repr=False)
-    head_z: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)   # z over the first second
-
-
-_PROBE_SECONDS = 1.0
-
-
-def _stamps(block: ImuBlock) -> np.ndarray:
-    """Header stamps, the log time where a stamp is 0 (drivers that do not stamp), ns."""
-    stamps = block.stamp_ns.copy()
-    zero = stamps == 0
-    stamps[zero] = block.log_ns[zero]
-    return stamps
-
-
-def _nice_rate(rate: float) -> float:
-    nearest = round(rate)
-    return float(nearest) if nearest > 0 and abs(rate - nearest) < 1e-4 * rate else float(rate)
-
-_PROBE_MAX_MESSAGES = 20000
-
-
-def _probe(bag: Path, topics: dict[str, str], salvage: bool,
-           damage: list[BagCorruptError]) -> dict[str, _Probe]:
-    """First stamp, rate, rest level and log-time offset of each IMU topic (reads only the start)."""
-    wanted = {topic: name for name, topic in topics.items()}
-    datas: dict[str, list[bytes]] = {t: [] for t in wanted}
-    logs: dict[str, list[int]] = {t: [] for t in wanted}
-    done: set[str] = set()
-    for msg in iter_raw(bag, wanted, salvage=salvage, damage=damage):
-        if msg.topic in done:
-            continue
-        if normalise_msgtype(msg.msgtype) != IMU_TYPE:
-            raise BagError(msg.topic, f'has type {msg.msgtype}, expected {IMU_TYPE}')
-        datas[msg.topic].append(msg.data)
-        logs[msg.topic].append(msg.timestamp_ns)
-        n = len(logs[msg.topic])
-        if n >= _PROBE_MAX_MESSAGES or (n > 2 and logs[msg.topic][-1] - logs[msg.topic][0]
-                                        >= _PROBE_SECONDS * 1e9):
-            done.add(msg.topic)
-            if len(done) == len(wanted):
-                break
-    out: dict[str, _Probe] = {}
-    for topic, name in wanted.items():
-        if not datas[topic]:
-            raise BagError(topic, 'no readable messages')
-        block = decode_imu_batch(datas[topic], logs[topic], topic)
-        stamps = _stamps(block)
-        order = np.argsort(stamps, kind='stable')
-        stamps, acc = stamps[order], block.linear_acceleration[order]
-        plausible = np.isfinite(acc).all(axis=1) & (np.abs(np.nan_to_num(acc)) <= MAX_ABS_ACCELERATION_M_S2).all(axis=1)
-        steps = np.diff(stamps)
-        steps = steps[steps > 0]
-        if steps.size == 0 or np.count_nonzero(plausible) < 2:
-            raise BagError(topic, 'need at least two distinct stamps with finite values to find its rate')
-        stamps, acc = stamps[plausible], acc[plausible]
-        z = acc[:, 2]
-        rate = _nice_rate(1e9 / float(np.median(steps)))
-        head = stamps < stamps[0] + int(_PROBE_SECONDS * 1e9)
-        offset = int(np.median(block.log_ns - _stamps(block)))
-        out[name] = _Probe(int(stamps[0]), rate, float(np.median(z[head])), offset,
-                           rest_norm=float(np.median(np.linalg.norm(acc[head], axis=1))),
-                           head_stamps=stamps[head].copy(), head_z=z[head].copy())
-    return out
-
-
-_MAX_TILT_DEG = 25.0     # z this far from vertical (|a| ≈ g at rest) is an error; beyond 5° a warning
-_WARN_TILT_DEG = 5.0
 _MIN_REST_S = 0.25       # shortest rest period (before the twin's t = 0) whose level is removed
-
-
-def _gravity(option: str, level: float, norm: float, g: float, name: str, topic: str | None = None
-             ) -> tuple[float, float, str, bool, list[str]]:
-    """(offset, sign, convention, auto, warnings): dynamic acceleration = sign·(z − offset).
-
-    Errors name ``topic`` (default: the bridge IMU topic of sensor ``name``).
-
-    ``level`` is the median z and ``norm`` the median |a| over the bag's first second. |a| tells
-    "gravity removed" (|a| ≈ 0) from "z not vertical" (|a| ≈ g but z is not ±g). ``auto`` says the
-    constant level is to be removed afterwards (from the rest period, else fitted against the twin).
-    """
-    if option == 'none':
-        return 0.0, 1.0, 'none: raw z compared', False, []
-    if option == 'scenario':
-        return g, 1.0, f'REP 145: g = {g:g} subtracted', False, []
-    tol = 0.3 * g
-    if norm < tol and abs(level) < tol:
-        return 0.0, 1.0, 'gravity already removed (|a| ≈ 0 at rest)', True, []
-    if abs(norm - g) < tol:
-        cos = min(1.0, abs(level) / norm) if norm > 0 else 0.0
-        tilt = math.degrees(math.acos(cos))
-        if tilt > _MAX_TILT_DEG:
-            raise BagError(
-                topic or imu_topic(name), f'the z axis is not vertical: at rest |a| = {norm:.4g} m/s² ≈ g (gravity is '
-                f'present) but z reads {level:.4g} m/s², {tilt:.0f}° from vertical; mount or rotate the IMU so '
-                f'z is vertical, or force with --gravity scenario|none')
-        warnings = []
-        if tilt > _WARN_TILT_DEG:
-            warnings.append(f'sensor {name!r}: z axis tilted {tilt:.1f}° from vertical (at rest |a| = '
-                            f'{norm:.4g}, z = {level:.4g} m/s²): vertical accelerations are read ×{cos:.3f}')
-        if level > 0:
-            return g, 1.0, 'REP 145 (+g at rest): g subtracted', True, warnings
-        return -g, -1.0, 'z down (-g at rest): sign flipped, g subtracted', True, warnings
-    raise BagError(topic or imu_topic(name), f'z reads {level:.3g} m/s² and |a| = {norm:.3g} m/s² at rest, '
-                                             f'neither +g, -g nor 0 (g = {g:g}); is the IMU calibrated and z '
-                                             'vertical? Use --gravity scenario|none to force')
 
 
 def _rest_level(probe: _Probe, t0_ns: int, lag_s: float) -> float | None:

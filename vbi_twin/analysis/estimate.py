@@ -396,8 +396,8 @@ def _static_history(twin: TwinInput, point: tuple[float, float], t_twin: np.ndar
     """Quasi-static deflection (m, up) of each vehicle's static loads at one point, (nt, n_vehicles)."""
     from vbi_twin.model import response
     from vbi_twin.model.coupling import Traffic
-    from vbi_twin.ros.twin_model import static_flexibility
-    flex = static_flexibility(twin.built, np.array([point], float))
+    from vbi_twin.scenario import static_flexibility
+    flex = static_flexibility(twin.built.beam, twin.built.all_modes, np.array([point], float))
     tr = twin.built.traffic
     return np.column_stack([response.quasi_static_response(flex, Traffic((v,), (p,), tr.road), t_twin)[:, 0]
                             for v, p in zip(tr.vehicles, tr.paths, strict=True)])

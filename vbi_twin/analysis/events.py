@@ -34,10 +34,12 @@ import numpy as np
 
 from vbi_twin.analysis.detect import DetectedEvent, DetectorTuning, EventDetector
 from vbi_twin.analysis.identify import CrossingFit, CrossingModel, FitSettings, fit_crossing
+from vbi_twin.analysis.imu_streams import GridResampler, gravity_convention, imu_stamps, probe_imus
 from vbi_twin.bags.errors import BagCorruptError
 from vbi_twin.bags.reader import bag_info, iter_imu_blocks
 from vbi_twin.bags.topics import bridge_imu_sensors, imu_topic
 from vbi_twin.errors import FieldError
+from vbi_twin.numbers import finite_or_none as num
 from vbi_twin.signals.dsp import PAPER_LOWPASS_HZ, StreamFilter, design_band
 from vbi_twin.signals.quality import Exclusions, QualityChecker, TopicQuality, settling_time_s
 
@@ -112,8 +114,6 @@ class IdentifiedEvent:
 
     def to_json(self) -> dict[str, Any]:
         """The ``bag events --json`` entry (NaN → null)."""
-        def num(x: float) -> float | None:
-            return float(x) if math.isfinite(x) else None
         return {'t_enter_s': num(self.t_enter_s), 'speed_m_s': num(self.speed_m_s), 'mass_kg': num(self.mass_kg),
                 'mass_scale': num(self.mass_scale), 'sigma_t_enter_s': num(self.sigma_t_enter_s),
                 'sigma_speed_m_s': num(self.sigma_speed_m_s), 'sigma_mass_kg': num(self.sigma_mass_kg),
@@ -133,7 +133,6 @@ class BagStreams:
 
     def __init__(self, bag: str | os.PathLike[str], sensors: Sequence[str], gravity_m_s2: float,
                  gravity: str = 'auto', allow_partial: bool = False, block_size: int = 16384) -> None:
-        from vbi_twin.analysis.compare import _gravity, _probe
         self.path = Path(bag)
         self.info = bag_info(self.path, verify=True)
         if self.info.warnings and not allow_partial:
@@ -149,7 +148,7 @@ class BagStreams:
                                                                 f'the bag has: {listed}')
         self.sensors = tuple(sensors)
         self.topics = {name: in_bag[name] for name in self.sensors}
-        probes = _probe(self.path, self.topics, allow_partial, self.damage)
+        probes = probe_imus(self.path, self.topics, allow_partial, self.damage)
         rates = {name: p.rate_hz for name, p in probes.items()}
         if len(set(rates.values())) > 1:
             raise FieldError(f'bag:{self.topics[self.sensors[0]]}', f'the deck IMUs must share one rate for event '
@@ -162,7 +161,7 @@ class BagStreams:
         self.convention: dict[str, tuple[float, float]] = {}
         self.warnings: list[str] = []
         for name, p in probes.items():
-            offset, sign, _, _, notes = _gravity(gravity, p.rest_level, p.rest_norm, gravity_m_s2, name)
+            offset, sign, _, _, notes = gravity_convention(gravity, p.rest_level, p.rest_norm, gravity_m_s2, name)
             self.convention[name] = (offset, sign)
             self.warnings.extend(notes)
 
@@ -172,7 +171,6 @@ class BagStreams:
         samples k/rate (resampled linearly from the stamps; log time where a stamp is 0). Samples the quality
         checks refuse (:class:`QualityChecker`: NaN/inf, implausible values, duplicate or backward stamps) are
         left out; a full pass (no bounds) keeps the checks' reports in ``quality``."""
-        from vbi_twin.analysis.compare import GridResampler, _stamps
         grids = {name: GridResampler(self.rate_hz) for name in self.sensors}
         queues: dict[str, tuple[int, np.ndarray]] = {}
         by_topic = {topic: name for name, topic in self.topics.items()}
@@ -189,7 +187,7 @@ class BagStreams:
             name = by_topic[topic]
             offset, sign = self.convention[name]
             z = block.linear_acceleration[:, 2]
-            stamps = _stamps(block)
+            stamps = imu_stamps(block)
             usable = checkers[name].push(stamps, z)
             ks, values = grids[name]((stamps[usable] - self.t0_ns) * 1e-9, sign * (z[usable] - offset))
             if ks.size == 0:

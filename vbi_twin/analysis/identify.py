@@ -275,7 +275,7 @@ class CrossingModel:
     def daf(self, speed: float, mass_scale: float) -> float:
         """DAF (Eq. 12) at the scenario's reference point of the crossing at (speed, mass scale)."""
         from vbi_twin.model.response import point_response
-        from vbi_twin.sweep.crossing import reference_point_only
+        from vbi_twin.scenario import reference_point_only
         reference = reference_point_only(self.built)
         duration = self.crossing_s(speed) + self.built.dt
         result = self.simulate([speed], mass_scale, duration_s=duration)[0]

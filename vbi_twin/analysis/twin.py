@@ -69,10 +69,9 @@ class TwinSignals:
 
 
 def load_built(scenario: str | Path, speed: float | None = None, overrides: Iterable[str] = ()) -> Any:
-    """Load and build a scenario file (FieldError on bad input)."""
-    from vbi_twin.scenario import build, load_scenario, speed_override
-    speed_set = [speed_override(speed)] if speed is not None else []
-    return build(load_scenario(scenario, speed_set + list(overrides)))
+    """:func:`vbi_twin.scenario.load_built` (imported on first use: the numerics load with it)."""
+    from vbi_twin.scenario import load_built as load
+    return load(scenario, speed, list(overrides))
 
 
 def twin_signals(scenario: str | Path, speed: float | None = None, overrides: Iterable[str] = (),

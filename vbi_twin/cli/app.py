@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from vbi_twin import __version__
+from vbi_twin.config_dir import CONFIG_DIR
 from vbi_twin.errors import FieldError
 from vbi_twin.scenario import Scenario, load_scenario, speed_override
 from vbi_twin.scenario.loader import atomic_write
@@ -39,19 +40,6 @@ __all__ = ['PLUGIN_MODULES', 'add_scenario_arguments', 'build_parser', 'log', 'm
 PLUGIN_MODULES = ('vbi_twin.cli.sweep', 'vbi_twin.cli.bags', 'vbi_twin.cli.twin')
 
 
-def _config_dir() -> Path:
-    """The shipped scenarios: ``config/`` of the source tree, else ``share/vbi_twin/config``."""
-    source = Path(__file__).resolve().parents[2] / 'config'
-    if (source / 'lin_trethewey_1990_undamped.yaml').is_file():
-        return source
-    try:  # a colcon / ament install
-        from ament_index_python.packages import get_package_share_directory
-        return Path(get_package_share_directory('vbi_twin')) / 'config'
-    except Exception:  # not installed with ament, or ament_index_python absent
-        return Path(sys.prefix) / 'share' / 'vbi_twin' / 'config'
-
-
-CONFIG_DIR = _config_dir()
 
 # Paper Tab. 3 (reference [29], Lin & Trethewey 1990), the column the project matches (docs/paper.md).
 TAB3_SPEEDS = (103.8, 334.8, 502.2, 669.6, 837.1, 1004.5)

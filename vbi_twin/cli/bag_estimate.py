@@ -11,7 +11,7 @@ import math
 import sys
 from typing import Any
 
-from vbi_twin.cli.bags import speed_or_auto
+from vbi_twin.cli.arguments import speed_or_auto
 
 
 def _number(name: str, low: float = 0.0, strict: bool = False):

@@ -17,6 +17,8 @@ import numpy as np
 
 from vbi_twin.bags.errors import BagCorruptError, BagError
 from vbi_twin.bags.topics import STORAGES, VEHICLE_POSITION_TOPIC, resolve_topic
+from vbi_twin.cli.arguments import bounded_float as _bounded_float
+from vbi_twin.cli.arguments import speed_or_auto
 
 if TYPE_CHECKING:
     from vbi_twin.bags.reader import BagInfo
@@ -72,30 +74,12 @@ def _bad_input(exc: BaseException) -> int:
     return 2
 
 
-def _bounded_float(name: str, text: str, strict: bool, unit: str = '', what: str = 'a number') -> float:
-    """``text`` as a finite float > 0 (``strict``) or ≥ 0; argparse.ArgumentTypeError naming ``name``."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f'{name}: must be {what}, got {text!r}') from None
-    if not (math.isfinite(value) and (value > 0 if strict else value >= 0)):
-        raise argparse.ArgumentTypeError(f'{name}: must be {"> 0" if strict else "≥ 0"}{unit}, got {text}')
-    return value
-
-
 def _positive_float(name: str):
     return lambda text: _bounded_float(name, text, strict=True)
 
 
 def _non_negative_float(name: str):
     return lambda text: _bounded_float(name, text, strict=False)
-
-
-def speed_or_auto(text: str) -> float | str:
-    """``--speed V|auto`` (``bag compare``, ``bag estimate``): 'auto' (any case) or a speed > 0 m/s."""
-    if text.strip().lower() == 'auto':
-        return 'auto'
-    return _bounded_float('--speed', text, strict=True, unit=' m/s', what="a speed in m/s or 'auto'")
 
 
 def _range(name: str):

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from vbi_twin.errors import FieldError
+from vbi_twin.numbers import finite_or_none as _finite
 from vbi_twin.sweep.grid import (
     DEFAULT_CHUNK_SIZE,
     MAX_CHUNK_SIZE,
@@ -131,8 +132,6 @@ def check_against_scenario(args: argparse.Namespace, grid: SweepGrid, files: dic
     return scenario.name
 
 
-def _finite(value: float) -> float | None:
-    return value if math.isfinite(value) else None
 
 
 def sweep_report(outcome: Any, grid: SweepGrid, args: argparse.Namespace, name: str) -> dict[str, Any]:

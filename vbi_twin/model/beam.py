@@ -18,8 +18,7 @@ Refinements of the ARCHITECTURE.md contract (names kept):
 - ``Section.I_polar`` defaults to ``I + A·b²/12`` (mass spread uniformly over the deck width b), so the
   polar mass per length is ``rho·I_polar`` (kg·m²/m); ``Section.from_poisson`` builds G from ν.
 - :class:`BeamModel` also carries ``full_node_dofs`` helpers, ``span_ends`` and ``node_width``.
-- ``static_influence_lines(beam, x_out, y_out)`` returns a :class:`StaticInfluence` with
-  ``.at(x_load, y_load) -> (n_load, n_out)`` (m per N, upward positive for an upward unit force).
+- ``static_influence_lines`` lives in :mod:`vbi_twin.model.influence` (it interpolates like the mode shapes).
 - Bad input raises :class:`vbi_twin.errors.FieldError` (a ``ValueError``) whose ``.field`` names the input field.
 """
 
@@ -27,12 +26,10 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from functools import cached_property
 from math import isfinite
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
 from ..errors import FieldError
 
@@ -40,13 +37,11 @@ __all__ = [
     'BeamModel',
     'PointMass',
     'Section',
-    'StaticInfluence',
     'Support',
     'SUPPORT_KINDS',
     'build_beam',
     'shape_function_matrix',
     'shear_modulus',
-    'static_influence_lines',
 ]
 
 SUPPORT_KINDS = ('pinned', 'roller', 'clamped', 'rotational_spring', 'vertical_spring')
@@ -456,53 +451,3 @@ def build_beam(
         spans=tuple(float(s) for s in spans_list), elements_per_span=tuple(eps), sections=tuple(secs),
         supports=sups, torsion=bool(torsion),
     )
-
-
-# ---------------------------------------------------------------------------------------------------
-
-@dataclass(frozen=True, eq=False)
-class StaticInfluence:
-    """Static flexibility between load points and fixed output points (x_out, y_out).
-
-    U: (n_dof, n_out) reduced displacement fields, U[:, j] = K⁻¹ n(x_out_j, y_out_j)ᵀ (by Maxwell
-    reciprocity, the field whose ordinate at any load point is the displacement at output j).
-    """
-
-    beam: BeamModel
-    x_out: np.ndarray
-    y_out: np.ndarray
-    U: np.ndarray
-
-    @cached_property
-    def lines(self):
-        """The influence lines as Hermite-interpolated fields (``modes.BeamModeShapes``: one per output point)."""
-        from .modes import BeamModeShapes
-
-        return BeamModeShapes(node_x=self.beam.node_x, nodal=self.beam.expand(self.U))
-
-    def at(self, x_load: np.ndarray, y_load: np.ndarray | float = 0.0) -> np.ndarray:
-        """(n_load, n_out) static vertical displacement (m, + up) at the output points per unit upward
-        force (N) at each load point (x_load, y_load), flattened in order. Loads off the deck give 0.
-
-        The interpolation of the mode shapes (``shape_function_matrix @ U`` without the sparse matrix: 35 µs
-        instead of 230 µs for the 400 load points of a state batch, compiled, on a 2-core machine)."""
-        return self.lines.values(np.ravel(x_load), np.broadcast_to(np.asarray(y_load, float), np.shape(x_load)).ravel())
-
-
-def static_influence_lines(beam: BeamModel, x_out: np.ndarray, y_out: np.ndarray | float = 0.0
-                           ) -> StaticInfluence:
-    """Factorise K once (splu) and solve K U = N(x_out, y_out)ᵀ for all output points (m/N)."""
-    x_out = np.atleast_1d(np.asarray(x_out, dtype=float)).ravel()
-    y_out = np.broadcast_to(np.asarray(y_out, dtype=float), x_out.shape).copy()
-    if not np.all(np.isfinite(x_out)) or np.any((x_out < 0) | (x_out > beam.length)):
-        raise FieldError('x_out', f'output points must lie on the deck [0, {beam.length:g}] m')
-    if not np.all(np.isfinite(y_out)):
-        raise FieldError('y_out', 'output offsets must be finite (m)')
-    N = shape_function_matrix(beam.node_x, x_out, y_out, dof_map=beam.dof_map)
-    try:
-        lu = spla.splu(beam.K.tocsc())
-    except RuntimeError as exc:
-        raise FieldError('supports', 'the beam is a mechanism (singular stiffness); add supports'
-                             ) from exc
-    U = lu.solve(np.asarray(N.T.todense()))
-    return StaticInfluence(beam=beam, x_out=x_out, y_out=y_out, U=np.asarray(U))

@@ -182,22 +182,6 @@ class PointResponse:
     history: np.ndarray | None = None  # (nt, k) dynamic displacement of the first k points (m, up)
 
 
-def truncation_correction(result: SimulationResult, flexibility, x, y=0.0) -> tuple[np.ndarray, np.ndarray]:
-    """Static contribution of the modes left out of ``result.bridge`` (mode-acceleration correction).
-
-    ``(flexibility − modal flexibility of the retained modes)`` under the actual contact loads Q(t):
-    (nt, n) displacement (m, up) and its time derivative, at the flexibility's output points (x, y).
-    Zero when ``flexibility`` is the modal flexibility of the same modes.
-    """
-    retained = ModalStaticFlexibility(result.bridge, np.atleast_1d(np.asarray(x, float)),
-                                      np.broadcast_to(np.asarray(y, float), np.shape(np.atleast_1d(x))))
-    nt = result.contact_x.shape[0]
-    x, y, Q = result.contact_x, result.contact_y, result.contact_force
-    w = -_loads_response(lambda xl, yl: flexibility.at(xl, yl) - retained.at(xl, yl), np.size(retained.x_out), x, y, Q)
-    w_dot = np.gradient(w, result.t, axis=0) if nt > 1 else np.zeros_like(w)
-    return w, w_dot
-
-
 def point_response(result: SimulationResult, flexibility, x, y=0.0, static_samples: int = 4001,
                    static_correction: bool = True, history_points: int | None = None) -> PointResponse:
     """Peaks and DAF at points (x, y) for one crossing: dynamic from the modal solution (Hermite refined

@@ -68,24 +68,13 @@ class TwinSeries:
         return inside, self.values[k] + frac * (self.values[nxt] - self.values[k])
 
 
-def pair_summary(stats: PairStatistics) -> dict[str, Any]:
-    """Correlation, NRMSE, RMS error, peak ratio (mean offset removed) and bias of paired samples."""
-    def num(value: float) -> float | None:
-        return float(value) if math.isfinite(value) else None
-
-    bias = stats.bias
-    return {'pairs': stats.n, 'correlation': num(stats.correlation), 'nrmse': num(stats.nrmse_at(bias)),
-            'rms_error_m_s2': num(stats.rms_error_at(bias)), 'peak_ratio': num(stats.peak_ratio_at(bias)),
-            'bias_m_s2': num(bias)}
-
-
 def compare_window(twin: TwinSeries, measured: SampleBuffer, t0: float, t1: float) -> dict[str, Any]:
-    """Measured samples in [t0, t1] against the twin series (see :func:`pair_summary`)."""
+    """Measured samples in [t0, t1] against the twin series (``PairStatistics.summary``)."""
     t, m = measured.window(t0, t1)
     inside, v = twin.at(t)
     stats = PairStatistics()
     stats.update(m[inside], v)
-    return pair_summary(stats)
+    return stats.summary()
 
 
 def refine_entry(buffers: list[SampleBuffer], template: np.ndarray, template_dt: float, guess: float,

@@ -34,7 +34,8 @@ from vbi_twin.atomic import atomic_write, atomic_write_text
 from vbi_twin.errors import FieldError
 from vbi_twin.model import response
 from vbi_twin.model.coupling import SimulationResult
-from vbi_twin.scenario import BuiltScenario
+from vbi_twin.numbers import finite_or_none as _num
+from vbi_twin.scenario import BuiltScenario, static_flexibility
 from vbi_twin.signals.dsp import PairStatistics
 
 from . import topics
@@ -66,7 +67,7 @@ from .node_support import (
 )
 from .params import MONITOR, check_thresholds, declare, external_imus, string_list
 from .state_batch import StateBatchLayout
-from .twin_model import load_built, static_flexibility, wheel_names
+from .twin_model import load_built, wheel_names
 
 DAF_LEVEL_MIN_STATIC = 0.2    # DAF levels apply once the static peak so far is 20 % of the crossing's
 END_GRACE_S = 1.0             # wall s the summary waits at most after the last step for external samples in flight
@@ -100,7 +101,7 @@ class MonitorNode(TwinNodeMixin, Node):
         self.point_names = names
         self.points = np.array([available[n] for n in names], float)
         self.point_phi = b.bridge.shapes.values(self.points[:, 0], self.points[:, 1])       # (n_pts, m)
-        self.flex = static_flexibility(b, self.points)
+        self.flex = static_flexibility(b.beam, b.all_modes, self.points)
         self.static_load = b.traffic.combined.static_load
         self.wheels = wheel_names(b.traffic)
         _, self.wheel_y, _ = b.traffic.contact_kinematics(np.zeros(1))
@@ -526,7 +527,8 @@ class MonitorNode(TwinNodeMixin, Node):
             'ignored_other_session': self.other_session,
             'record_bag': {'path': str(self.values['record_bag']), 'messages': self.recorded_count,
                            'skipped_before_start': self.recorded_before_start} if self.values['record_bag'] else None,
-            'external': {ext['sensor']: _pair_summary(topic, ext['stats']) for topic, ext in self.external.items()},
+            'external': {ext['sensor']: {'topic': topic, **ext['stats'].summary()}
+                         for topic, ext in self.external.items()},
             'wall_time_s': wall,
             'steps_per_s': float(timed_steps / wall) if wall > 0 and timed_steps > 0 else None,
             'real_time_factor': float(timed_steps * self.clock.dt / wall) if wall > 0 and timed_steps > 0 else None,
@@ -635,25 +637,9 @@ class MonitorNode(TwinNodeMixin, Node):
             self._record(*self._unplaced.popleft())
 
 
-def _pair_summary(topic: str, stats: PairStatistics) -> dict[str, Any]:
-    """Measured-vs-twin metrics of one external IMU (offset removed: ``bias`` = mean(measured − twin))."""
-    return {'topic': topic, 'pairs': stats.n, 'nrmse': _num(_metric(stats, 'nrmse')),
-            'rms_error_m_s2': _num(_metric(stats, 'rms_error')), 'correlation': _num(stats.correlation),
-            'peak_ratio': _num(_metric(stats, 'peak_ratio')), 'bias_m_s2': _num(stats.bias)}
-
-
 def _metric(stats: PairStatistics, name: str) -> float:
     """A PairStatistics metric with the mean offset (``bias``) removed (``<name>_at(offset)`` in signals.dsp)."""
-    at = getattr(stats, f'{name}_at', None)
-    if callable(at):
-        return float(at(stats.bias))
-    value = getattr(stats, name)
-    return float(value(stats.bias) if callable(value) else value)
-
-
-def _num(value: float) -> float | None:
-    value = float(value)
-    return value if math.isfinite(value) else None
+    return float(getattr(stats, f'{name}_at')(stats.bias))
 
 
 def write_json(path: Path, data: dict[str, Any]) -> None:

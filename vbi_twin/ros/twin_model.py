@@ -7,25 +7,20 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
-from vbi_twin.errors import FieldError
 from vbi_twin.model import jit
 from vbi_twin.model.block_exchange import block_steps_for_latency, exchange_work
 from vbi_twin.model.coupling import Traffic
-from vbi_twin.scenario import BuiltScenario, build, load_scenario, speed_override
+from vbi_twin.scenario import BuiltScenario
 
 
 def load_built(scenario: str, speed: float = 0.0, overrides: Sequence[str] = ()) -> BuiltScenario:
-    """Load and build a scenario file; ``speed`` 0 keeps the scenario's speeds (m/s)."""
-    if not scenario:
-        raise FieldError('scenario', 'required: the path of a scenario YAML file')
-    if not Path(scenario).is_file():
-        raise FieldError('scenario', f'no such file: {scenario}')
-    speed_set = [speed_override(speed)] if speed else []       # 0: the scenario's speeds
-    return build(load_scenario(scenario, speed_set + list(overrides)))
+    """:func:`vbi_twin.scenario.load_built` for a node's parameters: ``speed`` 0 (the parameter's default)
+    keeps the scenario's speeds (m/s)."""
+    from vbi_twin.scenario import load_built as load
+    return load(scenario, speed or None, overrides)
 
 
 def wheel_names(traffic: Traffic) -> tuple[str, ...]:
@@ -58,19 +53,6 @@ def road_input(traffic: Traffic, points: ContactPoints) -> tuple[np.ndarray, np.
     r = traffic.road.elevation(points.x, points.y)
     rd = traffic.road.slope(points.x, points.y) * points.speed
     return np.asarray(r, float), np.asarray(rd, float)
-
-
-def static_flexibility(built: BuiltScenario, points: np.ndarray):
-    """Static flexibility (``.at(x_load, y_load) -> (n_load, n_out)``) at output points (n, 2), m.
-
-    The same kind the scenario builder uses: FE influence lines for a built-in beam, modal otherwise.
-    """
-    from vbi_twin.model import response
-    from vbi_twin.model.beam import static_influence_lines
-
-    if built.beam is not None:
-        return static_influence_lines(built.beam, points[:, 0], points[:, 1])
-    return response.ModalStaticFlexibility(built.all_modes, points[:, 0], points[:, 1])
 
 
 def vehicle_dof_offsets(traffic: Traffic) -> list[int]:

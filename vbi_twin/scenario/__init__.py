@@ -13,12 +13,13 @@ from .overrides import apply_overrides, parse_override, speed_override
 from .schema import Scenario, find_problems, validate
 
 __all__ = [
-    'BuiltScenario', 'CrossingOutcome', 'Scenario', 'apply_overrides', 'build', 'find_problems',
-    'load_scenario', 'parse_override', 'read_mapping', 'run', 'scenario_from_mapping', 'speed_override', 'validate',
-    'with_traffic', 'write_scenario',
+    'BuiltScenario', 'CrossingOutcome', 'Scenario', 'apply_overrides', 'build', 'find_problems', 'load_built',
+    'load_scenario', 'parse_override', 'read_mapping', 'reference_point_only', 'run', 'scenario_from_mapping',
+    'speed_override', 'static_flexibility', 'validate', 'with_traffic', 'write_scenario',
 ]
 
-_LAZY = ('BuiltScenario', 'CrossingOutcome', 'build', 'run', 'with_traffic')
+_LAZY = ('BuiltScenario', 'CrossingOutcome', 'build', 'load_built', 'reference_point_only', 'run', 'static_flexibility',
+         'with_traffic')
 
 
 def __getattr__(name: str) -> Any:

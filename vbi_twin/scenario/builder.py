@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import time
 import warnings
 from collections.abc import Sequence
@@ -28,8 +29,9 @@ from ..errors import FieldError
 from ..model import jit
 from ..model import response as resp
 from ..model import vehicles as veh
-from ..model.beam import BeamModel, PointMass, Section, Support, build_beam, static_influence_lines
+from ..model.beam import BeamModel, PointMass, Section, Support, build_beam
 from ..model.coupling import SimulationResult, Traffic, simulate
+from ..model.influence import static_influence_lines
 from ..model.kinematics import VehiclePath, crossing_duration
 from ..model.modes import Damping, ModalBasis, modal_analysis
 from ..model.roughness import RoadProfile, iso8608_profile, profile_from_file, smooth_profile
@@ -249,7 +251,7 @@ def _imported_modes(scenario: Scenario) -> tuple[ModalBasis, float, float, tuple
     The reference point defaults to the middle of the longest span (spans from the file's support_x,
     else the whole deck) on the centreline line y = 0 (clamped into the file's lateral lines).
     """
-    from ..model.modes_file import load_modes
+    from .modes_file import load_modes
 
     spec = scenario.bridge
     assert isinstance(spec, ImportedSpec)
@@ -558,6 +560,41 @@ def mode_participation(built: BuiltScenario, mpn_range: tuple[float, float] | No
 
 # --------------------------------------------------------------------------------------------------
 
+def static_flexibility(beam: BeamModel | None, all_modes: ModalBasis, points: np.ndarray) -> Any:
+    """Static flexibility (``.at(x_load, y_load) -> (n_load, n_out)``, m/N) at output points (n, 2) m: FE
+    influence lines for a built-in beam, the modal sum over every computed mode for imported modes."""
+    if beam is not None:
+        return static_influence_lines(beam, points[:, 0], points[:, 1])
+    return resp.ModalStaticFlexibility(all_modes, points[:, 0], points[:, 1])
+
+
+def reference_point_only(built: Any) -> Any:
+    """``built`` with its static flexibility cut down to the DAF reference point (the first of
+    ``static_points``): a sweep needs the DAF there only, and the quasi-static response of every field
+    point costs more than the rest of a small crossing. Same numbers as the full flexibility's column."""
+    static = built.static
+    fields = {f.name for f in dataclasses.fields(static)} if dataclasses.is_dataclass(static) else set()
+    if not {'x_out', 'y_out'} <= fields:
+        return built
+    cut = {'x_out': static.x_out[:1], 'y_out': static.y_out[:1]}
+    if 'U' in fields:
+        cut['U'] = static.U[:, :1]
+    return dataclasses.replace(built, static=dataclasses.replace(static, **cut),
+                               static_points=built.static_points[:1])
+
+
+def load_built(scenario: str | os.PathLike[str], speed: float | None = None, overrides: Sequence[str] = ()
+               ) -> BuiltScenario:
+    """Load and build a scenario file (FieldError on bad input); ``speed`` (m/s) puts every vehicle at it,
+    None keeps the scenario's speeds. The one loader of the commands and the nodes."""
+    from .loader import load_scenario
+    from .overrides import speed_override
+    if not str(scenario):
+        raise FieldError('scenario', 'required: the path of a scenario YAML file')
+    speed_set = [speed_override(speed)] if speed is not None else []
+    return build(load_scenario(scenario, speed_set + list(overrides)))
+
+
 def build(scenario: Scenario) -> BuiltScenario:
     """Model objects of ``scenario`` (its speeds are its vehicles'; ``--speed`` is an override applied
     before validation, see ``vbi_twin.scenario.speed_override``)."""
@@ -593,10 +630,7 @@ def build(scenario: Scenario) -> BuiltScenario:
     node_x = np.asarray(bridge.shapes.node_x, float)
     field_x = np.unique(np.concatenate([node_x, [ref[0]]]))
     points = np.column_stack([np.concatenate([[ref[0]], field_x]), np.full(field_x.size + 1, ref[1])])
-    if beam is not None:
-        static = static_influence_lines(beam, points[:, 0], points[:, 1])
-    else:
-        static = resp.ModalStaticFlexibility(all_modes, points[:, 0], points[:, 1])
+    static = static_flexibility(beam, all_modes, points)
     t3 = time.perf_counter()
     vehicle = traffic.combined       # how the crossing's kernels run (the nodes step it): model/jit.py
     jit.plan(jit.crossing_work(int(round(duration / dt)), vehicle.n_contacts, bridge.n_modes, 2 * vehicle.n_dof))

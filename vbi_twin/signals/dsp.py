@@ -321,6 +321,16 @@ class PairStatistics:
             return float('nan')
         return float(max(abs(self.max_m - offset), abs(self.min_m - offset)) / self.peak_t)
 
+    def summary(self) -> dict[str, int | float | None]:
+        """The one pair summary of every report (``bag compare``'s sensors aside: it fits its own offset):
+        pairs, correlation, NRMSE, RMS error (m/s²) and peak ratio with the mean offset removed, and that
+        offset ``bias_m_s2`` = mean(measured − twin); NaN (and the bias of no pairs) → None."""
+        from vbi_twin.numbers import finite_or_none as num
+        bias = self.bias
+        return {'pairs': self.n, 'correlation': num(self.correlation), 'nrmse': num(self.nrmse_at(bias)),
+                'rms_error_m_s2': num(self.rms_error_at(bias)), 'peak_ratio': num(self.peak_ratio_at(bias)),
+                'bias_m_s2': num(bias) if self.n else None}
+
     @property
     def rms_error(self) -> float:
         """sqrt(mean((m − t)²)), signal units."""

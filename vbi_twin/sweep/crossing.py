@@ -17,8 +17,7 @@ from typing import Any
 
 from vbi_twin.errors import FieldError
 
-from .grid import SweepRow
-from .runner import ChunkResult, ChunkTask
+from .grid import ChunkResult, ChunkTask, SweepRow
 
 
 # -------------------------------------------------------------------------------- scenario variants
@@ -125,7 +124,7 @@ def _reference_build(scenario_path: str, overrides: tuple[str, ...], vehicle: st
                      vehicle_files: tuple[tuple[str, str], ...], speed: float, fingerprint: str = '') -> Any:
     """The group's bridge (FE beam, modes, mode selection, static flexibility), built once per worker
     process at the sweep's reference speed and reused by every row of the group."""
-    from vbi_twin.scenario import build, scenario_from_mapping, speed_override
+    from vbi_twin.scenario import build, reference_point_only, scenario_from_mapping, speed_override
 
     base = _base_mapping(scenario_path, overrides, fingerprint)
     data = copy.deepcopy(base)
@@ -135,23 +134,6 @@ def _reference_build(scenario_path: str, overrides: tuple[str, ...], vehicle: st
     data['road'] = {'type': 'smooth'}   # the bridge does not depend on the road
     scenario = scenario_from_mapping(data, base_dir=Path(scenario_path).parent, overrides=[speed_override(speed)])
     return reference_point_only(build(scenario))
-
-
-def reference_point_only(built: Any) -> Any:
-    """``built`` with its static flexibility cut down to the DAF reference point (the first of
-    ``static_points``): a sweep needs the DAF there only, and the quasi-static response of every field
-    point costs more than the rest of a small crossing. Same numbers as the full flexibility's column."""
-    import dataclasses
-
-    static = built.static
-    fields = {f.name for f in dataclasses.fields(static)} if dataclasses.is_dataclass(static) else set()
-    if not {'x_out', 'y_out'} <= fields:
-        return built
-    cut = {'x_out': static.x_out[:1], 'y_out': static.y_out[:1]}
-    if 'U' in fields:
-        cut['U'] = static.U[:, :1]
-    return dataclasses.replace(built, static=dataclasses.replace(static, **cut),
-                               static_points=built.static_points[:1])
 
 
 def row_build(reference: Any, scenario: Any) -> Any:

@@ -20,35 +20,10 @@ from typing import Any
 from vbi_twin.errors import FieldError
 
 from .backends import Backend, run_tasks
-from .grid import DEFAULT_CHUNK_SIZE, MAX_CHUNK_SIZE, SweepGrid, SweepRow, expand
+from .grid import DEFAULT_CHUNK_SIZE, MAX_CHUNK_SIZE, ChunkResult, ChunkTask, SweepGrid, SweepRow, expand
 from .store import StoreError, TableStore
 
 log = logging.getLogger(__name__)
-
-
-
-@dataclass(frozen=True)
-class ChunkTask:
-    """What a worker needs to compute one chunk (picklable; the worker reloads the scenario)."""
-
-    index: int
-    scenario_path: str
-    overrides: tuple[str, ...]
-    rows: tuple[SweepRow, ...]
-    vehicle_files: tuple[tuple[str, str], ...] = ()   # (variant name, absolute YAML path)
-    reference_speed: float = 0.0   # m/s: the bridge (mode selection) is built once at this speed
-    fingerprint: str = ''          # the sweep's fingerprint (keys the worker-side caches)
-
-
-@dataclass
-class ChunkResult:
-    """Rows of one chunk (table dicts, grid order) and the worker's cost."""
-
-    index: int
-    rows: list[dict[str, Any]]
-    compute_s: float          # wall time inside the worker, s
-    mode_steps: int           # Σ over crossings of n_modes × n_steps actually stepped
-    error: tuple[str, str] | None = None   # (field, message) of a bad-input error met by the worker
 
 
 @dataclass
