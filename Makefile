@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 WARM := $(VENV)/.numba-warm
 
-.PHONY: demo test lint bench clean install
+.PHONY: demo test test-fast lint bench clean install
 
 $(STAMP): setup.py package.xml
 	$(PYTHON) -m venv $(VENV)
@@ -24,9 +24,16 @@ install: $(WARM)
 demo: $(WARM)
 	$(BIN)/vbi-twin demo --out out/demo
 
+# The unit tier: no DDS, no subprocess, no wall-clock assertion, nothing slow (test/conftest.py); about a minute.
+test-fast: $(WARM)
+	$(BIN)/python -m pytest -q -p no:cacheprovider -m fast
+
+# ruff, the fast tier, then the rest (ROS, subprocess, timing, slow); each test runs once. pytest's exit code 5
+# (no test selected, e.g. PYTEST_ADDOPTS='-k name' matching only fast tests) is not a failure of the second tier.
 test: $(WARM)
 	$(BIN)/ruff check vbi_twin test bench
-	$(BIN)/python -m pytest -q -p no:cacheprovider
+	$(BIN)/python -m pytest -q -p no:cacheprovider -m fast
+	$(BIN)/python -m pytest -q -p no:cacheprovider -m 'not fast' || [ $$? -eq 5 ]
 
 bench: $(WARM)
 	for b in bench/bench_*.py; do $(BIN)/python $$b || exit 1; done

@@ -2,9 +2,10 @@
 
 Tiers (``make test-fast``, ``make test``): a test is in the **fast** (unit) tier unless it carries one of
 the markers in :data:`OUTER_TIER` (``ros``: starts DDS participants; ``subprocess``: starts a process, such
-as a twin or a CLI run; ``timing``: asserts on wall time, as ratios; ``slow``: over about 1 s of CPU on an
-idle machine). The fast tier is ``-m fast``; the rest is ``-m "not fast"``. A fast test that starts a
-subprocess fails with a message naming the marker it lacks, so the tier stays what it says.
+as a twin or a CLI run; ``timing``: asserts on wall time, as ratios; ``slow``: over about 0.8 s on the
+shared 2-core machine, about 0.3 s quiet, or needs a module fixture that is). The fast tier is ``-m fast``;
+the rest is ``-m "not fast"``. A fast test that starts a subprocess fails with a message naming the marker
+it lacks, so the tier stays what it says.
 
 Each test runs with a ROS_DOMAIN_ID of its own (:func:`ros_domain`, autouse): a domain in 1..101 no other
 test process on this host holds (an exclusive lock file per domain), set in ``os.environ`` for the test
@@ -37,6 +38,7 @@ def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line("markers", "fast: the unit tier (set by conftest: no marker of OUTER_TIER)")
 
 
+@pytest.hookimpl(tryfirst=True)      # before -m deselects by marker
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     for item in items:
         if not any(item.get_closest_marker(name) for name in OUTER_TIER):

@@ -25,6 +25,7 @@ def run_cli(capsys, *argv: str) -> tuple[int, str, str]:
     return code, out, err
 
 
+@pytest.mark.subprocess
 def test_bad_scenario_value_subprocess_one_line_exit_2_no_traceback():
     proc = subprocess.run([sys.executable, '-m', 'vbi_twin.cli', 'validate', LT, '--set', 'vehicles.0.speed=-3'],
                           capture_output=True, text=True, cwd=ROOT, timeout=120)

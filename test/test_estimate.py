@@ -174,6 +174,7 @@ def test_dropped_messages_nan_samples_and_a_dying_sensor(perturbed, tmp_path):
     assert np.all(np.isfinite(mid.w)) and np.all(np.isfinite(mid.w_sd))
 
 
+@pytest.mark.subprocess
 def test_csv_columns_and_cli(perturbed, tmp_path):
     """The CSV has t_s then NAME_w_m, NAME_a_m_s2 for every scenario sensor (fused or not) and daf; the CLI
     writes it with --json and --plot, and a bad --sensor is one line, exit 2."""

@@ -61,6 +61,7 @@ def _estimate(bag: Path, **noise):
     return estimate_bag(bag, LAB, opts)
 
 
+@pytest.mark.subprocess
 def test_bias_option_adds_the_offset(bags):
     clean, biased = bags
     for name, b in BIAS.items():
@@ -69,6 +70,7 @@ def test_bias_option_adds_the_offset(bags):
         assert np.allclose(c - a, b, rtol=0, atol=1e-12)
 
 
+@pytest.mark.subprocess
 def test_sensor_bias_does_not_bias_the_deflection(bags):
     """The truth is the matched twin's crossing (the open-loop deflection on this model; the ambient part,
     a few µm, left out as in test_estimate). Measured: RMS error 0.0067 of the peak without bias, 0.0067

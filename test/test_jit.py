@@ -87,6 +87,7 @@ def test_exchange_is_the_same_both_ways(block):
     np.testing.assert_array_equal(xi_i, xi_c)
 
 
+@pytest.mark.subprocess
 def test_a_small_run_does_not_load_numba_and_a_large_one_does():
     probe = ('import sys\nfrom vbi_twin.model import jit\n'
              'small = jit.plan(jit.crossing_work(1843, 2, 10, 4))\nloaded = "numba" in sys.modules\n'

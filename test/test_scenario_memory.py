@@ -76,6 +76,7 @@ def _sets(overrides: list[str]) -> list[str]:
     return [a for o in overrides for a in ('--set', o)]
 
 
+@pytest.mark.subprocess
 @pytest.mark.parametrize('overrides', [[], LONG_LT], ids=['lin_trethewey', 'moving_forces_92k_steps'])
 def test_estimate_bounds_the_measured_peak(overrides):
     # validate's estimate, then the crossing itself, in one process: the estimate bounds its peak RSS
@@ -90,6 +91,7 @@ def test_estimate_bounds_the_measured_peak(overrides):
         assert estimate <= 3 * measured, (measured, estimate)
 
 
+@pytest.mark.subprocess
 def test_a_24_gb_scenario_is_refused_early_naming_a_field():
     # 200 modes of the lab beam at the default step rule: 3.0 million steps; the histories alone were
     # 3 × 4.8 GB (the machine swapped at 23.7 GB)

@@ -53,5 +53,6 @@ def loaded_by(*args: str) -> list[str]:
     (['simulate', 'config/lin_trethewey_1990_undamped.yaml', '--json'], []),   # small: kernels interpreted
     (['simulate', 'config/lab_beam.yaml', '--json'], ['numba', 'scipy.interpolate']),   # large, rough road
 ])
+@pytest.mark.subprocess
 def test_commands_load_only_what_they_use(args, allowed):
     assert sorted(loaded_by(*args)) == sorted(allowed)

@@ -2,6 +2,8 @@
 
 from pathlib import Path
 
+import pytest
+
 from vbi_twin.sweep.backends import Backend, backend_from_options
 from vbi_twin.sweep.grid import SweepGrid
 from vbi_twin.sweep.runner import run_sweep
@@ -23,6 +25,7 @@ def test_backend_options():
     assert backend_from_options('tcp://10.0.0.1:8786', 2).address == 'tcp://10.0.0.1:8786'
 
 
+@pytest.mark.subprocess
 def test_processes_and_dask_local_cluster_give_bit_identical_rows():
     serial = _sweep(Backend('serial', 1))
     processes = _sweep(Backend('processes', 2))
@@ -35,6 +38,7 @@ def test_processes_and_dask_local_cluster_give_bit_identical_rows():
     assert dask.backend.startswith('dask(local')
 
 
+@pytest.mark.subprocess
 def test_cli_on_a_running_dask_scheduler(capsys):
     import json
     import logging

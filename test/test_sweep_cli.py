@@ -33,6 +33,7 @@ def cli(*args: str) -> subprocess.CompletedProcess:
                           cwd=ROOT, timeout=120, env=_child_env())
 
 
+@pytest.mark.subprocess
 def test_json_has_speeds_and_daf_in_the_given_order():
     proc = cli(str(SCENARIO), '--speeds', '334.8,103.8,502.2', '--json', '--workers', '1', *FAST)
     assert proc.returncode == 0, proc.stderr

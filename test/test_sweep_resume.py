@@ -8,6 +8,8 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 from vbi_twin.sweep.backends import Backend
 from vbi_twin.sweep.grid import SweepGrid, parse_speeds
 from vbi_twin.sweep.runner import run_sweep
@@ -30,6 +32,7 @@ def _command(out: Path) -> list[str]:
             *[a for o in OVERRIDES for a in ('--set', o)]]
 
 
+@pytest.mark.subprocess
 def test_killed_sweep_resumes_without_losing_or_duplicating_rows(tmp_path):
     out = tmp_path / 'sweep.csv'
     parts = tmp_path / 'sweep.csv.parts'

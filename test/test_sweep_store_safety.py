@@ -261,6 +261,7 @@ def wait_for_parts(proc: subprocess.Popen, parts: Path, count: int, timeout_s: f
     raise AssertionError(f'the sweep did not write {count} parts while running (rc {proc.poll()})')
 
 
+@pytest.mark.subprocess
 def test_a_second_sweep_on_the_same_table_is_refused_while_the_first_runs(tmp_path, capsys):
     out = tmp_path / 'T.csv'
     first = subprocess.Popen(slow_sweep_command(out, 1), cwd=ROOT, env=_child_env(),
@@ -313,6 +314,7 @@ def is_running(pid: int) -> bool:
     return state not in ('Z', 'X')
 
 
+@pytest.mark.subprocess
 @pytest.mark.skipif(not sys.platform.startswith('linux'), reason='reads /proc')
 def test_workers_and_resource_tracker_die_with_a_killed_parent(tmp_path):
     out = tmp_path / 'T.csv'
@@ -350,6 +352,7 @@ def _limited_memory() -> None:
     (['--speeds', '0.5', '--road-classes', 'A', '--seeds', '2000000'], '--seeds: count must be in 1..1000000'),
     (['--speeds', '0.5', '--chunk-size', '100000000'], '--chunk-size: must be in 1..10000'),
 ])
+@pytest.mark.subprocess
 def test_unbounded_grids_are_refused_at_once(tmp_path, args, fragment):
     command = [sys.executable, '-m', 'vbi_twin.cli.sweep', 'sweep', str(ROOT / 'config' / 'lab_beam.yaml'),
                *args, '--out', str(tmp_path / 'T.csv'), '--no-progress']
@@ -359,6 +362,7 @@ def test_unbounded_grids_are_refused_at_once(tmp_path, args, fragment):
     assert not any(tmp_path.iterdir())     # nothing written
 
 
+@pytest.mark.subprocess
 @pytest.mark.timing
 def test_an_unbounded_grid_is_refused_in_the_time_of_a_help_text(tmp_path):
     # refused before any work: no slower than twice the command's --help (start-up and argument parsing)

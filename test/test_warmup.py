@@ -14,6 +14,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 CLI = 'from vbi_twin.cli import main; raise SystemExit(main())'
 
@@ -30,6 +32,7 @@ def _cache_writes(proc: subprocess.CompletedProcess) -> list[str]:
     return [line for line in (proc.stdout + proc.stderr).splitlines() if line.startswith('[cache] data saved')]
 
 
+@pytest.mark.subprocess
 def test_after_the_warm_up_no_command_compiles(tmp_path):
     cache = tmp_path / 'numba-cache'
     first = _run(['-m', 'vbi_twin.warmup', '--json'], cache)
