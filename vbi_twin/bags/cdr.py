@@ -15,6 +15,7 @@ import numpy as np
 from rosbags.typesys import Stores, get_typestore
 
 from .errors import BagError
+from .imu_wire import ANG_VEL, IMU_DOUBLES, LIN_ACC, imu_layout
 from .topics import IMU_TYPE, POINT_STAMPED_TYPE, STRING_TYPE
 
 __all__ = [
@@ -25,9 +26,7 @@ __all__ = [
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 
 _CDR_LE = b'\x00\x01\x00\x00'
-_IMU_DOUBLES = 37          # orientation 4, cov 9, angular velocity 3, cov 9, linear acceleration 3, cov 9
-_LIN_ACC = slice(25, 28)   # linear_acceleration x, y, z within the 37 doubles
-_ANG_VEL = slice(13, 16)
+
 
 
 class ImuBlock(NamedTuple):
@@ -63,13 +62,6 @@ def _deserialize(data: bytes, msgtype: str, topic: str, log_ns: int | None) -> A
                               'the topic recorded with another type?') from None
 
 
-def _imu_layout(frame_id_len: int) -> tuple[int, int]:
-    """(offset of the 37 doubles, total size) of a little-endian Imu CDR with that frame_id length."""
-    pos = 16 + frame_id_len + 1                 # header(4) sec(4) nsec(4) strlen(4) chars + NUL
-    start = 4 + -(-(pos - 4) // 8) * 8          # 8-byte alignment relative to the CDR payload
-    return start, start + 8 * _IMU_DOUBLES
-
-
 def encode_imu_batch(stamps_ns: np.ndarray, linear_acceleration: np.ndarray, frame_id: str,
                      angular_velocity: np.ndarray | None = None) -> list[bytes]:
     """Serialise sensor_msgs/Imu messages (CDR, little endian), vectorised.
@@ -84,12 +76,12 @@ def encode_imu_batch(stamps_ns: np.ndarray, linear_acceleration: np.ndarray, fra
     if acc.shape != (n, 3):
         raise ValueError(f'linear_acceleration must have shape ({n}, 3), got {acc.shape}')
     name = frame_id.encode()
-    start, size = _imu_layout(len(name))
+    start, size = imu_layout(len(name))
     template = bytearray(size)
     template[0:4] = _CDR_LE
     struct.pack_into('<I', template, 12, len(name) + 1)
     template[16:16 + len(name)] = name
-    doubles = np.zeros(_IMU_DOUBLES)
+    doubles = np.zeros(IMU_DOUBLES)
     doubles[3] = 1.0                     # orientation w
     doubles[4] = -1.0                    # orientation covariance[0]: not provided
     if angular_velocity is None:
@@ -100,9 +92,9 @@ def encode_imu_batch(stamps_ns: np.ndarray, linear_acceleration: np.ndarray, fra
     buf[:, 4:8] = sec.astype('<i4').view(np.uint8).reshape(n, 4)
     buf[:, 8:12] = nsec.astype('<u4').view(np.uint8).reshape(n, 4)
     vals = buf[:, start:size].copy().view('<f8')
-    vals[:, _LIN_ACC] = acc
+    vals[:, LIN_ACC] = acc
     if angular_velocity is not None:
-        vals[:, _ANG_VEL] = np.asarray(angular_velocity, dtype=np.float64)
+        vals[:, ANG_VEL] = np.asarray(angular_velocity, dtype=np.float64)
     buf[:, start:size] = vals.view(np.uint8)
     return [row.tobytes() for row in buf]
 
@@ -118,12 +110,12 @@ def decode_imu_rows(rows: np.ndarray, log_ns: np.ndarray, topic: str = '') -> Im
     strlen = int(rows[0, 12:16].view('<u4')[0])
     if strlen < 1:
         return None
-    start, end = _imu_layout(strlen - 1)
+    start, end = imu_layout(strlen - 1)
     if end != size:
         return None
     sec = np.ascontiguousarray(rows[:, 4:8]).view('<i4')[:, 0].astype(np.int64)
     nsec = np.ascontiguousarray(rows[:, 8:12]).view('<u4')[:, 0].astype(np.int64)
-    acc = np.ascontiguousarray(rows[:, start + 8 * _LIN_ACC.start:start + 8 * _LIN_ACC.stop]).view('<f8')
+    acc = np.ascontiguousarray(rows[:, start + 8 * LIN_ACC.start:start + 8 * LIN_ACC.stop]).view('<f8')
     return ImuBlock(sec * 1_000_000_000 + nsec, np.asarray(log_ns, dtype=np.int64), acc.astype(np.float64))
 
 

@@ -21,6 +21,7 @@ from geometry_msgs.msg import PointStamped
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Imu, JointState, PointCloud2, PointField
 
+from vbi_twin.bags.imu_wire import IMU_ACCEL_Z, IMU_ACCEL_Z_VAR, imu_layout
 from vbi_twin.model.block_exchange import BlockPrediction
 
 _STAMP_LE, _STAMP_BE = struct.Struct('<iI'), struct.Struct('>iI')   # builtin_interfaces/Time in CDR: sec, nanosec
@@ -520,9 +521,6 @@ class ImuSample:
         return value
 
 
-# sensor_msgs/Imu after its Header: float64 only, orientation (4), orientation_covariance (9), angular_velocity
-# (3), angular_velocity_covariance (9), linear_acceleration (3), linear_acceleration_covariance (9)
-_IMU_ACCEL_Z, _IMU_ACCEL_Z_VAR, _IMU_DOUBLES = 27, 36, 37
 _U32_LE, _U32_BE = struct.Struct('<I'), struct.Struct('>I')
 _F64_LE, _F64_BE = struct.Struct('<d'), struct.Struct('>d')
 
@@ -542,14 +540,14 @@ def read_imu(data: bytes) -> ImuSample:
     if len(data) < 16:
         raise RejectedMessageError('layout', f'{len(data)} bytes is too short for a sensor_msgs/Imu')
     (n,) = (_U32_LE if little else _U32_BE).unpack_from(data, 12)
-    first = 4 + _align(12 + n, 8)                  # the first float64, 8-aligned in the payload (after 4 bytes)
-    if len(data) < first + 8 * _IMU_DOUBLES:
+    first, size = imu_layout(max(n - 1, 0))        # the 37 float64 (bags.cdr: the one Imu layout)
+    if len(data) < size:
         raise RejectedMessageError('layout', f'{len(data)} bytes is too short for a sensor_msgs/Imu with a '
                                              f'{n}-byte frame_id')
     f64 = _F64_LE if little else _F64_BE
     frame_id = data[16:16 + n].rstrip(b'\x00').decode('utf-8', 'replace')
-    return ImuSample(stamp_ns, frame_id, f64.unpack_from(data, first + 8 * _IMU_ACCEL_Z)[0],
-                     f64.unpack_from(data, first + 8 * _IMU_ACCEL_Z_VAR)[0])
+    return ImuSample(stamp_ns, frame_id, f64.unpack_from(data, first + 8 * IMU_ACCEL_Z)[0],
+                     f64.unpack_from(data, first + 8 * IMU_ACCEL_Z_VAR)[0])
 
 
 def point_msg(stamp: Time, frame_id: str, x: float, y: float, z: float = 0.0) -> PointStamped:
