@@ -32,6 +32,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..errors import FieldError
+from .point_mass import PointMass
 
 __all__ = [
     'BeamModel',
@@ -128,15 +129,6 @@ class Support:
     kind: str
     k_rot: float = 0.0
     k_vert: float = 0.0
-
-
-@dataclass(frozen=True)
-class PointMass:
-    """A point mass (kg) at deck position x (m), lateral offset y (m, + left)."""
-
-    x: float
-    mass: float
-    y: float = 0.0
 
 
 @dataclass(frozen=True, eq=False)

@@ -29,7 +29,7 @@ from ..errors import FieldError
 from ..model import jit
 from ..model import response as resp
 from ..model import vehicles as veh
-from ..model.beam import BeamModel, PointMass, Section, Support, build_beam
+from ..model.beam import BeamModel, Section, Support, build_beam
 from ..model.coupling import SimulationResult, Traffic, simulate
 from ..model.influence import static_influence_lines
 from ..model.kinematics import VehiclePath, crossing_duration
@@ -192,7 +192,7 @@ def beam_model(spec: BeamSpec) -> BeamModel:
     ends = np.concatenate([[0.0], np.cumsum(spec.spans)])
     supports = [Support(x=float(ends[i]), kind=s.kind, k_rot=s.k_rot, k_vert=s.k_vert)
                 for i, s in enumerate(spec.supports)]
-    points = [PointMass(x=p.x, mass=p.mass, y=p.y) for p in spec.point_masses]
+    points = list(spec.point_masses)
     try:
         return build_beam(list(spec.spans), list(spec.elements_per_span), sections, supports, points,
                           added_mass=list(spec.added_mass), e_scale=spec.e_scale, torsion=spec.torsion)

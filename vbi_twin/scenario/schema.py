@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import FieldError
+from ..model.point_mass import PointMass
 from .fields import Fields, as_integer, as_number, join, show
 from .road_file import RoadFileInfo, check_road_coverage, inspect_road_file
 
@@ -94,13 +95,7 @@ class SupportSpec:
     k_vert: float = 0.0
 
 
-@dataclass(frozen=True)
-class PointMassSpec:
-    """A non-structural point mass (kg) at deck position x (m), lateral offset y (m)."""
-
-    x: float
-    mass: float
-    y: float = 0.0
+PointMassSpec = PointMass    # the model's type: a scenario's point mass is the one the beam takes
 
 
 @dataclass(frozen=True)
