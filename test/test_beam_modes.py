@@ -1,6 +1,8 @@
 """Built-in FE beam and modal analysis against closed forms (vbi_twin.model.beam / modes)."""
 
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -391,15 +393,6 @@ def test_torsion_offsets_and_select():
     np.testing.assert_allclose(sub.frequencies_hz, sub.omega / (2 * np.pi))
 
 
-def _best_of(fn, repeats: int = 5) -> float:
-    best = float('inf')
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
-
-
 @pytest.mark.timing
 def test_shape_evaluation_is_vectorised_and_fast():
     # 30 shapes and slopes at 10⁵ points cost no more than twice numpy's sin and cos of as many values (measured
@@ -411,8 +404,10 @@ def test_shape_evaluation_is_vectorised_and_fast():
     s = basis.shapes.slopes(x, 0.5)
     assert v.shape == s.shape == (100_000, 30)
     wavenumbers = np.arange(1, 31) * np.pi / 70.0
-    shapes = _best_of(lambda: (basis.shapes.values(x, 0.5), basis.shapes.slopes(x, 0.5)))
-    closed_form = _best_of(lambda: (np.sin(np.outer(x, wavenumbers)), np.cos(np.outer(x, wavenumbers))))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / 'bench'))
+    from timing import best_of  # the benchmarks' best-of-N
+    shapes = best_of(lambda: (basis.shapes.values(x, 0.5), basis.shapes.slopes(x, 0.5)), 5)
+    closed_form = best_of(lambda: (np.sin(np.outer(x, wavenumbers)), np.cos(np.outer(x, wavenumbers))), 5)
     assert shapes < 2.0 * closed_form, (shapes, closed_form)
 
 
