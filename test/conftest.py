@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import fcntl
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -30,12 +31,26 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 #: markers that put a test outside the fast tier
 OUTER_TIER = ("ros", "subprocess", "timing", "slow")
 DOMAIN_LOCKS = Path(tempfile.gettempdir()) / "vbi_twin_test_domains"
-GUARD_FAST_TIER = False   # switched on once every test that starts a process is marked
 N_DOMAINS = 101          # ROS_DOMAIN_ID 1..101: the ids whose DDS ports are safe on Linux
 
 
 def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line("markers", "fast: the unit tier (set by conftest: no marker of OUTER_TIER)")
+
+
+_MODULE_OUTER = re.compile(r"^pytestmark\s*=.*\bmark\.(" + "|".join(OUTER_TIER) + r")\b", re.M)
+
+
+def pytest_ignore_collect(collection_path: Path, config: pytest.Config) -> bool | None:
+    """``-m fast`` does not import a module whose every test is outside the fast tier (a module-level mark):
+    the ROS modules' rclpy and node imports cost seconds of a one-minute tier."""
+    if config.getoption("markexpr") != "fast" or not collection_path.name.startswith("test_"):
+        return None
+    try:
+        text = collection_path.read_text(encoding="utf-8")
+    except OSError:
+        return None
+    return True if _MODULE_OUTER.search(text) else None
 
 
 @pytest.hookimpl(tryfirst=True)      # before -m deselects by marker
@@ -48,7 +63,7 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 @pytest.fixture(autouse=True)
 def _fast_tests_start_no_process(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> None:
     """In the fast tier, starting a subprocess is an error that names the missing marker."""
-    if not GUARD_FAST_TIER or request.node.get_closest_marker("fast") is None:
+    if request.node.get_closest_marker("fast") is None:
         return
 
     def refuse(self, args, *rest, **kwargs):

@@ -79,6 +79,7 @@ def _bits(a: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(a).view(np.int64)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
 def test_batched_imu_read_equals_rosbags_bit_for_bit(tmp_path, storage):
     bag = tmp_path / 'bag'
@@ -96,6 +97,7 @@ def test_batched_imu_read_equals_rosbags_bit_for_bit(tmp_path, storage):
             np.testing.assert_array_equal(_bits(acc), _bits(ref[topic][2]))       # NaN payloads and −0 too
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
 def test_malformed_imu_payload_is_refused_naming_its_topic(tmp_path, storage):
     bag = tmp_path / 'bag'

@@ -29,6 +29,7 @@ def _metrics(result):
     return {name: s.to_json() for name, s in result.sensors.items()}
 
 
+@pytest.mark.slow
 def test_twin_against_itself_correlates_with_zero_lag(tmp_path, twin):
     synth_bag(twin, tmp_path / 'bag', SynthOptions(rate_hz=128.0))
     result = compare_bag(tmp_path / 'bag', twin)
@@ -44,6 +45,7 @@ def test_twin_against_itself_correlates_with_zero_lag(tmp_path, twin):
     assert result.vehicle is not None and result.vehicle.correlation > 0.99999
 
 
+@pytest.mark.slow
 def test_known_delay_is_recovered_from_position_by_event_and_by_cross_correlation(tmp_path, twin):
     delay = 1.37                                       # s; not a whole number of 128 Hz samples
     synth_bag(twin, tmp_path / 'pos', SynthOptions(rate_hz=128.0, noise_std=5e-4, seed=3, delay_s=delay))
@@ -66,6 +68,7 @@ def test_known_delay_is_recovered_from_position_by_event_and_by_cross_correlatio
         assert s.correlation > 0.99
 
 
+@pytest.mark.slow
 def test_noise_rms_error_matches_the_filtered_noise_level(tmp_path, twin):
     """White noise σ through the 32 Hz low-pass at 128 Hz keeps σ·sqrt(B_noise / 64 Hz), B_noise = 32.8 Hz
     for a 4th-order Butterworth (noise bandwidth = f_c·(π/2n)/sin(π/2n))."""
@@ -79,6 +82,7 @@ def test_noise_rms_error_matches_the_filtered_noise_level(tmp_path, twin):
         assert s.rms_error == pytest.approx(expected, rel=0.1)      # ≈ 600 samples: ~3 % sampling error
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('rate', [200.0, 1000.0])
 def test_bag_rate_different_from_twin_rate(tmp_path, twin, rate):
     assert abs(twin.fs - rate) > 100                  # the twin's own dt is ≈ 1/1549 s
@@ -89,6 +93,7 @@ def test_bag_rate_different_from_twin_rate(tmp_path, twin, rate):
         assert s.correlation > 0.9999
 
 
+@pytest.mark.slow
 def test_sqlite3_and_mcap_give_identical_comparisons(tmp_path, twin):
     opts = SynthOptions(rate_hz=128.0, noise_std=1e-3, seed=7, delay_s=0.5)
     synth_bag(twin, tmp_path / 'a', opts)
@@ -174,6 +179,7 @@ def test_tilted_z_axis_is_a_warning_naming_the_angle(tmp_path, twin):
     assert mid.peak_ratio == pytest.approx(np.cos(tilt), rel=2e-3)       # z reads a·cos(tilt)
 
 
+@pytest.mark.slow
 def test_rest_period_level_is_removed_not_a_bias_fitted_to_the_twin(tmp_path, twin):
     """The bag reads g exactly at rest, then twin + 0.01 m/s² during the crossing (a real discrepancy).
     Removing the rest-period level keeps it in rms_error; a bias fitted against the twin would absorb it."""
@@ -197,6 +203,7 @@ def test_rest_period_level_is_removed_not_a_bias_fitted_to_the_twin(tmp_path, tw
     assert any('no rest period' in w for w in fitted.warnings)
 
 
+@pytest.mark.slow
 def test_missing_sensor_topic_is_an_error_unless_sensors_are_restricted(tmp_path, twin, capsys):
     _imu_bag_3axis(tmp_path / 'bag', twin,
                    lambda a, _: np.column_stack([np.zeros_like(a), np.zeros_like(a), a + twin.gravity]),
@@ -236,6 +243,7 @@ def _assert_no_side_lobe_peaks(s):
         assert np.all(gaps >= 3 * s.rate_hz / (s.samples + 1)), (s.name, peaks)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('road', ['smooth', 'rough'])
 def test_psd_peaks_find_the_beam_fundamental_and_vehicle_frequency(tmp_path, road):
     """Paper Fig. 10: the beam fundamental (4.58 Hz unloaded, lower with the vehicle on the deck) and the
@@ -281,6 +289,7 @@ def test_bag_without_imu_topics_lists_what_it_has(tmp_path, twin):
     assert '/camera/info' in str(err.value) and '/vehicle/position' in str(err.value)
 
 
+@pytest.mark.slow
 def test_truncated_bag_is_compared_on_its_readable_part_when_allowed(tmp_path, twin):
     synth_bag(twin, tmp_path / 'bag', SynthOptions(rate_hz=1000.0, noise_std=1e-4, seed=4))
     storage_file = tmp_path / 'bag' / 'bag.mcap'
@@ -294,6 +303,7 @@ def test_truncated_bag_is_compared_on_its_readable_part_when_allowed(tmp_path, t
         assert s.correlation > 0.999
 
 
+@pytest.mark.slow
 def test_full_window_covers_the_whole_bag(tmp_path, twin):
     synth_bag(twin, tmp_path / 'bag', SynthOptions(rate_hz=128.0, delay_s=3.0))
     result = compare_bag(tmp_path / 'bag', twin, CompareOptions(window='full'))
@@ -302,6 +312,7 @@ def test_full_window_covers_the_whole_bag(tmp_path, twin):
     assert result.sensors['midspan'].correlation > 0.9999       # the twin is 0 at rest, like the bag
 
 
+@pytest.mark.slow
 def test_shipped_sample_bag(twin):
     """data/lab_beam_synthetic_128hz: small, labelled SYNTHETIC, 128 Hz IMUs at 1/4 and 1/2 span."""
     size = sum(p.stat().st_size for p in SAMPLE_BAG.iterdir())
@@ -331,6 +342,7 @@ def _main(argv):
     return main(argv)
 
 
+@pytest.mark.slow
 def test_cli_synth_and_compare_json(tmp_path, capsys):
     out = tmp_path / 'bag'
     assert _main(['bag', 'synth', str(LAB), '--out', str(out), '--storage', 'sqlite3', '--rate', '128',
@@ -352,6 +364,7 @@ def test_cli_synth_and_compare_json(tmp_path, capsys):
     assert _main(['bag', 'synth', str(LAB), '--out', str(out)]) == 2          # exists, no --overwrite
 
 
+@pytest.mark.slow
 def test_cli_bad_input_exit_codes(tmp_path, capsys):
     assert _main(['bag', 'compare', str(tmp_path / 'missing'), '--scenario', str(LAB), '--json']) == 2
     captured = capsys.readouterr()
@@ -370,6 +383,7 @@ def test_cli_bad_input_exit_codes(tmp_path, capsys):
     assert json.loads(capsys.readouterr().out)['synthetic'] is True
 
 
+@pytest.mark.slow
 def test_header_stamps_on_another_clock_than_log_time(tmp_path, twin):
     """A recorded bag: log times in epoch ns with 5 ms latency, header stamps from the IMU's own clock,
     another topic 3 s before the IMUs start. The comparison uses header stamps throughout."""
@@ -405,6 +419,7 @@ def test_shipped_sample_bag_is_reproduced_by_its_documented_command(tmp_path, tw
                                    err_msg=f'{topic}: stale sample bag; regenerate: {SAMPLE_BAG_COMMAND}')
 
 
+@pytest.mark.slow
 def test_demo_helper_writes_plot_and_json(tmp_path):
     from vbi_twin.cli.bags import demo, sample_bag_path
     assert sample_bag_path() == SAMPLE_BAG
@@ -416,6 +431,7 @@ def test_demo_helper_writes_plot_and_json(tmp_path):
     assert data['sensors']['midspan']['lag_s'] == pytest.approx(1.0, abs=1e-6)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
 def test_cli_bag_damaged_in_the_middle(tmp_path, twin, capsys, storage):
     """2000 bytes overwritten at 1/3 of the storage file (inside the data; the mcap summary is intact):

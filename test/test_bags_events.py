@@ -29,6 +29,8 @@ from vbi_twin.bags.topics import VEHICLE_POSITION_TOPIC
 from vbi_twin.errors import FieldError
 from vbi_twin.signals.dsp import dominant_frequencies, welch_psd
 
+pytestmark = pytest.mark.slow      # module fixtures that simulate or write bags for seconds
+
 ROOT = Path(__file__).resolve().parent.parent
 SS25 = ROOT / 'config' / 'ss25_sprung_mass.yaml'
 LAB = ROOT / 'config' / 'lab_beam.yaml'

@@ -30,6 +30,7 @@ def _write_bag(path, storage, n=2000, seed=0):
     return stamps, acc, x
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('storage', STORAGES)
 def test_round_trip_values_and_stamps(tmp_path, storage):
     stamps, acc, x = _write_bag(tmp_path / 'bag', storage)
@@ -101,6 +102,7 @@ def test_not_a_bag(tmp_path):
         bags.bag_info(tmp_path / 'empty')
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('storage', STORAGES)
 def test_truncated_bag_clear_error_and_readable_prefix(tmp_path, storage):
     n = 6000                      # several mcap chunks (~1 MB each) and many sqlite pages
@@ -137,6 +139,7 @@ def test_bag_without_metadata_is_read_from_its_storage_file(tmp_path, storage):
     np.testing.assert_array_equal(block.linear_acceleration, acc['quarter_span'])
 
 
+@pytest.mark.slow
 def test_corrupted_bytes_in_mcap(tmp_path):
     stamps, acc, _ = _write_bag(tmp_path / 'bag', 'mcap', n=3000)
     f = tmp_path / 'bag' / 'bag.mcap'
@@ -150,6 +153,7 @@ def test_corrupted_bytes_in_mcap(tmp_path):
     np.testing.assert_array_equal(block.linear_acceleration, acc['midspan'][:len(block.stamp_ns)])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('storage', STORAGES)
 def test_recorder_is_atomic(tmp_path, storage):
     out = tmp_path / 'rec'
@@ -238,6 +242,7 @@ def _damage_middle(storage_file, seed, nbytes=2000, at=1 / 3):
 
 @pytest.mark.parametrize(('storage', 'compress', 'seed'), [
     ('mcap', False, 0), ('mcap', False, 1), ('mcap', True, 2), ('sqlite3', False, 0), ('sqlite3', False, 1)])
+@pytest.mark.slow
 def test_damage_in_the_middle_of_the_data_clear_error_and_prefix(tmp_path, storage, compress, seed):
     """2000 bytes overwritten at 1/3 of the storage file, inside a chunk (mcap) or a page (sqlite3): a clear
     error naming the damage, no internal exception text; salvage gives exactly the messages before it;

@@ -82,6 +82,7 @@ def _sample(index, value):
 # ------------------------------------------------------------------------------------------------
 # bag compare
 
+@pytest.mark.slow
 @pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
 def test_a_2s_gap_is_refused_or_left_out_never_interpolated(tmp_path, clean, capsys, storage):
     """Two seconds of IMU samples missing: refused with the stretch named; with --allow-partial the
@@ -108,6 +109,7 @@ def test_a_2s_gap_is_refused_or_left_out_never_interpolated(tmp_path, clean, cap
     assert any('left out' in w and 'gap' in w for w in data['warnings'])
 
 
+@pytest.mark.slow
 def test_one_nan_sample_gives_numbers_or_exit_2_never_null_metrics(tmp_path, clean, capsys):
     bag = rewrite_bag(clean['mcap'], tmp_path / 'nan', _sample(300, np.nan))
     code, _, err = _compare(capsys, bag)
@@ -122,6 +124,7 @@ def test_one_nan_sample_gives_numbers_or_exit_2_never_null_metrics(tmp_path, cle
     assert data['sensors']['quarter_span']['quality']['intact'] is True
 
 
+@pytest.mark.slow
 def test_without_position_a_partial_bag_is_aligned_on_its_intact_stretches(tmp_path, capsys):
     """No vehicle/position, a NaN and a 1e300 sample: with --allow-partial the alignment avoids them
     (cross-correlation with the excluded stretches held at rest) and finds the 1 s delay."""
@@ -138,6 +141,7 @@ def test_without_position_a_partial_bag_is_aligned_on_its_intact_stretches(tmp_p
     assert s['lag_s'] == pytest.approx(1.0, abs=0.25 / RATE) and s['correlation'] > 0.999
 
 
+@pytest.mark.slow
 def test_a_1e300_spike_is_named_not_an_overflow(tmp_path, clean, capsys):
     bag = rewrite_bag(clean['sqlite3'], tmp_path / 'spike', _sample(400, 1e300))
     code, _, err = _compare(capsys, bag)
@@ -147,6 +151,7 @@ def test_a_1e300_spike_is_named_not_an_overflow(tmp_path, clean, capsys):
     assert data['sensors']['midspan']['peak_ratio'] == pytest.approx(1.0, abs=0.02)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('flag', [(), ('--allow-partial',)])
 def test_reversed_stamps_are_refused_as_a_broken_time_base(tmp_path, clean, capsys, flag):
     """Header stamps in reverse order: nothing sorted or guessed, the stamps are blamed, not the filter."""
@@ -158,6 +163,7 @@ def test_reversed_stamps_are_refused_as_a_broken_time_base(tmp_path, clean, caps
     assert 'filter' not in _errors(err)[0]
 
 
+@pytest.mark.slow
 def test_reversed_position_stamps_are_refused_not_aligned_on(tmp_path, clean, capsys):
     """vehicle/position with its header stamps reversed: alignment by position is refused, naming the
     topic; --align xcorr still compares the (intact) IMUs."""
@@ -176,6 +182,7 @@ def test_reversed_position_stamps_are_refused_not_aligned_on(tmp_path, clean, ca
     assert code == 0 and data['sensors']['midspan']['lag_s'] == pytest.approx(1.0, abs=0.5 / RATE)
 
 
+@pytest.mark.slow
 def test_duplicated_messages_are_dropped_and_change_nothing(tmp_path, clean, capsys):
     """Ten messages recorded twice (same stamp): counted, left out, and the comparison equals the intact
     one exactly (no sample is missing, so nothing is excluded)."""
@@ -193,6 +200,7 @@ def test_duplicated_messages_are_dropped_and_change_nothing(tmp_path, clean, cap
         assert s[key] == pytest.approx(ref[key], rel=1e-12, abs=1e-15)
 
 
+@pytest.mark.slow
 def test_a_dead_sensor_is_refused_not_null_metrics(tmp_path, clean, capsys):
     """A sensor that reads exactly g throughout: no correlation exists, so exit 2 naming it."""
     def dead(topic, stamps, logs, acc):
@@ -238,6 +246,7 @@ def _spike(src, dst):
     return rewrite_bag(src, dst, _sample(10, 1e300)), MID
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('make', [_imu_on_position, _short_imu_payload, _eight_byte_mcap, _spike])
 def test_bad_content_is_one_line_exit_2_naming_topic_or_file(tmp_path, clean, capsys, make):
     bag, field = make(clean['mcap'], tmp_path / 'bad')
@@ -250,6 +259,7 @@ def test_bad_content_is_one_line_exit_2_naming_topic_or_file(tmp_path, clean, ca
 # ------------------------------------------------------------------------------------------------
 # metadata
 
+@pytest.mark.slow
 @pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
 def test_intact_bag_without_metadata_yaml_is_compared(tmp_path, clean, capsys, storage):
     bag = tmp_path / 'no_metadata'
@@ -282,6 +292,7 @@ def test_wrong_message_counts_in_metadata_are_noticed(tmp_path, clean, capsys, s
     assert 'the metadata disagrees with the storage' in out
 
 
+@pytest.mark.slow
 def test_corrupt_metadata_yaml_is_one_line(tmp_path, clean, capsys):
     """A metadata.yaml that is not YAML: the intact storage is read directly, with a one-line note; when
     the storage is damaged too, one error line naming the bag."""
@@ -301,6 +312,7 @@ def test_corrupt_metadata_yaml_is_one_line(tmp_path, clean, capsys):
 # ------------------------------------------------------------------------------------------------
 # calibrate --bag: the same rules
 
+@pytest.mark.slow
 def test_calibrate_names_a_2s_gap_and_fits_without_it(tmp_path, capsys):
     """k_rot = 700 N·m/rad and 12 s of free vibration, with 2 s of the free vibration missing: refused,
     naming the gap; with --allow-partial the stretch is left out (no Welch segment spans it) and k_rot is
@@ -322,6 +334,7 @@ def test_calibrate_names_a_2s_gap_and_fits_without_it(tmp_path, capsys):
     assert data['fitted']['k_rot'] == pytest.approx(700.0, rel=0.02)
 
 
+@pytest.mark.slow
 def test_calibrate_does_not_drop_an_unusable_channel(tmp_path, clean, capsys):
     """An IMU topic whose samples all share one stamp cannot be used: named, not left out silently."""
     def one_stamp(topic, stamps, logs, acc):

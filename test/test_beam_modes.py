@@ -86,6 +86,7 @@ def test_clamped_clamped_bending_frequencies():
     assert np.all(np.abs(err_f) < np.abs(err_c) / 50)  # (60/15)⁴ = 256 in theory
 
 
+@pytest.mark.slow
 def test_two_span_continuous_frequencies():
     # equal spans: mode 1 = simply supported span (antisymmetric), mode 2 = clamped–pinned span
     beam = build_beam([L, L], 40, SEC, ['pinned', 'pinned', 'roller'], torsion=False)
@@ -94,6 +95,7 @@ def test_two_span_continuous_frequencies():
     np.testing.assert_allclose(basis.omega[1], omega_from_beta_l(BETA_L_CP1, L), rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_torsion_frequencies_simply_supported_fork():
     # St Venant torsion, fork supports: ω_n = (nπ/L) sqrt(GJ/(ρ I_polar)) (continuum);
     # linear consistent-mass elements give exactly ω_h² = (6c²/h²)(1 − cos kh)/(2 + cos kh), k = nπ/L
@@ -135,6 +137,7 @@ def rot_spring_beta_l(kappa, n_roots):
     return np.array(roots[:n_roots])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('kappa', [1.0, 10.0, 100.0])
 def test_rotational_spring_supports_vs_transcendental_equation(kappa):
     k_rot = kappa * EI / L
@@ -146,6 +149,7 @@ def test_rotational_spring_supports_vs_transcendental_equation(kappa):
     np.testing.assert_allclose(basis.omega, omega_from_beta_l(beta, L), rtol=5e-6)
 
 
+@pytest.mark.slow
 def test_rotational_spring_limits_pinned_and_clamped():
     soft = build_beam([L], 40, SEC, [Support(0, 'rotational_spring', k_rot=0.0),
                                      Support(L, 'rotational_spring', k_rot=0.0)], torsion=False)
@@ -182,6 +186,7 @@ def _vert_spring_det(beta_l, kappa):
     return np.linalg.det(rows) / ch
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('kappa', [10.0, 1000.0])
 def test_vertical_spring_supports_vs_transcendental_equation(kappa):
     k = kappa * EI / L**3
@@ -251,6 +256,7 @@ def test_point_mass_at_midspan_lowers_symmetric_mode_only():
     np.testing.assert_allclose(loaded[1], plain[1], rtol=1e-10)
 
 
+@pytest.mark.slow
 def test_dense_and_sparse_solvers_agree():
     beam = build_beam([20, 30, 20], [30, 45, 30], SEC, ['pinned'] * 3 + ['roller'])
     dense = modal_analysis(beam, 15, solver='dense')
@@ -261,6 +267,7 @@ def test_dense_and_sparse_solvers_agree():
     np.testing.assert_allclose(sparse.shapes.values(x, 0.4), dense.shapes.values(x, 0.4), atol=1e-6)
 
 
+@pytest.mark.slow
 def test_large_model_sparse_solution():
     # 10 equal continuous 40 m spans, ≥ 10⁴ DOFs: ω₁ is the simply supported span value (adjacent spans
     # alternate). Tolerance: round-off in K grows as (elements per span)⁴, ~1e-7 here, not discretisation.
@@ -281,6 +288,7 @@ def test_large_model_sparse_solution():
 
 # ------------------------------------------------------------------------------------------ scaling
 
+@pytest.mark.slow
 def test_unity_scaling_and_m_orthogonality():
     beam = build_beam([20, 30, 20], [20, 30, 20], SEC, ['pinned', 'pinned', 'pinned', 'roller'])
     basis = modal_analysis(beam, 12)
@@ -373,6 +381,7 @@ def test_mode_shapes_interpolation_sin_and_slopes():
     np.testing.assert_allclose(shapes.values(beam.node_x), shapes.node_values(), atol=1e-15)
 
 
+@pytest.mark.slow
 def test_torsion_offsets_and_select():
     beam = build_beam([20, 30, 20], 20, SEC, ['pinned', 'pinned', 'pinned', 'roller'])
     basis = modal_analysis(beam, 12)

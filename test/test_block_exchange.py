@@ -58,6 +58,7 @@ def _crossing(built, n_block: int) -> tuple[np.ndarray, np.ndarray, int]:
     return np.vstack(xi), np.vstack(loads), trips
 
 
+@pytest.mark.slow
 def test_one_step_blocks_are_the_fused_kernel_bit_for_bit(case):
     built, ref = case
     xi, q, trips = _crossing(built, 1)
@@ -65,6 +66,7 @@ def test_one_step_blocks_are_the_fused_kernel_bit_for_bit(case):
     assert np.array_equal(xi, ref.xi) and np.array_equal(q, ref.contact_force)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('n_block', [2, 7, 24, 100])
 def test_blocks_equal_the_fused_kernel_to_round_off(case, n_block):
     built, ref = case
@@ -144,6 +146,7 @@ def test_live_block_sizer_keeps_the_latency_within_the_bound_under_a_measured_ov
             LiveBlockSizer(*args)
 
 
+@pytest.mark.slow
 def test_free_vibration_jump_equals_stepping(case):
     """advance_free (T^n by squaring) is the deck stepped freely n times, from a loaded, vibrating state."""
     from vbi_twin.model.block_exchange import advance_free

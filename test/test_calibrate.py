@@ -34,6 +34,7 @@ def _bending_hz(mapping, n=3):
     return [f for f, k in zip(modes.frequencies_hz, modes.kinds, strict=True) if k == 'bending'][:n]
 
 
+@pytest.mark.slow
 def test_recovers_a_known_k_rot_from_frequencies_generated_with_it(lab):
     truth = 700.0                                    # N·m/rad; the file starts the fit at 1656
     targets = _bending_hz(apply_params(lab, {'k_rot': truth}))
@@ -46,6 +47,7 @@ def test_recovers_a_known_k_rot_from_frequencies_generated_with_it(lab):
     assert min(result.mac_after) > 0.99
 
 
+@pytest.mark.slow
 def test_recovers_k_rot_and_e_scale_together(lab):
     truth = {'k_rot': 3000.0, 'e_scale': 0.9}
     targets = _bending_hz(apply_params(lab, truth))
@@ -54,6 +56,7 @@ def test_recovers_k_rot_and_e_scale_together(lab):
     assert result.fitted['e_scale'] == pytest.approx(truth['e_scale'], rel=1e-6)
 
 
+@pytest.mark.slow
 def test_lab_beam_measured_frequencies_example(lab):
     """docs/paper.md: 4.58/13.99/31.86 Hz lie between the pinned and clamped beams; the fit is a least-squares
     minimum (perturbing k_rot raises the cost) and brings f1 within 2 %."""
@@ -75,6 +78,7 @@ def test_lab_beam_measured_frequencies_example(lab):
     assert both.rms_error_after_pct < result.rms_error_after_pct   # one more parameter fits better
 
 
+@pytest.mark.slow
 def test_mac_and_order_matching_agree_for_separated_bending_modes(lab):
     targets = _bending_hz(apply_params(lab, {'k_rot': 250.0}))
     by_mac = calibrate(lab, BASE, targets, ['k_rot'], match='mac')
@@ -112,6 +116,7 @@ def test_frequencies_identified_from_a_bag(tmp_path):
     assert peaks == sorted(peaks)
 
 
+@pytest.mark.slow
 def test_cli_writes_a_scenario_with_only_the_fitted_fields(tmp_path, capsys):
     from vbi_twin.cli import main
     out = tmp_path / 'lab_fitted.yaml'
@@ -138,6 +143,7 @@ def test_cli_writes_a_scenario_with_only_the_fitted_fields(tmp_path, capsys):
     assert 'params' in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_targets_for_chosen_bending_modes(lab):
     """Frequencies of bending modes 1 and 3 only (mode 2 unseen, e.g. a midspan-only IMU)."""
     f = _bending_hz(apply_params(lab, {'k_rot': 450.0}))
@@ -148,6 +154,7 @@ def test_targets_for_chosen_bending_modes(lab):
         calibrate(lab, BASE, [f[0], f[2]], ['k_rot'], mode_numbers=[2, 0])
 
 
+@pytest.mark.slow
 def test_recovers_k_rot_from_the_free_vibration_in_a_synthetic_bag(tmp_path, capsys):
     """A bag of the lab beam with k_rot = 700 N·m/rad and 10 s of free vibration after the crossing:
     calibrating the shipped scenario (k_rot = 1656) to the bag's PSD peaks after the vehicle has left
@@ -174,6 +181,7 @@ def test_recovers_k_rot_from_the_free_vibration_in_a_synthetic_bag(tmp_path, cap
     assert loaded['fitted']['k_rot'] < free['fitted']['k_rot']
 
 
+@pytest.mark.slow
 def test_crossing_bag_without_free_vibration_warns_about_the_loaded_bridge(tmp_path, capsys):
     """A bag that ends as the vehicle leaves the deck (no --tail): calibrate uses the whole record and
     warns that its PSD holds the loaded bridge's frequencies; without vehicle/position it warns that it

@@ -58,6 +58,7 @@ def test_yaml_syntax_error_is_one_line(capsys, tmp_path):
     assert code == 2 and err.count('\n') == 1 and 'YAML syntax error at line' in err
 
 
+@pytest.mark.slow
 def test_validate_ok_summary(capsys):
     code, out, err = run_cli(capsys, 'validate', LAB)
     assert code == 0
@@ -65,6 +66,7 @@ def test_validate_ok_summary(capsys):
     assert 'quarter_span' in out and 'selected modes [1' in out
 
 
+@pytest.mark.slow
 def test_validate_json(capsys):
     code, out, _ = run_cli(capsys, 'validate', LAB, '--json', '--set', 'vehicles.0.speed=0.25')
     assert code == 0
@@ -87,6 +89,7 @@ def test_simulate_json_is_exactly_one_object(capsys):
     assert 'building' in err                                         # logs went to stderr
 
 
+@pytest.mark.slow
 def test_simulate_speed_and_outputs(capsys, tmp_path):
     csv_path, npz_path, png = tmp_path / 'h.csv', tmp_path / 'h.npz', tmp_path / 'p.png'
     code, out, _ = run_cli(capsys, 'simulate', LT, '--speed', '669.6', '--json', '--out', str(csv_path),
@@ -112,6 +115,7 @@ def test_simulate_speed_and_outputs(capsys, tmp_path):
         np.testing.assert_allclose(data['force_rear_N'][0] + data['force_front_N'][0], 4.4025 * 9.8, rtol=1e-12)
 
 
+@pytest.mark.slow
 def test_modes_json_table(capsys):
     code, out, _ = run_cli(capsys, 'modes', LAB, '--json')
     assert code == 0
@@ -127,6 +131,7 @@ def test_modes_json_table(capsys):
     assert rows[-1]['cumulative_mps'] == pytest.approx(1.0)
 
 
+@pytest.mark.slow
 def test_modes_text_marks_selected(capsys, tmp_path):
     code, out, _ = run_cli(capsys, 'modes', LT, '--plot', str(tmp_path / 'mpn.png'))
     assert code == 0
@@ -189,6 +194,7 @@ def test_demo_reproduces_tab3_and_writes_plots(capsys, tmp_path):
     assert json.loads((tmp_path / 'demo_summary.json').read_text())['cases']['case 1 (undamped)']['daf'] == case1['daf']
 
 
+@pytest.mark.slow
 def test_plugin_demo_hook_is_called(capsys, monkeypatch, tmp_path):
     plugin = types.ModuleType('vbi_twin_test_demo_commands')
     plugin.register = lambda subparsers: None
@@ -220,6 +226,7 @@ def test_validate_lists_every_problem_one_line_each(capsys):
                                                           'message': 'must be in [0.001, 10000] m/s (got -1)'}]}
 
 
+@pytest.mark.slow
 def test_modes_mpn_over_a_chosen_node_set(capsys):
     """Eq. 8 over the whole deck is Eq. 7 (MPS); over a part it is a share that still sums to 1."""
     code, out, _ = run_cli(capsys, 'modes', LAB, '--json', '--mpn-range', '0,2.16')

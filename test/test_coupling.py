@@ -109,6 +109,7 @@ def test_divergence_raises_with_the_step(basis):
         simulate(basis, tr, 1e-3, 0.5, method="fixed_point", max_iter=5, relax=1.0)
 
 
+@pytest.mark.slow
 def test_rigid_ground_base_excitation_matches_ode(basis):
     """Off the deck a sprung mass rides rigid ground: m z'' = k(r − z) + c(r' − z'), r' = v dr/dx."""
     m, k, c, v = 500.0, 2e5, 3e3, 12.0

@@ -22,6 +22,8 @@ from vbi_twin.bags import BagRecorder, encode_imu_batch, imu_topic, read_imu
 from vbi_twin.scenario import run
 from vbi_twin.signals.dsp import UniformSignal
 
+pytestmark = pytest.mark.slow      # module fixtures that simulate or write bags for seconds
+
 SCENARIO = 'config/lab_beam.yaml'
 SENSORS = ('sensors=[{name: quarter_span, x: 0.54}, {name: midspan, x: 1.08}, {name: three_quarter, x: 1.62}, '
            '{name: probe, x: 0.8}]')

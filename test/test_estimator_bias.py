@@ -21,6 +21,8 @@ from vbi_twin.analysis.twin import load_built
 from vbi_twin.bags import read_imu
 from vbi_twin.model import kalman
 
+pytestmark = pytest.mark.slow      # module fixtures that simulate or write bags for seconds
+
 ROOT = Path(__file__).resolve().parents[1]
 LAB = str(ROOT / 'config' / 'lab_beam.yaml')
 DAMPED = 'modes.damping={type: modal, ratios: 0.01}'     # ambient vibration needs damped modes

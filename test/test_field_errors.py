@@ -50,6 +50,7 @@ def test_beam_error_is_named_by_the_scenario_key():
     assert 'Pa' in info.value.message
 
 
+@pytest.mark.slow
 def test_modes_file_error_names_file_and_key(tmp_path):
     source = yaml.safe_load((CONFIG / 'modes' / 'three_span_girder.modes.yaml').read_text())
     source['frequencies_hz'] = [-1.0] * len(source['frequencies_hz'])
@@ -65,6 +66,7 @@ def test_modes_file_error_names_file_and_key(tmp_path):
     ('daf={x: 71.0}', 'daf.x'),
     ('vehicles.0.entry_x=70.0', 'vehicles[0].entry_x'),
 ])
+@pytest.mark.slow
 def test_one_deck_check_names_the_field_on_an_imported_deck(override, field):
     """The deck of imported modes is known only once the file is read: the builder runs the same deck
     check the schema runs for a built-in beam."""

@@ -30,6 +30,8 @@ from vbi_twin.analysis.synth import SynthOptions, synth_bag
 from vbi_twin.analysis.twin import twin_signals
 from vbi_twin.cli import main
 
+pytestmark = pytest.mark.slow      # module fixtures that simulate or write bags for seconds
+
 ROOT = Path(__file__).resolve().parent.parent
 LAB = ROOT / 'config' / 'lab_beam.yaml'
 CASES_PER_STORAGE = 10

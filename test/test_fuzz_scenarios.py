@@ -209,6 +209,7 @@ def cases() -> Iterator[tuple[int, str]]:
         yield i, text
 
 
+@pytest.mark.slow
 def test_unmutated_bases_run(tmp_path):
     for base in BASES:
         path = tmp_path / f'{base["name"]}.yaml'
@@ -237,6 +238,7 @@ def check_case(path: Path) -> str:
     return 'ran'
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_random_scenario_damage_gives_a_result_or_one_line(tmp_path):
     outcomes = {'refused': 0, 'ran': 0, 'long': 0}

@@ -35,6 +35,7 @@ def _both_ways(fn):
     return interpreted, compiled
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('name', SCENARIOS)
 def test_fused_loop_is_the_same_both_ways(name):
     built = build(load_scenario(ROOT / 'config' / name))
@@ -48,6 +49,7 @@ def test_fused_loop_is_the_same_both_ways(name):
         np.testing.assert_array_equal(getattr(interpreted, field), getattr(compiled, field), err_msg=field)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('name', ['lab_beam.yaml', 'lin_trethewey_1990_undamped.yaml'])
 def test_mode_shape_interpolation_array_form_is_the_loop(name):
     """The interpreted way's array form of the interpolation gives the compiled loop's numbers bit for bit."""
@@ -76,6 +78,7 @@ def test_peak_refinement_array_form_is_the_loop():
     assert np.all(compiled[1:] > np.abs(w[:2, 1:]).max(axis=0) - 1e-12)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('block', [0, 7])
 def test_exchange_is_the_same_both_ways(block):
     built = build(load_scenario(ROOT / 'config' / 'lab_beam.yaml'))

@@ -91,6 +91,7 @@ def _model(basis=None, **noise) -> kalman.ModalFilterModel:
                                          noise=settings)
 
 
+@pytest.mark.slow
 def test_nees_and_nis_within_chi2_bounds_on_the_matched_model():
     """Monte Carlo over 40 runs of the filter's own model: the mean NEES of the filter and of the smoother
     at fixed times inside the 99 % χ²(M·n)/M bounds; each sensor's time-averaged NIS inside χ²(N)/N.
@@ -159,6 +160,7 @@ def test_load_scale_estimated_and_missing_samples_are_predict_only():
     assert np.mean(np.abs(err) < 3) > 0.98
 
 
+@pytest.mark.slow
 def test_without_measurements_the_filter_is_the_open_loop_twin():
     """No sample fused: the filter mean with θ = 1 reproduces a simulated crossing's modal state at the
     filter steps to round-off (the PIM transition with the twin's exact forced increment), and the load
@@ -258,6 +260,7 @@ def test_modal_load_residual_states_follow_an_unmodelled_load():
     assert np.mean(np.abs(rec.x_smooth[:, :2 * aug.m] - truth) <= 3 * sd) > 0.97
 
 
+@pytest.mark.slow
 def test_sensor_bias_state_keeps_the_deflection_unbiased():
     """A constant 0.04 m/s² bias on the midspan sensor and 0.02 m/s² on another, on data of the model
     without biases: with bias states (the default) the biases are estimated within 3σ, the midspan

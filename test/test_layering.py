@@ -62,7 +62,8 @@ def _imports(name: str) -> tuple[set[str], set[str]]:
     return project, external
 
 
-GRAPH = {name: _imports(name)[0] for name in MODULES}
+IMPORTS = {name: _imports(name) for name in MODULES}      # parsed once
+GRAPH = {name: imports[0] for name, imports in IMPORTS.items()}
 
 
 def _layer(name: str) -> str | None:
@@ -115,7 +116,7 @@ def test_nothing_outside_cli_imports_cli():
 
 def test_model_imports_no_yaml_and_no_ros_and_only_ros_imports_rclpy():
     for name in MODULES:
-        external = _imports(name)[1]
+        external = IMPORTS[name][1]
         if _layer(name) == 'model':
             assert not external & {'yaml', 'rosbags', *ROS_MODULES}, f'{name} imports {external}'
         if _layer(name) not in ('ros', 'bags', 'cli'):    # bags: rclpy only to serialise an rclpy message

@@ -53,6 +53,7 @@ def interpolation_bounds(basis):
     return val, slope
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('ext', ['yaml', 'json', 'npz'])
 def test_round_trip_matches_built_in_beam(girder_modes, tmp_path, ext):
     _, built = girder_modes
@@ -149,6 +150,7 @@ def test_damping_override_and_kind_labels(girder_modes, tmp_path):
     np.testing.assert_array_equal(load_modes(path, damping=0.03).zeta, np.full(12, 0.03))
 
 
+@pytest.mark.slow
 def test_shipped_example_is_the_documented_bridge(girder_modes):
     beam, built = girder_modes
     assert SHIPPED.stat().st_size < 300_000

@@ -70,6 +70,7 @@ def test_forced_sdof_linear_load_is_exact():
     assert np.allclose(v, sol.y[:, -1], rtol=1e-9, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_undamped_free_vibration_exact_over_a_million_steps():
     omega = 2 * np.pi * 3.0
     dt = 1e-3

@@ -34,11 +34,13 @@ def crossing():
     return t, dynamic, static, x, daf, dac
 
 
+@pytest.mark.slow
 def test_save_deflection(tmp_path, crossing):
     t, dynamic, static, *_ = crossing
     _check_png(plots.save_deflection(tmp_path / 'deflection.png', t, dynamic, static, 'synthetic'))
 
 
+@pytest.mark.slow
 def test_save_deflection_panels(tmp_path, crossing):
     t, dynamic, static, *_ = crossing
     panels = [{'t': t, 'dynamic': k * dynamic, 'static': k * static, 'title': f'panel {k}'} for k in (1, 2, 3, 4)]
@@ -52,12 +54,14 @@ def test_save_daf_vs_speed(tmp_path):
     _check_png(path)
 
 
+@pytest.mark.slow
 def test_save_daf_field_with_nan_at_supports(tmp_path, crossing):
     *_, x, daf, dac = crossing
     corrected = 1 + (daf - 1) * dac
     _check_png(plots.save_daf_field(tmp_path / 'field.png', x, daf, corrected, dac, length=10.0))
 
 
+@pytest.mark.slow
 def test_save_mpn_single_and_grouped(tmp_path):
     shares = np.array([0.87, 0.09, 0.02, 0.0, 0.007, 0.003, 0.0, 0.001])
     _check_png(plots.save_mpn(tmp_path / 'mpn.png', shares, [0, 1, 2, 4], np.arange(1, 9) * 4.5,
@@ -67,6 +71,7 @@ def test_save_mpn_single_and_grouped(tmp_path):
     _check_png(plots.save_mpn(tmp_path / 'mpn50.png', many, range(10)))
 
 
+@pytest.mark.slow
 def test_save_crossing_overwrites_atomically(tmp_path, crossing):
     t, dynamic, static, x, daf, dac = crossing
     target = tmp_path / 'out' / 'crossing.png'

@@ -106,6 +106,7 @@ def reference_midspan(t_out: np.ndarray, ramp: bool, damped: bool, accel: float)
     return out[:, :N_MODES] @ (scale * np.sin(i * np.pi / 2))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('case', list(CASES))
 def test_vbi2d_verification_case_matches_ode_to_0p1_percent(tmp_path, case):
     ramp, damped, accel = CASES[case]

@@ -95,6 +95,7 @@ def test_lin_trethewey_daf_at_103_8_within_half_percent_of_tab3():
     assert f.corrected_daf[k] == pytest.approx(outcome.daf, rel=1e-12)
 
 
+@pytest.mark.slow
 def test_speed_override_sets_every_vehicle_before_validation():
     scenario = load_scenario(THREE_SPAN, [speed_override(12.5)])
     assert [v['speed'] for v in scenario.data['vehicles']] == [12.5, 12.5]      # the mapping says it too
@@ -106,6 +107,7 @@ def test_speed_override_sets_every_vehicle_before_validation():
     assert info.value.field == 'vehicles[0].speed' and 'm/s' in info.value.message
 
 
+@pytest.mark.slow
 def test_lab_beam_frequencies_and_mps_selection():
     built = build(load_scenario(LAB))
     f = built.all_modes.frequencies_hz
@@ -126,6 +128,7 @@ def test_lab_beam_frequencies_and_mps_selection():
     assert eccentric.participation.mps[torsion].max() > 1e-4
 
 
+@pytest.mark.slow
 def test_imported_scenario_reference_point_defaults_to_longest_span():
     built = build(load_scenario(THREE_SPAN, ['daf=null']))
     assert built.beam is None
@@ -185,6 +188,7 @@ def test_bad_input_names_field_and_range(path, override, field, text):
     assert '\n' not in str(error)
 
 
+@pytest.mark.slow
 def test_vehicle_that_stops_on_the_deck_needs_a_duration():
     with pytest.raises(FieldError) as info:
         build(load_scenario(LAB, ['vehicles.0.accel=-0.1']))

@@ -70,6 +70,7 @@ def test_a_few_aliases_still_work(tmp_path):
     assert scenario.bridge.supports[1].k_rot == 1656.0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('flow', [True, False], ids=['flow', 'block'])
 def test_deep_nesting_is_refused_not_recursion(tmp_path, capsys, flow):
     depth = 5000          # plain yaml.safe_load plus validation raised RecursionError (exit 1)
@@ -86,6 +87,7 @@ def test_deep_nesting_is_refused_not_recursion(tmp_path, capsys, flow):
     assert err.startswith('error: description[0][0]')
 
 
+@pytest.mark.slow
 def test_deep_nesting_in_a_set_value_and_in_its_key():
     with pytest.raises(FieldError, match='nested deeper'):
         parse_override('description=' + '[' * 3000 + ']' * 3000)
@@ -156,6 +158,7 @@ def _with_sensors(n: int) -> dict:
     return data
 
 
+@pytest.mark.slow
 def test_sensor_duplicate_check_is_linear():
     # 100,000 sensors took more than 120 s (each name compared with every earlier one)
     data = _with_sensors(100_000)
@@ -224,6 +227,7 @@ def test_road_file_covering_part_of_the_deck_is_refused(tmp_path, capsys):
     assert load_scenario(LAB, [f'road={{type: file, file: {road}}}']).road.file_info.n_rows == 4
 
 
+@pytest.mark.slow
 def test_road_file_coverage_of_an_imported_deck_is_checked_at_build(tmp_path):
     road = tmp_path / 'part.csv'
     road.write_text('x,r\n0,0\n10,0.001\n20,0\n30,0\n')                # the imported girder is 70 m long
@@ -260,6 +264,7 @@ def test_nearly_free_beam_blames_the_supports_not_the_damping(capsys):
     ('vehicles.0.accel=1e300', 'vehicles[0].accel'),
     ('simulation.duration=1e300', 'simulation.duration'),
 ], ids=lambda v: v if '=' in v else None)
+@pytest.mark.slow
 def test_extreme_values_are_refused_by_validate_too(capsys, override, field):
     base = CONFIG / 'lin_trethewey_1990_undamped.yaml'
     for command in (['validate', '--no-build'], ['validate'], ['simulate']):
@@ -282,6 +287,7 @@ def test_too_few_steps_are_refused_naming_the_field(capsys, scenario, overrides,
     assert 'at least 10 are needed' in err
 
 
+@pytest.mark.slow
 def test_no_vehicle_on_the_deck_is_an_input_error(capsys):
     code, _, err = run_cli(capsys, 'validate', LAB, '--set', 'vehicles.0.entry_time=100',
                            '--set', 'simulation.duration=5')

@@ -38,6 +38,7 @@ def _outcome_numbers(outcome) -> dict[str, np.ndarray]:
             'xi': outcome.result.xi}
 
 
+@pytest.mark.slow
 def test_results_do_not_depend_on_the_block_size(monkeypatch):
     # the lab beam: mode selection by MPS (5 of 30 modes), so the truncation correction is not zero
     built = build(load_scenario(LAB, ['simulation.duration=1.5']))
@@ -117,6 +118,7 @@ def test_the_limit_is_a_scenario_field():
         load_scenario(LT, ['simulation.memory_limit_gb=0'])
 
 
+@pytest.mark.slow
 def test_writing_many_sensor_histories_is_refused_before_the_run(tmp_path, capsys):
     # 20,000 sensors × 3 histories × 6,939 samples: about 6.7 GB of columns for --out
     from vbi_twin.cli import main

@@ -33,6 +33,7 @@ def test_coupled_step_is_stable_above_two_steps_per_vehicle_period_and_not_below
     assert peaks[1.5] > 1e6 * ref.traffic.vehicles[0].weight         # grows without bound
 
 
+@pytest.mark.slow
 def test_scenario_refuses_an_unstable_step():
     f_vehicle = build(_lab(6e-4)).traffic.vehicles[0].frequencies_hz().max()
     with pytest.raises(FieldError) as info:
@@ -40,6 +41,7 @@ def test_scenario_refuses_an_unstable_step():
     assert info.value.field == "simulation.dt" and "stable" in info.value.message
 
 
+@pytest.mark.slow
 def test_scenario_warns_about_a_coarse_step():
     f_vehicle = build(_lab(6e-4)).traffic.vehicles[0].frequencies_hz().max()
     with pytest.warns(RuntimeWarning, match="steps per period"):

@@ -58,6 +58,7 @@ def test_sweep_row_equals_a_single_simulated_crossing(capsys):
     assert report['max_static_m'][0] == pytest.approx(single.max_static_m, rel=1e-12)
 
 
+@pytest.mark.slow
 def test_grid_with_classes_seeds_table_and_plot(tmp_path, capsys):
     out, png = tmp_path / 'grid.parquet', tmp_path / 'daf.png'
     args = ['sweep', str(SCENARIO), '--speeds', '200,400', '--road-classes', 'A,C', '--seeds', '2',
@@ -101,6 +102,7 @@ def test_missing_scenario_exits_2(capsys):
     assert 'no such file' in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_vehicle_variants_from_the_scenario_and_a_file(tmp_path, capsys):
     from vbi_twin.scenario import build, load_scenario, run
 
@@ -147,6 +149,7 @@ def test_rough_road_row_equals_simulate_with_the_derived_seed(capsys):
     assert report['daf'][1] != report['daf'][3]      # another seed, another road
 
 
+@pytest.mark.slow
 def test_bad_input_met_by_a_worker_process_exits_2(capsys):
     # 0.01 m/s at dt = 20 µs needs ~10^7 steps: over the builder's limit, found only inside a worker
     args = ['sweep', str(SCENARIO), '--speeds', '300,0.01', '--chunk-size', '1', '--workers', '2',

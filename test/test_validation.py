@@ -109,6 +109,7 @@ def test_half_vehicle_case2_tab3_reference_column(beam, speed, ref):
     assert abs(half_vehicle_daf(beam, speed, damped=True) / ref - 1) < 2.5e-2
 
 
+@pytest.mark.slow
 def test_sprung_mass_matches_solve_ivp(beam):
     """A sprung mass (20 % of the beam mass, f_v ≈ 0.6 f_1, damped) against RK (DOP853, rtol 1e-11)
     on the same modal ODE, convective term included."""
