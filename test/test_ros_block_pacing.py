@@ -138,6 +138,7 @@ def test_stopped_clock_holds_the_twin_back_for_a_bounded_time(reference, tmp_pat
 
 
 @pytest.mark.timeout(180)
+@pytest.mark.timing      # how many blocks are paced depends on the machine's load
 def test_a_coarse_clock_shortens_the_live_blocks_and_the_crossing_stays_exact(reference, tmp_path):
     """/clock in 12 ms ticks: a block is released at the first tick at or after its last step's instant, so
     its first step waits up to a tick more than its (n − 1)·dt, as on a busy machine. The bridge budgets that

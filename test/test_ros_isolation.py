@@ -1,7 +1,8 @@
 """Two twins side by side on one DDS domain, as a monitoring network runs one twin per bridge.
 
-The same command started twice on one ROS_DOMAIN_ID (the second once the first is up): each twin takes its own namespace
-(the scenario's, or ``<scenario>_2`` when a twin already holds it), runs its own session, and each equals
+The same command started twice on one ROS_DOMAIN_ID (the second once the first holds its namespace): each twin
+takes its own namespace (the scenario's, or ``<scenario>_2`` when a twin already holds it), runs its own session,
+and each equals
 ``vbi-twin simulate`` (the whole modal history, to round-off). A twin's monitor takes no state batch of
 another session.
 """
@@ -12,6 +13,8 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -19,9 +22,6 @@ import pytest
 
 pytest.importorskip('rclpy')
 
-from rostools import wait_for_graph  # noqa: E402
-
-from vbi_twin.ros import topics  # noqa: E402
 from vbi_twin.scenario import build, load_scenario, run  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -36,6 +36,26 @@ def _env() -> dict[str, str]:
 pytestmark = [pytest.mark.ros]
 
 
+def _namespace_lock(namespace: str) -> Path:
+    """The lock file by which a launcher on this host holds ``namespace`` on this test's domain
+    (``launcher.NamespaceClaim``)."""
+    folder = Path(tempfile.gettempdir()) / f'vbi_twin-{os.getuid()}'
+    return folder / f'domain{os.environ["ROS_DOMAIN_ID"]}{namespace.replace("/", "~")}.lock'
+
+
+def _wait_until_locked(path: Path, proc: subprocess.Popen, timeout_s: float = 60.0) -> None:
+    """Until a process holds a lock on ``path``, read off /proc/locks (taking the lock to test it would race
+    with the twin for it)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        assert time.monotonic() < deadline and proc.poll() is None, f'{path} was never locked'
+        if path.exists():
+            inode = f':{path.stat().st_ino} '
+            if any(inode in line for line in Path('/proc/locks').read_text().splitlines()):
+                return
+        time.sleep(0.02)
+
+
 @pytest.mark.timeout(240)
 @pytest.mark.slow
 def test_two_twins_on_one_domain_each_equal_simulate(tmp_path):
@@ -46,9 +66,8 @@ def test_two_twins_on_one_domain_each_equal_simulate(tmp_path):
             twins.append(subprocess.Popen([sys.executable, '-m', 'vbi_twin.cli', 'twin', LAB, '--json', '--out',
                                            str(tmp_path / f'twin{i}')], env=_env(), stdout=subprocess.PIPE,
                                           stderr=subprocess.PIPE, text=True))
-            if i == 0:      # the second starts once the first holds /lab_beam: its bridge is in the graph
-                wait_for_graph(lambda probe: probe.count_publishers(f'/lab_beam/{topics.STATE_BATCH}') >= 1,
-                               alive=lambda: twins[0].poll() is None)
+            if i == 0:      # the second starts once the first holds /lab_beam (its launcher's namespace lock)
+                _wait_until_locked(_namespace_lock('/lab_beam'), twins[0])
         results = [twin.communicate(timeout=200) for twin in twins]
     finally:
         for twin in twins:
