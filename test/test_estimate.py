@@ -22,6 +22,8 @@ from vbi_twin.bags import BagRecorder, encode_imu_batch, imu_topic, read_imu
 from vbi_twin.scenario import run
 from vbi_twin.signals.dsp import UniformSignal
 
+pytestmark = pytest.mark.slow      # module fixtures that simulate or write bags for seconds
+
 SCENARIO = 'config/lab_beam.yaml'
 SENSORS = ('sensors=[{name: quarter_span, x: 0.54}, {name: midspan, x: 1.08}, {name: three_quarter, x: 1.62}, '
            '{name: probe, x: 0.8}]')
@@ -174,6 +176,7 @@ def test_dropped_messages_nan_samples_and_a_dying_sensor(perturbed, tmp_path):
     assert np.all(np.isfinite(mid.w)) and np.all(np.isfinite(mid.w_sd))
 
 
+@pytest.mark.subprocess
 def test_csv_columns_and_cli(perturbed, tmp_path):
     """The CSV has t_s then NAME_w_m, NAME_a_m_s2 for every scenario sensor (fused or not) and daf; the CLI
     writes it with --json and --plot, and a bad --sensor is one line, exit 2."""

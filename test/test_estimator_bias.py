@@ -21,6 +21,8 @@ from vbi_twin.analysis.twin import load_built
 from vbi_twin.bags import read_imu
 from vbi_twin.model import kalman
 
+pytestmark = pytest.mark.slow      # module fixtures that simulate or write bags for seconds
+
 ROOT = Path(__file__).resolve().parents[1]
 LAB = str(ROOT / 'config' / 'lab_beam.yaml')
 DAMPED = 'modes.damping={type: modal, ratios: 0.01}'     # ambient vibration needs damped modes
@@ -61,6 +63,7 @@ def _estimate(bag: Path, **noise):
     return estimate_bag(bag, LAB, opts)
 
 
+@pytest.mark.subprocess
 def test_bias_option_adds_the_offset(bags):
     clean, biased = bags
     for name, b in BIAS.items():
@@ -69,6 +72,7 @@ def test_bias_option_adds_the_offset(bags):
         assert np.allclose(c - a, b, rtol=0, atol=1e-12)
 
 
+@pytest.mark.subprocess
 def test_sensor_bias_does_not_bias_the_deflection(bags):
     """The truth is the matched twin's crossing (the open-loop deflection on this model; the ambient part,
     a few µm, left out as in test_estimate). Measured: RMS error 0.0067 of the peak without bias, 0.0067

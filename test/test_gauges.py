@@ -4,11 +4,12 @@ import numpy as np
 import pytest
 
 from vbi_twin.errors import FieldError
-from vbi_twin.model.beam import Section, build_beam, static_influence_lines
+from vbi_twin.model.beam import Section, build_beam
 from vbi_twin.model.gauges import DeckGauges
+from vbi_twin.model.influence import static_influence_lines
 from vbi_twin.model.modes import modal_analysis
-from vbi_twin.model.modes_file import export_modes, load_modes
 from vbi_twin.scenario import build, run, scenario_from_mapping
+from vbi_twin.scenario.modes_file import export_modes, load_modes
 
 # a 28 m simply supported girder: EI = 3.06e10 N·m², 8 t/m
 SEC = Section.from_poisson(E=3.4e10, nu=0.2, A=3.2, I=0.9, J=1.2, rho=2500.0, width=10.0)

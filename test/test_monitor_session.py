@@ -13,8 +13,7 @@ import numpy as np
 import pytest
 
 from vbi_twin.ros.monitor_session import CrossingHistory
-from vbi_twin.ros.twin_model import static_flexibility
-from vbi_twin.scenario import build, load_scenario, run
+from vbi_twin.scenario import build, load_scenario, run, static_flexibility
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -28,7 +27,7 @@ def crossing():
 
 
 def _feed(built, result, points, loads_until: int | None = None) -> CrossingHistory:
-    history = CrossingHistory(built, points, static_flexibility(built, points), result.contact_x.shape[1])
+    history = CrossingHistory(built, points, static_flexibility(built.beam, built.all_modes, points), result.contact_x.shape[1])
     rng = np.random.default_rng(3)
     k, n = 0, built.n_steps + 1
     while k < n:

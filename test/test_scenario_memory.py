@@ -38,6 +38,7 @@ def _outcome_numbers(outcome) -> dict[str, np.ndarray]:
             'xi': outcome.result.xi}
 
 
+@pytest.mark.slow
 def test_results_do_not_depend_on_the_block_size(monkeypatch):
     # the lab beam: mode selection by MPS (5 of 30 modes), so the truncation correction is not zero
     built = build(load_scenario(LAB, ['simulation.duration=1.5']))
@@ -76,6 +77,7 @@ def _sets(overrides: list[str]) -> list[str]:
     return [a for o in overrides for a in ('--set', o)]
 
 
+@pytest.mark.subprocess
 @pytest.mark.parametrize('overrides', [[], LONG_LT], ids=['lin_trethewey', 'moving_forces_92k_steps'])
 def test_estimate_bounds_the_measured_peak(overrides):
     # validate's estimate, then the crossing itself, in one process: the estimate bounds its peak RSS
@@ -90,6 +92,7 @@ def test_estimate_bounds_the_measured_peak(overrides):
         assert estimate <= 3 * measured, (measured, estimate)
 
 
+@pytest.mark.subprocess
 def test_a_24_gb_scenario_is_refused_early_in_memory_and_streams_within_the_limit():
     # 200 modes of the lab beam at the default step rule: 3.0 million steps; the histories alone were
     # 3 × 4.8 GB (the machine swapped at 23.7 GB). A crossing held whole (the bag commands) is refused
@@ -128,6 +131,7 @@ _MODES_200 = ['bridge.elements_per_span=120',
 
 
 @pytest.mark.slow
+@pytest.mark.subprocess
 @pytest.mark.parametrize(('config', 'overrides', 'arrays_dominate'), [
     ('lab_beam.yaml', [], False), ('ss25_sprung_mass.yaml', [], False), ('three_span_imported.yaml', [], False),
     ('lin_trethewey_1990_damped.yaml', [], False),

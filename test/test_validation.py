@@ -11,8 +11,9 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from vbi_twin.model import vehicles as vm
-from vbi_twin.model.beam import Section, build_beam, static_influence_lines
+from vbi_twin.model.beam import Section, build_beam
 from vbi_twin.model.coupling import Traffic, simulate
+from vbi_twin.model.influence import static_influence_lines
 from vbi_twin.model.kinematics import crossing_duration, entering_path
 from vbi_twin.model.modes import Damping, modal_analysis
 from vbi_twin.model.newmark import newmark_modal
@@ -108,6 +109,7 @@ def test_half_vehicle_case2_tab3_reference_column(beam, speed, ref):
     assert abs(half_vehicle_daf(beam, speed, damped=True) / ref - 1) < 2.5e-2
 
 
+@pytest.mark.slow
 def test_sprung_mass_matches_solve_ivp(beam):
     """A sprung mass (20 % of the beam mass, f_v ≈ 0.6 f_1, damped) against RK (DOP853, rtol 1e-11)
     on the same modal ODE, convective term included."""

@@ -228,7 +228,7 @@ class CrossingModel:
         """(n, n_sensors) anti-aliased twin accelerations at t = k·dt from the entry: the crossing (coupled,
         until the vehicle has left), then the deck's free vibration (exact PIM steps from the state the
         vehicle left) to ``duration_s``."""
-        from vbi_twin.analysis.synth import modal_response
+        from vbi_twin.model.steppers import modal_response
         bridge, dt = self.bridge(variant), self.built.dt
         phi = bridge.shapes.values(self._points[:, 0], self._points[:, 1])
         acc = result.xi_ddot @ phi.T
@@ -275,7 +275,7 @@ class CrossingModel:
     def daf(self, speed: float, mass_scale: float) -> float:
         """DAF (Eq. 12) at the scenario's reference point of the crossing at (speed, mass scale)."""
         from vbi_twin.model.response import point_response
-        from vbi_twin.sweep.crossing import reference_point_only
+        from vbi_twin.scenario import reference_point_only
         reference = reference_point_only(self.built)
         duration = self.crossing_s(speed) + self.built.dt
         result = self.simulate([speed], mass_scale, duration_s=duration)[0]

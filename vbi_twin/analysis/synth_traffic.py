@@ -57,7 +57,7 @@ from typing import Any
 
 import numpy as np
 
-from vbi_twin.analysis.synth import SynthOptions, _step_matrices
+from vbi_twin.analysis.synth import SynthOptions
 from vbi_twin.atomic import atomic_write_text
 from vbi_twin.bags.cdr import encode_imu_rows, encode_point_stamped, encode_string
 from vbi_twin.bags.recorder import BagRecorder
@@ -72,6 +72,7 @@ from vbi_twin.bags.topics import (
     imu_topic,
 )
 from vbi_twin.errors import FieldError
+from vbi_twin.model.steppers import modal_response, modal_steps
 from vbi_twin.signals.dsp import antialias
 
 __all__ = ['DEFAULT_EPOCH_NS', 'DEFAULT_MIX', 'TRAFFIC_PRESETS', 'TRUTH_FORMAT', 'Gap', 'Lane', 'LoggerOptions',
@@ -514,7 +515,6 @@ def _groups(placed: Sequence[_Placed], tail_s: float) -> list[list[_Placed]]:
 def _free_chunks(bridge: Any, dt: float, k0: int, k1: int, xi: np.ndarray, xid: np.ndarray, phi: np.ndarray,
                  state: list) -> Iterator[tuple[int, np.ndarray]]:
     """Free vibration rows k0..k1-1 (acceleration at the sensors) from the state at k0; state[:] = the state at k1."""
-    from vbi_twin.analysis.synth import modal_response
     m = bridge.omega.size
     chunk = _BLOCK_BAG * 8
     while k0 < k1:
@@ -610,9 +610,8 @@ class _Ambient:
         zeta, omega = np.asarray(sub.zeta, float), sub.omega
         if np.any(zeta * omega <= 0):
             raise FieldError('ambient_rms', 'needs damped modes (ζ > 0); set modes.damping')
-        sm = _step_matrices(omega.tobytes(), zeta.tobytes(), 1.0 / rate)
-        self.T, self.g0, self.g1 = sm.T, sm.g0, sm.g1
-        self.zeta_omega2 = (2 * zeta * omega, omega**2)
+        sm = modal_steps(sub, 1.0 / rate)
+        self.sub, self.dt = sub, 1.0 / rate
         # stationary covariance of z = [ξ, ξ', p] with z+ = A z + b w (w ~ N(0, 1))
         self.chol, var = [], np.zeros(keep.size)
         for r in range(keep.size):
@@ -634,19 +633,15 @@ class _Ambient:
 
     def next(self, n: int, n_sensors: int) -> np.ndarray:
         """The next n samples at the sensors, (n, n_sensors) m/s²."""
-        from vbi_twin.analysis.synth import _propagate_modal
         if not self.on:
             return np.zeros((n, n_sensors))
         m = self.xi.size
         p = np.empty((n + 1, m))
         p[0] = self.p
         p[1:] = self.rng.standard_normal((n, m))
-        xi, xid = np.zeros_like(p), np.zeros_like(p)
-        _propagate_modal(self.T, self.g0, self.g1, p, self.xi, self.xid, xi, xid)
-        a, b = self.zeta_omega2
-        xidd = p[1:] - a * xid[1:] - b * xi[1:]
+        xi, xid, xidd = modal_response(self.sub, self.dt, p, self.xi, self.xid)
         self.xi, self.xid, self.p = xi[-1], xid[-1], p[-1]
-        return (xidd @ self.phi.T) * self.scale
+        return (xidd[1:] @ self.phi.T) * self.scale
 
 
 # ------------------------------------------------------------------------------------------------

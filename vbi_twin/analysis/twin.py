@@ -80,10 +80,9 @@ class TwinSignals:
 
 
 def load_built(scenario: str | Path, speed: float | None = None, overrides: Iterable[str] = ()) -> Any:
-    """Load and build a scenario file (FieldError on bad input)."""
-    from vbi_twin.scenario import build, load_scenario, speed_override
-    speed_set = [speed_override(speed)] if speed is not None else []
-    return build(load_scenario(scenario, speed_set + list(overrides)))
+    """:func:`vbi_twin.scenario.load_built` (imported on first use: the numerics load with it)."""
+    from vbi_twin.scenario import load_built as load
+    return load(scenario, speed, list(overrides))
 
 
 def twin_signals(scenario: str | Path, speed: float | None = None, overrides: Iterable[str] = (),
@@ -123,7 +122,7 @@ def continue_free(signals: TwinSignals, built: Any, result: Any, until_s: float,
     free vibration from the state the crossing left (exact PIM steps; it needs every contact off the deck or on
     a support, else ``signals`` is returned unchanged). The vehicle's signals are continued flat (position at its
     speed, body motion 0): the twin does not model the road beyond the deck."""
-    from vbi_twin.analysis.synth import modal_response
+    from vbi_twin.model.steppers import modal_response
     end = signals.duration
     until = min(float(until_s), end + float(max_free_s))
     extra = int(np.floor((until - end) / signals.dt + 1e-9))

@@ -10,7 +10,7 @@ contribution of the modes left out under the actual contact loads (the mode-acce
 ``response.truncation_correction``): strain converges slowly in modes (its modal series goes like 1/r
 where the displacement's goes like 1/r³ on a simple span), so without it a few retained modes miss a
 visible share of the strain under a wheel. The full static flexibility is the FE beam's
-(``beam.static_influence_lines``, curvature outputs with ``derivative=2``) or, for imported modes, the
+(``influence.static_influence_lines``, curvature outputs with ``derivative=2``) or, for imported modes, the
 modal one over every mode of the file.
 """
 
@@ -21,7 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .beam import BeamModel, static_influence_lines
+from .beam import BeamModel
+from .influence import static_influence_lines
 from .modes import ModalBasis
 
 __all__ = ['GAUGE_KINDS', 'DeckGauges', 'GaugeFlexibility']

@@ -463,20 +463,6 @@ class ModalFilterModel:
             H[:, 2 * m:2 * m + nv] = load.w_static[i].T
 
 
-@njit(cache=True)
-def _modal_response(T, g0, g1, p, out):
-    """[ξ, ξ̇] (nt, m, 2) from rest under the modal load p (nt, m), linear between samples (PIM)."""
-    nt, m = p.shape
-    for r in range(m):
-        out[0, r, 0] = 0.0
-        out[0, r, 1] = 0.0
-    for j in range(nt - 1):
-        for r in range(m):
-            a, b = out[j, r, 0], out[j, r, 1]
-            out[j + 1, r, 0] = T[r, 0, 0] * a + T[r, 0, 1] * b + g0[r, 0] * p[j, r] + g1[r, 0] * p[j + 1, r]
-            out[j + 1, r, 1] = T[r, 1, 0] * a + T[r, 1, 1] * b + g0[r, 1] * p[j, r] + g1[r, 1] * p[j + 1, r]
-
-
 def vehicle_modal_loads(result, contacts_per_vehicle: Sequence[int], forces: np.ndarray | None = None
                         ) -> np.ndarray:
     """Modal load ``p = DMX²·φᵀF`` (nt, n_vehicles, m) of each vehicle's compressive contact loads in a
@@ -507,18 +493,16 @@ def twin_load_input(model: ModalFilterModel, result, contacts_per_vehicle: Seque
     ``phi_points_all`` (n_out, m): every basis mode at the output points. ``gauges`` (a
     ``model.gauges.DeckGauges`` of the fused gauges, on the result's basis, in the order of
     ``model.gauge_names``): their quasi-static share per load scale (``LoadInput.g_static``)."""
-    from .steppers import modal_steps
+    from .steppers import modal_response
     basis = result.bridge
     if abs(result.dt * substeps - model.dt) > 1e-9 * model.dt:
         raise ValueError(f'twin step {result.dt} s × {substeps} is not the filter step {model.dt} s')
     total = vehicle_modal_loads(result, contacts_per_vehicle)                          # (nt, nv, m)
     scaled = vehicle_modal_loads(result, contacts_per_vehicle, static_loads)
     fixed = (total - scaled).sum(axis=1)                                               # (nt, m)
-    sm = modal_steps(basis, result.dt)
     nt, nv, m_all = total.shape
     coarse = np.arange((nt - 1) // substeps + 1) * substeps
     dyn = model.dynamic
-    fine = np.zeros((nt, m_all, 2))
     cutoff = FEEDTHROUGH_BAND / model.dt
     sos = signal.butter(8, cutoff, btype='lowpass', fs=1.0 / result.dt, output='sos') \
         if cutoff < 0.45 / result.dt else None
@@ -530,17 +514,17 @@ def twin_load_input(model: ModalFilterModel, result, contacts_per_vehicle: Seque
     loads_f = result.contact_force[coarse]
 
     def sampled(p_fine: np.ndarray, forces: np.ndarray) -> tuple[np.ndarray, ...]:
-        _modal_response(sm.T, sm.g0, sm.g1, np.ascontiguousarray(p_fine), fine)
-        state = np.concatenate([fine[coarse][:, dyn, 0], fine[coarse][:, dyn, 1]], axis=1)    # (n, 2m_d)
+        xi, xid, _ = modal_response(basis, result.dt, p_fine)
+        state = np.concatenate([xi[coarse][:, dyn], xid[coarse][:, dyn]], axis=1)              # (n, 2m_d)
         increment = np.zeros_like(state)
         increment[:-1] = state[1:] - state[:-1] @ model.T.T
         p_band = p_fine if sos is None or nt < 64 else signal.sosfiltfilt(sos, p_fine, axis=0)
         g = np.zeros((coarse.size, n_g))
         if n_g:        # quasi-static modes + the static share of the modes left out, under ``forces``
             xi_qs = np.zeros((coarse.size, m_all))
-            xi_qs[:, ~dyn] = fine[coarse][:, ~dyn, 0]
+            xi_qs[:, ~dyn] = xi[coarse][:, ~dyn]
             g = gauges.values(xi_qs, x_coarse, result.contact_y, forces)
-        return (state, increment, p_band[coarse][:, dyn], fine[coarse][:, ~dyn, 0] @ phi_points_all[:, ~dyn].T, g)
+        return (state, increment, p_band[coarse][:, dyn], xi[coarse][:, ~dyn] @ phi_points_all[:, ~dyn].T, g)
 
     def own(forces: np.ndarray, i: int) -> np.ndarray:
         out = np.zeros_like(forces)

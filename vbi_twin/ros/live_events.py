@@ -46,7 +46,7 @@ from std_msgs.msg import Header
 from vbi_twin.atomic import atomic_write_text
 from vbi_twin.errors import FieldError
 from vbi_twin.model.kinematics import entry_time
-from vbi_twin.scenario import BuiltScenario
+from vbi_twin.scenario import BuiltScenario, static_flexibility
 from vbi_twin.signals.onset import OnsetDetector, OnsetTuning
 
 from . import topics
@@ -80,7 +80,7 @@ from .node_support import (
 from .params import MONITOR, check_thresholds, declare, external_imus
 from .recording import TwinRecording, output_topics, subscribe_raw
 from .state_batch import StateBatchLayout
-from .twin_model import load_built, static_flexibility, wheel_names
+from .twin_model import load_built, wheel_names
 
 SETTLE_S = 2.0              # wall s to wait for external samples past an event's window once the twin has it
 SUMMARY_EVENTS = 100        # events kept in summary.json (every event is in events.jsonl)
@@ -129,7 +129,7 @@ class LiveEventsNode(TwinNodeMixin, Node):
         available = {REFERENCE_POINT: b.daf_point, **b.sensors}
         self.point_names = [n for n in (list(v['daf_points']) or list(available)) if n in available]
         self.points = np.array([available[n] for n in self.point_names], float)
-        self.flex = static_flexibility(b, self.points)
+        self.flex = static_flexibility(b.beam, b.all_modes, self.points)
         self.n_wheels = len(wheel_names(b.traffic))
         self.running_daf = np.full(len(self.point_names), np.nan)
         self.event_dafs: list[float] = []

@@ -32,7 +32,8 @@ from vbi_twin.atomic import atomic_write, atomic_write_text
 from vbi_twin.errors import FieldError
 from vbi_twin.model import response
 from vbi_twin.model.coupling import SimulationResult
-from vbi_twin.scenario import BuiltScenario
+from vbi_twin.numbers import finite_or_none as _num
+from vbi_twin.scenario import BuiltScenario, static_flexibility
 from vbi_twin.signals.dsp import PairStatistics
 
 from . import topics
@@ -65,7 +66,7 @@ from .node_support import (
 from .params import MONITOR, check_thresholds, declare, external_imus, string_list
 from .recording import TwinRecording, output_topics, subscribe_raw
 from .state_batch import StateBatchLayout
-from .twin_model import load_built, static_flexibility, wheel_names
+from .twin_model import load_built, wheel_names
 
 DAF_LEVEL_MIN_STATIC = 0.2    # DAF levels apply once the static peak so far is 20 % of the crossing's
 END_GRACE_S = 1.0             # wall s the summary waits at most after the last step for external samples in flight
@@ -98,7 +99,7 @@ class MonitorNode(TwinNodeMixin, Node):
             raise FieldError('monitor_node.daf_points', f'unknown point(s) {unknown}; allowed: {sorted(available)}')
         self.point_names = names
         self.points = np.array([available[n] for n in names], float)
-        self.flex = static_flexibility(b, self.points)
+        self.flex = static_flexibility(b.beam, b.all_modes, self.points)
         self.wheels = wheel_names(b.traffic)
         # the crossing's received histories and running DAF (no rclpy: monitor_session.CrossingHistory)
         self.crossing = CrossingHistory(b, self.points, self.flex, len(self.wheels))
@@ -501,7 +502,8 @@ class MonitorNode(TwinNodeMixin, Node):
             'rejected': self.rejected.as_dict(),
             'ignored_other_session': self.other_session,
             'record_bag': self.recording.summary() if self.recording is not None else None,
-            'external': {ext['sensor']: _pair_summary(topic, ext['stats']) for topic, ext in self.external.items()},
+            'external': {ext['sensor']: {'topic': topic, **ext['stats'].summary()}
+                         for topic, ext in self.external.items()},
             'wall_time_s': wall,
             'steps_per_s': float(timed_steps / wall) if wall > 0 and timed_steps > 0 else None,
             'real_time_factor': float(timed_steps * self.clock.dt / wall) if wall > 0 and timed_steps > 0 else None,
@@ -541,25 +543,9 @@ class MonitorNode(TwinNodeMixin, Node):
                                          log_offset_ns=time.time_ns() if epoch == 0 else 0)
 
 
-def _pair_summary(topic: str, stats: PairStatistics) -> dict[str, Any]:
-    """Measured-vs-twin metrics of one external IMU (offset removed: ``bias`` = mean(measured − twin))."""
-    return {'topic': topic, 'pairs': stats.n, 'nrmse_raw': _num(_metric(stats, 'nrmse')),
-            'rms_error_m_s2': _num(_metric(stats, 'rms_error')), 'correlation': _num(stats.correlation),
-            'peak_ratio': _num(_metric(stats, 'peak_ratio')), 'bias_m_s2': _num(stats.bias)}
-
-
 def _metric(stats: PairStatistics, name: str) -> float:
     """A PairStatistics metric with the mean offset (``bias``) removed (``<name>_at(offset)`` in signals.dsp)."""
-    at = getattr(stats, f'{name}_at', None)
-    if callable(at):
-        return float(at(stats.bias))
-    value = getattr(stats, name)
-    return float(value(stats.bias) if callable(value) else value)
-
-
-def _num(value: float) -> float | None:
-    value = float(value)
-    return value if math.isfinite(value) else None
+    return float(getattr(stats, f'{name}_at')(stats.bias))
 
 
 def write_json(path: Path, data: dict[str, Any]) -> None:

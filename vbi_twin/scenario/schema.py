@@ -14,6 +14,7 @@ from typing import Any
 
 from ..bounded import checked_file
 from ..errors import FieldError
+from ..model.point_mass import PointMass
 from .fields import Fields, as_integer, as_number, join, show
 from .road_file import RoadFileInfo, check_road_coverage, inspect_road_file
 
@@ -98,13 +99,7 @@ class SupportSpec:
     k_vert: float = 0.0
 
 
-@dataclass(frozen=True)
-class PointMassSpec:
-    """A non-structural point mass (kg) at deck position x (m), lateral offset y (m)."""
-
-    x: float
-    mass: float
-    y: float = 0.0
+PointMassSpec = PointMass    # the model's type: a scenario's point mass is the one the beam takes
 
 
 @dataclass(frozen=True)
