@@ -27,7 +27,8 @@ def crossing():
 
 
 def _feed(built, result, points, loads_until: int | None = None) -> CrossingHistory:
-    history = CrossingHistory(built, points, static_flexibility(built.beam, built.all_modes, points), result.contact_x.shape[1])
+    flex = static_flexibility(built.beam, built.all_modes, points)
+    history = CrossingHistory(built, points, flex, result.contact_x.shape[1])
     rng = np.random.default_rng(3)
     k, n = 0, built.n_steps + 1
     while k < n:
