@@ -34,11 +34,13 @@ import numpy as np
 
 from vbi_twin.analysis.detect import DetectedEvent, DetectorTuning, EventDetector
 from vbi_twin.analysis.identify import CrossingFit, CrossingModel, FitSettings, fit_crossing
+from vbi_twin.analysis.moving_load import LoadFitSettings, build_model, default_band_hz
+from vbi_twin.analysis.synth import vehicle_mass_kg
 from vbi_twin.bags.errors import BagCorruptError
 from vbi_twin.bags.reader import bag_info, iter_imu_blocks
 from vbi_twin.bags.topics import bridge_imu_sensors, imu_topic
 from vbi_twin.errors import FieldError
-from vbi_twin.signals.dsp import PAPER_LOWPASS_HZ, StreamFilter, design_band
+from vbi_twin.signals.dsp import PAPER_LOWPASS_HZ, PairStatistics, StreamFilter, design_band
 from vbi_twin.signals.quality import Exclusions, QualityChecker, TopicQuality, settling_time_s
 
 __all__ = ['BagStreams', 'DetectedEvent', 'DetectorTuning', 'EventAlignment', 'EventDetector', 'EventOptions',
@@ -48,7 +50,8 @@ __all__ = ['BagStreams', 'DetectedEvent', 'DetectorTuning', 'EventAlignment', 'E
 Progress = Callable[[float, float, int], None]      # (seconds read, record length s, events so far)
 _WARMUP_S = 2.0          # filter settling before a fit window, s
 _REST_S = 4.0            # rest-level median over at most this long before the window, s
-MAX_MISFIT_RATIO = 3.0   # an event whose fit residual exceeds 3× the ambient rms before it is flagged ``overlap``
+MAX_MISFIT_RATIO = 3.0   # a fit whose residual exceeds 3× the ambient rms before it does not explain the event
+EVENT_MODELS = ('moving_load', 'twin')
 
 
 @dataclass(frozen=True)
@@ -68,6 +71,15 @@ class EventOptions:
     detector: Mapping[str, Any] = field(default_factory=dict)
     allow_partial: bool = False
     block_size: int = 16384
+    model: str = 'moving_load'       # 'moving_load' (identified loads, module moving_load) | 'twin' (vehicle 0 scaled)
+    band_hz: float | None = None     # moving_load: the fit's low-pass (None: 1.25 × the fundamental)
+    max_vehicles: int = 3            # moving_load: vehicles fitted jointly in one event at most
+    step_s: float | None = None      # moving_load: the model's step (None: from the IMU rate)
+
+    def validate(self) -> None:
+        """Raise FieldError naming the bad option."""
+        if self.model not in EVENT_MODELS:
+            raise FieldError('model', f'must be one of {", ".join(EVENT_MODELS)}, got {self.model!r}')
 
 
 @dataclass
@@ -86,14 +98,32 @@ class IdentifiedEvent:
     daf: float
     detected: DetectedEvent
     fit: CrossingFit | None = field(default=None, repr=False)
+    load_fit: Any = field(default=None, repr=False)      # moving_load: the event's TrafficFit
     excluded_s: float = 0.0          # s of the fit window inside excluded stretches (then not fitted: NaN figures)
     misfit_ratio: float = math.nan   # rms(bag − twin) over the crossing + tail / rms of the rest before it (filtered)
+    direction: str = 'forward'       # 'forward' (enters at x = 0, drives +x) | 'reverse' (enters at x = L)
+    axle_groups: int = 0             # axle groups resolved (moving_load: 1 or 2; 0: the twin's vehicle)
+    spacing_m: float = math.nan      # between the two groups, m (NaN: one group)
+    sigma_spacing_m: float = math.nan
+    group_masses_kg: tuple[float, ...] = ()
+    lane_y_m: float = math.nan       # lateral offset of the lane, m (the scenario's; identified only with torsion)
+    overlaps_with: tuple[int, ...] = ()   # indices in ``events`` of the vehicles fitted jointly with this one
+    model: str = 'twin'
 
     @property
     def overlap(self) -> bool:
-        """True when one vehicle of the scenario does not explain the event (``misfit_ratio`` >
-        ``MAX_MISFIT_RATIO``): several vehicles on the deck at once, or a model that does not fit."""
+        """True when this vehicle was on the deck with others (fitted jointly: ``overlaps_with``); with
+        the twin model, when one vehicle of the scenario does not explain the event."""
+        if self.model == 'moving_load':
+            return bool(self.overlaps_with)
         return self.misfit_ratio > MAX_MISFIT_RATIO
+
+    @property
+    def explained(self) -> bool:
+        """False when the fit's residual is more than ``MAX_MISFIT_RATIO`` × the ambient level before the
+        event: the model does not explain the data, and the σ are then widened by ``misfit_ratio`` /
+        ``MAX_MISFIT_RATIO`` (moving_load)."""
+        return not self.misfit_ratio > MAX_MISFIT_RATIO
 
     @property
     def bridge_frequency_scale(self) -> float:
@@ -108,7 +138,7 @@ class IdentifiedEvent:
     @property
     def fitted(self) -> bool:
         """False for an event flagged because its window overlaps an excluded stretch."""
-        return self.fit is not None
+        return self.fit is not None or self.load_fit is not None
 
     def to_json(self) -> dict[str, Any]:
         """The ``bag events --json`` entry (NaN → null)."""
@@ -122,9 +152,21 @@ class IdentifiedEvent:
                 'bridge_frequency_scale': num(self.bridge_frequency_scale),
                 'bridge_damping_added': num(self.bridge_damping_added),
                 'detected': self.detected.to_json(), 'fitted': self.fitted, 'excluded_s': round(self.excluded_s, 6),
-                'misfit_ratio': num(self.misfit_ratio), 'overlap': self.overlap,
-                'fit': None if self.fit is None else {'evaluations': self.fit.evaluations,
-                                                      'success': self.fit.success}}
+                'misfit_ratio': num(self.misfit_ratio), 'overlap': self.overlap, 'explained': self.explained,
+                'model': self.model, 'direction': self.direction, 'axle_groups': self.axle_groups,
+                'spacing_m': num(self.spacing_m), 'sigma_spacing_m': num(self.sigma_spacing_m),
+                'group_masses_kg': [num(m) for m in self.group_masses_kg], 'lane_y_m': num(self.lane_y_m),
+                'overlaps_with': list(self.overlaps_with),
+                'fit': self._fit_json()}
+
+    def _fit_json(self) -> dict[str, Any] | None:
+        if self.load_fit is not None:
+            return {'evaluations': self.load_fit.evaluations, 'bic': self.load_fit.bic,
+                    'vehicles_in_event': len(self.load_fit.vehicles),
+                    'models_tried': [{'model': m, 'bic': b} for m, b in self.load_fit.candidates]}
+        if self.fit is not None:
+            return {'evaluations': self.fit.evaluations, 'success': self.fit.success}
+        return None
 
 
 class BagStreams:
@@ -309,6 +351,81 @@ def identify_event(streams: BagStreams, built: Any, detected: DetectedEvent, opt
                            nrmse=fit.nrmse, daf=daf, detected=detected, fit=fit)
 
 
+def load_settings(built: Any, opts: EventOptions) -> LoadFitSettings:
+    """The moving-load fit's settings from the options (speeds: 0.5–2 × the scenario's by default)."""
+    speed = float(built.traffic.paths[0].speed)
+    speed_range = opts.speed_range if opts.speed_range is not None else (0.5 * speed, 2.0 * speed)
+    settings = LoadFitSettings(speed_range=(float(speed_range[0]), float(speed_range[1])),
+                               band_hz=opts.band_hz if opts.band_hz is not None else default_band_hz(built),
+                               max_vehicles=opts.max_vehicles, step_s=opts.step_s)
+    settings.validate()
+    return settings
+
+
+class LoadIdentifier:
+    """The moving-load identification of ``bag events`` for one bag and one built scenario: the model is
+    built once (its unit responses cached across events) and each detected event is fitted in its window."""
+
+    def __init__(self, streams: BagStreams, built: Any, opts: EventOptions) -> None:
+        self.streams, self.built, self.opts = streams, built, opts
+        self.settings = load_settings(built, opts)
+        self.model = build_model(built, streams.sensors, streams.rate_hz, self.settings, self.settings.band_hz)
+        self.lanes = tuple(sorted({float(p.y) for p in built.traffic.paths}))
+
+    def window(self, detected: DetectedEvent, before_s: float, after_s: float) -> tuple[float, float, float]:
+        """(earliest admissible entry, window start, window end), s."""
+        slowest = (float(self.built.deck_length) + self.settings.spacing_range[1]) / self.settings.speed_range[0]
+        entry_lo = max(0.0, before_s, detected.t_start_s - slowest)
+        t_lo = max(0.0, before_s, entry_lo - 0.5)
+        t_hi = min(self.streams.duration_s, after_s,
+                   max(detected.t_end_s, detected.t_start_s + slowest) + self.opts.tail_s)
+        return entry_lo, t_lo, t_hi
+
+    def identify(self, detected: DetectedEvent, before_s: float = 0.0, after_s: float = math.inf
+                 ) -> list[IdentifiedEvent]:
+        """The vehicles of one detected event (one entry each; ``overlaps_with`` relative to the first)."""
+        from vbi_twin.analysis.moving_load import DIRECTIONS, fit_traffic
+        entry_lo, t_lo, t_hi = self.window(detected, before_s, after_s)
+        t, measured, ambient = _event_window(self.streams, detected, t_lo, t_hi, self.model.sos)
+        fastest = float(self.built.deck_length) / self.settings.speed_range[1]
+        entry_hi = max(detected.t_start_s + 0.25, min(detected.t_end_s - fastest, t[-1] - fastest))
+        fit = fit_traffic(self.model, t, measured, (entry_lo, entry_hi), self.settings, self.lanes)
+        out = []
+        t = fit.t                                   # the fit's (decimated) grid
+        for i, v in enumerate(fit.vehicles):
+            alone = fit.measured - (fit.fitted - _one(self.model, fit, i))
+            crossing = (t >= v.t_enter_s) & (t <= v.t_enter_s + self.model.crossing_s(v.speed_m_s) + self.opts.tail_s)
+            residual = float(np.sqrt(np.mean((fit.measured[:, crossing] - fit.fitted[:, crossing]) ** 2)))
+            ratio = residual / ambient if ambient > 0 else math.nan
+            widen = max(1.0, ratio / MAX_MISFIT_RATIO) if math.isfinite(ratio) else 1.0
+            correlation, nrmse = {}, {}
+            single = _one(self.model, fit, i)
+            for j, name in enumerate(self.streams.sensors):
+                stats = PairStatistics()
+                stats.update(alone[j, crossing], single[j, crossing])
+                correlation[name], nrmse[name] = stats.correlation, stats.nrmse
+            nominal = vehicle_mass_kg(self.built.traffic.vehicles[0], float(self.built.gravity))
+            sig = v.sigma
+            out.append(IdentifiedEvent(
+                t_enter_s=v.t_enter_s, speed_m_s=v.speed_m_s, mass_kg=v.mass_kg, mass_scale=v.mass_kg / nominal,
+                sigma_t_enter_s=widen * sig['t_enter_s'], sigma_speed_m_s=widen * sig['speed_m_s'],
+                sigma_mass_kg=widen * sig['mass_kg'], correlation=correlation, nrmse=nrmse, daf=math.nan,
+                detected=detected, misfit_ratio=ratio, direction=DIRECTIONS[v.direction], axle_groups=v.groups,
+                spacing_m=v.spacing_m, sigma_spacing_m=widen * sig.get('spacing_m', math.nan),
+                group_masses_kg=v.group_masses_kg, lane_y_m=v.lane_y_m,
+                overlaps_with=tuple(k for k in range(len(fit.vehicles)) if k != i), model='moving_load',
+                load_fit=fit))
+        return out
+
+
+def _one(model: Any, fit: Any, i: int) -> np.ndarray:
+    """(n_sensors, n) the filtered response of vehicle ``i`` of a traffic fit alone."""
+    v = fit.vehicles[i]
+    spacing = None if v.groups == 1 else v.spacing_m
+    reg = model.regressors(fit.t, v.direction, v.t_enter_s, v.speed_m_s, spacing, v.lane_y_m)
+    return np.einsum('g,gsn->sn', np.array(v.group_masses_kg) / 1000.0, reg)
+
+
 def fit_window(streams: BagStreams, built: Any, detected: DetectedEvent, opts: EventOptions,
                before_s: float = 0.0, after_s: float = math.inf) -> tuple[float, float, float]:
     """(earliest admissible entry, window start, window end), s: from the slowest speed's crossing time
@@ -387,7 +504,7 @@ def align_to_event(bag: str | os.PathLike[str], twin: Any, sensors: Sequence[str
         return np.vstack([StreamFilter(sos)(row) for row in out])
 
     # whole samples: the template from a lag before the window start (its part before t_lo is cut off)
-    shift = int(math.floor((t[0] - lag_lo) * fs)) + 1
+    shift = max(0, int(math.floor((t[0] - lag_lo) * fs)) + 1)   # the window may start before the earliest lag
     start = t[0] - shift / fs
     template = np.vstack([StreamFilter(sos)(c(np.arange(t.size + shift) / fs)) for c in curves])
     padded = np.hstack([np.zeros((len(names), shift)), measured])
@@ -458,6 +575,7 @@ def events_report(bag: str | os.PathLike[str], built: Any, progress: Progress | 
     """:func:`find_events` with what was read, the warnings and the record overview for a plot;
     ``identified(i, n)`` is called after each of the n events."""
     opts = EventOptions(**options)
+    opts.validate()
     sensors = list(opts.sensors) if opts.sensors else sorted(built.sensors)
     for name in sensors:
         if name not in built.sensors:
@@ -475,15 +593,33 @@ def events_report(bag: str | os.PathLike[str], built: Any, progress: Progress | 
     excluded = streams.exclusions(settle)
     out = []
     warnings = list(streams.warnings)
+    identifier = LoadIdentifier(streams, built, opts) if opts.model == 'moving_load' else None
     for i, event in enumerate(detected):
         before = detected[i - 1].t_end_s if i > 0 else 0.0
         after = detected[i + 1].t_start_s - 0.5 if i + 1 < len(detected) else math.inf
-        _, t_lo, t_hi = fit_window(streams, built, event, opts, before, after)
+        if identifier is not None:
+            _, t_lo, t_hi = identifier.window(event, before, after)
+        else:
+            _, t_lo, t_hi = fit_window(streams, built, event, opts, before, after)
         lost = excluded_seconds(excluded, max(0.0, t_lo - max(_WARMUP_S, _REST_S)), t_hi, streams.rate_hz)
         if lost > 0:
             out.append(_flagged(event, sensors, lost))
             warnings.append(f'event at {event.t_start_s:.3f} s: {lost:.3f} s of its window lie in excluded '
                             'stretches (gaps or refused samples): flagged, not fitted')
+        elif identifier is not None:
+            found = identifier.identify(event, before_s=before, after_s=after)
+            first = len(out)
+            for e in found:
+                e.overlaps_with = tuple(first + k for k in e.overlaps_with)
+            out.extend(found)
+            for e in found:
+                if not e.explained:
+                    warnings.append(f'vehicle at {e.t_enter_s:.3f} s: the fit residual is {e.misfit_ratio:.1f}× the '
+                                    'ambient level before the event: the moving-load model does not explain it; its '
+                                    'σ are widened by that ratio / 3')
+            if identified is not None:
+                identified(i, len(detected))
+            continue
         else:
             out.append(identify_event(streams, built, event, opts, before_s=before, after_s=after))
         if out[-1].overlap:
@@ -494,13 +630,12 @@ def events_report(bag: str | os.PathLike[str], built: Any, progress: Progress | 
             identified(i, len(detected))
     if streams.info.synthetic:
         warnings.append('bag is SYNTHETIC (labelled by vbi-twin bag synth): not a measurement')
-    if len(built.traffic.vehicles) > 1:
+    if len(built.traffic.vehicles) > 1 and opts.model == 'twin':
         warnings.append(f'the scenario has {len(built.traffic.vehicles)} vehicles: events are fitted with vehicle 0 '
                         f'({built.traffic.vehicles[0].name!r}) alone')
     warnings.extend(dict.fromkeys(str(err) for err in streams.damage))
     warnings.extend(f'{q.topic}: {q.summary()}: these samples are left out, and the stretches (plus {settle:.3g} s '
                     'of filter settling after each gap) excluded' for q in streams.quality.values() if not q.intact)
-    from vbi_twin.analysis.synth import vehicle_mass_kg
     return EventsReport(bag=str(bag), scenario=str(built.scenario.name), synthetic=streams.info.synthetic,
                         storage=streams.info.storage, rate_hz=streams.rate_hz, duration_s=streams.duration_s,
                         sensors=streams.sensors, events=out,

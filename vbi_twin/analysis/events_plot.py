@@ -46,7 +46,7 @@ def plot_events(report: EventsReport, out: str | os.PathLike[str]) -> Path:
     ax.grid(alpha=0.3)
     for row, (i, e) in enumerate(zip(range(len(shown)), shown, strict=True), start=1):
         ax = axes[row, 0]
-        fit = e.fit
+        fit = e.fit if e.fit is not None else e.load_fit
         if fit is None:
             ax.set_title(f'event {i}: not fitted, {e.excluded_s:.3f} s of its window excluded', fontsize=8)
             continue

@@ -27,7 +27,7 @@ through the same causal low-pass (``bag compare``'s filter), over a fixed window
    at fractional entry times by cubic interpolation of the anti-aliased twin before filtering;
 5. **uncertainty** from the curvature of the misfit: the Jacobian J of the residuals at the optimum gives
    cov = (JᵀJ)⁻¹ Ω (JᵀJ)⁻¹, with Ω the sum over frequencies of Re(Ĵᴴ S Ĵ)/n, S the residuals' cross-spectral
-   matrix over the sensors (:func:`_sandwich_covariance`). The residuals are far from
+   matrix over the sensors (:func:`sandwich_covariance`). The residuals are far from
    white (filtered noise, and the narrow-band ambient vibration at the bridge's own frequencies, common
    to all sensors), so s²(JᵀJ)⁻¹ would be several times too small. The σ of (t_enter, speed, mass) are
    marginal over κ and δ.
@@ -308,7 +308,7 @@ class CrossingFit:
     damping_added: float = 0.0       # δ: added to every damping ratio of the scenario (nuisance)
 
 
-def _sandwich_covariance(jac: np.ndarray, residuals: np.ndarray, smooth_bins: int = 2) -> np.ndarray:
+def sandwich_covariance(jac: np.ndarray, residuals: np.ndarray, smooth_bins: int = 2) -> np.ndarray:
     """Covariance of least-squares parameters with coloured, cross-correlated residuals:
     (JᵀJ)⁻¹ Ω (JᵀJ)⁻¹ with Ω = Σ_f Re(Ĵ(f)ᴴ S(f) Ĵ(f)) / n, Ĵ the DFT of the Jacobian's columns per sensor
     and S(f) the sensors' residual cross-spectral matrix (periodogram averaged over ±``smooth_bins``).
@@ -545,7 +545,7 @@ def _fit_band(model: CrossingModel, t: np.ndarray, measured: np.ndarray, entry_r
     v_grid, s_grid = start[1], start[2]
     res = sol.fun.reshape(measured.shape)
     try:
-        sig_u = np.sqrt(np.clip(np.diag(_sandwich_covariance(sol.jac, res)), 0.0, None))
+        sig_u = np.sqrt(np.clip(np.diag(sandwich_covariance(sol.jac, res)), 0.0, None))
     except np.linalg.LinAlgError:
         sig_u = np.full(3, math.inf)
     fitted = model.predicted(model.signals(speed, scale, (kappa, delta)), t - t_enter)
