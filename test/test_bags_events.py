@@ -62,7 +62,7 @@ def record_bags(tmp_path_factory, built):
 
 @pytest.fixture(scope='module')
 def found(record_bags, built):
-    return find_events(record_bags['mcap'], built)
+    return find_events(record_bags['mcap'], built, model='twin')
 
 
 # ------------------------------------------------------------------------------------------ records
@@ -219,7 +219,7 @@ def test_lab_vehicle_on_a_rough_road_is_identified(tmp_path):
     truth = VehicleEvent(1.0, 0.5, 1.0)
     synth_record(lab, [truth], tmp_path / 'lab', SynthOptions(noise_std=1e-3, seed=3, include_position=False,
                                                                epoch_ns=EPOCH), duration_s=10.0)
-    [event] = find_events(tmp_path / 'lab', lab)
+    [event] = find_events(tmp_path / 'lab', lab, model='twin')
     mass = vehicle_mass_kg(lab.traffic.vehicles[0], lab.gravity)
     assert abs(event.t_enter_s - truth.t_enter_s) < 1 / 128 / 8
     assert abs(event.speed_m_s - truth.speed_m_s) < 1e-3 * truth.speed_m_s
@@ -255,7 +255,7 @@ def test_cli_synth_record_then_events_json_csv_plot(tmp_path, capsys):
     assert not any('position' in t for t in made['topics'])
     png, csv = tmp_path / 'events.png', tmp_path / 'events.csv'
     assert _main(['bag', 'events', str(bag), '--scenario', str(SS25), '--json', '--plot', str(png),
-                  '--csv', str(csv)]) == 0
+                  '--csv', str(csv), '--model', 'twin']) == 0
     out = json.loads(capsys.readouterr().out)
     assert len(out['events']) == 2
     first = out['events'][0]
@@ -381,14 +381,14 @@ def test_quality_checks_refuse_or_exclude_and_flag_the_event_they_touch(tmp_path
                  duration_s=52.0)
     faulty = rewrite_bag(clean, tmp_path / 'faulty', _damage_midspan)
     with pytest.raises(BagQualityError) as info:
-        events_report(faulty, built)
+        events_report(faulty, built, model='twin')
     assert info.value.field == '/bridge/imu/midspan' and '--allow-partial' in info.value.message
     assert _main(['bag', 'events', str(faulty), '--scenario', str(SS25), '--json']) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith('error: /bridge/imu/midspan: ') and '1 non-finite' in err[-1]
     png = tmp_path / 'flagged.png'
     assert _main(['bag', 'events', str(faulty), '--scenario', str(SS25), '--json', '--allow-partial',
-                  '--plot', str(png)]) == 0
+                  '--plot', str(png), '--model', 'twin']) == 0
     assert png.stat().st_size > 20_000
     out = json.loads(capsys.readouterr().out)
     mid, quarter = out['quality']['midspan'], out['quality']['quarter_span']
@@ -397,7 +397,7 @@ def test_quality_checks_refuse_or_exclude_and_flag_the_event_they_touch(tmp_path
     # every sample left out leaves a gap of two periods; the lost 0.5 s leaves 0.5 s + one period
     assert mid['gap_count'] == 4 and mid['missing_s'] == pytest.approx(0.5 + 7 / 128, abs=0.5 / 128)
     assert mid['excluded_s'] >= mid['missing_s']
-    reference = events_report(clean, built)
+    reference = events_report(clean, built, model='twin')
     assert len(out['events']) == len(reference.events) == 2
     first, second = out['events']
     assert first['fitted'] and first['excluded_s'] == 0
@@ -429,12 +429,12 @@ def test_two_vehicles_on_the_deck_at_once_are_flagged_not_weighed_as_one(tmp_pat
         return stamps, logs, acc + other.linear_acceleration - [0.0, 0.0, built.gravity]
 
     both = rewrite_bag(first, tmp_path / 'both', add_second)
-    report = events_report(both, built)
+    report = events_report(both, built, model='twin')
     assert len(report.events) == 1
     event = report.events[0]
     assert event.misfit_ratio > MAX_MISFIT_RATIO and event.overlap and event.to_json()['overlap'] is True
     assert any('one vehicle does not explain it' in w for w in report.warnings)
-    alone = events_report(first, built).events[0]
+    alone = events_report(first, built, model='twin').events[0]
     assert alone.misfit_ratio < 2.0 and not alone.overlap
 
 
@@ -450,7 +450,7 @@ def test_uncertainties_are_consistent_with_the_errors_over_seeds(tmp_path, built
         bag = tmp_path / f'seed{seed}'
         synth_record(built, [truth], bag, SynthOptions(noise_std=NOISE, ambient_rms=AMBIENT, seed=seed,
                                                        include_position=False), duration_s=12.0)
-        (event,) = find_events(bag, built)
+        (event,) = find_events(bag, built, model='twin')
         z.append([(event.t_enter_s - truth.t_enter_s) / event.sigma_t_enter_s,
                   (event.speed_m_s - truth.speed_m_s) / event.sigma_speed_m_s,
                   (event.mass_kg - truth.mass_scale * 20000.0) / event.sigma_mass_kg])

@@ -50,6 +50,7 @@ from vbi_twin.bags.topics import (
     normalise_msgtype,
     resolve_topic,
 )
+from vbi_twin.errors import FieldError
 from vbi_twin.signals.dsp import (
     PAPER_LOWPASS_HZ,
     PairStatistics,
@@ -106,27 +107,30 @@ class CompareOptions:
     allow_partial: bool = False
     block_size: int = 16384
     include_vehicle: bool = True
+    event: int = 0                  # without vehicle/position: the detected vehicle event aligned with (0: first)
 
     def validate(self) -> None:
-        """Raise ValueError naming the bad field and its allowed values."""
+        """Raise FieldError naming the bad field and its allowed values."""
         if self.gravity not in GRAVITY_MODES:
-            raise ValueError(f'gravity: must be one of {", ".join(GRAVITY_MODES)}, got {self.gravity!r}')
+            raise FieldError('gravity', f'must be one of {", ".join(GRAVITY_MODES)}, got {self.gravity!r}')
         if self.window not in WINDOW_MODES:
-            raise ValueError(f'window: must be one of {", ".join(WINDOW_MODES)}, got {self.window!r}')
+            raise FieldError('window', f'must be one of {", ".join(WINDOW_MODES)}, got {self.window!r}')
         if self.align not in ALIGN_MODES:
-            raise ValueError(f'align: must be one of {", ".join(ALIGN_MODES)}, got {self.align!r}')
+            raise FieldError('align', f'must be one of {", ".join(ALIGN_MODES)}, got {self.align!r}')
         for name in ('lowpass_hz', 'highpass_hz'):
             value = getattr(self, name)
             if value is not None and not (math.isfinite(value) and value > 0):
-                raise ValueError(f'{name.replace("_hz", "")}: must be > 0 Hz, got {value}')
+                raise FieldError(name.replace('_hz', ''), f'must be > 0 Hz, got {value}')
         if not 1 <= self.filter_order <= 12:
-            raise ValueError(f'filter_order: must be in [1, 12], got {self.filter_order}')
+            raise FieldError('filter_order', f'must be in [1, 12], got {self.filter_order}')
         if not (math.isfinite(self.psd_segment_s) and self.psd_segment_s > 0):
-            raise ValueError(f'psd_segment: must be > 0 s, got {self.psd_segment_s}')
+            raise FieldError('psd_segment', f'must be > 0 s, got {self.psd_segment_s}')
         if not 1 <= self.max_peaks <= 50:
-            raise ValueError(f'max_peaks: must be in [1, 50], got {self.max_peaks}')
+            raise FieldError('max_peaks', f'must be in [1, 50], got {self.max_peaks}')
         if self.block_size < 16:
-            raise ValueError(f'block_size: must be ≥ 16, got {self.block_size}')
+            raise FieldError('block_size', f'must be ≥ 16, got {self.block_size}')
+        if self.event < 0:
+            raise FieldError('event', f'must be ≥ 0, got {self.event}')
 
 
 @dataclass
@@ -579,7 +583,7 @@ def _design_filter(ch: _Channel, opts: CompareOptions) -> None:
     try:
         ch.sos = design_band(ch.fs, opts.lowpass_hz, opts.highpass_hz, opts.filter_order)
     except ValueError as err:
-        raise ValueError(f'{err} (sensor {ch.name!r} is sampled at {ch.fs:g} Hz)') from None
+        raise FieldError('lowpass', f'{err} (sensor {ch.name!r} is sampled at {ch.fs:g} Hz)') from None
 
 
 def _align(source: _Source, channels: list[_Channel], twin: TwinSignals, opts: CompareOptions) -> dict[str, Any]:
@@ -609,10 +613,13 @@ def _align(source: _Source, channels: list[_Channel], twin: TwinSignals, opts: C
     if method == 'event':
         from vbi_twin.analysis.events import align_to_event
         found = align_to_event(source.path, twin, [ch.name for ch in channels if ch.name != _VEHICLE],
-                               opts.lowpass_hz, opts.highpass_hz, opts.gravity, source.salvage)
+                               opts.lowpass_hz, opts.highpass_hz, opts.gravity, source.salvage, event=opts.event)
         if found is not None:
             for ch in channels:
                 ch.lag_s, ch.lag_method = found.lag_s, 'event'
+            if found.events > 1:
+                source.warnings.append(f'{found.events} vehicle events detected; compared with event {found.index} '
+                                       f'(at {found.detected.t_start_s:.2f} s); choose another with --event N')
             return found.to_json()
         source.warnings.append('no vehicle event detected in the bag; aligning by cross-correlation')
         method = 'xcorr'
@@ -624,18 +631,17 @@ def _align(source: _Source, channels: list[_Channel], twin: TwinSignals, opts: C
     return {'method': 'none', 'lag_s': 0.0}
 
 
-def _position_lag(bag: Path, topic: str, t0_ns: int, twin: TwinSignals, salvage: bool,
-                  damage: list[BagCorruptError]) -> float | None:
-    """Median of t_bag − t_twin(x) over the first crossing in the bag (None if none usable).
-
-    Non-finite positions and stamps that repeat or go backwards are not used; stamps going backwards in
-    more than 1 % of the messages read are refused (BagQualityError naming the topic), as for the IMUs.
-    """
-    lags: list[float] = []
+def first_crossing_positions(bag: Path, topic: str, salvage: bool = False,
+                             damage: list[BagCorruptError] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(stamps ns, x m) of the first crossing on a vehicle/position topic: positions while x increases,
+    until it drops (the next crossing). Non-finite positions and stamps that repeat or go backwards are
+    not used; stamps going backwards in more than 1 % of the messages read are refused (BagQualityError
+    naming the topic), as for the IMUs."""
+    stamps: list[int] = []
+    xs: list[float] = []
     x_prev = -math.inf
-    started = False
     latest, seen, backward = -1, 0, 0
-    for msg in iter_raw(bag, [topic], salvage=salvage, damage=damage):
+    for msg in iter_raw(bag, [topic], salvage=salvage, damage=damage if damage is not None else []):
         stamp, x, _, _ = decode_point_stamped(msg.data, msg.topic, msg.timestamp_ns)
         stamp = stamp or msg.timestamp_ns
         seen += 1
@@ -645,21 +651,51 @@ def _position_lag(bag: Path, topic: str, t0_ns: int, twin: TwinSignals, salvage:
         latest = stamp
         if not math.isfinite(x):
             continue
-        if started and x < x_prev - 1e-9:
+        if xs and x < x_prev - 1e-9:
             break                                    # the next crossing starts
-        t_twin = float(twin.time_at_position(np.array([x]))[0])
-        moving = x > x_prev + 1e-12
+        if x > x_prev + 1e-12:
+            stamps.append(stamp)
+            xs.append(x)
         x_prev = x
-        if math.isfinite(t_twin) and moving:
-            started = True
-            lags.append((stamp - t0_ns) * 1e-9 - t_twin)
     if backward > max(1, MAX_BACKWARD_FRACTION * seen):
         raise BagQualityError(topic, f'{backward} of {seen} header stamps go backwards: the time base cannot be '
                                      'trusted, so the bag cannot be aligned by vehicle position (nothing is '
                                      'sorted or guessed); fix the stamps, or use --align xcorr')
-    if len(lags) < 2:
+    return np.array(stamps, dtype=np.int64), np.array(xs, dtype=float)
+
+
+def _position_lag(bag: Path, topic: str, t0_ns: int, twin: TwinSignals, salvage: bool,
+                  damage: list[BagCorruptError]) -> float | None:
+    """Median of t_bag − t_twin(x) over the first crossing in the bag (None if none usable)."""
+    stamps, xs = first_crossing_positions(bag, topic, salvage, damage)
+    t_twin = twin.time_at_position(xs)
+    ok = np.isfinite(t_twin)
+    if np.count_nonzero(ok) < 2:
         return None
-    return float(np.median(lags))
+    return float(np.median((stamps[ok] - t0_ns) * 1e-9 - t_twin[ok]))
+
+
+def position_speed(bag: str | os.PathLike[str], salvage: bool = False, deck_length: float | None = None
+                   ) -> tuple[float, float, int] | None:
+    """(speed m/s, its standard error, positions used) of the first crossing on ``vehicle/position``: the
+    least-squares slope of x against the header stamps (over 0 ≤ x ≤ ``deck_length`` when given: the
+    crossing itself); None when the bag has no such topic or fewer than 3 usable positions."""
+    info = bag_info(bag, verify=False)
+    topic = find_topic(VEHICLE_POSITION_TOPIC, info.topics)
+    if topic is None:
+        return None
+    stamps, xs = first_crossing_positions(Path(bag), topic, salvage)
+    if deck_length is not None:
+        keep = (xs >= 0.0) & (xs <= deck_length)
+        stamps, xs = stamps[keep], xs[keep]
+    if xs.size < 3:
+        return None
+    t = (stamps - stamps[0]) * 1e-9
+    design = np.column_stack([np.ones_like(t), t])
+    coef, *_ = np.linalg.lstsq(design, xs, rcond=None)
+    res = xs - design @ coef
+    cov = np.linalg.inv(design.T @ design) * float(res @ res) / max(1, xs.size - 2)
+    return float(coef[1]), float(np.sqrt(cov[1, 1])), int(xs.size)
 
 
 def _xcorr_lag(source: _Source, ch: _Channel, opts: CompareOptions) -> tuple[float, float]:

@@ -193,7 +193,7 @@ def _events_crossing(bag: str | os.PathLike[str], built: Any, sensors: tuple[str
     except ImportError:
         raise FieldError('--speed', 'the bag has no vehicle/position and event identification is not available: '
                                     'give --speed and --entry-time') from None
-    events = find_events(bag, built, sensors=sensors)
+    events = find_events(bag, built, sensors=sensors, model='twin')     # the scenario's vehicle 0, scaled
     if not events:
         raise FieldError('bag', 'no vehicle event found in the IMU record: give --speed and --entry-time')
     ev = events[0]

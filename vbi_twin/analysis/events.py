@@ -75,6 +75,7 @@ class EventOptions:
     band_hz: float | None = None     # moving_load: the fit's low-pass (None: 1.25 × the fundamental)
     max_vehicles: int = 3            # moving_load: vehicles fitted jointly in one event at most
     step_s: float | None = None      # moving_load: the model's step (None: from the IMU rate)
+    dynamic_hz: float | None = None  # moving_load: modes up to this integrated dynamically (None: 0.45 × rate)
 
     def validate(self) -> None:
         """Raise FieldError naming the bad option."""
@@ -357,7 +358,7 @@ def load_settings(built: Any, opts: EventOptions) -> LoadFitSettings:
     speed_range = opts.speed_range if opts.speed_range is not None else (0.5 * speed, 2.0 * speed)
     settings = LoadFitSettings(speed_range=(float(speed_range[0]), float(speed_range[1])),
                                band_hz=opts.band_hz if opts.band_hz is not None else default_band_hz(built),
-                               max_vehicles=opts.max_vehicles, step_s=opts.step_s)
+                               max_vehicles=opts.max_vehicles, step_s=opts.step_s, dynamic_hz=opts.dynamic_hz)
     settings.validate()
     return settings
 
@@ -389,7 +390,7 @@ class LoadIdentifier:
         t, measured, ambient = _event_window(self.streams, detected, t_lo, t_hi, self.model.sos)
         fastest = float(self.built.deck_length) / self.settings.speed_range[1]
         entry_hi = max(detected.t_start_s + 0.25, min(detected.t_end_s - fastest, t[-1] - fastest))
-        fit = fit_traffic(self.model, t, measured, (entry_lo, entry_hi), self.settings, self.lanes)
+        fit = fit_traffic(self.model, t, measured, (entry_lo, entry_hi), self.settings, self.lanes, noise_rms=ambient)
         out = []
         t = fit.t                                   # the fit's (decimated) grid
         for i, v in enumerate(fit.vehicles):
@@ -458,17 +459,18 @@ class EventAlignment:
     detected: DetectedEvent
     events: int
     sensors: tuple[str, ...]
+    index: int = 0                  # which detected event (0: the first)
 
     def to_json(self) -> dict[str, Any]:
         """The ``alignment`` entry of ``bag compare --json``."""
-        return {'method': 'event', 'lag_s': self.lag_s, 'event': self.detected.to_json(),
+        return {'method': 'event', 'lag_s': self.lag_s, 'event': self.detected.to_json(), 'event_index': self.index,
                 'events_detected': self.events, 'sensors': list(self.sensors)}
 
 
 def align_to_event(bag: str | os.PathLike[str], twin: Any, sensors: Sequence[str] | None = None,
                    lowpass_hz: float | None = PAPER_LOWPASS_HZ, highpass_hz: float | None = None,
                    gravity: str = 'auto', allow_partial: bool = False, tail_s: float = 5.0,
-                   detector: Mapping[str, Any] | None = None) -> EventAlignment | None:
+                   detector: Mapping[str, Any] | None = None, event: int = 0) -> EventAlignment | None:
     """Align the twin ``signals`` (a TwinSignals) with the first vehicle event of ``bag``: the event is found
     first (streaming detector), then the lag is the minimum of the misfit Σ(bag − twin)² over the event
     (the twin continued in free vibration as far as the window needs: the free vibration anchors the
@@ -483,17 +485,21 @@ def align_to_event(bag: str | os.PathLike[str], twin: Any, sensors: Sequence[str
     detected = detect_events(streams, detector)
     if not detected:
         return None
-    first = detected[0]
+    if event >= len(detected):
+        raise FieldError('event', f'the bag has {len(detected)} detected vehicle events (0 to {len(detected) - 1}), '
+                                  f'got {event}')
+    first = detected[event]
+    before = detected[event - 1].t_end_s if event > 0 else 0.0
     sos = design_band(streams.rate_hz, lowpass_hz, highpass_hz)
     fs = streams.rate_hz
     raw = np.vstack([twin.sensors[name] for name in names])
     peak = np.abs(raw).max()
     response_s = float(np.argmax(np.abs(raw).max(axis=0) > 1e-6 * peak)) * twin.dt if peak > 0 else 0.0
     crossing = twin.crossing_duration
-    lag_lo = max(-response_s, first.t_start_s - response_s - crossing - 0.5)
+    lag_lo = max(-response_s, first.t_start_s - response_s - crossing - 0.5, before - response_s)
     lag_hi = first.t_start_s - response_s + 0.25
-    after = detected[1].t_start_s - 0.5 if len(detected) > 1 else math.inf
-    t_lo = max(0.0, lag_lo + response_s - 0.5)
+    after = detected[event + 1].t_start_s - 0.5 if len(detected) > event + 1 else math.inf
+    t_lo = max(0.0, before, lag_lo + response_s - 0.5)
     t_hi = min(streams.duration_s, after, max(first.t_end_s, first.t_start_s + crossing) + tail_s,
                lag_lo + twin.duration)
     t, measured, _ = _event_window(streams, first, t_lo, t_hi, sos)
@@ -516,7 +522,7 @@ def align_to_event(bag: str | os.PathLike[str], twin: Any, sensors: Sequence[str
                                    bounds=(best - 1.0 / fs, best + 1.0 / fs), method='bounded',
                                    options={'xatol': 1e-6 / fs})
     return EventAlignment(lag_s=float(sol.x), t0_ns=streams.t0_ns, detected=first, events=len(detected),
-                          sensors=tuple(names))
+                          sensors=tuple(names), index=event)
 
 
 def twin_start_in_bag(bag: str | os.PathLike[str], built: Any, sensors: Sequence[str] | None = None) -> float | None:

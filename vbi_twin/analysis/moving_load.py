@@ -72,6 +72,7 @@ class LoadFitSettings:
     spacing_range: tuple[float, float] = (2.0, 14.0)
     min_mass_kg: float = 1500.0             # a further vehicle lighter than this is not added
     bic_margin: float = 10.0                # a richer model must lower the BIC by more than this
+    explained_ratio: float = 2.5            # ... and is tried only while the residual rms exceeds this × the noise
     dynamic_hz: float | None = None         # None: 0.45 × the IMU rate
     step_s: float | None = None             # None: the IMU period / oversample (module docstring)
     starts: int = 3
@@ -94,8 +95,8 @@ class LoadFitSettings:
             raise FieldError('min_mass_kg', f'must be ≥ 0 kg, got {self.min_mass_kg}')
         if self.step_s is not None and not (math.isfinite(self.step_s) and self.step_s > 0):
             raise FieldError('step_s', f'must be > 0 s, got {self.step_s}')
-        if self.dynamic_hz is not None and not (math.isfinite(self.dynamic_hz) and self.dynamic_hz >= 0):
-            raise FieldError('dynamic_hz', f'must be ≥ 0 Hz, got {self.dynamic_hz}')
+        if self.dynamic_hz is not None and not self.dynamic_hz >= 0:      # inf: every mode dynamic
+            raise FieldError('dynamic_hz', f'must be ≥ 0 Hz (inf: every mode), got {self.dynamic_hz}')
 
 
 @dataclass
@@ -327,7 +328,7 @@ class _Search:
                         r = rows[b]
                         best.append((r[0], _Vehicle(direction, r[4], r[3], None, y)))
         best.sort(key=lambda s: s[0])
-        return best[:self.settings.starts + 1]
+        return best[:max(self.settings.starts, PAIR_STARTS)]
 
     def refine(self, vehicles: list[_Vehicle]) -> tuple[list[_Vehicle], float, Any]:
         """Least squares of every vehicle's (t_enter, log speed, spacing) with the forces projected out."""
@@ -386,11 +387,17 @@ def _n_params(vehicles: Sequence[_Vehicle]) -> int:
 
 
 def fit_traffic(model: MovingLoadModel, t: np.ndarray, measured: np.ndarray, entry_range: tuple[float, float],
-                settings: LoadFitSettings, lanes: Sequence[float] = (0.0,)) -> TrafficFit:
+                settings: LoadFitSettings, lanes: Sequence[float] = (0.0,), noise_rms: float | None = None
+                ) -> TrafficFit:
     """Identify the vehicles of one event window: ``measured`` (n_sensors, n) filtered with ``model.sos``,
     rest level removed, on the uniform times ``t`` (s, at the model's rate); entries within ``entry_range``.
-    Vehicles are added one at a time (the best start of a scan of what the others leave, then every vehicle
-    refined jointly) while the BIC falls by more than ``bic_margin`` and the new one weighs ≥ ``min_mass_kg``."""
+
+    Vehicles are added one at a time while the BIC falls by more than ``bic_margin`` and every vehicle
+    weighs ≥ ``min_mass_kg``; with ``noise_rms`` (the filtered ambient level before the event), no vehicle
+    is added once the residual rms is within ``explained_ratio`` × it. Each step refines every vehicle
+    jointly from two kinds of starts: the current vehicles plus the best of a scan of what they leave, and
+    (for two vehicles) pairs of the best single-vehicle starts of the data itself: one vehicle fitted to a
+    meeting pair or a platoon absorbs both, so its residual alone can hide the second."""
     settings.validate()
     step = model.decimation
     search = _Search(model, t[::step], np.ascontiguousarray(measured[:, ::step]), entry_range, settings, lanes)
@@ -399,11 +406,19 @@ def fit_traffic(model: MovingLoadModel, t: np.ndarray, measured: np.ndarray, ent
     sse = float(np.sum(search.m ** 2))
     bic = search.bic(sse, 0)
     candidates.append(('no vehicle', bic))
+    singles = search.scan(search.m)
     for n_vehicles in range(1, settings.max_vehicles + 1):
-        target = search.residual(current)[1] if current else search.m
+        if current and noise_rms is not None and math.sqrt(sse / search.m.size) <= settings.explained_ratio * noise_rms:
+            break
+        starts = [[*current, search.grouped(v)] for _, v in
+                  (search.scan(search.residual(current)[1]) if current else singles)[:settings.starts]]
+        if n_vehicles == 2:
+            top = [v for _, v in singles[:PAIR_STARTS]]
+            starts += [[search.grouped(a), search.grouped(b)] for i, a in enumerate(top) for b in top[i + 1:]
+                       if abs(a.t_enter - b.t_enter) > 0.1 or a.direction != b.direction]
         best: tuple[float, list[_Vehicle]] | None = None
-        for _, start in search.scan(target)[:settings.starts]:
-            trial, trial_sse, _ = search.refine([*current, search.grouped(start)])
+        for start in starts:
+            trial, trial_sse, _ = search.refine(start)
             if best is None or trial_sse < best[0]:
                 best = (trial_sse, trial)
         if best is None:
@@ -417,6 +432,9 @@ def fit_traffic(model: MovingLoadModel, t: np.ndarray, measured: np.ndarray, ent
             break
         current, sse, bic = trial, trial_sse, trial_bic
     return _finish(search, current, sse, bic, candidates)
+
+
+PAIR_STARTS = 4         # the best single-vehicle starts paired as two-vehicle starts
 
 
 def _finish(search: _Search, vehicles: list[_Vehicle], sse: float, bic: float,

@@ -75,32 +75,61 @@ def load_built(scenario: str | Path, speed: float | None = None, overrides: Iter
     return build(load_scenario(scenario, speed_set + list(overrides)))
 
 
+def at_speed(built: Any, speed: float | None) -> Any:
+    """``built`` with every vehicle at ``speed`` m/s (None: ``built`` itself): the paths, the duration
+    (``auto``), the step checks and the road rebuilt from the spec (``builder.with_traffic``), the bridge,
+    its modes and their selection kept (a ``selection: mps`` keeps the modes selected at the scenario's
+    speed). The speed is a number throughout: no override text, validated once (by ``VehiclePath``)."""
+    if speed is None:
+        return built
+    import dataclasses
+
+    from vbi_twin.scenario.builder import with_traffic
+    scenario = built.scenario
+    vehicles = tuple(dataclasses.replace(v, speed=float(speed)) for v in scenario.vehicles)
+    return with_traffic(built, dataclasses.replace(scenario, vehicles=vehicles))
+
+
+def simulate_built(built: Any) -> Any:
+    """The crossing of ``built`` (SimulationResult) with the scenario's solver settings, without the DAF and
+    field post-processing of ``scenario.run`` (what a comparison never reads)."""
+    from vbi_twin.model.coupling import simulate
+    sim = built.scenario.simulation
+    return simulate(built.bridge, built.traffic, built.dt, built.duration, method=sim.method, tol=sim.tol,
+                    max_iter=sim.max_iter, relax=sim.relax)
+
+
+def crossing_signals(built: Any, tail_s: float = 0.0, free_until_s: float | None = None,
+                     max_free_s: float | None = None, source: str = '') -> TwinSignals:
+    """The TwinSignals of ``built``'s crossing (one simulation): ``tail_s`` (s) more simulated after the
+    scenario's duration; ``free_until_s`` (s) then the deck in free vibration up to that time, at most
+    ``max_free_s`` (default ``MAX_FREE_S``) beyond the crossing (:func:`continue_free`)."""
+    import dataclasses
+
+    from vbi_twin.errors import FieldError
+    if tail_s < 0 or not np.isfinite(tail_s):
+        raise FieldError('tail', f'must be ≥ 0 s, got {tail_s}')
+    extra = tail_s + (2 * float(built.dt) if free_until_s is not None else 0.0)   # + 2 steps: off the deck
+    if extra > 0:
+        built = dataclasses.replace(built, duration=float(built.duration) + extra)
+    result = simulate_built(built)
+    signals = signals_from_result(built, result, source=source)
+    if free_until_s is not None:
+        signals = continue_free(signals, built, result, free_until_s,
+                                MAX_FREE_S if max_free_s is None else max_free_s)
+    return signals
+
+
 def twin_signals(scenario: str | Path, speed: float | None = None, overrides: Iterable[str] = (),
                  duration: float | None = None, tail_s: float = 0.0, free_until_s: float | None = None,
                  max_free_s: float | None = None) -> TwinSignals:
-    """Run the scenario's crossing and extract the sensor, vehicle-position and vehicle-IMU signals.
-
-    ``duration`` (s) overrides the scenario's; ``tail_s`` (s) extends the scenario's own duration (free
-    vibration after the vehicle has left, simulated); ``free_until_s`` (s) then continues the deck in free
-    vibration up to that time, at most ``max_free_s`` (default ``MAX_FREE_S``) beyond the crossing (see
-    :func:`continue_free`).
-    """
+    """Build the scenario once and run its crossing (:func:`crossing_signals`): the sensor,
+    vehicle-position and vehicle-IMU signals. ``duration`` (s) overrides the scenario's."""
     extra = list(overrides)
-    if tail_s < 0 or not np.isfinite(tail_s):
-        raise ValueError(f'tail: must be ≥ 0 s, got {tail_s}')
-    if (tail_s > 0 or free_until_s is not None) and duration is None:
-        first = load_built(scenario, speed, extra)     # + 2 steps: the vehicle is off the deck at the end
-        duration = float(first.duration) + tail_s + (2 * float(first.dt) if free_until_s is not None else 0.0)
     if duration is not None:
         extra.append(f'simulation.duration={float(duration)!r}')
     built = load_built(scenario, speed, extra)
-    from vbi_twin.scenario import run
-    outcome = run(built)
-    signals = signals_from_result(built, outcome.result, source=str(scenario))
-    if free_until_s is not None:
-        signals = continue_free(signals, built, outcome.result, free_until_s,
-                                MAX_FREE_S if max_free_s is None else max_free_s)
-    return signals
+    return crossing_signals(built, tail_s, free_until_s, max_free_s, source=str(scenario))
 
 
 MAX_FREE_S = 600.0      # the twin continues in free vibration at most this long after its crossing, s

@@ -91,6 +91,18 @@ def _non_negative_float(name: str):
     return lambda text: _bounded_float(name, text, strict=False)
 
 
+def _non_negative_int(name: str):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f'{name}: must be an integer ≥ 0, got {text!r}') from None
+        if value < 0:
+            raise argparse.ArgumentTypeError(f'{name}: must be an integer ≥ 0, got {value}')
+        return value
+    return parse
+
+
 def speed_or_auto(text: str) -> float | str:
     """``--speed V|auto`` (``bag compare``, ``bag estimate``): 'auto' (any case) or a speed > 0 m/s."""
     if text.strip().lower() == 'auto':
@@ -189,7 +201,10 @@ def register(subparsers: Any) -> None:
     p.add_argument('--window', choices=('twin', 'full'), default='twin',
                    help='compare over the twin crossing (default) or the whole bag (twin 0 outside)')
     p.add_argument('--align', choices=('auto', 'position', 'event', 'xcorr', 'none'), default='auto',
-                   help='time alignment: vehicle/position if present, else the first vehicle event (default auto)')
+                   help='time alignment: vehicle/position if present, else vehicle event --event (default auto)')
+    p.add_argument('--event', type=_non_negative_int('--event'), default=0, metavar='N',
+                   help='without vehicle/position: align with (and take --speed auto from) the N-th detected '
+                        'vehicle event, 0 the first (default 0)')
     p.add_argument('--sensor', dest='sensors', action='append', default=None, metavar='NAME',
                    help='compare only this sensor (repeatable)')
     p.add_argument('--psd-segment', type=_positive_float('--psd-segment'), default=8.0, metavar='S',
@@ -211,9 +226,17 @@ def register(subparsers: Any) -> None:
     p.add_argument('--speed-range', type=_range('--speed-range'), default=None, metavar='LO,HI',
                    help='speeds searched, m/s (default 0.5–2 × the scenario\'s)')
     p.add_argument('--mass-range', type=_range('--mass-range'), default=(0.5, 2.0), metavar='LO,HI',
-                   help='scales of vehicle 0\'s masses searched (default 0.5,2)')
+                   help='--model twin: scales of vehicle 0\'s masses searched (default 0.5,2)')
     p.add_argument('--lowpass', type=_optional_hz('--lowpass'), default=32.0, metavar='HZ',
-                   help='low-pass of the fit, applied to bag and twin alike, Hz (default 32; "none")')
+                   help='--model twin: low-pass of the fit, applied to bag and twin alike, Hz (default 32; "none")')
+    p.add_argument('--model', choices=('moving_load', 'twin'), default='moving_load',
+                   help='moving_load (default): identify every vehicle as moving axle loads (direction, entry, '
+                        'speed, axle groups, gross mass; overlapping vehicles fitted jointly); twin: fit vehicle 0 '
+                        'of SCENARIO scaled in mass (one vehicle per event; DAF and bridge nuisance)')
+    p.add_argument('--band', type=_positive_float('--band'), default=None, metavar='HZ',
+                   help='--model moving_load: the fit\'s quasi-static band, Hz (default 0.25 × the fundamental)')
+    p.add_argument('--max-vehicles', type=int, choices=range(1, 5), default=3, metavar='N',
+                   help='--model moving_load: at most N vehicles fitted jointly in one event (1 to 4, default 3)')
     p.add_argument('--tail', type=_non_negative_float('--tail'), default=5.0, metavar='S',
                    help='correlation and NRMSE over the crossing and S seconds after it (default 5)')
     p.add_argument('--sensor', dest='sensors', action='append', default=None, metavar='NAME',
@@ -319,31 +342,37 @@ def _synth(args: argparse.Namespace) -> int:
 
 def _compare(args: argparse.Namespace) -> int:
     from vbi_twin.analysis.compare import CompareOptions, compare_bag
-    from vbi_twin.analysis.twin import twin_signals
+    from vbi_twin.analysis.twin import at_speed, crossing_signals, load_built
     from vbi_twin.bags.reader import bag_info  # rosbags only when a bag is read (start-up of the other commands)
     from vbi_twin.errors import FieldError
     opts = CompareOptions(lowpass_hz=args.lowpass, highpass_hz=args.highpass, gravity=args.gravity,
                           window=args.window, align=args.align, psd_segment_s=args.psd_segment,
-                          sensors=tuple(args.sensors) if args.sensors else None, allow_partial=args.allow_partial)
+                          sensors=tuple(args.sensors) if args.sensors else None, allow_partial=args.allow_partial,
+                          event=args.event)
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format='warning: %(message)s')
     try:
         opts.validate()
         info = bag_info(args.bag, verify=True)  # a missing / damaged bag fails before simulating
         if info.damaged and not args.allow_partial:
             raise BagCorruptError(args.bag, f'truncated or corrupted: {"; ".join(info.warnings)}')
-        speed, speed_source = args.speed, 'given' if args.speed is not None else 'scenario'
-        if speed == 'auto':
-            speed, speed_source = _identified_speed(args), 'identified'
+        auto = args.speed == 'auto'
+        _log(f'building {args.scenario} ...')
+        built = load_built(args.scenario, None if auto else args.speed, args.overrides)   # the one build
+        speed_source = 'given' if args.speed is not None else 'scenario'
+        if auto:
+            speed, speed_source = _identified_speed(args, built)
+            built = at_speed(built, speed)
         _log(f'simulating {args.scenario} ...')
         # the twin continues in free vibration: over the whole bag for --window full (at most twin.MAX_FREE_S
         # beyond its crossing), else as far as the event alignment's window needs (EVENT_FREE_S)
-        signals = twin_signals(args.scenario, speed, args.overrides, free_until_s=info.duration_s + 1.0,
-                               max_free_s=None if args.window == 'full' else EVENT_FREE_S)
+        signals = crossing_signals(built, free_until_s=info.duration_s + 1.0,
+                                   max_free_s=None if args.window == 'full' else EVENT_FREE_S,
+                                   source=str(args.scenario))
         result = compare_bag(args.bag, signals, opts)
     except BagCorruptError as exc:
         hint = '' if args.allow_partial else ' (rerun with --allow-partial to compare the readable part)'
         return _bad_input(f'{exc}{hint}')
-    except (ValueError, BagError, FieldError) as exc:
+    except FieldError as exc:               # bad input (BagError is one); anything else exits 1 (cli.main)
         return _bad_input(exc)
     for w in result.warnings:
         _log(f'warning: {w}')
@@ -362,22 +391,32 @@ def _compare(args: argparse.Namespace) -> int:
     return 0
 
 
-def _identified_speed(args: argparse.Namespace) -> float:
-    """``--speed auto``: vehicle 0's speed identified from the bag's first vehicle event (bag events' fit)."""
+def _identified_speed(args: argparse.Namespace, built: Any) -> tuple[float, str]:
+    """``--speed auto``: (speed m/s, source): from ``vehicle/position`` when the bag has it (the slope of
+    x over the stamps while the vehicle is on the deck), else identified from the bag's event ``--event``
+    by fitting the twin's vehicle 0 (``bag events --model twin``), on the one built scenario."""
+    from vbi_twin.analysis.compare import position_speed
     from vbi_twin.analysis.events import events_report
-    from vbi_twin.analysis.twin import load_built
-    _log(f'identifying the speed from the first vehicle event of {args.bag} ...')
-    built = load_built(args.scenario, None, args.overrides)
-    report = events_report(args.bag, built, progress=_Progress(),
+    found = position_speed(args.bag, args.allow_partial, float(built.deck_length))
+    if found is not None:
+        speed, sigma, n = found
+        _log(f'speed from vehicle/position: {speed:.5f} ± {sigma:.1g} m/s ({n} positions on the deck)')
+        return speed, 'vehicle_position'
+    _log(f'identifying the speed from vehicle event {args.event} of {args.bag} ...')
+    report = events_report(args.bag, built, progress=_Progress(), model='twin',
                            sensors=tuple(args.sensors) if args.sensors else None, lowpass_hz=args.lowpass,
                            highpass_hz=args.highpass, allow_partial=args.allow_partial)
     if not report.events:
         raise BagError(args.bag, '--speed auto: no vehicle event detected in the bag; give --speed V')
-    first = report.events[0]
+    if args.event >= len(report.events):
+        raise BagError('--event', f'the bag has {len(report.events)} vehicle events (0 to '
+                                  f'{len(report.events) - 1}), got {args.event}')
+    chosen = report.events[args.event]
     if len(report.events) > 1:
-        _log(f'warning: {len(report.events)} vehicle events in the bag; the speed is that of the first')
-    _log(f'identified speed {first.speed_m_s:.4f} ± {first.sigma_speed_m_s:.2g} m/s (event at {first.t_enter_s:.3f} s)')
-    return float(first.speed_m_s)
+        _log(f'warning: {len(report.events)} vehicle events in the bag; the speed is that of event {args.event}')
+    _log(f'identified speed {chosen.speed_m_s:.4f} ± {chosen.sigma_speed_m_s:.2g} m/s '
+         f'(event at {chosen.t_enter_s:.3f} s)')
+    return float(chosen.speed_m_s), 'identified'
 
 
 class _Progress:
@@ -413,11 +452,12 @@ def _events(args: argparse.Namespace) -> int:
                                identified=lambda i, n: _log(f'identified event {i + 1} of {n}'),
                                sensors=tuple(args.sensors) if args.sensors else None,
                                speed_range=args.speed_range, mass_range=args.mass_range,
-                               lowpass_hz=args.lowpass, tail_s=args.tail, allow_partial=args.allow_partial)
+                               lowpass_hz=args.lowpass, tail_s=args.tail, allow_partial=args.allow_partial,
+                               model=args.model, band_hz=args.band, max_vehicles=args.max_vehicles)
     except BagCorruptError as exc:
         hint = '' if args.allow_partial else ' (rerun with --allow-partial to use the readable part)'
         return _bad_input(f'{exc}{hint}')
-    except (ValueError, BagError, FieldError) as exc:
+    except FieldError as exc:               # bad input (BagError is one); anything else exits 1 (cli.main)
         return _bad_input(exc)
     for w in report.warnings:
         _log(f'warning: {w}')
@@ -429,6 +469,13 @@ def _events(args: argparse.Namespace) -> int:
                  f'{e.excluded_s:.3f} s of its window excluded')
             continue
         metrics = '  '.join(f'{s}: r = {e.correlation[s]:.4f} nrmse = {e.nrmse[s]:.3f}' for s in report.sensors)
+        if e.model == 'moving_load':
+            together = f'  with {", ".join(str(k) for k in e.overlaps_with)}' if e.overlaps_with else ''
+            _log(f'  vehicle {i}: {e.direction}  t_enter = {e.t_enter_s:.3f} ± {e.sigma_t_enter_s:.2g} s  speed = '
+                 f'{e.speed_m_s:.2f} ± {e.sigma_speed_m_s:.2g} m/s  mass = {e.mass_kg:.4g} ± {e.sigma_mass_kg:.2g} kg  '
+                 f'groups {e.axle_groups} (spacing {e.spacing_m:.2f} ± {e.sigma_spacing_m:.2g} m)  misfit '
+                 f'{e.misfit_ratio:.2f} × ambient{together}')
+            continue
         _log(f'  event {i}: t_enter = {e.t_enter_s:.4f} ± {e.sigma_t_enter_s:.1e} s  speed = {e.speed_m_s:.3f} ± '
              f'{e.sigma_speed_m_s:.1e} m/s  mass = {e.mass_kg:.4g} ± {e.sigma_mass_kg:.2g} kg  DAF = {e.daf:.4f}  '
              f'bridge: frequencies × {e.bridge_frequency_scale:.4f}, damping + {e.bridge_damping_added:.4f}  {metrics}')
