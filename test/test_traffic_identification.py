@@ -152,16 +152,16 @@ def test_one_sigma_covers_the_truth_about_68_percent_over_a_traffic_of_seeds(sce
 def test_twenty_mode_scenario_at_the_imu_step_agrees_with_its_own_step(scenarios, tmp_path):
     """A 20-mode ``selection: all`` nominal scenario: the fit with modes above the bag's bandwidth quasi-static
     and the step from the IMU rate agrees, within its uncertainty, with the same fit with every mode dynamic
-    at the scenario's own step (about 100× finer)."""
-    from trafficdata import GIRDER
+    at the scenario's own step (about 100× finer; one vehicle each, the comparison is of the model)."""
+    from trafficdata import GIRDER, THREE_IMUS
     path = tmp_path / 'girder20.yaml'
-    path.write_text(GIRDER.format(name='girder20', modes=20, zeta=0.015))
+    path.write_text(GIRDER.format(name='girder20', modes=20, zeta=0.015, sensors=THREE_IMUS))
     built = load_built(path)
     assert built.bridge.n_modes == 20
     truck = Truck(6.0, 20.0, 1, 25000.0, 5.0, 0.65, 'B', seed=11)
     bag = _record(scenarios, tmp_path, 'twenty', [truck], duration_s=20.0)
-    (fast,) = events_report(bag, built).events
-    (own,) = events_report(bag, built, step_s=float(built.dt), dynamic_hz=math.inf).events
+    (fast,) = events_report(bag, built, max_vehicles=1).events
+    (own,) = events_report(bag, built, max_vehicles=1, step_s=float(built.dt), dynamic_hz=math.inf).events
     assert fast.load_fit is not None and own.load_fit is not None
     for key in ('t_enter_s', 'speed_m_s', 'mass_kg'):
         sigma = getattr(fast, f'sigma_{key}')
@@ -220,3 +220,73 @@ def test_compare_internal_error_exits_1_bad_input_exits_2(tmp_path, capsys, monk
     monkeypatch.setattr(compare, 'compare_bag', broken)
     assert _main(['bag', 'compare', str(SAMPLE), '--scenario', str(LAB), '--speed', '0.5']) == 1
     assert capsys.readouterr().err.strip().splitlines()[-1] == 'error: ValueError: negative dimensions are not allowed'
+
+
+# ------------------------------------------------------------------------------------------------ the model
+def _moving_force_record(built, loads_t, offsets_m, speed, direction=1, duration=6.0, entry=1.0):
+    """The engine's crossing of constant forces (tonnes, contact offsets m), sampled at 128 Hz from the entry
+    of the front force at ``entry`` s (reverse: read at the mirrored sensors)."""
+    from vbi_twin.model.coupling import simulate
+    from vbi_twin.model.kinematics import VehiclePath
+    from vbi_twin.model.traffic import Traffic
+    from vbi_twin.model.vehicles import moving_forces
+    from vbi_twin.signals.dsp import UniformSignal, antialias
+    names = sorted(built.sensors)
+    pts = np.array([built.sensors[n] for n in names], float)
+    vehicle = moving_forces([9.80665e3 * m for m in loads_t], offsets_m)
+    lead = 0.5
+    path = VehiclePath(x0=-max(offsets_m) - speed * lead, speed=speed)
+    res = simulate(built.bridge, Traffic((vehicle,), (path,)), built.dt, duration + lead)
+    x = pts[:, 0] if direction > 0 else float(built.deck_length) - pts[:, 0]
+    acc = res.acceleration(x, pts[:, 1])
+    t = np.arange(int(duration * 128)) / 128.0
+    rows = [UniformSignal(antialias(acc[:, j], 1 / built.dt, 128.0), 1 / built.dt)(t - entry + lead)
+            for j in range(len(names))]
+    return t, np.vstack(rows), names
+
+
+@pytest.mark.parametrize('direction', [1, -1])
+def test_moving_load_model_is_the_engines_moving_force_crossing(nominal, direction):
+    """Two constant forces (12 t and 6 t, 4.8 m apart) at 20 m/s through the engine (`simulate`, the scenario's
+    step, every mode) and through the moving-load model (its own step from the IMU rate, filtered once):
+    the same filtered response to 0.5 % of its peak, both directions."""
+    from scipy import signal
+
+    from vbi_twin.analysis.moving_load import LoadFitSettings, build_model, default_band_hz
+    settings = LoadFitSettings(speed_range=(10.0, 40.0))
+    t, raw, names = _moving_force_record(nominal, [12.0, 6.0], [-4.8, 0.0], 20.0, direction)
+    model = build_model(nominal, names, 128.0, settings, default_band_hz(nominal))
+    measured = signal.sosfilt(model.sos, raw, axis=1)
+    reg = model.regressors(t, direction, 1.0, 20.0, 4.8, 0.0)
+    predicted = 6.0 * reg[0] + 12.0 * reg[1]
+    assert np.abs(predicted - measured).max() <= 5e-3 * np.abs(measured).max()
+
+
+def test_moving_force_crossing_is_identified_to_its_truth(nominal):
+    """Noise-free constant forces (a 25 t vehicle, 12 + 13 t 5.5 m apart, reverse at 24 m/s): the fit lands
+    on them (mass 0.5 %, speed 0.2 %, entry 5 ms, spacing 0.1 m) in the reverse direction."""
+    from scipy import signal
+
+    from vbi_twin.analysis.moving_load import LoadFitSettings, build_model, default_band_hz, fit_traffic
+    settings = LoadFitSettings(speed_range=(10.0, 40.0), max_vehicles=1)     # noise-free: no BIC stop
+    t, raw, names = _moving_force_record(nominal, [13.0, 12.0], [-5.5, 0.0], 24.0, -1, duration=8.0)
+    model = build_model(nominal, names, 128.0, settings, default_band_hz(nominal))
+    fit = fit_traffic(model, t, signal.sosfilt(model.sos, raw, axis=1), (0.2, 2.0), settings)
+    (v,) = fit.vehicles
+    assert v.direction == -1
+    assert v.mass_kg == pytest.approx(25000.0, rel=5e-3)
+    assert v.speed_m_s == pytest.approx(24.0, rel=2e-3)
+    assert v.t_enter_s == pytest.approx(1.0, abs=5e-3)
+    assert v.spacing_m == pytest.approx(5.5, abs=0.1)
+
+
+def test_load_fit_settings_reject_bad_values():
+    """Each bad setting is a FieldError naming it."""
+    from vbi_twin.analysis.moving_load import LoadFitSettings
+    from vbi_twin.errors import FieldError
+    for field, kwargs in (('speed_range', {'speed_range': (10.0, 5.0)}), ('max_vehicles', {'max_vehicles': 0}),
+                          ('max_groups', {'max_groups': 3}), ('spacing_range', {'spacing_range': (0.0, 5.0)}),
+                          ('band_hz', {'band_hz': math.nan}), ('dynamic_hz', {'dynamic_hz': -1.0}),
+                          ('step_s', {'step_s': 0.0})):
+        with pytest.raises(FieldError, match=f'^{field}: '):
+            LoadFitSettings(**{'speed_range': (5.0, 40.0), **kwargs}).validate()

@@ -50,23 +50,26 @@ simulation:
   steps_per_period: 20
   duration: auto
 sensors:
-  - {{name: s1_quarter, x: 7.0}}
-  - {{name: s2_mid, x: 14.0}}
-  - {{name: s3_three_quarter, x: 21.0}}
+{sensors}
 daf: {{x: 14.0}}
 """
+THREE_IMUS = '''  - {name: s1_quarter, x: 7.0}
+  - {name: s2_mid, x: 14.0}
+  - {name: s3_three_quarter, x: 21.0}'''
+FOUR_IMUS = THREE_IMUS + '''
+  - {name: s4_eighth, x: 3.5}'''
 
 RATE_HZ = 128.0
 G = 9.80665
 
 
-def write_scenarios(folder: Path, nominal_modes: int = 6) -> tuple[Path, Path]:
+def write_scenarios(folder: Path, nominal_modes: int = 6, sensors: str = THREE_IMUS) -> tuple[Path, Path]:
     """(generator, nominal) scenario files: ζ 1.2 % / 1.5 %, 5 / ``nominal_modes`` modes."""
     folder.mkdir(parents=True, exist_ok=True)
     truth = folder / 'girder_truth.yaml'
     nominal = folder / 'girder_nominal.yaml'
-    truth.write_text(GIRDER.format(name='girder_truth', modes=5, zeta=0.012))
-    nominal.write_text(GIRDER.format(name='girder_nominal', modes=nominal_modes, zeta=0.015))
+    truth.write_text(GIRDER.format(name='girder_truth', modes=5, zeta=0.012, sensors=sensors))
+    nominal.write_text(GIRDER.format(name='girder_nominal', modes=nominal_modes, zeta=0.015, sensors=sensors))
     return truth, nominal
 
 

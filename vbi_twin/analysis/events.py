@@ -1,4 +1,4 @@
-"""Vehicle events in a bag of any length: streaming detection, then identification by fitting the twin.
+"""Vehicle events in a bag of any length: streaming detection, then identification of every vehicle.
 
 Public API (``vbi-twin bag events`` calls it; the live twin uses the detector)::
 
@@ -13,10 +13,14 @@ Public API (``vbi-twin bag events`` calls it; the live twin uses the detector)::
   by sample (live) or block by block;
 - :func:`detect_events` streams a bag's deck IMUs through it (bounded memory, one pass) and returns the
   :class:`DetectedEvent` list on the bag's time base: s after the first IMU stamp (as ``lag_s``);
-- :func:`find_events` then reads each event's window again (a time-bounded read) and identifies it
-  (module ``identify``): entry time, speed, gross mass of vehicle 0, their standard deviations,
-  correlation and NRMSE per sensor over the crossing and ``tail_s`` after it, and the identified
-  crossing's DAF at the reference point (:class:`IdentifiedEvent`).
+- :func:`find_events` then reads each event's window again (a time-bounded read) and identifies it:
+  by default (``model='moving_load'``, :class:`LoadIdentifier`, module ``moving_load``) every vehicle on
+  the deck as moving axle loads (direction, entry time, speed, two axle groups, gross mass, their standard
+  deviations; overlapping vehicles fitted jointly, each its own entry with ``overlaps_with``), the load
+  model identified, not the scenario's; with ``model='twin'`` (module ``identify``) vehicle 0 of the
+  scenario scaled in mass: entry time, speed, gross mass, the bridge nuisance and the identified crossing's
+  DAF at the reference point. Both give correlation and NRMSE per sensor over the crossing and ``tail_s``
+  after it (:class:`IdentifiedEvent`).
 """
 
 from __future__ import annotations
@@ -667,7 +671,8 @@ def events_csv(report: EventsReport) -> str:
     keys = ['t_enter_s', 'sigma_t_enter_s', 'speed_m_s', 'sigma_speed_m_s', 'mass_kg', 'sigma_mass_kg', 'mass_scale',
             'daf', 'bridge_frequency_scale', 'bridge_damping_added']
     head = ['event', *keys, *(f'correlation_{s}' for s in report.sensors), *(f'nrmse_{s}' for s in report.sensors),
-            't_start_s', 't_end_s', 'peak_m_s2', 'excluded_s']
+            't_start_s', 't_end_s', 'peak_m_s2', 'excluded_s', 'model', 'direction', 'axle_groups', 'spacing_m',
+            'overlaps_with']
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator='\n')
     writer.writerow(head)
@@ -676,5 +681,6 @@ def events_csv(report: EventsReport) -> str:
                          *(repr(float(e.correlation[s])) for s in report.sensors),
                          *(repr(float(e.nrmse[s])) for s in report.sensors),
                          repr(e.detected.t_start_s), repr(e.detected.t_end_s), repr(e.detected.peak_m_s2),
-                         repr(e.excluded_s)])
+                         repr(e.excluded_s), e.model, e.direction, e.axle_groups, repr(float(e.spacing_m)),
+                         ' '.join(str(k) for k in e.overlaps_with)])
     return buf.getvalue()

@@ -206,19 +206,18 @@ class MovingLoadModel:
         on = travelled <= self.deck_length
         x = np.where(direction > 0, travelled, self.deck_length - travelled)
         x = np.clip(x, 0.0, self.deck_length)
-        acc = np.zeros((n, self.n_sensors))
         loads = self._loads(x, y)
-        for basis, phi_s, dynamic, p in ((self.dynamic, self._phi_dyn, True, loads[0]),
-                                         (self.quasi, self._phi_qs, False, loads[1])):
-            if basis is None:
-                continue
-            p = p * on[:, None]
-            if dynamic:
-                _, _, xidd = modal_response(basis, h, p)
-            else:               # static flexibility: ξ = p/ω², its second derivative
-                xidd = np.gradient(np.gradient(p / basis.omega**2, h, axis=0), h, axis=0)
-            acc += xidd @ phi_s.T
-        filtered = signal.sosfilt(self._sos_fine, acc, axis=0)
+        filtered = np.zeros((n, self.n_sensors))
+        if self.dynamic is not None:
+            _, _, xidd = modal_response(self.dynamic, h, loads[0] * on[:, None])
+            filtered += signal.sosfilt(self._sos_fine, xidd @ self._phi_dyn.T, axis=0)
+        if self.quasi is not None:
+            # static flexibility: ξ = p/ω²; the sensors' quasi-static displacement is filtered first and then
+            # differentiated twice (they commute; the other order filters the slope kinks at entry and exit as
+            # one-sample spikes, which put 5× the true in-band response of these modes in the test of this)
+            static = (loads[1] * on[:, None] / self.quasi.omega**2) @ self._phi_qs.T
+            smooth = signal.sosfilt(self._sos_fine, static, axis=0)
+            filtered += np.gradient(np.gradient(smooth, h, axis=0), h, axis=0)
         self.simulations += 1
         if len(self._cache) > 512:
             self._cache.clear()
@@ -280,7 +279,7 @@ class _Search:
         self.fs = 1.0 / float(t[1] - t[0])         # the fit grid's rate, Hz
         self.entry_range = entry_range
         self.lanes = tuple(lanes)
-        band = settings.band_hz
+        band = model.band_hz
         self.n_eff = max(8.0, 2.0 * float(band) * (t[-1] - t[0]))
         self.evaluations = 0
         f1 = float(np.min(model.dynamic.frequencies_hz)) if model.dynamic is not None else 1.0
