@@ -71,7 +71,7 @@ class LoadFitSettings:
     max_groups: int = 2
     spacing_range: tuple[float, float] = (2.0, 14.0)
     min_mass_kg: float = 1500.0             # a further vehicle lighter than this is not added
-    bic_margin: float = 10.0                # a richer model must lower the BIC by more than this
+    bic_margin: float = 6.0                 # a richer model must lower the BIC by more than this
     explained_ratio: float = 2.5            # ... and is tried only while the residual rms exceeds this × the noise
     dynamic_hz: float | None = None         # None: 0.45 × the IMU rate
     step_s: float | None = None             # None: the IMU period / oversample (module docstring)
@@ -327,7 +327,7 @@ class _Search:
                         r = rows[b]
                         best.append((r[0], _Vehicle(direction, r[4], r[3], None, y)))
         best.sort(key=lambda s: s[0])
-        return best[:max(self.settings.starts, PAIR_STARTS)]
+        return best
 
     def refine(self, vehicles: list[_Vehicle]) -> tuple[list[_Vehicle], float, Any]:
         """Least squares of every vehicle's (t_enter, log speed, spacing) with the forces projected out."""
@@ -411,8 +411,10 @@ def fit_traffic(model: MovingLoadModel, t: np.ndarray, measured: np.ndarray, ent
             break
         starts = [[*current, search.grouped(v)] for _, v in
                   (search.scan(search.residual(current)[1]) if current else singles)[:settings.starts]]
-        if n_vehicles == 2:
+        if n_vehicles == 2:          # the best single starts overall and the best two of each direction
             top = [v for _, v in singles[:PAIR_STARTS]]
+            for direction in (1, -1):
+                top += [v for _, v in singles if v.direction == direction and v not in top][:2]
             starts += [[search.grouped(a), search.grouped(b)] for i, a in enumerate(top) for b in top[i + 1:]
                        if abs(a.t_enter - b.t_enter) > 0.1 or a.direction != b.direction]
         best: tuple[float, list[_Vehicle]] | None = None
