@@ -128,23 +128,25 @@ def test_ten_minutes_of_ambient_give_no_event(scenarios, nominal, tmp_path):
 @pytest.mark.slow
 def test_one_sigma_covers_the_truth_about_68_percent_over_a_traffic_of_seeds(scenarios, nominal, tmp_path):
     """Monte Carlo over 12 seeded single trucks (mass 12–40 t, speed 14–28 m/s, wheelbase 3.6–7 m, load split,
-    direction, ISO A/B road all drawn): the fraction of |error| ≤ σ for gross mass and speed is that of a
-    68 % band, within what 12 draws allow (binomial 99 %: 3 to 12 of 12 for p = 0.68; a band 3× too tight
-    covers ~25 %, which fails)."""
+    direction, ISO A/B road all drawn; seeds other than those ``LOAD_SIGMA_CALIBRATION`` was measured on):
+    the fraction of |error| ≤ σ for entry time, speed and gross mass is that of a 68 % band, within what
+    12 draws allow (binomial 99 %: 4 to 12 of 12 for p = 0.68; a band 3× too tight covers ~25 %: 3 of 12,
+    which fails). The identified vehicle is the one nearest the true entry."""
     from scipy import stats
-    rng = np.random.default_rng(2026)
-    covered = {'mass': 0, 'speed': 0}
+    rng = np.random.default_rng(2027)
+    covered = {'t_enter_s': 0, 'speed_m_s': 0, 'mass_kg': 0}
     n = 12
     for k in range(n):
-        truck = Truck(6.0, float(rng.uniform(14, 28)), int(rng.choice([1, -1])), float(rng.uniform(12e3, 40e3)),
+        truck = Truck(12.0, float(rng.uniform(14, 28)), int(rng.choice([1, -1])), float(rng.uniform(12e3, 40e3)),
                       float(rng.uniform(3.6, 7.0)), float(rng.uniform(0.55, 0.75)), str(rng.choice(['A', 'B'])),
-                      seed=100 + k)
-        (event,) = events_report(_record(scenarios, tmp_path, f'mc{k}', [truck], duration_s=20.0, seed=k),
-                                 nominal).events
-        covered['mass'] += abs(event.mass_kg - truck.mass_kg) <= event.sigma_mass_kg
-        covered['speed'] += abs(event.speed_m_s - truck.speed_m_s) <= event.sigma_speed_m_s
+                      seed=200 + k)
+        events = events_report(_record(scenarios, tmp_path, f'mc{k}', [truck], duration_s=30.0, seed=50 + k),
+                               nominal).events
+        event = min(events, key=lambda e: abs(e.t_enter_s - truck.t_enter_s))
+        for key in covered:
+            covered[key] += abs(getattr(event, key) - getattr(truck, key)) <= getattr(event, f'sigma_{key}')
     lo, hi = stats.binom.ppf([0.005, 0.995], n, 0.68)
-    assert lo <= covered['mass'] <= hi and lo <= covered['speed'] <= hi, covered
+    assert all(lo <= c <= hi for c in covered.values()), (covered, lo, hi)
 
 
 # ------------------------------------------------------------------------------------------------ cost

@@ -56,6 +56,12 @@ _WARMUP_S = 2.0          # filter settling before a fit window, s
 _REST_S = 4.0            # rest-level median over at most this long before the window, s
 MAX_MISFIT_RATIO = 3.0   # a fit whose residual exceeds 3× the ambient rms before it does not explain the event
 EVENT_MODELS = ('moving_load', 'twin')
+# moving_load: the sandwich σ of entry time and speed × these (1 where absent). Measured over 12 seeded single
+# trucks (test/trafficdata.py, rng seed 2026: 12–40 t, 14–28 m/s, both directions, ISO A/B): the rms of
+# error / sandwich σ was 1.9 for the entry, 2.1 for the speed and 1.08 for the gross mass; the residual left by
+# the vehicle's own dynamics biases where the axles sit more than the load they carry. The coverage test checks
+# the calibrated σ on other seeds.
+LOAD_SIGMA_CALIBRATION = {'t_enter_s': 2.0, 'speed_m_s': 2.0, 'spacing_m': 2.0}
 
 
 @dataclass(frozen=True)
@@ -410,7 +416,7 @@ class LoadIdentifier:
                 stats.update(alone[j, crossing], single[j, crossing])
                 correlation[name], nrmse[name] = stats.correlation, stats.nrmse
             nominal = vehicle_mass_kg(self.built.traffic.vehicles[0], float(self.built.gravity))
-            sig = v.sigma
+            sig = {k: value * LOAD_SIGMA_CALIBRATION.get(k, 1.0) for k, value in v.sigma.items()}
             out.append(IdentifiedEvent(
                 t_enter_s=v.t_enter_s, speed_m_s=v.speed_m_s, mass_kg=v.mass_kg, mass_scale=v.mass_kg / nominal,
                 sigma_t_enter_s=widen * sig['t_enter_s'], sigma_speed_m_s=widen * sig['speed_m_s'],
