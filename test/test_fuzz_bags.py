@@ -205,7 +205,7 @@ def _check_outcome(label: str, argv: list[str], code: int, out: str, err: list[s
 
 @pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
 def test_random_bag_damage_is_named_flagged_or_refused(tmp_path, clean, twin, capsys, monkeypatch, storage):
-    monkeypatch.setattr('vbi_twin.analysis.twin.twin_signals', lambda *a, **k: twin)   # simulate once
+    monkeypatch.setattr('vbi_twin.analysis.twin.crossing_signals', lambda *a, **k: twin)   # simulate once
     rng = np.random.default_rng(20261215 + (storage == 'sqlite3'))
     outcomes: dict[str, int] = {}
     for case in range(CASES_PER_STORAGE):
