@@ -151,10 +151,12 @@ def test_one_sigma_covers_the_truth_about_68_percent_over_a_traffic_of_seeds(sce
 
 # ------------------------------------------------------------------------------------------------ cost
 @pytest.mark.slow
+@pytest.mark.timeout(1200)
 def test_twenty_mode_scenario_at_the_imu_step_agrees_with_its_own_step(scenarios, tmp_path):
     """A 20-mode ``selection: all`` nominal scenario: the fit with modes above the bag's bandwidth quasi-static
     and the step from the IMU rate agrees, within its uncertainty, with the same fit with every mode dynamic
-    at the scenario's own step (about 100× finer; one vehicle each, the comparison is of the model)."""
+    at the scenario's own step (3e-5 s, about 100× finer): one vehicle each, both searched within ±3 % of the
+    speed a first fast fit found (the comparison is of the model, not of the search)."""
     from trafficdata import GIRDER, THREE_IMUS
     path = tmp_path / 'girder20.yaml'
     path.write_text(GIRDER.format(name='girder20', modes=20, zeta=0.015, sensors=THREE_IMUS))
@@ -162,8 +164,12 @@ def test_twenty_mode_scenario_at_the_imu_step_agrees_with_its_own_step(scenarios
     assert built.bridge.n_modes == 20
     truck = Truck(6.0, 20.0, 1, 25000.0, 5.0, 0.65, 'B', seed=11)
     bag = _record(scenarios, tmp_path, 'twenty', [truck], duration_s=20.0)
-    (fast,) = events_report(bag, built, max_vehicles=1).events
-    (own,) = events_report(bag, built, max_vehicles=1, step_s=float(built.dt), dynamic_hz=math.inf).events
+    (first,) = events_report(bag, built, max_vehicles=1).events
+    near = (0.97 * first.speed_m_s, 1.03 * first.speed_m_s)       # the same search for both, kept small: the
+    (fast,) = events_report(bag, built, max_vehicles=1, speed_range=near).events        # own step is 3e-5 s
+    (own,) = events_report(bag, built, max_vehicles=1, speed_range=near, step_s=float(built.dt),
+                           dynamic_hz=math.inf).events
+    assert own.load_fit.evaluations > 0 and built.dt < 1e-4
     assert fast.load_fit is not None and own.load_fit is not None
     for key in ('t_enter_s', 'speed_m_s', 'mass_kg'):
         sigma = getattr(fast, f'sigma_{key}')
