@@ -56,9 +56,10 @@ def plot_events(report: EventsReport, out: str | os.PathLike[str]) -> Path:
                 ax.plot(fit.t, fit.fitted[j], lw=0.9, ls='--', color=line.get_color(), label=f'{name} twin')
         ax.axvline(e.t_enter_s, color='tab:red', lw=0.8)
         metrics = ', '.join(f'{s}: r = {e.correlation[s]:.3f}, NRMSE = {e.nrmse[s]:.3f}' for s in report.sensors)
+        kind = f'{e.direction}, with {list(e.overlaps_with)}' if e.model == 'moving_load' else f'DAF {e.daf:.3f}'
         ax.set_title(f'event {i}: t_enter = {e.t_enter_s:.3f} ± {e.sigma_t_enter_s:.1e} s, '
                      f'{e.speed_m_s:.2f} ± {e.sigma_speed_m_s:.2g} m/s, {e.mass_kg:.0f} ± {e.sigma_mass_kg:.2g} kg, '
-                     f'DAF {e.daf:.3f}; {metrics}', fontsize=8)
+                     f'{kind}; {metrics}', fontsize=8)
         ax.set_ylabel('m/s² (filtered)')
         ax.legend(fontsize=7, loc='upper right', ncol=2)
         ax.grid(alpha=0.3)
