@@ -632,14 +632,15 @@ def _align(source: _Source, channels: list[_Channel], twin: TwinSignals, opts: C
 
 
 def first_crossing_positions(bag: Path, topic: str, salvage: bool = False,
-                             damage: list[BagCorruptError] | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """(stamps ns, x m) of the first crossing on a vehicle/position topic: positions while x increases,
-    until it drops (the next crossing). Non-finite positions and stamps that repeat or go backwards are
-    not used; stamps going backwards in more than 1 % of the messages read are refused (BagQualityError
-    naming the topic), as for the IMUs."""
+                             damage: list[BagCorruptError] | None = None, sign: float = 1.0
+                             ) -> tuple[np.ndarray, np.ndarray]:
+    """(stamps ns, x m) of the first crossing on a vehicle/position topic: positions while sign·x increases
+    (``sign`` +1 a forward vehicle, −1 a reverse one), until it drops (the next crossing). Non-finite
+    positions and stamps that repeat or go backwards are not used; stamps going backwards in more than 1 %
+    of the messages read are refused (BagQualityError naming the topic), as for the IMUs."""
     stamps: list[int] = []
     xs: list[float] = []
-    x_prev = -math.inf
+    u_prev = -math.inf                               # sign · x: increasing along the crossing
     latest, seen, backward = -1, 0, 0
     for msg in iter_raw(bag, [topic], salvage=salvage, damage=damage if damage is not None else []):
         stamp, x, _, _ = decode_point_stamped(msg.data, msg.topic, msg.timestamp_ns)
@@ -651,12 +652,13 @@ def first_crossing_positions(bag: Path, topic: str, salvage: bool = False,
         latest = stamp
         if not math.isfinite(x):
             continue
-        if xs and x < x_prev - 1e-9:
+        u = sign * x
+        if xs and u < u_prev - 1e-9:
             break                                    # the next crossing starts
-        if x > x_prev + 1e-12:
+        if u > u_prev + 1e-12:
             stamps.append(stamp)
             xs.append(x)
-        x_prev = x
+        u_prev = u
     if backward > max(1, MAX_BACKWARD_FRACTION * seen):
         raise BagQualityError(topic, f'{backward} of {seen} header stamps go backwards: the time base cannot be '
                                      'trusted, so the bag cannot be aligned by vehicle position (nothing is '
@@ -666,8 +668,9 @@ def first_crossing_positions(bag: Path, topic: str, salvage: bool = False,
 
 def _position_lag(bag: Path, topic: str, t0_ns: int, twin: TwinSignals, salvage: bool,
                   damage: list[BagCorruptError]) -> float | None:
-    """Median of t_bag − t_twin(x) over the first crossing in the bag (None if none usable)."""
-    stamps, xs = first_crossing_positions(bag, topic, salvage, damage)
+    """Median of t_bag − t_twin(x) over the first crossing in the bag (None if none usable); the crossing
+    runs the twin vehicle's way (x increasing forward, decreasing reverse)."""
+    stamps, xs = first_crossing_positions(bag, topic, salvage, damage, twin.direction_sign)
     t_twin = twin.time_at_position(xs)
     ok = np.isfinite(t_twin)
     if np.count_nonzero(ok) < 2:
@@ -675,8 +678,8 @@ def _position_lag(bag: Path, topic: str, t0_ns: int, twin: TwinSignals, salvage:
     return float(np.median((stamps[ok] - t0_ns) * 1e-9 - t_twin[ok]))
 
 
-def position_speed(bag: str | os.PathLike[str], salvage: bool = False, deck_length: float | None = None
-                   ) -> tuple[float, float, int] | None:
+def position_speed(bag: str | os.PathLike[str], salvage: bool = False, deck_length: float | None = None,
+                   sign: float = 1.0) -> tuple[float, float, int] | None:
     """(speed m/s, its standard error, positions used) of the first crossing on ``vehicle/position``: the
     least-squares slope of x against the header stamps (over 0 ≤ x ≤ ``deck_length`` when given: the
     crossing itself); None when the bag has no such topic or fewer than 3 usable positions."""
@@ -684,7 +687,7 @@ def position_speed(bag: str | os.PathLike[str], salvage: bool = False, deck_leng
     topic = find_topic(VEHICLE_POSITION_TOPIC, info.topics)
     if topic is None:
         return None
-    stamps, xs = first_crossing_positions(Path(bag), topic, salvage)
+    stamps, xs = first_crossing_positions(Path(bag), topic, salvage, sign=sign)
     if deck_length is not None:
         keep = (xs >= 0.0) & (xs <= deck_length)
         stamps, xs = stamps[keep], xs[keep]
@@ -695,7 +698,7 @@ def position_speed(bag: str | os.PathLike[str], salvage: bool = False, deck_leng
     coef, *_ = np.linalg.lstsq(design, xs, rcond=None)
     res = xs - design @ coef
     cov = np.linalg.inv(design.T @ design) * float(res @ res) / max(1, xs.size - 2)
-    return float(coef[1]), float(np.sqrt(cov[1, 1])), int(xs.size)
+    return abs(float(coef[1])), float(np.sqrt(cov[1, 1])), int(xs.size)
 
 
 def _xcorr_lag(source: _Source, ch: _Channel, opts: CompareOptions) -> tuple[float, float]:

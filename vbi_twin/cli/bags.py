@@ -167,10 +167,12 @@ def register(subparsers: Any) -> None:
                    help='omit vehicle/position (as a field record: nobody publishes it)')
     p.add_argument('--epoch', default='0', metavar='NS|now',
                    help='stamp of the first sample: integer ns since 1970, or "now" (wall clock); default 0')
-    p.add_argument('--event', dest='events', action='append', default=None, metavar='T_ENTER[,SPEED[,MASS_SCALE]]',
+    p.add_argument('--event', dest='events', action='append', default=None,
+                   metavar='T_ENTER[,SPEED[,MASS_SCALE[,DIRECTION]]]',
                    help='a record: vehicle 0 of the scenario enters the deck at T_ENTER s (after the first '
                         'stamp), at SPEED m/s (default --speed or the scenario\'s) with its masses × MASS_SCALE '
-                        '(default 1); repeatable, one vehicle on the deck at a time')
+                        '(default 1), driving DIRECTION forward (+x, from x = 0) or reverse (-x, from x = L; '
+                        'default the scenario vehicle\'s); repeatable, one vehicle on the deck at a time')
     p.add_argument('--ambient-rms', type=_non_negative_float('--ambient-rms'), default=None, metavar='M_S2',
                    help='a record: ambient vibration (white-noise modal loads on the selected modes below '
                         '0.4 × rate), scaled to this RMS deck acceleration at the DAF reference point, m/s²')
@@ -180,6 +182,45 @@ def register(subparsers: Any) -> None:
     p.add_argument('--duration', type=_positive_float('--duration'), default=None, metavar='S',
                    help='a record: its length, s (default: the last vehicle leaves the deck, then --tail)')
     p.add_argument('--overwrite', action='store_true', help='replace DIR if it exists')
+    t = p.add_argument_group('traffic records (realistic test data; docs/bags.md "Traffic records")')
+    t.add_argument('--traffic', metavar='FILE.yaml', default=None,
+                   help='a traffic record: the vehicles of FILE (vehicles: [{t_enter, speed, direction, lane_y, '
+                        'vehicle, load_scale}]) on the bridge, modes and sensors of SCENARIO (default --duration: '
+                        'the last vehicle off the deck + 5 s + --tail)')
+    t.add_argument('--arrival-rate', type=_non_negative_float('--arrival-rate'), default=None, metavar='PER_H',
+                   help='a traffic record of seeded Poisson traffic, vehicles per hour (both directions); '
+                        'needs --duration')
+    t.add_argument('--vehicle-mix', default=None, metavar='PRESET=W,...',
+                   help='generator vehicle mix, e.g. car=0.35,truck2=0.2,truck3=0.15,truck4=0.1,truck5=0.05,'
+                        'semi5=0.15 (the default)')
+    t.add_argument('--reverse-fraction', type=_non_negative_float('--reverse-fraction'), default=0.5,
+                   metavar='F', help='generator: share of vehicles driving -x (default 0.5)')
+    t.add_argument('--pair-fraction', type=_non_negative_float('--pair-fraction'), default=0.0, metavar='F',
+                   help='generator: share of arrivals that bring a second vehicle onto the deck with them (half '
+                        'meeting pairs, half platoons; default 0)')
+    t.add_argument('--mean-speed', type=_positive_float('--mean-speed'), default=22.0, metavar='M_S',
+                   help='generator: mean speed, m/s (default 22; std 2.5)')
+    t.add_argument('--lane', dest='lanes', action='append', default=[], metavar='DIRECTION,Y[,CLASS]',
+                   help='a lane: forward|reverse, centreline y (m), road smooth|A..H (default --road-class); '
+                        'repeatable (default: forward at -W/4, reverse at +W/4)')
+    t.add_argument('--road-class', default='A', metavar='CLASS',
+                   help='ISO 8608 road class of the lanes without one (smooth, A..H; default A)')
+    t.add_argument('--road-seed', type=int, default=None, help='road seed (default --seed)')
+    t.add_argument('--jitter-ms', type=_non_negative_float('--jitter-ms'), default=0.0, metavar='MS',
+                   help='stamp jitter, std in ms (normal, clipped at 4 std; default 0)')
+    t.add_argument('--drop-fraction', type=_non_negative_float('--drop-fraction'), default=0.0, metavar='F',
+                   help='probability of a dropped sample, per IMU (default 0)')
+    t.add_argument('--gap', dest='gaps', action='append', default=[], metavar='START,LENGTH[,SENSOR]',
+                   help='no samples from START s for LENGTH s (every IMU, or SENSOR); repeatable')
+    t.add_argument('--tilt', dest='tilts', action='append', default=[], metavar='SENSOR=DEG',
+                   help='IMU mounted tilted by DEG about its y axis; repeatable')
+    t.add_argument('--truth', metavar='FILE.json', default=None,
+                   help='truth sidecar of every vehicle (default <out>.truth.json)')
+    t.add_argument('--runup', type=_non_negative_float('--runup'), default=3.0, metavar='S',
+                   help='seconds each vehicle drives on the approach before the deck (default 3)')
+    t.add_argument('--position-vehicle', type=int, default=None, metavar='I',
+                   help='write vehicle/position of vehicle I (its truth index, in entry order) from its run-up '
+                        'to its exit (default: no position topic, as a field record)')
     _add_common(p)
     p.set_defaults(func=_synth)
 
@@ -291,10 +332,92 @@ def register(subparsers: Any) -> None:
 
 # ------------------------------------------------------------------------------------------------
 
+def _vehicle_mix(text: str | None) -> dict[str, float] | None:
+    from vbi_twin.errors import FieldError
+    if text is None:
+        return None
+    mix = {}
+    for part in text.split(','):
+        name, sep, value = part.partition('=')
+        try:
+            mix[name.strip()] = float(value)
+        except ValueError:
+            raise FieldError('--vehicle-mix', f'must be PRESET=WEIGHT,... got {text!r}') from None
+        if not sep:
+            raise FieldError('--vehicle-mix', f'must be PRESET=WEIGHT,... got {text!r}')
+    return mix
+
+
+def _synth_traffic(args: argparse.Namespace, opts: Any, out: Path) -> int:
+    from vbi_twin.analysis.synth_traffic import (
+        DEFAULT_MIX,
+        Gap,
+        Lane,
+        LoggerOptions,
+        SensorTilt,
+        TrafficGenerator,
+        default_lanes,
+        read_traffic_file,
+        synth_traffic_record,
+    )
+    from vbi_twin.analysis.twin import load_built
+    if args.traffic is not None and args.arrival_rate is not None:
+        raise ValueError('--traffic: give a traffic list or --arrival-rate, not both')
+    if args.duration is None and args.traffic is None:
+        raise ValueError('--duration: a generated traffic record needs its length, s')
+    if args.events:
+        raise ValueError('--event: not used with --traffic / --arrival-rate (the traffic gives the vehicles)')
+    built = load_built(args.scenario, None, args.overrides)
+    road_class = 'smooth' if args.road_class.lower() == 'smooth' else args.road_class.upper()
+    lanes = ([Lane.parse(text, i, road_class) for i, text in enumerate(args.lanes)] if args.lanes
+             else list(default_lanes(built.half_width, road_class)))
+    if args.traffic is not None:
+        traffic = read_traffic_file(args.traffic)
+        if args.duration is None:         # the last vehicle off the deck (40 m of vehicle at most), + 5 s + --tail
+            args.duration = max(v.t_enter_s + (built.deck_length + 40.0) / v.speed_m_s for v in traffic) + 5.0 \
+                + args.tail
+    else:
+        gen = TrafficGenerator(duration_s=args.duration, arrival_rate_per_h=args.arrival_rate,
+                               vehicle_mix=_vehicle_mix(args.vehicle_mix) or dict(DEFAULT_MIX),
+                               reverse_fraction=args.reverse_fraction, speed_mean_m_s=args.mean_speed,
+                               pair_fraction=args.pair_fraction, seed=args.seed)
+        traffic = gen.vehicles(built)
+    logger = LoggerOptions(jitter_ms=args.jitter_ms, drop_fraction=args.drop_fraction,
+                           gaps=tuple(Gap.parse(text, i) for i, text in enumerate(args.gaps)),
+                           tilt=tuple(SensorTilt.parse(text, i) for i, text in enumerate(args.tilts)))
+    _log(f'traffic record: {len(traffic)} vehicles over {args.duration:g} s on {args.scenario} ...')
+    report = synth_traffic_record(built, traffic, out, opts, args.duration, logger, lanes, args.road_seed,
+                                  args.truth, args.runup, overwrite=args.overwrite,
+                                  position_vehicle=args.position_vehicle)
+    _log(f'wrote SYNTHETIC traffic bag {report.path} ({report.storage}, {report.rate_hz:g} Hz, '
+         f'{report.duration_s:.3f} s, {len(report.vehicles)} vehicles, {report.timings_s["total"]:.1f} s); '
+         f'truth: {report.truth_path}')
+    if args.json:
+        _print_json({'bag': report.path, 'truth': report.truth_path, 'storage': report.storage,
+                     'rate_hz': report.rate_hz, 'duration_s': report.duration_s, 'epoch_ns': report.epoch_ns,
+                     'topics': report.topics, 'synthetic': True, 'vehicles': list(report.vehicles),
+                     'dt_s': report.dt_s, 'coupled_steps': report.coupled_steps, 'timing_s': report.timings_s})
+    return 0
+
+
 def _synth(args: argparse.Namespace) -> int:
     from vbi_twin.analysis.synth import SensorBias, SynthOptions, VehicleEvent, epoch_from_text, synth_bag, synth_record
     from vbi_twin.analysis.twin import load_built, twin_signals
     from vbi_twin.errors import FieldError
+    if args.traffic is not None or args.arrival_rate is not None:
+        try:
+            opts = SynthOptions(rate_hz=args.rate, noise_std=args.noise, seed=args.seed, storage=args.storage,
+                                include_vehicle=False, epoch_ns=epoch_from_text(args.epoch),
+                                ambient_rms=args.ambient_rms or 0.0,
+                                bias=tuple(SensorBias.parse(text, i) for i, text in enumerate(args.biases)))
+            if args.band is not None or args.delay or args.speed is not None:
+                raise ValueError('--band, --delay and --speed are not used by a traffic record')
+            out = Path(args.out)
+            if out.exists() and not args.overwrite:
+                raise BagError(f'--out {out}', 'exists; choose another directory or pass --overwrite')
+            return _synth_traffic(args, opts, out)
+        except (ValueError, BagError, FieldError) as exc:
+            return _bad_input(exc)
     record = args.events is not None or args.ambient_rms is not None or args.duration is not None
     try:
         opts = SynthOptions(rate_hz=args.rate, noise_std=args.noise, seed=args.seed, band_hz=args.band,
@@ -397,7 +520,7 @@ def _identified_speed(args: argparse.Namespace, built: Any) -> tuple[float, str]
     by fitting the twin's vehicle 0 (``bag events --model twin``), on the one built scenario."""
     from vbi_twin.analysis.compare import position_speed
     from vbi_twin.analysis.events import events_report
-    found = position_speed(args.bag, args.allow_partial, float(built.deck_length))
+    found = position_speed(args.bag, args.allow_partial, float(built.deck_length), built.traffic.paths[0].sign)
     if found is not None:
         speed, sigma, n = found
         _log(f'speed from vehicle/position: {speed:.5f} ± {sigma:.1g} m/s ({n} positions on the deck)')
@@ -538,19 +661,20 @@ def _parse_frequencies(text: str) -> list[float]:
 
 
 def _off_deck_position(mapping: dict[str, Any], base_dir: Path) -> float:
-    """Reference position (m) of vehicle 0 when its rearmost contact leaves the deck."""
+    """Reference position (m) of vehicle 0 when its rearmost contact leaves the deck (either direction)."""
+    from vbi_twin.model.kinematics import off_deck_position
     from vbi_twin.scenario import build, scenario_from_mapping
     built = build(scenario_from_mapping(mapping, base_dir))
-    vehicle = built.traffic.vehicles[0]
-    return float(built.deck_length - min(vehicle.contact_x))
+    return off_deck_position(built.traffic.paths[0], built.traffic.vehicles[0].contact_x, built.deck_length)
 
 
 def _free_vibration_s(bag: str, info: BagInfo, x_off: float, salvage: bool) -> tuple[float | None, str]:
     """(seconds of record after vehicle/position first reaches x_off, or None; the position topic)."""
     from vbi_twin.bags.reader import read_positions
+    from vbi_twin.model.kinematics import past_position
     topic = resolve_topic(VEHICLE_POSITION_TOPIC, info.topics)
     stamps, xs = read_positions(bag, topic, salvage=salvage, damage=[])
-    beyond = np.flatnonzero(np.isfinite(xs) & (xs >= x_off))
+    beyond = past_position(xs, x_off)
     if beyond.size == 0:
         return None, topic
     return max(0.0, (info.end_ns - int(stamps[beyond[0]])) * 1e-9), topic
@@ -577,12 +701,12 @@ def _choose_record(args: argparse.Namespace, info: BagInfo, mapping: dict[str, A
     free_s, topic = _free_vibration_s(args.bag, info, x_off, args.allow_partial)
     if free_s is not None and free_s >= MIN_FREE_VIBRATION_S:
         _log(f'using the free vibration only: {free_s:.2f} s of record after {topic} shows the vehicle has left '
-             f'the deck (x ≥ {x_off:.4g} m); --whole-record uses everything')
+             f'the deck (past x = {x_off:.4g} m); --whole-record uses everything')
         return x_off, 'free vibration'
     if free_s is None:
-        why = f'{topic} never shows the vehicle leaving the deck (x ≥ {x_off:.4g} m)'
+        why = f'{topic} never shows the vehicle leaving the deck (past x = {x_off:.4g} m)'
     else:
-        why = (f'only {free_s:.2f} s of record follow the vehicle leaving the deck (x ≥ {x_off:.4g} m; '
+        why = (f'only {free_s:.2f} s of record follow the vehicle leaving the deck (past x = {x_off:.4g} m; '
                f'at least {MIN_FREE_VIBRATION_S:g} s are needed)')
     _log(f'warning: {why}: the PSD holds the frequencies of the bridge loaded by the vehicle (lower than the '
          'empty bridge\'s), so the fitted parameters are biased; record the free vibration after the '
