@@ -399,7 +399,12 @@ class LoadIdentifier:
         entry_lo, t_lo, t_hi = self.window(detected, before_s, after_s)
         t, measured, ambient = _event_window(self.streams, detected, t_lo, t_hi, self.model.sos)
         fastest = float(self.built.deck_length) / self.settings.speed_range[1]
-        entry_hi = max(detected.t_start_s + 0.25, min(detected.t_end_s - fastest, t[-1] - fastest))
+        slowest = (float(self.built.deck_length) + self.settings.spacing_range[1]) / self.settings.speed_range[0]
+        # a vehicle of this event enters while an earlier one is still on the deck (or within the detector's
+        # merge gap after its response): later entries fitted the ring-down's leftovers (3 false vehicles
+        # 9 s into 10 s events of a traffic record)
+        latest = detected.t_start_s + slowest + DetectorTuning().merge_gap_s
+        entry_hi = max(detected.t_start_s + 0.25, min(detected.t_end_s - fastest, t[-1] - fastest, latest))
         fit = fit_traffic(self.model, t, measured, (entry_lo, entry_hi), self.settings, self.lanes, noise_rms=ambient)
         out = []
         t = fit.t                                   # the fit's (decimated) grid
