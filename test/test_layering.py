@@ -1,7 +1,7 @@
 """The package's layering, read from the source: every import (function-level ones included) parsed with ast.
 
 Layers, lowest first (docs/ARCHITECTURE.md): model ← scenario ← {signals, bags} ← analysis ← {ros, sweep} ← cli.
-A module imports only from its own layer's package or lower ones; the shared base (errors, atomic, numbers,
+A module imports only from its own layer's package or lower ones; the shared base (errors, atomic, bounded, numbers,
 lazy_names, config_dir, the package itself) is importable by all and imports no layer. Nothing outside cli/
 imports cli/, the module graph has no cycle, model/ imports no YAML and no ROS, and rclpy is imported only in
 ros/ (and by bags/ to serialise an rclpy message it is handed).
@@ -18,7 +18,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / 'vbi_twin'
 RANK = {'model': 0, 'scenario': 1, 'signals': 2, 'bags': 2, 'analysis': 3, 'plots': 3, 'ros': 4, 'sweep': 4,
         'cli': 5, 'warmup': 5}
 BASE = {'vbi_twin', 'vbi_twin.errors', 'vbi_twin.atomic', 'vbi_twin.numbers', 'vbi_twin.lazy_names',
-        'vbi_twin.config_dir'}
+        'vbi_twin.config_dir', 'vbi_twin.bounded'}
 #: imports between two packages of one rank, with the reason
 PEER_IMPORTS = {('vbi_twin.signals.quality', 'vbi_twin.bags.errors'): 'the quality gate raises BagQualityError'}
 ROS_MODULES = ('rclpy', 'rosbag2_py', 'launch', 'launch_ros', 'ament_index_python')

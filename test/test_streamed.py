@@ -84,6 +84,7 @@ def test_streamed_files_equal_the_whole_histories_and_decimate_by_rows(small_blo
     assert outcome.result is None and outcome.streamed['decimate'] == 7
 
 
+@pytest.mark.subprocess
 def test_decimate_is_checked_on_the_command_line():
     proc = subprocess.run([sys.executable, '-m', 'vbi_twin.cli', 'simulate', str(CONFIG / 'lab_beam.yaml'),
                            '--decimate', '0'], capture_output=True, text=True, timeout=120, cwd=ROOT)
