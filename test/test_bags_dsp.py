@@ -7,6 +7,7 @@ import pytest
 from scipy import signal
 
 from vbi_twin.analysis.compare import GridResampler
+from vbi_twin.errors import FieldError
 from vbi_twin.signals import dsp
 
 
@@ -53,9 +54,9 @@ def test_stream_filter_equals_one_sosfilt_call():
 
 
 def test_band_errors_name_the_limit():
-    with pytest.raises(ValueError, match=r'lowpass 70.* \(0, 64\) Hz'):
+    with pytest.raises(FieldError, match=r'^lowpass: 70.* \(0, 64\) Hz'):
         dsp.design_band(128.0, 70.0)
-    with pytest.raises(ValueError, match='highpass 40 Hz must be below lowpass 32 Hz'):
+    with pytest.raises(FieldError, match='^highpass: 40 Hz must be below lowpass 32 Hz'):
         dsp.design_band(128.0, 32.0, 40.0)
 
 

@@ -50,6 +50,7 @@ from vbi_twin.bags.topics import (
     normalise_msgtype,
     resolve_topic,
 )
+from vbi_twin.errors import FieldError
 from vbi_twin.signals.dsp import (
     PAPER_LOWPASS_HZ,
     PairStatistics,
@@ -108,25 +109,25 @@ class CompareOptions:
     include_vehicle: bool = True
 
     def validate(self) -> None:
-        """Raise ValueError naming the bad field and its allowed values."""
+        """Raise FieldError naming the bad field and its allowed values."""
         if self.gravity not in GRAVITY_MODES:
-            raise ValueError(f'gravity: must be one of {", ".join(GRAVITY_MODES)}, got {self.gravity!r}')
+            raise FieldError('gravity', f'must be one of {", ".join(GRAVITY_MODES)}, got {self.gravity!r}')
         if self.window not in WINDOW_MODES:
-            raise ValueError(f'window: must be one of {", ".join(WINDOW_MODES)}, got {self.window!r}')
+            raise FieldError('window', f'must be one of {", ".join(WINDOW_MODES)}, got {self.window!r}')
         if self.align not in ALIGN_MODES:
-            raise ValueError(f'align: must be one of {", ".join(ALIGN_MODES)}, got {self.align!r}')
+            raise FieldError('align', f'must be one of {", ".join(ALIGN_MODES)}, got {self.align!r}')
         for name in ('lowpass_hz', 'highpass_hz'):
             value = getattr(self, name)
             if value is not None and not (math.isfinite(value) and value > 0):
-                raise ValueError(f'{name.replace("_hz", "")}: must be > 0 Hz, got {value}')
+                raise FieldError(name.replace('_hz', ''), f'must be > 0 Hz, got {value}')
         if not 1 <= self.filter_order <= 12:
-            raise ValueError(f'filter_order: must be in [1, 12], got {self.filter_order}')
+            raise FieldError('filter_order', f'must be in [1, 12], got {self.filter_order}')
         if not (math.isfinite(self.psd_segment_s) and self.psd_segment_s > 0):
-            raise ValueError(f'psd_segment: must be > 0 s, got {self.psd_segment_s}')
+            raise FieldError('psd_segment', f'must be > 0 s, got {self.psd_segment_s}')
         if not 1 <= self.max_peaks <= 50:
-            raise ValueError(f'max_peaks: must be in [1, 50], got {self.max_peaks}')
+            raise FieldError('max_peaks', f'must be in [1, 50], got {self.max_peaks}')
         if self.block_size < 16:
-            raise ValueError(f'block_size: must be ≥ 16, got {self.block_size}')
+            raise FieldError('block_size', f'must be ≥ 16, got {self.block_size}')
 
 
 @dataclass
@@ -578,8 +579,8 @@ def _design_filter(ch: _Channel, opts: CompareOptions) -> None:
     """Step 4 (filtering): the band filter for the channel's rate, applied alike to bag and twin."""
     try:
         ch.sos = design_band(ch.fs, opts.lowpass_hz, opts.highpass_hz, opts.filter_order)
-    except ValueError as err:
-        raise ValueError(f'{err} (sensor {ch.name!r} is sampled at {ch.fs:g} Hz)') from None
+    except FieldError as err:
+        raise FieldError(err.field, f'{err.message} (sensor {ch.name!r} is sampled at {ch.fs:g} Hz)') from None
 
 
 def _align(source: _Source, channels: list[_Channel], twin: TwinSignals, opts: CompareOptions) -> dict[str, Any]:

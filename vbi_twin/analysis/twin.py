@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from vbi_twin.errors import FieldError
+
 
 @dataclass(frozen=True)
 class TwinSignals:
@@ -87,7 +89,7 @@ def twin_signals(scenario: str | Path, speed: float | None = None, overrides: It
     """
     extra = list(overrides)
     if tail_s < 0 or not np.isfinite(tail_s):
-        raise ValueError(f'tail: must be ≥ 0 s, got {tail_s}')
+        raise FieldError('tail', f'must be ≥ 0 s, got {tail_s}')
     if (tail_s > 0 or free_until_s is not None) and duration is None:
         first = load_built(scenario, speed, extra)     # + 2 steps: the vehicle is off the deck at the end
         duration = float(first.duration) + tail_s + (2 * float(first.dt) if free_until_s is not None else 0.0)

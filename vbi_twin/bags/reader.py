@@ -24,6 +24,8 @@ from typing import NamedTuple
 import numpy as np
 from rosbags.rosbag2 import Reader
 
+from vbi_twin.errors import FieldError
+
 from .batchread import iter_payload_batches
 from .cdr import ImuBlock, decode_imu_batch, decode_point_stamped
 from .errors import BagCorruptError, BagError
@@ -324,7 +326,7 @@ def iter_replay(path: str | os.PathLike[str], topics: Iterable[str] | None = Non
     ``/clock``. Raises ValueError unless 0 < rate_factor ≤ 1000.
     """
     if not (math.isfinite(rate_factor) and 0 < rate_factor <= 1000):
-        raise ValueError(f'rate_factor: must be in (0, 1000], got {rate_factor}')
+        raise FieldError('rate_factor', f'must be in (0, 1000], got {rate_factor}')
     first: int | None = None
     for msg in iter_raw(path, topics, salvage=salvage):
         if first is None:

@@ -4,6 +4,10 @@ Exit codes: 0 ok, 2 bad input (scenario, parameters, bag), 1 runtime failure. ``
 one JSON object on stdout; logs and progress go to stderr. Bad input prints one line
 ``error: <field>: <message>`` and no traceback (``VBI_TWIN_TRACEBACK=1`` shows it).
 
+The one error mapping (:func:`exit_code`): :class:`vbi_twin.errors.FieldError` (bad input: a scenario field,
+an option, a bag; argparse's own errors too, through :class:`ArgumentParser`) exits 2; anything else (a
+plain ``ValueError`` from numpy included) is a runtime failure, exit 1, one line; SIGINT 130.
+
 Other command groups live beside their code: each of ``vbi_twin.cli.sweep``,
 ``vbi_twin.cli.bags`` and ``vbi_twin.cli.twin`` defines ``register(subparsers)``, whose parsers
 ``set_defaults(func=handler)`` with ``handler(args) -> int``. :func:`add_scenario_arguments` and
@@ -20,11 +24,12 @@ import importlib.util
 import json
 import math
 import os
+import re
 import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 
@@ -33,8 +38,8 @@ from vbi_twin.errors import FieldError
 from vbi_twin.scenario import Scenario, load_scenario, speed_override
 from vbi_twin.scenario.loader import atomic_write
 
-__all__ = ['PLUGIN_MODULES', 'add_scenario_arguments', 'build_parser', 'log', 'main', 'print_json',
-           'scenario_from_args', 'scenario_overrides']
+__all__ = ['PLUGIN_MODULES', 'ArgumentParser', 'add_scenario_arguments', 'build_parser', 'exit_code', 'log', 'main',
+           'print_json', 'scenario_from_args', 'scenario_overrides']
 
 PLUGIN_MODULES = ('vbi_twin.cli.sweep', 'vbi_twin.cli.bags', 'vbi_twin.cli.twin')
 
@@ -66,6 +71,35 @@ TAB3_CONFIGS = {'case 1 (undamped)': 'lin_trethewey_1990_undamped.yaml',
 
 # --------------------------------------------------------------------------------------------------
 # shared helpers (also for the command groups of other modules)
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse with the project's error shape: a bad option or value prints one ``error:`` line (no usage
+    block) and exits 2. Subparsers get the same class (``add_subparsers`` uses ``type(self)``)."""
+
+    def error(self, message: str) -> NoReturn:   # argparse's hook for every parse error
+        text = ' '.join(str(message).split())
+        text = re.sub(r'^argument ([^:]+): \1: ', r'\1: ', text)     # "argument --rate: --rate: ..." once
+        self.exit(2, f'error: {text} (see {self.prog} --help)\n')
+
+
+def exit_code(exc: BaseException) -> int:
+    """The exit code of an exception that ends a command: 2 bad input (FieldError), 130 SIGINT, else 1."""
+    if isinstance(exc, FieldError):
+        return 2
+    if isinstance(exc, KeyboardInterrupt):
+        return 130
+    return 1
+
+
+def error_line(exc: BaseException) -> str:
+    """The one ``error:`` line of an exception (a runtime failure names its type)."""
+    if isinstance(exc, FieldError):
+        text = str(exc)
+    elif isinstance(exc, KeyboardInterrupt):
+        text = 'interrupted'
+    else:
+        text = f'{type(exc).__name__}: {exc}'
+    return 'error: ' + ' '.join(text.split())
 
 def log(message: str) -> None:
     """A progress / log line on stderr."""
@@ -472,7 +506,7 @@ def _register_plugins(subparsers) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argparse parser with every command."""
-    parser = argparse.ArgumentParser(prog='vbi-twin', description='Vehicle–bridge interaction digital twin '
+    parser = ArgumentParser(prog='vbi-twin', description='Vehicle–bridge interaction digital twin '
                                      '(modal FE bridge + PIM, vehicles, DAF; ROS 2 nodes; IMU bags).')
     parser.add_argument('--version', action='version', version=f'%(prog)s {__version__}')
     sub = parser.add_subparsers(dest='command', metavar='COMMAND')
@@ -511,25 +545,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the console script; returns the exit code."""
+    """Entry point of the console script; returns the exit code (:func:`exit_code`)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     traceback_wanted = os.environ.get('VBI_TWIN_TRACEBACK', '') not in ('', '0')
     try:
         return int(args.func(args) or 0)
-    except FieldError as exc:
-        if traceback_wanted:
+    except (Exception, KeyboardInterrupt) as exc:   # one line, the code of its kind
+        if traceback_wanted and not isinstance(exc, KeyboardInterrupt):
             raise
-        log(f'error: {exc}')
-        return 2
-    except KeyboardInterrupt:
-        log('error: interrupted')
-        return 130
-    except Exception as exc:  # runtime failure: one line, exit 1
-        if traceback_wanted:
-            raise
-        log(f'error: {type(exc).__name__}: {exc}')
-        return 1
+        log(error_line(exc))
+        return exit_code(exc)
 
 
 if __name__ == '__main__':

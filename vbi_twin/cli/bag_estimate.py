@@ -76,7 +76,6 @@ def add_estimate_parser(bag_sub: Any) -> None:
 def handle_estimate(args: argparse.Namespace) -> int:
     """Run ``bag estimate``; exit 0, 2 on bad input (one line), 1 on a runtime failure."""
     from vbi_twin.analysis.estimate import EstimateOptions, estimate_bag, plot_estimate, write_csv
-    from vbi_twin.bags.errors import BagError
     from vbi_twin.errors import FieldError
     from vbi_twin.model.kalman import NoiseSettings
 
@@ -91,7 +90,7 @@ def handle_estimate(args: argparse.Namespace) -> int:
                            noise=noise, dynamic_band=args.dynamic_band, overrides=tuple(args.overrides))
     try:
         result = estimate_bag(args.bag, args.scenario, opts)
-    except (FieldError, BagError, ValueError) as exc:
+    except FieldError as exc:     # bad input (BagError is one); anything else: exit 1 (cli.app.exit_code)
         log(f'error: {exc}')
         return 2
     for w in result.warnings:

@@ -17,6 +17,7 @@ import numpy as np
 
 from vbi_twin.bags.errors import BagCorruptError, BagError
 from vbi_twin.bags.topics import STORAGES, VEHICLE_POSITION_TOPIC, resolve_topic
+from vbi_twin.errors import FieldError
 
 if TYPE_CHECKING:
     from vbi_twin.bags.reader import BagInfo
@@ -113,7 +114,7 @@ def _range(name: str):
 
 def _optional_hz(name: str):
     def parse(text: str) -> float | None:
-        if text.lower() in ('none', 'off', '0'):
+        if text.strip().lower() in ('none', 'off'):      # 0 is refused: a 0 Hz edge is no filter edge
             return None
         return _positive_float(name)(text)
     return parse
@@ -271,7 +272,6 @@ def register(subparsers: Any) -> None:
 def _synth(args: argparse.Namespace) -> int:
     from vbi_twin.analysis.synth import SensorBias, SynthOptions, VehicleEvent, epoch_from_text, synth_bag, synth_record
     from vbi_twin.analysis.twin import load_built, twin_signals
-    from vbi_twin.errors import FieldError
     record = args.events is not None or args.ambient_rms is not None or args.duration is not None
     try:
         opts = SynthOptions(rate_hz=args.rate, noise_std=args.noise, seed=args.seed, band_hz=args.band,
@@ -286,14 +286,14 @@ def _synth(args: argparse.Namespace) -> int:
         _log(f'simulating {args.scenario} ...')
         if record:
             if args.delay:
-                raise ValueError('--delay: a record places its vehicles with --event T_ENTER,SPEED[,MASS_SCALE]')
+                raise FieldError('--delay', 'a record places its vehicles with --event T_ENTER,SPEED[,MASS_SCALE]')
             built = load_built(args.scenario, args.speed, args.overrides)
             speed = float(built.traffic.paths[0].speed)
             events = [VehicleEvent.parse(text, speed, i) for i, text in enumerate(args.events or [])]
             duration = args.duration
             if duration is None:
                 if not events:
-                    raise ValueError('--duration: needed for a record without --event (ambient vibration only)')
+                    raise FieldError('--duration', 'needed for a record without --event (ambient vibration only)')
                 vehicle = built.traffic.vehicles[0]
                 length = built.deck_length + float(np.ptp(vehicle.contact_x))
                 duration = max(e.t_enter_s + length / e.speed_m_s for e in events) + args.tail
@@ -301,7 +301,7 @@ def _synth(args: argparse.Namespace) -> int:
         else:
             signals = twin_signals(args.scenario, args.speed, args.overrides, tail_s=args.tail)
             report = synth_bag(signals, out, opts, overwrite=args.overwrite)
-    except (ValueError, BagError, FieldError) as exc:
+    except FieldError as exc:
         return _bad_input(exc)
     _log(f'wrote SYNTHETIC bag {report.path} ({report.storage}, {report.rate_hz:g} Hz, '
          f'{report.duration_s:.3f} s, {len(report.events)} vehicle events, topics: {", ".join(sorted(report.topics))})'
@@ -321,7 +321,6 @@ def _compare(args: argparse.Namespace) -> int:
     from vbi_twin.analysis.compare import CompareOptions, compare_bag
     from vbi_twin.analysis.twin import twin_signals
     from vbi_twin.bags.reader import bag_info  # rosbags only when a bag is read (start-up of the other commands)
-    from vbi_twin.errors import FieldError
     opts = CompareOptions(lowpass_hz=args.lowpass, highpass_hz=args.highpass, gravity=args.gravity,
                           window=args.window, align=args.align, psd_segment_s=args.psd_segment,
                           sensors=tuple(args.sensors) if args.sensors else None, allow_partial=args.allow_partial)
@@ -343,7 +342,7 @@ def _compare(args: argparse.Namespace) -> int:
     except BagCorruptError as exc:
         hint = '' if args.allow_partial else ' (rerun with --allow-partial to compare the readable part)'
         return _bad_input(f'{exc}{hint}')
-    except (ValueError, BagError, FieldError) as exc:
+    except FieldError as exc:     # bad input (BagError is one); anything else: exit 1 (cli.app.exit_code)
         return _bad_input(exc)
     for w in result.warnings:
         _log(f'warning: {w}')
@@ -401,7 +400,6 @@ def _events(args: argparse.Namespace) -> int:
     from vbi_twin.analysis.events import events_csv, events_report
     from vbi_twin.analysis.twin import load_built
     from vbi_twin.bags.reader import bag_info
-    from vbi_twin.errors import FieldError
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format='warning: %(message)s')
     try:
         info = bag_info(args.bag, verify=True)   # a missing / damaged bag fails before building
@@ -417,7 +415,7 @@ def _events(args: argparse.Namespace) -> int:
     except BagCorruptError as exc:
         hint = '' if args.allow_partial else ' (rerun with --allow-partial to use the readable part)'
         return _bad_input(f'{exc}{hint}')
-    except (ValueError, BagError, FieldError) as exc:
+    except FieldError as exc:     # bad input (BagError is one); anything else: exit 1 (cli.app.exit_code)
         return _bad_input(exc)
     for w in report.warnings:
         _log(f'warning: {w}')
@@ -487,7 +485,7 @@ def _parse_frequencies(text: str) -> list[float]:
     try:
         return [float(x) for x in text.replace(' ', '').split(',') if x]
     except ValueError:
-        raise ValueError(f'--frequencies: must be numbers separated by commas (Hz), got {text!r}') from None
+        raise FieldError('--frequencies', f'must be numbers separated by commas (Hz), got {text!r}') from None
 
 
 def _off_deck_position(mapping: dict[str, Any], base_dir: Path) -> float:
@@ -570,7 +568,6 @@ def _calibrated_yaml(mapping: dict[str, Any], source: Path, result: Any, origin:
 def _calibrate(args: argparse.Namespace) -> int:
     from vbi_twin.analysis.calibrate import CalibrationError, apply_params, bag_frequencies, calibrate, model_modes
     from vbi_twin.bags.reader import bag_info
-    from vbi_twin.errors import FieldError
     from vbi_twin.scenario import apply_overrides, read_mapping
     try:
         path = Path(args.scenario)
@@ -611,7 +608,7 @@ def _calibrate(args: argparse.Namespace) -> int:
             source = f'bag {args.bag} ({record})'
         params = [p for p in args.params.split(',') if p.strip()]
         result = calibrate(mapping, base_dir, targets, params, match=args.match, mode_numbers=numbers)
-    except (ValueError, BagError, FieldError, CalibrationError) as exc:
+    except FieldError as exc:     # CalibrationError and BagError are FieldErrors
         return _bad_input(exc)
     for w in result.warnings:
         _log(f'warning: {w}')

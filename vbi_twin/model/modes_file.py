@@ -37,6 +37,7 @@ import scipy.sparse as sp
 import yaml
 from scipy.interpolate import CubicSpline
 
+from vbi_twin.atomic import atomic_write, atomic_write_text
 from vbi_twin.errors import FieldError
 from vbi_twin.model.modes import (
     BeamModeShapes,
@@ -365,16 +366,14 @@ def export_modes(basis: ModalBasis, path: str | Path, y_lines: Sequence[float] |
     if suffix == '.npz':
         flat = {k: np.asarray(v) for k, v in arrays.items() if k != 'units'}
         flat.update({f'units_{k}': np.asarray(v) for k, v in arrays['units'].items()})
-        np.savez_compressed(path, **flat)
-        return path
+        return atomic_write(path, lambda out: np.savez_compressed(out, **flat))
     data = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in arrays.items()}
     if suffix == '.json':
-        path.write_text(json.dumps(data), encoding='utf-8')
+        atomic_write_text(path, json.dumps(data))
     elif suffix in ('.yaml', '.yml'):
         header = (f'# vbi_twin imported-modes file ({FORMAT}); format: docs/modes_file.md\n'
                   '# mode_shapes: (n_modes, n_nodes) mass-normalised vertical ordinates, 1/sqrt(kg), + up\n')
-        path.write_text(header + yaml.safe_dump(data, sort_keys=False, default_flow_style=None, width=100),
-                        encoding='utf-8')
+        atomic_write_text(path, header + yaml.safe_dump(data, sort_keys=False, default_flow_style=None, width=100))
     else:
         raise FieldError('path', f'unknown extension {suffix!r}: use .yaml, .yml, .json or .npz')
     return path

@@ -14,6 +14,8 @@ import numpy as np
 from scipy import signal
 from scipy.interpolate import make_interp_spline
 
+from vbi_twin.errors import FieldError
+
 PAPER_LOWPASS_HZ = 32.0   # Shao et al., Sec. 3.2: 32 Hz low-pass on the 128 Hz IMU records
 
 
@@ -21,16 +23,17 @@ def design_band(fs: float, lowpass_hz: float | None = PAPER_LOWPASS_HZ, highpass
                 order: int = 4) -> np.ndarray | None:
     """Butterworth SOS for a low-pass / high-pass / band-pass (None: no filter).
 
-    Raises ValueError naming the band when it does not fit below the Nyquist frequency fs/2.
+    Raises FieldError naming the band edge (``lowpass``, ``highpass``) when it does not fit below the
+    Nyquist frequency fs/2.
     """
     nyquist = fs / 2.0
     if lowpass_hz is not None and not 0.0 < lowpass_hz < nyquist:
-        raise ValueError(f'lowpass {lowpass_hz:g} Hz must lie in (0, {nyquist:g}) Hz (Nyquist of {fs:g} Hz)')
+        raise FieldError('lowpass', f'{lowpass_hz:g} Hz must lie in (0, {nyquist:g}) Hz (Nyquist of {fs:g} Hz)')
     if highpass_hz is not None and not 0.0 < highpass_hz < nyquist:
-        raise ValueError(f'highpass {highpass_hz:g} Hz must lie in (0, {nyquist:g}) Hz (Nyquist of {fs:g} Hz)')
+        raise FieldError('highpass', f'{highpass_hz:g} Hz must lie in (0, {nyquist:g}) Hz (Nyquist of {fs:g} Hz)')
     if lowpass_hz is not None and highpass_hz is not None:
         if highpass_hz >= lowpass_hz:
-            raise ValueError(f'band: highpass {highpass_hz:g} Hz must be below lowpass {lowpass_hz:g} Hz')
+            raise FieldError('highpass', f'{highpass_hz:g} Hz must be below lowpass {lowpass_hz:g} Hz')
         return signal.butter(order, [highpass_hz, lowpass_hz], btype='bandpass', fs=fs, output='sos')
     if lowpass_hz is not None:
         return signal.butter(order, lowpass_hz, btype='lowpass', fs=fs, output='sos')
