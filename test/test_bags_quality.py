@@ -338,10 +338,10 @@ def test_calibrate_does_not_drop_an_unusable_channel(tmp_path, clean, capsys):
 # the checker itself
 
 def test_checker_counts_across_blocks():
-    """Block boundaries change nothing: a gap, a duplicate and a backward stamp straddling two blocks."""
+    """Block boundaries change nothing: a drop, a gap, a duplicate and a backward stamp straddling two blocks."""
     period = 10_000_000                                    # 100 Hz
-    stamps = np.arange(50, dtype=np.int64) * period
-    stamps = np.delete(stamps, [20, 21, 22])               # 3 samples missing: one gap of 4 periods
+    stamps = np.arange(52, dtype=np.int64) * period
+    stamps = np.delete(stamps, [5, 20, 21, 22, 23])        # 1 sample dropped (interpolated); 4 missing: a gap
     stamps = np.insert(stamps, 30, stamps[29])             # a duplicate
     stamps = np.insert(stamps, 40, stamps[38] - 1)         # a backward stamp
     values = np.zeros(stamps.size)
@@ -351,7 +351,8 @@ def test_checker_counts_across_blocks():
     first = split.push(stamps[:30], values[:30])         # the duplicate is the first sample of block 2
     mask_split = np.concatenate([first, split.push(stamps[30:], values[30:])])
     for q in (whole.finish(), split.finish()):
-        assert (q.duplicate_stamps, q.backward_stamps, len(q.gaps)) == (1, 1, 1)
-        assert q.gaps[0].duration_s == pytest.approx(0.04)
+        assert (q.duplicate_stamps, q.backward_stamps, len(q.gaps), q.dropped) == (1, 1, 1, 1)
+        assert q.gaps[0].duration_s == pytest.approx(0.05)
+        assert q.resampled == 52 - 4                       # every grid point but the 4 inside the gap
         assert q.usable == stamps.size - 2
     np.testing.assert_array_equal(mask_whole, mask_split)

@@ -351,7 +351,7 @@ def bag_frequencies(bag: str | Path, model_hz: Sequence[float], tolerance: float
     from vbi_twin.bags.reader import bag_info, iter_imu_blocks, read_positions
     from vbi_twin.bags.topics import VEHICLE_POSITION_TOPIC, bridge_imu_sensors, resolve_topic
     from vbi_twin.signals.dsp import StreamingWelch, dominant_frequencies, side_lobe_separation_hz
-    from vbi_twin.signals.quality import QualityChecker
+    from vbi_twin.signals.quality import GridStream, QualityChecker, check_positions, nominal_rate_hz
     info = bag_info(bag, verify=True)
     if info.damaged and not allow_partial:
         raise BagCorruptError(str(bag), f'truncated or corrupted: {"; ".join(info.warnings)} (rerun with '
@@ -362,52 +362,56 @@ def bag_frequencies(bag: str | Path, model_hz: Sequence[float], tolerance: float
                                  f'{", ".join(sorted(info.topics)) or "(no topics)"}')
     damage: list[BagCorruptError] = []
     start_stamp: int | None = None
+    position_warnings: list[str] = []
     if after_position_m is not None:
-        stamps, xs = read_positions(bag, resolve_topic(VEHICLE_POSITION_TOPIC, info.topics), salvage=allow_partial,
-                                    damage=damage)
-        beyond = np.flatnonzero(np.isfinite(xs) & (xs >= after_position_m))
+        position = resolve_topic(VEHICLE_POSITION_TOPIC, info.topics)
+        stamps, xs = read_positions(bag, position, salvage=allow_partial, damage=damage)
+        usable, _ = check_positions(position, stamps, xs, info.start_ns, allow_partial, position_warnings)
+        beyond = np.flatnonzero(usable & (xs >= after_position_m))
         if beyond.size == 0:
             top = np.nanmax(xs) if np.isfinite(xs).any() else float('nan')
             raise BagError(VEHICLE_POSITION_TOPIC, f'never reaches x = {after_position_m:.4g} m (the vehicle does '
                                                    f'not leave the deck in this bag; max x = {top:.4g} m)')
         start_stamp = int(stamps[beyond[0]])
     welch: dict[str, StreamingWelch] = {}
-    checkers: dict[str, QualityChecker] = {}
+    streams: dict[str, GridStream] = {}
+    last_k: dict[str, int] = {}
+    start_s = None if start_stamp is None else (start_stamp - info.start_ns) * 1e-9
     for topic, block in iter_imu_blocks(bag, sensors.values(), salvage=allow_partial, damage=damage):
         stamps = np.where(block.stamp_ns != 0, block.stamp_ns, block.log_ns)
-        z = block.linear_acceleration[:, 2]
-        checker = checkers.get(topic)
-        if checker is None:
-            steps = np.diff(np.sort(stamps))
-            steps = steps[steps > 0]
-            if steps.size == 0:
+        stream = streams.get(topic)
+        if stream is None:             # the rate from the stamps (jitter, drops), the samples on its grid
+            rate = nominal_rate_hz(stamps)
+            if not np.isfinite(rate):
                 raise BagQualityError(topic, 'need at least two distinct stamps to find its rate')
-            checker = checkers[topic] = QualityChecker(topic, 1e9 / float(np.median(steps)), info.start_ns)
-        usable = checker.push(stamps, z)
-        breaks = checker.breaks
-        if start_stamp is not None:
-            after = stamps[usable] >= start_stamp
-            breaks = breaks[after[breaks]] - np.count_nonzero(~after)
-            usable[usable] = after
-        values = z[usable]
+            stream = streams[topic] = GridStream(QualityChecker(topic, rate, info.start_ns))
+        ks, values = stream.push(stamps, block.linear_acceleration, block.linear_acceleration[:, 2])
+        if start_s is not None:
+            after = ks / stream.rate_hz >= start_s
+            ks, values = ks[after], values[after]
         if values.size == 0:
             continue
         est = welch.get(topic)
         if est is None:
-            fs = checker.report.rate_hz
-            used = info.duration_s - (0.0 if start_stamp is None else (start_stamp - info.start_ns) * 1e-9)
+            fs = stream.rate_hz
+            used = info.duration_s - (start_s or 0.0)
             nperseg = int(max(8, min(used * fs, segment_s * fs)))
             est = welch[topic] = StreamingWelch(fs, nperseg, max(8192, nperseg))
-        for i, run in enumerate(np.split(values, breaks)):
+        prev = last_k.get(topic)
+        jumps = np.flatnonzero(np.diff(np.concatenate([[ks[0] - 1 if prev is None else prev], ks])) > 1)
+        for i, run in enumerate(np.split(values, jumps)):
             if i > 0:
-                est.break_run()                      # no Welch segment spans a gap
+                est.break_run()                      # no Welch segment spans a gap (the grid jumps over it)
             est.update(run)
+        last_k[topic] = int(ks[-1])
     result = BagPeaks([], [], partial=bool(damage or info.damaged))
     result.warnings.extend(dict.fromkeys(str(err) for err in damage))
+    result.warnings.extend(position_warnings)
+    result.partial = result.partial or bool(position_warnings)
     for topic in sensors.values():
-        if topic not in checkers:
+        if topic not in streams:
             raise BagQualityError(topic, 'no readable samples; every bridge IMU is used or none')
-        report = result.quality[topic] = checkers[topic].finish()
+        report = result.quality[topic] = streams[topic].checker.finish()
         report.refuse(allow_partial, 'rerun with --allow-partial to use the intact stretches only')
         if topic not in welch:
             raise BagQualityError(topic, 'no usable samples after the vehicle left the deck' if start_stamp
@@ -419,7 +423,7 @@ def bag_frequencies(bag: str | Path, model_hz: Sequence[float], tolerance: float
     peaks: list[tuple[float, float]] = []        # (frequency, normalised power)
     for topic, est in welch.items():
         f, psd = est.result()
-        fs = checkers[topic].report.rate_hz
+        fs = streams[topic].rate_hz
         fmax = lowpass_hz or fs / 2
         found = dominant_frequencies(f, psd, 0.5, fmax, max_peaks=12, rel_height=1e-3,
                                      min_separation_hz=side_lobe_separation_hz(fs, est.nperseg))

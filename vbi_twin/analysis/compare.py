@@ -53,6 +53,7 @@ from vbi_twin.bags.topics import (
 from vbi_twin.errors import FieldError
 from vbi_twin.signals.dsp import (
     PAPER_LOWPASS_HZ,
+    GridResampler,
     PairStatistics,
     StreamFilter,
     StreamingWelch,
@@ -65,10 +66,11 @@ from vbi_twin.signals.dsp import (
 )
 from vbi_twin.signals.quality import (
     MAX_ABS_ACCELERATION_M_S2,
-    MAX_BACKWARD_FRACTION,
+    MAX_ABS_POSITION_M,
     Exclusions,
     QualityChecker,
     TopicQuality,
+    nominal_rate_hz,
     settling_time_s,
 )
 
@@ -215,36 +217,6 @@ def _num(value: float | None) -> float | None:
 # streaming helpers
 # ------------------------------------------------------------------------------------------------
 
-class GridResampler:
-    """Linear interpolation of a stream of (t, value) onto the uniform grid t_k = k/fs (s)."""
-
-    def __init__(self, fs: float) -> None:
-        self.fs = fs
-        self._last: tuple[float, float] | None = None
-        self._next_k: int | None = None
-
-    def __call__(self, t: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(grid indices k, values) covered by the samples so far."""
-        if t.size == 0:
-            return np.zeros(0, np.int64), np.zeros(0)
-        order = np.argsort(t, kind='stable')
-        t, v = t[order], v[order]
-        if self._last is not None:
-            t = np.concatenate([[self._last[0]], t])
-            v = np.concatenate([[self._last[1]], v])
-        keep = np.concatenate([[True], np.diff(t) > 0])
-        t, v = t[keep], v[keep]
-        if self._next_k is None:
-            self._next_k = int(math.ceil(t[0] * self.fs - 1e-6))
-        k_end = int(math.floor(t[-1] * self.fs + 1e-6))
-        ks = np.arange(self._next_k, k_end + 1, dtype=np.int64)
-        self._last = (float(t[-1]), float(v[-1]))
-        if ks.size == 0:
-            return ks, np.zeros(0)
-        self._next_k = int(ks[-1]) + 1
-        return ks, np.interp(ks / self.fs, t, v)
-
-
 @dataclass
 class _Probe:
     first_ns: int          # first header stamp
@@ -256,7 +228,8 @@ class _Probe:
     head_z: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)   # z over the first second
 
 
-_PROBE_SECONDS = 1.0
+_PROBE_SECONDS = 1.0      # the head whose medians decide the gravity convention, s
+_RATE_PROBE_S = 10.0      # the head whose stamps give the rate (quality.nominal_rate_hz), s
 
 
 def _stamps(block: ImuBlock) -> np.ndarray:
@@ -266,10 +239,6 @@ def _stamps(block: ImuBlock) -> np.ndarray:
     stamps[zero] = block.log_ns[zero]
     return stamps
 
-
-def _nice_rate(rate: float) -> float:
-    nearest = round(rate)
-    return float(nearest) if nearest > 0 and abs(rate - nearest) < 1e-4 * rate else float(rate)
 
 _PROBE_MAX_MESSAGES = 20000
 
@@ -290,7 +259,7 @@ def _probe(bag: Path, topics: dict[str, str], salvage: bool,
         logs[msg.topic].append(msg.timestamp_ns)
         n = len(logs[msg.topic])
         if n >= _PROBE_MAX_MESSAGES or (n > 2 and logs[msg.topic][-1] - logs[msg.topic][0]
-                                        >= _PROBE_SECONDS * 1e9):
+                                        >= _RATE_PROBE_S * 1e9):
             done.add(msg.topic)
             if len(done) == len(wanted):
                 break
@@ -302,14 +271,12 @@ def _probe(bag: Path, topics: dict[str, str], salvage: bool,
         stamps = _stamps(block)
         order = np.argsort(stamps, kind='stable')
         stamps, acc = stamps[order], block.linear_acceleration[order]
+        rate = nominal_rate_hz(stamps)      # sorted: stamps out of order are the content checks' to refuse
         plausible = np.isfinite(acc).all(axis=1) & (np.abs(np.nan_to_num(acc)) <= MAX_ABS_ACCELERATION_M_S2).all(axis=1)
-        steps = np.diff(stamps)
-        steps = steps[steps > 0]
-        if steps.size == 0 or np.count_nonzero(plausible) < 2:
+        if not math.isfinite(rate) or np.count_nonzero(plausible) < 2:
             raise BagError(topic, 'need at least two distinct stamps with finite values to find its rate')
         stamps, acc = stamps[plausible], acc[plausible]
         z = acc[:, 2]
-        rate = _nice_rate(1e9 / float(np.median(steps)))
         head = stamps < stamps[0] + int(_PROBE_SECONDS * 1e9)
         offset = int(np.median(block.log_ns - _stamps(block)))
         out[name] = _Probe(int(stamps[0]), rate, float(np.median(z[head])), offset,
@@ -462,7 +429,7 @@ class _SensorStream:
         ch = self.channel
         stamps = _stamps(block)
         z = block.linear_acceleration[:, 2]
-        usable = self.checker.push(stamps, z)
+        usable = self.checker.push(stamps, block.linear_acceleration)
         ks, values = self.grid((stamps[usable] - self.t0_ns) * 1e-9, z[usable])
         if ks.size == 0:
             return
@@ -555,7 +522,7 @@ def _check_content(source: _Source, channels: list[_Channel], opts: CompareOptio
     checkers = {ch.topic: ch.checker(source.t0_ns) for ch in channels}
     for topic, block in iter_imu_blocks(source.path, by_topic, opts.block_size, salvage=source.salvage,
                                         damage=source.damage):
-        checkers[topic].push(_stamps(block), block.linear_acceleration[:, 2])
+        checkers[topic].push(_stamps(block), block.linear_acceleration)     # x, y, z: gravity reads all three
     settle = settling_time_s(opts.lowpass_hz, opts.highpass_hz, opts.filter_order)
     for topic, checker in checkers.items():
         ch = by_topic[topic]
@@ -592,7 +559,7 @@ def _align(source: _Source, channels: list[_Channel], twin: TwinSignals, opts: C
         method = 'position' if find_topic(VEHICLE_POSITION_TOPIC, info.topics) is not None else 'event'
     if method == 'position':
         topic = resolve_topic(VEHICLE_POSITION_TOPIC, info.topics)     # raises, listing topics
-        lag = _position_lag(source.path, topic, source.t0_ns, twin, source.salvage, source.damage)
+        lag = _position_lag(source.path, topic, source.t0_ns, twin, source.salvage, source.damage, source.warnings)
         if lag is not None:
             for ch in channels:
                 ch.lag_s, ch.lag_method = lag, 'vehicle_position'
@@ -626,25 +593,21 @@ def _align(source: _Source, channels: list[_Channel], twin: TwinSignals, opts: C
 
 
 def _position_lag(bag: Path, topic: str, t0_ns: int, twin: TwinSignals, salvage: bool,
-                  damage: list[BagCorruptError]) -> float | None:
+                  damage: list[BagCorruptError], warnings: list[str]) -> float | None:
     """Median of t_bag − t_twin(x) over the first crossing in the bag (None if none usable).
 
-    Non-finite positions and stamps that repeat or go backwards are not used; stamps going backwards in
-    more than 1 % of the messages read are refused (BagQualityError naming the topic), as for the IMUs.
+    The quality gate of the IMUs (``signals.quality``, without gap checks): non-finite or implausible
+    positions and stamps that repeat or go backwards are refused (BagQualityError naming the topic), or,
+    with ``salvage`` (--allow-partial), left out and reported in ``warnings``.
     """
     lags: list[float] = []
     x_prev = -math.inf
     started = False
-    latest, seen, backward = -1, 0, 0
+    checker = QualityChecker(topic, None, t0_ns, MAX_ABS_POSITION_M, 'm')
     for msg in iter_raw(bag, [topic], salvage=salvage, damage=damage):
         stamp, x, _, _ = decode_point_stamped(msg.data, msg.topic, msg.timestamp_ns)
         stamp = stamp or msg.timestamp_ns
-        seen += 1
-        if stamp <= latest:
-            backward += stamp < latest
-            continue
-        latest = stamp
-        if not math.isfinite(x):
+        if not checker.accept(stamp, x):
             continue
         if started and x < x_prev - 1e-9:
             break                                    # the next crossing starts
@@ -654,10 +617,10 @@ def _position_lag(bag: Path, topic: str, t0_ns: int, twin: TwinSignals, salvage:
         if math.isfinite(t_twin) and moving:
             started = True
             lags.append((stamp - t0_ns) * 1e-9 - t_twin)
-    if backward > max(1, MAX_BACKWARD_FRACTION * seen):
-        raise BagQualityError(topic, f'{backward} of {seen} header stamps go backwards: the time base cannot be '
-                                     'trusted, so the bag cannot be aligned by vehicle position (nothing is '
-                                     'sorted or guessed); fix the stamps, or use --align xcorr')
+    report = checker.finish()
+    report.refuse(salvage, 'rerun with --allow-partial to leave these positions out, or use --align xcorr')
+    if not report.intact:
+        warnings.append(f'{topic}: {report.summary()}: these positions are left out of the alignment')
     if len(lags) < 2:
         return None
     return float(np.median(lags))
@@ -676,7 +639,7 @@ def _xcorr_lag(source: _Source, ch: _Channel, opts: CompareOptions) -> tuple[flo
     for _, block in iter_imu_blocks(source.path, [ch.topic], opts.block_size, salvage=source.salvage,
                                     damage=source.damage):
         stamps, z = _stamps(block), block.linear_acceleration[:, 2]
-        usable = checker.push(stamps, z)
+        usable = checker.push(stamps, block.linear_acceleration)
         ks, values = grid((stamps[usable] - source.t0_ns) * 1e-9, z[usable])
         if ks.size:
             if first_k is None:

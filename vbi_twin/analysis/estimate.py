@@ -22,6 +22,7 @@ import numpy as np
 
 from vbi_twin.bags import reader, topics
 from vbi_twin.bags.cdr import TYPESTORE
+from vbi_twin.bags.errors import BagCorruptError
 from vbi_twin.errors import FieldError
 from vbi_twin.model import kalman
 
@@ -44,7 +45,8 @@ class EstimateOptions:
     sensors: the bag IMUs fused (None: every scenario sensor the bag has); noise_std: measurement noise
     std of every sensor, m/s² (None: the message covariance, else the rest period's scatter);
     noise: the filter's process-noise settings; dynamic_band: modes below dynamic_band·rate are in the
-    filter state, the others quasi-static.
+    filter state, the others quasi-static; allow_partial: use a damaged bag's readable part and IMUs without
+    their bad stretches (as every bag command).
     """
 
     speed: float | str | None = None
@@ -54,6 +56,7 @@ class EstimateOptions:
     noise: kalman.NoiseSettings = field(default_factory=kalman.NoiseSettings)
     dynamic_band: float = kalman.DEFAULT_DYNAMIC_BAND
     overrides: tuple[str, ...] = ()
+    allow_partial: bool = False
 
     def validate(self) -> None:
         """FieldError naming the bad option."""
@@ -79,8 +82,9 @@ class Measurements:
     names: list[str]                       # every scenario sensor the bag has
     z: np.ndarray                          # (N, n) z-axis acceleration as recorded (g included), NaN = none
     noise_std: dict[str, float | None]     # from the message covariance (None: not provided)
-    rejected: dict[str, int]               # non_finite, duplicate, out_of_order
+    rejected: dict[str, int]               # non_finite, out_of_range, duplicate, out_of_order, dropped, gaps
     warnings: list[str] = field(default_factory=list)
+    quality: dict[str, Any] = field(default_factory=dict)   # sensor -> signals.quality.TopicQuality
 
     @property
     def t(self) -> np.ndarray:
@@ -96,53 +100,61 @@ def _covariance_std(bag: str | os.PathLike[str], topic: str) -> float | None:
     return None
 
 
-def read_measurements(bag: str | os.PathLike[str], sensor_names: list[str]) -> Measurements:
+def read_measurements(bag: str | os.PathLike[str], sensor_names: list[str], allow_partial: bool = False
+                      ) -> Measurements:
     """Read ``bridge/imu/<name>`` of each scenario sensor the bag has onto one uniform grid.
 
-    The rate is the median stamp spacing; each sample goes to the nearest grid step. Non-finite values
-    and second samples of a sensor at one step are rejected and counted; stamps that go backwards are
-    sorted and counted (out_of_order). BagError / FieldError on a bag without any scenario IMU.
+    The measurement quality gate of every bag command (:mod:`vbi_twin.signals.quality`): the rate from the
+    stamps (jitter and drops allowed; the sensors within 0.1 % of one rate), samples with a non-finite or
+    implausible value (x, y or z) and stamps that repeat or go backwards not used and counted, dropped
+    samples interpolated, and a gap left NaN (predict-only filter steps). A sensor that is not intact is
+    refused (BagQualityError naming the topic) unless ``allow_partial``. BagError / FieldError on a bag
+    without any scenario IMU.
     """
-    info = reader.bag_info(bag)
+    from vbi_twin.signals.quality import RATE_TOLERANCE, GridStream, QualityChecker, nominal_rate_hz
+    info = reader.bag_info(bag, verify=True)      # every record checked, as every bag command
+    if info.damaged and not allow_partial:
+        raise BagCorruptError(str(bag), f'truncated or corrupted: {"; ".join(info.warnings)} (rerun with '
+                                        '--allow-partial to use the readable part)')
     available = topics.bridge_imu_sensors(info.topics)
     names = [s for s in sensor_names if s in available]
     if not names:
         raise FieldError('bag', f'no bridge/imu/<sensor> topic of the scenario sensors {sensor_names}; the bag has '
                                 f'{sorted(info.topics)}')
-    series = {s: reader.read_imu(bag, available[s]) for s in names}
-    empty = [s for s in names if series[s].stamp_ns.size < 2]
+    series = {s: reader.read_imu(bag, available[s], salvage=allow_partial) for s in names}
+    stamps = {s: np.where(b.stamp_ns != 0, b.stamp_ns, b.log_ns) for s, b in series.items()}
+    rates = {s: nominal_rate_hz(st) for s, st in stamps.items()}
+    empty = [s for s in names if not math.isfinite(rates[s])]
     if empty:
-        raise FieldError(f'bag:{available[empty[0]]}', 'fewer than two IMU messages')
-    rejected = {'non_finite': 0, 'duplicate': 0, 'out_of_order': 0}
-    stamps = {}
-    for s in names:
-        st = series[s].stamp_ns
-        rejected['out_of_order'] += int(np.sum(np.diff(st) < 0))
-        stamps[s] = st
+        raise FieldError(f'bag:{available[empty[0]]}', 'fewer than two IMU messages with advancing stamps')
+    rate = float(np.median(list(rates.values())))
+    if max(abs(r / rate - 1.0) for r in rates.values()) > RATE_TOLERANCE:
+        raise FieldError(f'bag:{available[names[0]]}', f'the fused IMUs must share one rate (within '
+                                                       f'{100 * RATE_TOLERANCE:g} %), got {rates}')
     t0 = min(int(st.min()) for st in stamps.values())
-    spacing = np.concatenate([np.diff(np.sort(stamps[s])) for s in names])
-    spacing = spacing[spacing > 0]
-    if spacing.size == 0:
-        raise FieldError('bag', 'IMU stamps do not advance')
-    dt = float(np.median(spacing)) * 1e-9
-    n = int(round((max(int(st.max()) for st in stamps.values()) - t0) * 1e-9 / dt)) + 1
+    grids, quality = {}, {}
+    for s in names:
+        stream = GridStream(QualityChecker(available[s], rate, t0))
+        acc = series[s].linear_acceleration
+        grids[s] = stream.push(stamps[s], acc, acc[:, 2])
+        quality[s] = stream.checker.finish()
+        quality[s].refuse(allow_partial, 'rerun with --allow-partial to leave the bad stretches out (predict-only '
+                                         'filter steps)')
+    n = max(int(ks[-1]) for ks, _ in grids.values()) + 1
     z = np.full((n, len(names)), np.nan)
     for j, s in enumerate(names):
-        order = np.argsort(stamps[s], kind='stable')
-        k = np.rint((stamps[s][order] - t0) * 1e-9 / dt).astype(np.int64)
-        values = series[s].linear_acceleration[order, 2]
-        finite = np.isfinite(values)
-        rejected['non_finite'] += int(np.sum(~finite))
-        k, values = k[finite], values[finite]
-        first = np.concatenate([[True], np.diff(k) != 0])
-        rejected['duplicate'] += int(np.sum(~first))
-        z[k[first], j] = values[first]
-    warnings = []
-    if rejected['non_finite']:
-        warnings.append(f'{rejected["non_finite"]} non-finite IMU samples rejected (not fused)')
-    if rejected['out_of_order']:
-        warnings.append(f'{rejected["out_of_order"]} IMU stamps out of order (sorted)')
-    return Measurements(t0, dt, names, z, {s: _covariance_std(bag, available[s]) for s in names}, rejected, warnings)
+        ks, values = grids[s]
+        z[ks, j] = values
+    rejected = {'non_finite': sum(q.non_finite for q in quality.values()),
+                'out_of_range': sum(q.out_of_range for q in quality.values()),
+                'duplicate': sum(q.duplicate_stamps for q in quality.values()),
+                'out_of_order': sum(q.backward_stamps for q in quality.values()),
+                'dropped': sum(q.dropped for q in quality.values()),
+                'gaps': sum(len(q.gaps) for q in quality.values())}
+    warnings = [f'{available[s]}: {q.summary()}: left out (predict-only filter steps)' for s, q in quality.items()
+                if not q.intact]
+    return Measurements(t0, 1.0 / rate, names, z, {s: _covariance_std(bag, available[s]) for s in names}, rejected,
+                        warnings, quality)
 
 
 # ----------------------------------------------------------------------------------------------- crossing
@@ -170,14 +182,19 @@ class Crossing:
 
 
 def _position_crossing(bag: str | os.PathLike[str], topic: str, t0_ns: int, front_x: float,
-                       speed: float | None) -> Crossing | None:
-    """Entry time and speed from vehicle/position (reference point x; front contact = x + front_x)."""
-    pos = reader.read_positions(bag, topic)
-    t = (pos.stamp_ns - t0_ns) * 1e-9
-    moving = np.concatenate([[False], np.diff(pos.x) > 1e-12])
+                       speed: float | None, allow_partial: bool = False,
+                       warnings: list[str] | None = None) -> Crossing | None:
+    """Entry time and speed from vehicle/position (reference point x; front contact = x + front_x), through
+    the quality gate (non-finite x or stamps out of order: refused, or left out and reported)."""
+    from vbi_twin.signals.quality import check_positions
+    pos = reader.read_positions(bag, topic, salvage=allow_partial)
+    usable, _ = check_positions(topic, pos.stamp_ns, pos.x, t0_ns, allow_partial, warnings)
+    t = (pos.stamp_ns[usable] - t0_ns) * 1e-9
+    x = pos.x[usable]
+    moving = np.concatenate([[False], np.diff(x) > 1e-12])
     if moving.sum() < 2:
         return None
-    tm, xm = t[moving], pos.x[moving]
+    tm, xm = t[moving], x[moving]
     v = float(np.polyfit(tm, xm, 1)[0]) if speed is None else float(speed)
     if not v > 0:
         return None
@@ -185,7 +202,8 @@ def _position_crossing(bag: str | os.PathLike[str], topic: str, t0_ns: int, fron
     return Crossing(t_enter, v, 1.0, 'vehicle/position')
 
 
-def _events_crossing(bag: str | os.PathLike[str], built: Any, sensors: tuple[str, ...] | None) -> Crossing:
+def _events_crossing(bag: str | os.PathLike[str], built: Any, sensors: tuple[str, ...] | None,
+                     allow_partial: bool = False) -> Crossing:
     """The first vehicle event found and identified in the bag (vbi_twin.analysis.events) from the IMUs ``sensors``
     (None: every scenario sensor the bag has): an IMU left out of the fusion stays out of the fit too."""
     try:
@@ -193,7 +211,7 @@ def _events_crossing(bag: str | os.PathLike[str], built: Any, sensors: tuple[str
     except ImportError:
         raise FieldError('--speed', 'the bag has no vehicle/position and event identification is not available: '
                                     'give --speed and --entry-time') from None
-    events = find_events(bag, built, sensors=sensors)
+    events = find_events(bag, built, sensors=sensors, allow_partial=allow_partial)
     if not events:
         raise FieldError('bag', 'no vehicle event found in the IMU record: give --speed and --entry-time')
     ev = events[0]
@@ -202,11 +220,12 @@ def _events_crossing(bag: str | os.PathLike[str], built: Any, sensors: tuple[str
                     float(delta))
 
 
-def identify_crossing(bag: str | os.PathLike[str], built: Any, t0_ns: int, opts: EstimateOptions) -> Crossing:
+def identify_crossing(bag: str | os.PathLike[str], built: Any, t0_ns: int, opts: EstimateOptions,
+                      warnings: list[str] | None = None) -> Crossing:
     """Entry time and speed: the options, else vehicle/position, else (or with --speed auto) the events fit."""
     speed = opts.speed if isinstance(opts.speed, float) else None
     if opts.speed == 'auto':
-        found = _events_crossing(bag, built, opts.sensors)
+        found = _events_crossing(bag, built, opts.sensors, opts.allow_partial)
         if opts.entry_time_s is not None:
             found = replace(found, t_enter_s=opts.entry_time_s, source='events (entry time given)')
         return found
@@ -215,14 +234,27 @@ def identify_crossing(bag: str | os.PathLike[str], built: Any, t0_ns: int, opts:
     position = topics.find_topic(topics.VEHICLE_POSITION_TOPIC, reader.bag_info(bag).topics)
     if position is not None:
         front = float(np.max(built.traffic.vehicles[0].contact_x))
-        found = _position_crossing(bag, position, t0_ns, front, speed)
+        found = _position_crossing(bag, position, t0_ns, front, speed, opts.allow_partial, warnings)
         if found is not None:
             if opts.entry_time_s is not None:
                 found = Crossing(opts.entry_time_s, found.speed_m_s, 1.0, 'vehicle/position (entry time given)')
             return found
-    found = _events_crossing(bag, built, opts.sensors)
+    found = _events_crossing(bag, built, opts.sensors, opts.allow_partial)
     return replace(found, t_enter_s=found.t_enter_s if opts.entry_time_s is None else opts.entry_time_s,
                    speed_m_s=found.speed_m_s if speed is None else speed)
+
+
+def _check_crossing_in_record(crossing: Crossing, built: Any, meas: Measurements, opts: EstimateOptions) -> None:
+    """FieldError unless vehicle 0 is on the deck during the record (an entry time given or found outside it
+    estimates a crossing the record does not hold)."""
+    vehicle = built.traffic.vehicles[0]
+    on_deck_s = (built.deck_length + float(np.ptp(vehicle.contact_x))) / crossing.speed_m_s
+    record_s = meas.z.shape[0] * meas.dt
+    if crossing.t_enter_s < record_s and crossing.t_enter_s + on_deck_s > 0.0:
+        return
+    field_name = '--entry-time' if opts.entry_time_s is not None else 'bag'
+    raise FieldError(field_name, f'the crossing (entry at {crossing.t_enter_s:.6g} s, {on_deck_s:.4g} s on the deck) '
+                                 f'is not in the record (0 to {record_s:.4g} s after the first IMU stamp)')
 
 
 # ----------------------------------------------------------------------------------------------- twin
@@ -333,6 +365,7 @@ class EstimateResult:
     warnings: list[str]
     synthetic: bool = False
     bias: dict[str, dict[str, float]] = field(default_factory=dict)   # fused sensor -> smoothed bias, m/s²
+    quality: dict[str, Any] = field(default_factory=dict)     # sensor -> signals.quality.TopicQuality
 
     @property
     def mismatch_sources(self) -> list[str]:
@@ -353,6 +386,8 @@ class EstimateResult:
                 'fused': self.fused, 'load_scale': self.load_scale, 'points': self.peaks, 'nis': self.nis,
                 'mismatch': bool(self.mismatch_sources), 'mismatch_sources': self.mismatch_sources,
                 'noise_std_m_s2': self.noise_std, 'rejected': self.rejected,
+                'quality': {s: q.to_json() for s, q in self.quality.items()},
+                'partial': any(not q.intact for q in self.quality.values()),
                 'dynamic_modes_hz': self.dynamic_modes_hz, 'quasi_static_modes_hz': self.quasi_static_modes_hz,
                 'bias': self.bias, 'warnings': self.warnings}
 
@@ -411,7 +446,7 @@ def estimate_bag(bag: str | os.PathLike[str], scenario: str | os.PathLike[str],
     opts.validate()
     base = load_built(scenario, opts.speed if isinstance(opts.speed, float) else None, opts.overrides)
     sensor_names = list(base.sensors)
-    meas = read_measurements(bag, sensor_names)
+    meas = read_measurements(bag, sensor_names, opts.allow_partial)
     warnings = list(meas.warnings)
     if opts.sensors is not None:
         unknown = [s for s in opts.sensors if s not in meas.names]
@@ -420,7 +455,8 @@ def estimate_bag(bag: str | os.PathLike[str], scenario: str | os.PathLike[str],
         fused = [s for s in meas.names if s in opts.sensors]
     else:
         fused = list(meas.names)
-    crossing = identify_crossing(bag, base, meas.t0_ns, opts)
+    crossing = identify_crossing(bag, base, meas.t0_ns, opts, warnings)
+    _check_crossing_in_record(crossing, base, meas, opts)
     twin = twin_input(scenario, crossing, meas.dt, opts.overrides)
     built, result = twin.built, twin.result
 
@@ -492,7 +528,8 @@ def estimate_bag(bag: str | os.PathLike[str], scenario: str | os.PathLike[str],
                           {s: float(noise[j]) for j, s in enumerate(meas.names)}, meas.rejected, peaks,
                           [float(f) for f in built.bridge.frequencies_hz[model.dynamic]],
                           [float(f) for f in built.bridge.frequencies_hz[~model.dynamic]], warnings, info.synthetic,
-                          {s: kalman.bias_summary(bias[:, i], bias_sd[:, i]) for i, s in enumerate(fused)})
+                          {s: kalman.bias_summary(bias[:, i], bias_sd[:, i]) for i, s in enumerate(fused)},
+                          meas.quality)
 
 
 def _ratio(a: float, b: float) -> float | None:

@@ -39,7 +39,7 @@ from vbi_twin.bags.reader import bag_info, iter_imu_blocks
 from vbi_twin.bags.topics import bridge_imu_sensors, imu_topic
 from vbi_twin.errors import FieldError
 from vbi_twin.signals.dsp import PAPER_LOWPASS_HZ, StreamFilter, design_band
-from vbi_twin.signals.quality import Exclusions, QualityChecker, TopicQuality, settling_time_s
+from vbi_twin.signals.quality import RATE_TOLERANCE, Exclusions, QualityChecker, TopicQuality, settling_time_s
 
 __all__ = ['BagStreams', 'DetectedEvent', 'DetectorTuning', 'EventAlignment', 'EventDetector', 'EventOptions',
            'EventsReport', 'IdentifiedEvent', 'align_to_event', 'detect_events', 'events_csv', 'events_report',
@@ -151,10 +151,11 @@ class BagStreams:
         self.topics = {name: in_bag[name] for name in self.sensors}
         probes = _probe(self.path, self.topics, allow_partial, self.damage)
         rates = {name: p.rate_hz for name, p in probes.items()}
-        if len(set(rates.values())) > 1:
-            raise FieldError(f'bag:{self.topics[self.sensors[0]]}', f'the deck IMUs must share one rate for event '
+        self.rate_hz = float(np.median(list(rates.values())))    # one grid; stamp jitter moves each estimate a little
+        if max(abs(r / self.rate_hz - 1.0) for r in rates.values()) > RATE_TOLERANCE:
+            raise FieldError(f'bag:{self.topics[self.sensors[0]]}', f'the deck IMUs must share one rate (within '
+                                                                    f'{100 * RATE_TOLERANCE:g} %) for event '
                                                                     f'detection, got {rates}')
-        self.rate_hz = float(next(iter(rates.values())))
         self.t0_ns = min(p.first_ns for p in probes.values())
         self.log_offset_ns = {name: p.log_offset_ns for name, p in probes.items()}
         self.duration_s = (self.info.end_ns - self.t0_ns) * 1e-9
@@ -190,7 +191,7 @@ class BagStreams:
             offset, sign = self.convention[name]
             z = block.linear_acceleration[:, 2]
             stamps = _stamps(block)
-            usable = checkers[name].push(stamps, z)
+            usable = checkers[name].push(stamps, block.linear_acceleration)    # x, y, z: as compare
             ks, values = grids[name]((stamps[usable] - self.t0_ns) * 1e-9, sign * (z[usable] - offset))
             if ks.size == 0:
                 continue

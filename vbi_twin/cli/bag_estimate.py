@@ -67,6 +67,10 @@ def add_estimate_parser(bag_sub: Any) -> None:
     p.add_argument('--dynamic-band', type=_number('--dynamic-band', 0.0, True), default=DEFAULT_DYNAMIC_BAND,
                    metavar='F', help='modes below F·rate are filter states, the others quasi-static (default '
                                      f'{DEFAULT_DYNAMIC_BAND:g})')
+    p.add_argument('--allow-partial', action='store_true',
+                   help='use the readable part of a damaged bag, and IMUs without their gaps and bad samples (left '
+                        'out: predict-only filter steps; reported); without it such a bag is refused, as in every '
+                        'bag command')
     p.add_argument('--set', dest='overrides', action='append', default=[], metavar='KEY=VALUE',
                    help='override a scenario field (repeatable)')
     p.add_argument('--json', action='store_true', help='print one JSON object on stdout')
@@ -87,7 +91,8 @@ def handle_estimate(args: argparse.Namespace) -> int:
                           bias_walk=args.bias_walk)
     opts = EstimateOptions(speed=args.speed, entry_time_s=args.entry_time,
                            sensors=tuple(args.sensors) if args.sensors else None, noise_std=args.noise_std,
-                           noise=noise, dynamic_band=args.dynamic_band, overrides=tuple(args.overrides))
+                           noise=noise, dynamic_band=args.dynamic_band, overrides=tuple(args.overrides),
+                           allow_partial=args.allow_partial)
     try:
         result = estimate_bag(args.bag, args.scenario, opts)
     except FieldError as exc:     # bad input (BagError is one); anything else: exit 1 (cli.app.exit_code)

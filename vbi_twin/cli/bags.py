@@ -500,8 +500,10 @@ def _free_vibration_s(bag: str, info: BagInfo, x_off: float, salvage: bool) -> t
     """(seconds of record after vehicle/position first reaches x_off, or None; the position topic)."""
     from vbi_twin.bags.reader import read_positions
     topic = resolve_topic(VEHICLE_POSITION_TOPIC, info.topics)
+    from vbi_twin.signals.quality import check_positions
     stamps, xs = read_positions(bag, topic, salvage=salvage, damage=[])
-    beyond = np.flatnonzero(np.isfinite(xs) & (xs >= x_off))
+    usable, _ = check_positions(topic, stamps, xs, info.start_ns, salvage)     # refused, or left out
+    beyond = np.flatnonzero(usable & (xs >= x_off))
     if beyond.size == 0:
         return None, topic
     return max(0.0, (info.end_ns - int(stamps[beyond[0]])) * 1e-9), topic

@@ -7,6 +7,7 @@ block by block in bounded memory.
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 from fractions import Fraction
 
@@ -78,6 +79,42 @@ def antialias(x: np.ndarray, fs_in: float, fs_out: float, cutoff_hz: float | Non
     sos = _lowpass_sos(8, float(cutoff), float(fs_in))
     padlen = min(3 * (2 * len(sos) + 1), max(len(x) - 1, 0))
     return signal.sosfiltfilt(sos, x, axis=0, padlen=padlen)
+
+
+class GridResampler:
+    """Linear interpolation of a stream of (t, value) onto the uniform grid t_k = k/fs (s): the resampling of
+    every measured signal (stamped samples, jitter and dropped samples included) onto its uniform grid."""
+
+    def __init__(self, fs: float) -> None:
+        self.fs = fs
+        self._last: tuple[float, float] | None = None
+        self._next_k: int | None = None
+
+    def break_run(self) -> None:
+        """Forget the last sample: the next one starts a new stretch (nothing is interpolated across a gap)."""
+        self._last = None
+        self._next_k = None
+
+    def __call__(self, t: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(grid indices k, values) covered by the samples so far."""
+        if t.size == 0:
+            return np.zeros(0, np.int64), np.zeros(0)
+        order = np.argsort(t, kind='stable')
+        t, v = t[order], v[order]
+        if self._last is not None:
+            t = np.concatenate([[self._last[0]], t])
+            v = np.concatenate([[self._last[1]], v])
+        keep = np.concatenate([[True], np.diff(t) > 0])
+        t, v = t[keep], v[keep]
+        if self._next_k is None:
+            self._next_k = int(math.ceil(t[0] * self.fs - 1e-6))
+        k_end = int(math.floor(t[-1] * self.fs + 1e-6))
+        ks = np.arange(self._next_k, k_end + 1, dtype=np.int64)
+        self._last = (float(t[-1]), float(v[-1]))
+        if ks.size == 0:
+            return ks, np.zeros(0)
+        self._next_k = int(ks[-1]) + 1
+        return ks, np.interp(ks / self.fs, t, v)
 
 
 class UniformSignal:
