@@ -70,6 +70,7 @@ from vbi_twin.signals.quality import (
     Exclusions,
     QualityChecker,
     TopicQuality,
+    clock_start_ns,
     nominal_rate_hz,
     settling_time_s,
 )
@@ -279,7 +280,7 @@ def _probe(bag: Path, topics: dict[str, str], salvage: bool,
         z = acc[:, 2]
         head = stamps < stamps[0] + int(_PROBE_SECONDS * 1e9)
         offset = int(np.median(block.log_ns - _stamps(block)))
-        out[name] = _Probe(int(stamps[0]), rate, float(np.median(z[head])), offset,
+        out[name] = _Probe(clock_start_ns(stamps, rate), rate, float(np.median(z[head])), offset,
                            rest_norm=float(np.median(np.linalg.norm(acc[head], axis=1))),
                            head_stamps=stamps[head].copy(), head_z=z[head].copy())
     return out

@@ -111,7 +111,7 @@ def read_measurements(bag: str | os.PathLike[str], sensor_names: list[str], allo
     refused (BagQualityError naming the topic) unless ``allow_partial``. BagError / FieldError on a bag
     without any scenario IMU.
     """
-    from vbi_twin.signals.quality import RATE_TOLERANCE, GridStream, QualityChecker, nominal_rate_hz
+    from vbi_twin.signals.quality import RATE_TOLERANCE, GridStream, QualityChecker, clock_start_ns, nominal_rate_hz
     info = reader.bag_info(bag, verify=True)      # every record checked, as every bag command
     if info.damaged and not allow_partial:
         raise BagCorruptError(str(bag), f'truncated or corrupted: {"; ".join(info.warnings)} (rerun with '
@@ -131,7 +131,7 @@ def read_measurements(bag: str | os.PathLike[str], sensor_names: list[str], allo
     if max(abs(r / rate - 1.0) for r in rates.values()) > RATE_TOLERANCE:
         raise FieldError(f'bag:{available[names[0]]}', f'the fused IMUs must share one rate (within '
                                                        f'{100 * RATE_TOLERANCE:g} %), got {rates}')
-    t0 = min(int(st.min()) for st in stamps.values())
+    t0 = min(clock_start_ns(st, rate) for st in stamps.values())     # the first stamp, on the sample clock
     grids, quality = {}, {}
     for s in names:
         stream = GridStream(QualityChecker(available[s], rate, t0))

@@ -81,19 +81,104 @@ def antialias(x: np.ndarray, fs_in: float, fs_out: float, cutoff_hz: float | Non
     return signal.sosfiltfilt(sos, x, axis=0, padlen=padlen)
 
 
+CLOCK_CHUNK = 256     # samples per update of the sample-clock phase (GridResampler)
+MAX_FILLED_SAMPLES = 3    # dropped samples in a row that GridResampler fills; a longer hole is a gap
+FILL_TAPS = 16            # neighbours on each side that a dropped sample is interpolated from
+FILL_BAND = 0.4           # the band assumed for that interpolation, × rate (an IMU's usual anti-alias band)
+FILL_NOISE = 1e-6         # white-noise share in its prior (keeps the weights' noise gain about 3)
+
+
+@functools.lru_cache(maxsize=4096)
+def fill_weights(offsets: tuple[int, ...]) -> np.ndarray:
+    """Weights of the neighbours at ``offsets`` (samples from a missing one) that interpolate it, for a signal
+    band-limited to ``FILL_BAND`` × rate (the least-squares, kriging, estimate under a flat spectrum in that
+    band plus ``FILL_NOISE`` white noise). A tone at 0.32 × rate is recovered to about 1e-5 of its amplitude
+    from a single dropped sample (linear interpolation: 1.4), to about 1 % across two."""
+    o = np.asarray(offsets, dtype=float)
+    gram = 2 * FILL_BAND * np.sinc(2 * FILL_BAND * (o[:, None] - o[None, :])) + FILL_NOISE * np.eye(o.size)
+    return np.linalg.solve(gram, 2 * FILL_BAND * np.sinc(2 * FILL_BAND * o))
+
+
+def fill_dropped(ticks: np.ndarray, values: np.ndarray, first: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """(missing ticks, their values) of the holes of up to ``MAX_FILLED_SAMPLES`` ticks after index ``first``
+    of the ascending integer ``ticks``; each from the samples within ``FILL_TAPS`` ticks (``fill_weights``,
+    applied to the deviations from their mean, so a constant such as g is kept exactly)."""
+    steps = np.diff(ticks[first:])
+    holes = np.flatnonzero((steps > 1) & (steps <= MAX_FILLED_SAMPLES + 1)) + first
+    if holes.size == 0:
+        return np.zeros(0, np.int64), np.zeros(0)
+    missing = np.concatenate([np.arange(ticks[i] + 1, ticks[i + 1]) for i in holes])
+    lo = np.searchsorted(ticks, missing - FILL_TAPS)
+    hi = np.searchsorted(ticks, missing + FILL_TAPS, side='right')
+    out = np.empty(missing.size)
+    for i, (m, a, b) in enumerate(zip(missing.tolist(), lo.tolist(), hi.tolist(), strict=True)):
+        near = values[a:b]
+        mean = float(near.mean())
+        out[i] = mean + float(fill_weights(tuple((ticks[a:b] - m).tolist())) @ (near - mean))
+    return missing, out
+
+
 class GridResampler:
     """Linear interpolation of a stream of (t, value) onto the uniform grid t_k = k/fs (s): the resampling of
-    every measured signal (stamped samples, jitter and dropped samples included) onto its uniform grid."""
+    every measured signal (stamped samples, jitter and dropped samples included) onto its uniform grid.
 
-    def __init__(self, fs: float) -> None:
+    With ``dejitter`` (the default) the stamps are first moved onto the sensor's sample clock: an IMU samples
+    on its own uniform clock and the host stamps each message with some jitter, so each stamp is rounded to
+    the nearest tick ``phase + j/fs`` of a clock whose phase follows the median residual of the stamps over
+    every ``CLOCK_CHUNK`` samples (it tracks a slow drift between the two clocks). A jitter below about a
+    third of the sample period is then removed exactly; exact stamps are left as they are (to round-off).
+    Up to ``MAX_FILLED_SAMPLES`` dropped samples in a row (missing ticks) are then filled by band-limited
+    interpolation (:func:`fill_dropped`; linear interpolation would turn a dropped sample of a tone at 0.3 ×
+    rate into an error larger than the tone); between the samples, the grid values are linear interpolates.
+    """
+
+    def __init__(self, fs: float, dejitter: bool = True) -> None:
         self.fs = fs
+        self.dejitter = dejitter
         self._last: tuple[float, float] | None = None
         self._next_k: int | None = None
+        self._phase: float | None = None        # a tick of the sample clock, s
+        self._tick0: float | None = None        # the first tick, s: tick numbers count from it
+        self._hist = (np.zeros(0, np.int64), np.zeros(0), np.zeros(0))    # last FILL_TAPS (tick, t, value)
+
+    def on_clock(self, t: np.ndarray) -> np.ndarray:
+        """The stamps ``t`` (s, ascending) moved to the nearest tick of the sample clock."""
+        period = 1.0 / self.fs
+        out = np.empty_like(t)
+        for i in range(0, t.size, CLOCK_CHUNK):
+            seg = t[i:i + CLOCK_CHUNK]
+            if self._phase is None:      # the first chunk: two passes, so its first stamp's jitter does not count
+                self._phase = float(seg[0])
+                self._phase += float(np.median(seg - self._phase - np.rint((seg - self._phase) / period) * period))
+            ticks = self._phase + np.rint((seg - self._phase) / period) * period
+            out[i:i + CLOCK_CHUNK] = ticks
+            self._phase += float(np.median(seg - ticks))
+        return out
 
     def break_run(self) -> None:
         """Forget the last sample: the next one starts a new stretch (nothing is interpolated across a gap)."""
         self._last = None
         self._next_k = None
+        self._hist = (np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
+
+    def _fill(self, t: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The samples with their dropped ones filled (``t`` on the clock, ascending, one sample per tick)."""
+        if self._tick0 is None:
+            self._tick0 = float(t[0])
+        ticks = np.rint((t - self._tick0) * self.fs).astype(np.int64)
+        h_ticks, h_t, h_v = self._hist
+        new = ticks > h_ticks[-1] if h_ticks.size else np.ones(ticks.size, bool)
+        ticks, t, v = ticks[new], t[new], v[new]
+        all_ticks = np.concatenate([h_ticks, ticks])
+        all_t, all_v = np.concatenate([h_t, t]), np.concatenate([h_v, v])
+        missing, filled = fill_dropped(all_ticks, all_v, max(h_ticks.size - 1, 0))
+        self._hist = (all_ticks[-FILL_TAPS:], all_t[-FILL_TAPS:], all_v[-FILL_TAPS:])
+        if missing.size == 0:
+            return t, v
+        before = np.searchsorted(all_ticks, missing) - 1          # the sample before each missing tick
+        t_missing = all_t[before] + (missing - all_ticks[before]) / self.fs
+        order = np.argsort(np.concatenate([t, t_missing]), kind='stable')
+        return np.concatenate([t, t_missing])[order], np.concatenate([v, filled])[order]
 
     def __call__(self, t: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(grid indices k, values) covered by the samples so far."""
@@ -101,6 +186,12 @@ class GridResampler:
             return np.zeros(0, np.int64), np.zeros(0)
         order = np.argsort(t, kind='stable')
         t, v = t[order], v[order]
+        if self.dejitter:
+            t = self.on_clock(t)
+            one = np.concatenate([[True], np.diff(t) > 0])      # two stamps on one tick: the first is kept
+            t, v = self._fill(t[one], v[one])
+            if t.size == 0:
+                return np.zeros(0, np.int64), np.zeros(0)
         if self._last is not None:
             t = np.concatenate([[self._last[0]], t])
             v = np.concatenate([[self._last[1]], v])

@@ -15,7 +15,8 @@ drops allowed). The rules (docs/bags.md, "Quality checks"):
 - a stamp equal to the latest one before it (duplicate) or earlier (backwards) is not used; more than
   ``MAX_BACKWARD_FRACTION`` of samples stamped backwards means the time base cannot be trusted at all;
 - between consecutive usable samples, a step of up to ``MAX_FILLED_SAMPLES`` missing samples is bridged by
-  the resampling (the samples are *dropped*, counted, and interpolated linearly); a longer step (more than
+  the resampling (the samples are *dropped*, counted, and filled by band-limited interpolation,
+  :class:`vbi_twin.signals.dsp.GridResampler`); a longer step (more than
   ``GAP_PERIODS`` nominal periods) is a *gap*: nothing is interpolated across it, and the stretch between
   the two samples (plus the filter's settling time after it) is excluded from every metric.
 """
@@ -29,15 +30,15 @@ from typing import Any
 import numpy as np
 
 from vbi_twin.bags.errors import BagQualityError
+from vbi_twin.signals.dsp import CLOCK_CHUNK, MAX_FILLED_SAMPLES, GridResampler
 
 __all__ = [
     'GAP_PERIODS', 'MAX_ABS_ACCELERATION_M_S2', 'MAX_BACKWARD_FRACTION', 'MAX_FILLED_SAMPLES', 'Exclusions', 'Gap',
     'GridStream', 'MAX_ABS_POSITION_M', 'QualityChecker', 'RATE_TOLERANCE', 'TopicQuality', 'check_positions',
-    'nominal_rate_hz', 'settling_time_s',
+    'clock_start_ns', 'nominal_rate_hz', 'settling_time_s',
 ]
 
 MAX_ABS_ACCELERATION_M_S2 = 1e4     # ≈ 1000 g: beyond the range of any accelerometer
-MAX_FILLED_SAMPLES = 3              # up to 3 missing samples in a row are interpolated (dropped, counted)
 GAP_PERIODS = MAX_FILLED_SAMPLES + 1.5   # a longer step between usable samples (nominal periods) is a gap
 MAX_BACKWARD_FRACTION = 0.01        # more samples stamped backwards: the time base is refused
 _REPORTED_GAPS = 20                 # gaps listed in the JSON (all are counted and excluded)
@@ -71,6 +72,16 @@ def nominal_rate_hz(stamps_ns: np.ndarray) -> float:
     rate = 1e9 / period if period > 0 else 1e9 / p0
     nearest = round(rate)
     return float(nearest) if nearest > 0 and abs(rate - nearest) < _RATE_SNAP * rate else float(rate)
+
+
+def clock_start_ns(stamps_ns: np.ndarray, rate_hz: float) -> int:
+    """The first stamp moved onto the sample clock (ns): the first stamp plus the median residual of the
+    first samples' stamps from a uniform clock of ``rate_hz`` through it (stamp jitter removed; the bag's
+    time origin, so the resampling grid falls on the samples)."""
+    t = np.sort(np.asarray(stamps_ns, dtype=np.int64))[:CLOCK_CHUNK]
+    period = 1e9 / rate_hz
+    offsets = (t - t[0]).astype(float)
+    return int(t[0] + round(float(np.median(offsets - np.rint(offsets / period) * period))))
 
 
 @dataclass(frozen=True)
@@ -276,7 +287,6 @@ class GridStream:
     jump over it)."""
 
     def __init__(self, checker: QualityChecker, rate_hz: float | None = None) -> None:
-        from vbi_twin.signals.dsp import GridResampler
         self.checker = checker
         self.rate_hz = float(rate_hz if rate_hz is not None else checker.report.rate_hz)
         self.grid = GridResampler(self.rate_hz)
