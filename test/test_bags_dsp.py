@@ -8,7 +8,7 @@ from scipy import signal
 
 from vbi_twin.analysis.compare import GridResampler
 from vbi_twin.errors import FieldError
-from vbi_twin.signals import dsp
+from vbi_twin.signals import dsp, quality
 
 
 def test_streaming_welch_equals_scipy_welch():
@@ -113,17 +113,67 @@ def test_pair_statistics_match_numpy():
     assert stats.peak_ratio_at(c) == pytest.approx(np.max(np.abs(m - c)) / np.max(np.abs(t)), rel=1e-12)
 
 
-def test_grid_resampler_is_exact_for_linear_signals_and_jittered_stamps():
+def test_grid_resampler_is_exact_for_linear_signals_at_irregular_exact_stamps():
+    """Without the clock lock (stamps taken as exact, sampling irregular) a ramp is reproduced exactly."""
     rng = np.random.default_rng(4)
     fs = 100.0
     t = np.sort(np.arange(1000) / fs + rng.uniform(-2e-3, 2e-3, 1000))
     v = 3.0 * t - 1.0
-    grid = GridResampler(fs)
+    grid = GridResampler(fs, dejitter=False)
     ks, vals = zip(*(grid(a, b) for a, b in zip(np.array_split(t, 6), np.array_split(v, 6), strict=True)),
                    strict=True)
     k = np.concatenate(ks)
     np.testing.assert_array_equal(np.diff(k), 1)        # every grid point exactly once
     np.testing.assert_allclose(np.concatenate(vals), 3.0 * k / fs - 1.0, rtol=1e-12, atol=1e-12)
+
+
+def test_grid_resampler_removes_stamp_jitter_and_fills_dropped_samples():
+    """A logger as it is: a tone at 0.32 × rate sampled on a uniform clock, stamped with ±2 ms of jitter
+    (100 Hz), 5 % of the samples dropped. Every grid point comes once; the kept samples come back to within
+    the clock loop's phase wander (rms 0.6 %, at most 3 % of the tone, whose slope is steep: ±2 ms of jitter
+    left in would make ±40 %), the dropped ones by band-limited interpolation (rms 5 %; linear filling: 102 %)."""
+    rng = np.random.default_rng(11)
+    fs, n = 100.0, 20_000
+    k_true = np.arange(n)
+    x = np.cos(2 * np.pi * 0.32 * k_true + 0.4) + 9.81           # g stays
+    keep = rng.random(n) >= 0.05
+    keep[:2] = keep[-2:] = True
+    stamps = k_true / fs + rng.uniform(-2e-3, 2e-3, n)
+    grid = GridResampler(fs)
+    parts = [grid(a, b) for a, b in zip(np.array_split(stamps[keep], 7), np.array_split(x[keep], 7), strict=True)]
+    k = np.concatenate([p[0] for p in parts])
+    v = np.concatenate([p[1] for p in parts])
+    np.testing.assert_array_equal(k, k_true)                      # every grid point once, none invented
+    err = v - x
+
+    def rms(e):
+        return float(np.sqrt(np.mean(e ** 2)))
+
+    assert np.abs(err[keep]).max() < 0.05 and rms(err[keep]) < 0.01
+    linear = np.interp(k_true[~keep], k_true[keep], x[keep]) - x[~keep]
+    assert rms(err[~keep]) < 0.1 and rms(linear) > 10 * rms(err[~keep])
+
+
+def test_nominal_rate_and_gap_threshold_from_jittered_stamps_with_drops():
+    """The rate comes from the stamps (not sample counts): 100 Hz with ±2 ms jitter and 5 % drops is 100 Hz
+    (the median step of one second gave 97–99.4 Hz). Up to 3 missing samples in a row are dropped (counted,
+    filled), 4 make a gap."""
+    rng = np.random.default_rng(5)
+    n = 2000
+    stamps = (np.arange(n) * 10_000_000 + rng.uniform(-2e6, 2e6, n)).astype(np.int64)
+    keep = rng.random(n) >= 0.05
+    keep[0] = True
+    keep[1000:1003] = False           # 3 in a row: dropped
+    keep[1500:1504] = False           # 4 in a row: a gap
+    keep[1499] = keep[1504] = True
+    keep[999] = keep[1003] = True
+    assert quality.nominal_rate_hz(stamps[keep]) == 100.0
+    checker = quality.QualityChecker('t', 100.0, 0)
+    checker.push(stamps[keep], np.zeros((int(keep.sum()), 3)))
+    report = checker.finish()
+    assert len(report.gaps) == 1 and report.gaps[0].start_s == pytest.approx(14.99, abs=0.005)
+    assert report.dropped == int(np.count_nonzero(~keep)) - 4
+    assert report.intact is False and report.resampled == n - 4
 
 
 @pytest.mark.parametrize('seed', [0, 1, 2, 3])

@@ -81,7 +81,10 @@ def antialias(x: np.ndarray, fs_in: float, fs_out: float, cutoff_hz: float | Non
     return signal.sosfiltfilt(sos, x, axis=0, padlen=padlen)
 
 
-CLOCK_CHUNK = 256     # samples per update of the sample-clock phase (GridResampler)
+_GRID_TOLERANCE = 0.01    # a sample within 1 % of a period of a grid point is on it (the clock phase)
+CLOCK_CHUNK = 256         # samples per update of the sample-clock phase (GridResampler)
+CLOCK_PHASE_GAIN = 0.2    # share of a chunk's median residual taken into the phase ...
+CLOCK_DRIFT_GAIN = 0.02   # ... and into its drift (a stable second-order loop: poles at |z| = 0.89)
 MAX_FILLED_SAMPLES = 3    # dropped samples in a row that GridResampler fills; a longer hole is a gap
 FILL_TAPS = 16            # neighbours on each side that a dropped sample is interpolated from
 FILL_BAND = 0.4           # the band assumed for that interpolation, × rate (an IMU's usual anti-alias band)
@@ -125,7 +128,8 @@ class GridResampler:
     With ``dejitter`` (the default) the stamps are first moved onto the sensor's sample clock: an IMU samples
     on its own uniform clock and the host stamps each message with some jitter, so each stamp is rounded to
     the nearest tick ``phase + j/fs`` of a clock whose phase follows the median residual of the stamps over
-    every ``CLOCK_CHUNK`` samples (it tracks a slow drift between the two clocks). A jitter below about a
+    every ``CLOCK_CHUNK`` samples (a second-order loop: it follows a steady drift between the two clocks
+    without lag). A jitter below about a
     third of the sample period is then removed exactly; exact stamps are left as they are (to round-off).
     Up to ``MAX_FILLED_SAMPLES`` dropped samples in a row (missing ticks) are then filled by band-limited
     interpolation (:func:`fill_dropped`; linear interpolation would turn a dropped sample of a tone at 0.3 ×
@@ -138,6 +142,7 @@ class GridResampler:
         self._last: tuple[float, float] | None = None
         self._next_k: int | None = None
         self._phase: float | None = None        # a tick of the sample clock, s
+        self._drift = 0.0                       # its drift per CLOCK_CHUNK samples, s
         self._tick0: float | None = None        # the first tick, s: tick numbers count from it
         self._hist = (np.zeros(0, np.int64), np.zeros(0), np.zeros(0))    # last FILL_TAPS (tick, t, value)
 
@@ -152,7 +157,9 @@ class GridResampler:
                 self._phase += float(np.median(seg - self._phase - np.rint((seg - self._phase) / period) * period))
             ticks = self._phase + np.rint((seg - self._phase) / period) * period
             out[i:i + CLOCK_CHUNK] = ticks
-            self._phase += float(np.median(seg - ticks))
+            residual = float(np.median(seg - ticks))     # a second-order loop: it follows a steady drift
+            self._drift += CLOCK_DRIFT_GAIN * residual
+            self._phase += CLOCK_PHASE_GAIN * residual + self._drift
         return out
 
     def break_run(self) -> None:
@@ -198,8 +205,8 @@ class GridResampler:
         keep = np.concatenate([[True], np.diff(t) > 0])
         t, v = t[keep], v[keep]
         if self._next_k is None:
-            self._next_k = int(math.ceil(t[0] * self.fs - 1e-6))
-        k_end = int(math.floor(t[-1] * self.fs + 1e-6))
+            self._next_k = int(math.ceil(t[0] * self.fs - _GRID_TOLERANCE))
+        k_end = int(math.floor(t[-1] * self.fs + _GRID_TOLERANCE))
         ks = np.arange(self._next_k, k_end + 1, dtype=np.int64)
         self._last = (float(t[-1]), float(v[-1]))
         if ks.size == 0:
