@@ -18,6 +18,7 @@ from typing import BinaryIO, NamedTuple
 
 import numpy as np
 
+from .errors import BagCorruptError
 from .salvage import verify_storage
 from .topics import resolve_topic
 
@@ -184,6 +185,8 @@ def _sqlite_batches(path: Path, topics: list[str], lo: int, hi: int, block: int)
                     pick = np.flatnonzero(ids == cid)
                     if pick.size:
                         yield PayloadBatch(topic, msgtype, log[pick], [rows[i][2] for i in pick.tolist()])
+        except sqlite3.Error as err:         # a damage the record check did not see: one line, exit 2
+            raise BagCorruptError(str(path), f'sqlite3 database corrupted while reading: {err}') from None
         finally:
             conn.close()
 

@@ -297,7 +297,9 @@ def check_storage(storage_file: Path) -> StorageCheck:
     mcap: every record is parsed (inside chunks too) and checked: opcode, length, channel, log time
     within its chunk, CDR header of the payload, and the chunk CRC when the writer stored one (rosbags
     stores 0, "not computed"). A damage confined to message payloads of a chunk without CRC cannot be
-    seen. sqlite3: ``PRAGMA quick_check`` and a count per topic.
+    seen. sqlite3: ``PRAGMA quick_check``, then every message row read the way the readers read them (the
+    time-ordered query of ``batchread``, payloads included), counted per topic: a database that quick_check
+    passes but whose rows or index cannot be read is damaged here, not in the middle of a command.
     """
     st = storage_file.stat()
     key = (str(storage_file.resolve()), st.st_size, st.st_mtime_ns)
@@ -322,9 +324,7 @@ def check_storage(storage_file: Path) -> StorageCheck:
             try:
                 rows = [r[0] for r in conn.execute('PRAGMA quick_check')]
                 if rows == ['ok']:
-                    counts = {str(name): int(n) for name, n in conn.execute(
-                        'SELECT topics.name, COUNT(messages.id) FROM topics LEFT JOIN messages '
-                        'ON messages.topic_id = topics.id GROUP BY topics.id')}
+                    counts = _sqlite_read_all(conn)
             finally:
                 conn.close()
             if rows != ['ok']:
@@ -335,6 +335,21 @@ def check_storage(storage_file: Path) -> StorageCheck:
         _CHECKED.clear()
     _CHECKED[key] = StorageCheck(problem, counts)
     return _CHECKED[key]
+
+
+def _sqlite_read_all(conn: sqlite3.Connection) -> dict[str, int]:
+    """Messages per topic, every row and payload read through the readers' time-ordered query."""
+    names = {int(tid): str(name) for tid, name in conn.execute('SELECT id, name FROM topics')}
+    counts = dict.fromkeys(names.values(), 0)
+    per_id = dict.fromkeys(names, 0)
+    cursor = conn.execute('SELECT topic_id, timestamp, data FROM messages ORDER BY timestamp, id')
+    while rows := cursor.fetchmany(16384):
+        for topic_id, _, _ in rows:
+            per_id[int(topic_id)] = per_id.get(int(topic_id), 0) + 1
+    for tid, n in per_id.items():
+        if tid in names:
+            counts[names[tid]] += n
+    return counts
 
 
 def verify_storage(storage_file: Path) -> str | None:

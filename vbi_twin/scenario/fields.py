@@ -159,8 +159,9 @@ class Fields:
         return value
 
     def string(self, key: str, default: Any = _MISSING) -> str:
-        """A non-empty string."""
+        """A non-empty string (a number given with ``--set`` is read as the text it was written as)."""
         value = self.data.get(key)
+        value = getattr(value, 'text', value)          # scenario.overrides.OverrideFloat / OverrideInt
         if value is None:
             if default is _MISSING:
                 raise FieldError(self.field(key), 'is required: a string')

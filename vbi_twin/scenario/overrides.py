@@ -42,7 +42,22 @@ def parse_override(text: str) -> tuple[list[str | int], Any]:
     if isinstance(value, str):
         with contextlib.suppress(ValueError):
             value = float(value)  # YAML 1.1 reads '1e-5' as a string
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        value = (OverrideFloat if isinstance(value, float) else OverrideInt)(value)
+        value.text = raw.strip()           # a string field reads the text as given (--set name=inf is 'inf')
     return path, value
+
+
+class OverrideInt(int):
+    """An integer given with ``--set``; ``text`` is how it was written (for a field that is a string)."""
+
+    text: str
+
+
+class OverrideFloat(float):
+    """A number given with ``--set``; ``text`` is how it was written (for a field that is a string)."""
+
+    text: str
 
 
 def _show_path(path: list[str | int]) -> str:

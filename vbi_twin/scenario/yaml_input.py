@@ -16,6 +16,7 @@ Every refusal is a :class:`~vbi_twin.errors.FieldError` on one line.
 
 from __future__ import annotations
 
+import sys
 from typing import Any
 
 import yaml
@@ -130,6 +131,9 @@ class BoundedLoader(yaml.SafeLoader):
 
 def describe_yaml_error(exc: yaml.YAMLError) -> str:
     """One line for a PyYAML error: ``YAML syntax error at line L, column C: <problem>``."""
+    if isinstance(exc, yaml.reader.ReaderError):       # a NUL or other control character, bad UTF-8
+        what = f'character #x{exc.character:04x}' if isinstance(exc.character, int) else 'byte'
+        return f'unacceptable {what} at position {exc.position} ({exc.reason}): YAML text only'
     mark = getattr(exc, 'problem_mark', None)
     where = f' at line {mark.line + 1}, column {mark.column + 1}' if mark is not None else ''
     problem = getattr(exc, 'problem', None) or 'invalid YAML'
@@ -145,8 +149,9 @@ def load_yaml(text: str, field: str, source: str, prefix: str = '') -> Any:
     """
     if len(text) > MAX_BYTES:
         raise FieldError(field, f'{source}: larger than {MAX_BYTES // 2**20} MB')
-    loader = BoundedLoader(text)
+    loader = None
     try:
+        loader = BoundedLoader(text)          # the reader checks the characters here
         return loader.get_single_data()
     except YamlLimitError as exc:
         mark = exc.problem_mark
@@ -156,5 +161,9 @@ def load_yaml(text: str, field: str, source: str, prefix: str = '') -> Any:
         raise FieldError(where, f'{source}{at}: {exc.problem}') from None
     except yaml.YAMLError as exc:
         raise FieldError(field, f'{source}: {describe_yaml_error(exc)}') from None
+    except ValueError:                 # an integer of more than 4300 digits (int() refuses it)
+        raise FieldError(field, f'{source}: an integer of more than {sys.get_int_max_str_digits()} digits '
+                                f'(not a physical value)') from None
     finally:
-        loader.dispose()
+        if loader is not None:
+            loader.dispose()
