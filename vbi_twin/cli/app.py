@@ -240,7 +240,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     else:
         coupling = summary['coupling']
         print(f'{scenario.name}: speed {", ".join(f"{v:g}" for v in summary["speed_m_s"])} m/s')
-        print(f'  DAF at x = {built.daf_point[0]:.4g} m: {outcome.daf:.4f}')
+        print(f'  DAF at x = {built.daf_point[0]:.4g} m: {outcome.daf:.4f}'
+              + (f' ({outcome.daf_reason})' if outcome.daf_reason else ''))
         print(f'  max dynamic deflection {1e3 * outcome.max_dynamic_m:.6g} mm, '
               f'max static {1e3 * outcome.max_static_m:.6g} mm')
         peak = summary['field']['max_corrected_daf']

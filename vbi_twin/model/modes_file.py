@@ -54,6 +54,7 @@ FORMAT = 'vbi_twin.modes/1'
 LENGTH_UNITS = {'m': 1.0, 'mm': 1e-3}
 MASS_UNITS = {'kg': 1.0, 't': 1e3}
 FREQUENCY_UNITS = ('Hz',)
+MAX_FREQUENCY_HZ = 1e4     # no structural mode of a bridge is higher; the step would underflow
 
 
 def _file_error(key: str, message: str, path: str | Path | None = None) -> FieldError:
@@ -223,7 +224,9 @@ def modes_from_mapping(data: Mapping, path: str | Path | None = None,
     if freq.size == 0:
         raise _file_error('frequencies_hz', 'needs at least one mode', path)
     if np.any(freq <= 0):
-        raise _file_error('frequencies_hz', f'must all be > 0 Hz, got min {freq.min()!r}', path)
+        raise _file_error('frequencies_hz', f'must all be > 0 Hz, got min {freq.min():g}', path)
+    if np.any(freq > MAX_FREQUENCY_HZ):
+        raise _file_error('frequencies_hz', f'must all be ≤ {MAX_FREQUENCY_HZ:g} Hz, got max {freq.max():g}', path)
     n_modes, n_nodes = freq.size, x.size
     phi = _array(data, 'mode_shapes', path, 2)
     if phi.shape != (n_modes, n_nodes):

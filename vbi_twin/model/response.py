@@ -18,6 +18,7 @@ Definitions (the paper as read in docs/paper.md, with the project choices docume
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -295,9 +296,12 @@ def displacement_amplitude(mpn_field: np.ndarray, modal_mass: np.ndarray, omega:
 
 
 def dac(amplitude: np.ndarray, reference: int) -> np.ndarray:
-    """Eq. (14): DA_i / DA_ref."""
+    """Eq. (14): DA_i / DA_ref (NaN everywhere when the reference has no amplitude: a point at a support)."""
     amplitude = np.asarray(amplitude, float)
-    return amplitude / amplitude[reference]
+    ref = float(amplitude[reference])
+    if not (math.isfinite(ref) and ref > 0):
+        return np.full(amplitude.shape, np.nan)
+    return amplitude / ref
 
 
 def corrected_daf(daf_field: np.ndarray, dac_field: np.ndarray) -> np.ndarray:

@@ -131,14 +131,25 @@ class CrossingOutcome:
                        'max_abs_acceleration_m_s2': float(np.max(np.abs(res.acceleration([x], y))))}
                 for name, (x, y) in self.built.sensors.items()}
 
+    @property
+    def daf_reason(self) -> str | None:
+        """Why the DAF is undefined (None when it is a number)."""
+        if math.isfinite(self.daf):
+            return None
+        x, y = self.built.daf_point
+        return (f'no quasi-static deflection at the reference point (daf.x = {x:g} m, y = {y:g} m: a support), so '
+                'the DAF (Eq. 12, dynamic over static peak) and the DAC field relative to it are undefined; put '
+                'daf.x inside a span')
+
     def summary(self) -> dict[str, Any]:
-        """JSON-ready summary (plain floats / lists; NaN as None)."""
+        """JSON-ready summary (plain floats / lists; NaN as None; ``daf_reason`` says why the DAF is None)."""
         built, res = self.built, self.result
         stats = res.iteration_stats()
         return {
             'scenario': built.scenario.name,
             'speed_m_s': [v.speed for v in built.scenario.vehicles],
             'daf': self.daf,
+            'daf_reason': self.daf_reason,
             'max_dynamic_m': self.max_dynamic_m,
             'max_static_m': self.max_static_m,
             'reference_point_m': list(built.daf_point),

@@ -18,6 +18,7 @@ __all__ = ['MIN_ROWS', 'RoadFileInfo', 'check_road_coverage', 'inspect_road_file
 
 MIN_ROWS = 4          # samples needed by the cubic spline through the profile
 FIELD = 'road.file'
+MAX_ABS_ELEVATION_M = 1.0     # a road irregularity beyond ±1 m is not a road (and overflows the coupling)
 
 
 @dataclass(frozen=True)
@@ -65,6 +66,10 @@ def inspect_road_file(path: Path) -> RoadFileInfo:
                 elif len(cells) != n_columns:
                     raise FieldError(FIELD, f'{where}: {len(cells)} columns, the rows before have {n_columns}')
                 values = [_number(c, where) for c in cells]
+                tall = [v for v in values[1:] if abs(v) > MAX_ABS_ELEVATION_M]
+                if tall:
+                    raise FieldError(FIELD, f'{where}: elevation {tall[0]:g} m is beyond ±{MAX_ABS_ELEVATION_M:g} m '
+                                            '(the file holds the road irregularity in m, not levels or mm)')
                 if n_rows and not values[0] > x_prev:
                     raise FieldError(FIELD, f'{where}: x = {values[0]:g} m does not increase (previous '
                                                f'{x_prev:g} m)')
