@@ -36,6 +36,8 @@ from vbi_twin.errors import FieldError
 LOG = logging.getLogger(__name__)
 
 PARAMS = ('k_rot', 'e_scale', 'added_mass')
+PINNED_SCAN = 12            # k_rot values scanned (log-spaced over its bounds) to start a fit from pinned supports
+MIN_SENSITIVITY = 1e-6      # |∂(relative frequency error)/∂parameter| below this: the parameter is not identifiable
 MATCH_MODES = ('mac', 'order')
 LOG10_K_BOUNDS = (-2.0, 9.0)
 E_SCALE_BOUNDS = (0.5, 2.0)
@@ -246,7 +248,8 @@ def calibrate(mapping: dict[str, Any], base_dir: str | Path, targets_hz: Sequenc
                                         f'got {numbers} for {len(targets)} frequencies')
     count = n_modes or min(60, 3 * (max(numbers) + 1) + 8)
     initial = current_values(mapping, base_dir)
-    if 'k_rot' in names and initial['k_rot'] <= 0:
+    pinned = 'k_rot' in names and initial['k_rot'] <= 0     # pinned/roller supports: no stiffness to start from
+    if pinned:
         initial['k_rot'] = 1.0
     spec_rho_a = _rho_a(mapping, base_dir)
     lower, upper, x0 = [], [], []
@@ -291,8 +294,29 @@ def calibrate(mapping: dict[str, Any], base_dir: str | Path, targets_hz: Sequenc
         idx, _ = _match(modes, numbers, match, reference)
         return (modes.frequencies_hz[idx] - target_arr) / target_arr
 
+    if pinned:     # k_rot ≈ 0 is the pinned limit, where the frequencies do not move with it: start from a scan
+        k = names.index('k_rot')
+        grid = np.linspace(lower[k] + 0.5, upper[k] - 0.5, PINNED_SCAN)
+        costs = []
+        for g in grid:
+            trial = x0_arr.copy()
+            trial[k] = g
+            costs.append(float(np.sum(residuals(trial) ** 2)))
+        x0_arr[k] = grid[int(np.argmin(costs))]
+        warnings.append(f'the supports are pinned (no k_rot to start from; "initial" and "before" are the pinned '
+                        f'beam): the fit starts at k_rot = {10.0 ** x0_arr[k]:.4g} N·m/rad, the best of a scan of '
+                        f'{PINNED_SCAN} values over its bounds')
     fit = least_squares(residuals, x0_arr, bounds=(lower, upper), method='trf', diff_step=1e-6,
                         xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=200)
+    sensitivity = np.abs(np.asarray(fit.jac)).max(axis=0)
+    flat = [p for p, s in zip(names, sensitivity, strict=True) if not s > MIN_SENSITIVITY]
+    success, message = bool(fit.success), str(fit.message)
+    if flat:
+        success = False
+        message = (f'{", ".join(flat)} not identifiable: the frequencies do not change with '
+                   f'{"it" if len(flat) == 1 else "them"} at the fitted value (relative sensitivity below '
+                   f'{MIN_SENSITIVITY:g}); the fit says nothing about {"it" if len(flat) == 1 else "them"}')
+        warnings.append(message)
     fitted = values_of(fit.x)
     final_mapping = apply_params(mapping, fitted)
     modes1 = model_modes(final_mapping, base_dir, count)
@@ -307,7 +331,7 @@ def calibrate(mapping: dict[str, Any], base_dir: str | Path, targets_hz: Sequenc
         params=names, initial=start, fitted=fitted, targets_hz=targets,
         before_hz=[float(f) for f in before], after_hz=[float(f) for f in modes1.frequencies_hz[idx1]],
         matched_modes_before=[int(i) for i in ref_idx], matched_modes_after=[int(i) for i in idx1],
-        mac_after=[float(v) for v in mac1], success=bool(fit.success), message=str(fit.message),
+        mac_after=[float(v) for v in mac1], success=success, message=message,
         nfev=int(fit.nfev), bending_modes=numbers, warnings=warnings, mapping=final_mapping)
 
 

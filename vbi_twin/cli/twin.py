@@ -91,6 +91,8 @@ def options_from_args(args: argparse.Namespace):
     from vbi_twin.cli import scenario_overrides
     from vbi_twin.ros.launcher import TwinOptions
 
+    if args.bag_clock and not args.replay:
+        raise ValueError('--bag-clock: only with --replay BAG (/clock follows the replayed bag\'s time)')
     if args.max_events < 0:
         raise ValueError(f'--max-events: must be >= 0 (0 = until stopped), got {args.max_events}')
     if args.event_tail is not None and not (math.isfinite(args.event_tail) and 0 <= args.event_tail <= 3600):
