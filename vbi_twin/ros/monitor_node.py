@@ -52,11 +52,13 @@ from .node_support import (
     OK,
     STALE,
     WARN,
+    Interrupted,
     Level,
     Phase,
     TwinNodeMixin,
     diagnostic_array,
     exit_now,
+    interruptible,
     level_for,
     raw_sender,
     run_node_main,
@@ -456,23 +458,31 @@ class MonitorNode(TwinNodeMixin, Node):
             self.get_logger().error(self.fault)
         self.phase = Phase.DONE
         self._publish_diagnostics()
-        self.summary = self.compute_summary()
         v = self.values
-        if v['summary_path']:
-            write_json(Path(str(v['summary_path'])), self.summary)
-        if v['history_path']:
-            self.write_history(Path(str(v['history_path'])))
-        if v['plot_path'] and plot:
-            try:
-                write_summary_plot(Path(str(v['plot_path'])), self)
-            except Exception as exc:  # noqa: BLE001 - a plot failure must not lose the summary
-                self.get_logger().error(f'plot failed: {exc}')
+        try:      # a stop signal before or during the writing: the summary says so, the process stops at once
+            with interruptible():
+                self.summary = self.compute_summary()
+                if v['summary_path']:
+                    write_json(Path(str(v['summary_path'])), self.summary)
+                if v['history_path']:
+                    self.write_history(Path(str(v['history_path'])))
+                if v['plot_path'] and plot:
+                    try:
+                        write_summary_plot(Path(str(v['plot_path'])), self)
+                    except Exception as exc:  # noqa: BLE001 - a plot failure must not lose the summary
+                        self.get_logger().error(f'plot failed: {exc}')
+        except Interrupted as stopped:
+            self.stop_signal = stopped.signum
+            self.summary = self.compute_summary()            # complete: false, interrupted: the signal
+            if v['summary_path']:
+                write_json(Path(str(v['summary_path'])), self.summary)
         self._close_recorder()
         s = self.summary
         self.get_logger().info(f'crossing summary: DAF {s["daf"]} at the reference point '
                                f'({s["steps_received"]}/{self.last_step + 1} steps, complete: {s["complete"]})')
-        self.finish(None if s['complete'] else self.fault or
-                    f'incomplete crossing: {s["missing_steps"]} modal states missing')
+        self.finish(None if s['complete'] else self.fault or (
+            f'interrupted by {signal_name(self.stop_signal)}' if self.stop_signal is not None else
+            f'incomplete crossing: {s["missing_steps"]} modal states missing'))
 
     def compute_summary(self) -> dict[str, Any]:
         """The end-of-crossing summary (JSON-ready), DAF computed as ``vbi-twin simulate`` does.

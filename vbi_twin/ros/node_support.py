@@ -342,17 +342,22 @@ class StopSignals:
             raise Interrupted(signum)
 
     def __enter__(self) -> StopSignals:
+        global _ACTIVE_STOP
         try:
             for sig in STOP_SIGNALS:
                 self._previous[sig] = signal.signal(sig, self._handle)
+            _ACTIVE_STOP = self
         except ValueError:          # not the main thread: leave signal handling to the caller
             self._previous.clear()
         return self
 
     def __exit__(self, *exc) -> None:
+        global _ACTIVE_STOP
         for sig, handler in self._previous.items():
             signal.signal(sig, handler)
         self._previous.clear()
+        if _ACTIVE_STOP is self:
+            _ACTIVE_STOP = None
 
     @contextmanager
     def raising_now(self) -> Iterator[None]:
@@ -364,6 +369,25 @@ class StopSignals:
             yield
         finally:
             self.raising = False
+
+
+_ACTIVE_STOP: StopSignals | None = None      # the process's stop-signal handlers while run_node_main runs
+
+
+@contextmanager
+def interruptible() -> Iterator[None]:
+    """Inside the block a stop signal (SIGINT, SIGTERM) raises :class:`Interrupted` at once, also when it came
+    before the block: for slow end-of-run work (the monitor's summary, history and plot), so a signal then
+    stops the process within a second and the summary written afterwards says it was interrupted. Outside
+    ``run_node_main``'s handlers or off the main thread it does nothing."""
+    import threading
+
+    stop = _ACTIVE_STOP
+    if stop is None or threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    with stop.raising_now():
+        yield
 
 
 def make_executor(kind: str | None = None, context=None):
