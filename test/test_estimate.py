@@ -19,6 +19,7 @@ from vbi_twin.analysis.estimate import EstimateOptions, csv_text, estimate_bag
 from vbi_twin.analysis.synth import SynthOptions, ambient_record, synth_bag
 from vbi_twin.analysis.twin import load_built, signals_from_result
 from vbi_twin.bags import BagRecorder, encode_imu_batch, imu_topic, read_imu
+from vbi_twin.bags.errors import BagQualityError
 from vbi_twin.scenario import run
 from vbi_twin.signals.dsp import UniformSignal
 
@@ -158,7 +159,9 @@ def _damaged_copy(src: Path, out: Path, rng: np.random.Generator) -> dict[str, i
 def test_dropped_messages_nan_samples_and_a_dying_sensor(perturbed, tmp_path):
     bag, built, result, clean = perturbed
     done = _damaged_copy(bag, tmp_path / 'damaged', np.random.default_rng(4))
-    est = estimate_bag(tmp_path / 'damaged', SCENARIO, _options())
+    with pytest.raises(BagQualityError, match='rerun with --allow-partial'):    # the gate of every bag command
+        estimate_bag(tmp_path / 'damaged', SCENARIO, _options())
+    est = estimate_bag(tmp_path / 'damaged', SCENARIO, _options(allow_partial=True))
     assert est.rejected['non_finite'] == done['nan']
     assert est.rejected['out_of_order'] == done['swapped']
     mid_nis = est.nis['midspan']
