@@ -261,3 +261,17 @@ def test_nan_positions_are_reported_not_dropped_silently(tmp_path, sample):
     notes: list[str] = []
     usable, report = check_positions('/vehicle/position', np.array(stamps), xs, 0, True, notes)
     assert report.non_finite == 2 and int(np.count_nonzero(~usable)) == 2 and 'left out' in notes[0]
+
+
+def test_the_live_nodes_refuse_what_the_bag_commands_refuse():
+    """The monitor, estimator and live-events nodes read an Imu through ImuSample.vertical_acceleration:
+    beyond ±1e4 m/s² it is rejected (counted as out_of_range), as the bag commands' gate leaves it out."""
+    pytest.importorskip('rclpy')
+    from vbi_twin.ros.conversions import REJECT_REASONS, ImuSample, RejectedMessageError
+    rng = np.random.default_rng(SEED)
+    assert 'out_of_range' in REJECT_REASONS
+    for value in rng.choice([-1.0, 1.0], 5) * 10.0 ** rng.uniform(4.01, 300, 5):
+        with pytest.raises(RejectedMessageError) as err:
+            ImuSample(0, 'imu', float(value), 0.0).vertical_acceleration(9.80665)
+        assert err.value.reason == 'out_of_range'
+    assert ImuSample(0, 'imu', 9.9e3, 0.0).vertical_acceleration(9.80665) == pytest.approx(9.9e3 - 9.80665)

@@ -22,10 +22,11 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Imu, JointState, PointCloud2, PointField
 
 from vbi_twin.model.block_exchange import BlockPrediction
+from vbi_twin.signals.quality import MAX_ABS_ACCELERATION_M_S2
 
 _STAMP_LE, _STAMP_BE = struct.Struct('<iI'), struct.Struct('>iI')   # builtin_interfaces/Time in CDR: sec, nanosec
 REJECT_REASONS = ('non_finite', 'wheel_count', 'names', 'stale_stamp', 'future_stamp', 'bad_stamp',
-                  'layout')
+                  'layout', 'out_of_range')
 
 
 class OtherSessionError(Exception):
@@ -513,10 +514,14 @@ class ImuSample:
     accel_z_var: float
 
     def vertical_acceleration(self, gravity: float) -> float:
-        """a_z (m/s², z up, gravity removed, REP 145); RejectedMessageError (``non_finite``) on NaN or inf."""
+        """a_z (m/s², z up, gravity removed, REP 145); RejectedMessageError on NaN or inf (``non_finite``) and
+        beyond the quality gate's ±1e4 m/s² (``out_of_range``: a corrupted sample, as in the bag commands)."""
         value = self.accel_z - float(gravity)
         if not math.isfinite(value):
             raise RejectedMessageError('non_finite', 'linear_acceleration.z is NaN or inf')
+        if abs(self.accel_z) > MAX_ABS_ACCELERATION_M_S2:
+            raise RejectedMessageError('out_of_range', f'linear_acceleration.z = {self.accel_z:g} m/s² is beyond '
+                                                       f'±{MAX_ABS_ACCELERATION_M_S2:g} m/s² (not a reading)')
         return value
 
 
