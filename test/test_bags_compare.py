@@ -357,7 +357,7 @@ def test_cli_bad_input_exit_codes(tmp_path, capsys):
     captured = capsys.readouterr()
     assert captured.out == '' and 'does not exist' in captured.err
     assert _main(['bag', 'compare', str(SAMPLE_BAG), '--scenario', str(LAB), '--lowpass', '70']) == 2
-    assert 'lowpass 70 Hz' in capsys.readouterr().err
+    assert 'lowpass: 70 Hz' in capsys.readouterr().err
     damaged = tmp_path / 'damaged'
     damaged.mkdir()
     data = (SAMPLE_BAG / 'lab_beam_synthetic_128hz.mcap').read_bytes()

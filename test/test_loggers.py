@@ -22,7 +22,7 @@ from vbi_twin.analysis.synth import SynthOptions, synth_bag
 from vbi_twin.analysis.twin import twin_signals
 from vbi_twin.cli import main
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 
 ROOT = Path(__file__).resolve().parent.parent
 LAB = ROOT / 'config' / 'lab_beam.yaml'
