@@ -29,6 +29,7 @@ from vbi_twin import bags
 from vbi_twin.analysis.synth import SynthOptions, synth_bag
 from vbi_twin.analysis.twin import twin_signals
 from vbi_twin.cli import main
+from vbi_twin.signals.dsp import MAX_FILLED_SAMPLES
 
 ROOT = Path(__file__).resolve().parent.parent
 LAB = ROOT / 'config' / 'lab_beam.yaml'
@@ -69,7 +70,7 @@ def _content_damage(rng: np.random.Generator):
         return imu_edit
 
     if kind == 'gap':
-        n = int(rng.integers(1, 300))
+        n = int(rng.integers(MAX_FILLED_SAMPLES + 1, 300))   # up to 3 dropped samples are filled, not damage
         return f'gap of {n} samples in {target}', on_target(
             lambda s, lg, a: (np.delete(s, range(lo, lo + n)), np.delete(lg, range(lo, lo + n)),
                               np.delete(a, range(lo, lo + n), axis=0))), None
