@@ -38,8 +38,8 @@ from vbi_twin.errors import FieldError
 from vbi_twin.scenario import Scenario, load_scenario, speed_override
 from vbi_twin.scenario.loader import atomic_write
 
-__all__ = ['PLUGIN_MODULES', 'ArgumentParser', 'add_scenario_arguments', 'build_parser', 'exit_code', 'log', 'main',
-           'print_json', 'scenario_from_args', 'scenario_overrides']
+__all__ = ['PLUGIN_MODULES', 'ArgumentParser', 'add_scenario_arguments', 'build_parser', 'check_outputs', 'exit_code',
+           'log', 'main', 'print_json', 'scenario_from_args', 'scenario_overrides']
 
 PLUGIN_MODULES = ('vbi_twin.cli.sweep', 'vbi_twin.cli.bags', 'vbi_twin.cli.twin')
 
@@ -80,6 +80,14 @@ class ArgumentParser(argparse.ArgumentParser):
         text = ' '.join(str(message).split())
         text = re.sub(r'^argument ([^:]+): \1: ', r'\1: ', text)     # "argument --rate: --rate: ..." once
         self.exit(2, f'error: {text} (see {self.prog} --help)\n')
+
+
+def check_outputs(*paths: str | os.PathLike[str] | None) -> None:
+    """Refuse, before any work, an output path that is a directory, pipe or device (FieldError naming it)."""
+    from vbi_twin.atomic import check_target
+    for path in paths:
+        if path is not None:
+            check_target(path)
 
 
 def exit_code(exc: BaseException) -> int:
@@ -202,6 +210,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from vbi_twin.scenario import build, run
 
     scenario = scenario_from_args(args)
+    check_outputs(args.out, args.plot)
     if args.out is not None and Path(args.out).suffix.lower() not in ('.csv', '.npz'):
         raise FieldError('--out', f'must end in .csv or .npz (got {Path(args.out).name})')
     log(f'building {scenario.name} ...')
@@ -273,6 +282,7 @@ def _cmd_modes(args: argparse.Namespace) -> int:
     from vbi_twin.scenario.builder import mode_participation
 
     scenario = scenario_from_args(args)
+    check_outputs(args.plot)
     built = build(scenario)
     part = mode_participation(built, args.mpn_range)
     basis = built.all_modes

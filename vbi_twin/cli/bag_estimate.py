@@ -11,6 +11,7 @@ import math
 import sys
 from typing import Any
 
+from vbi_twin.cli.app import check_outputs
 from vbi_twin.cli.bags import speed_or_auto
 
 
@@ -94,6 +95,7 @@ def handle_estimate(args: argparse.Namespace) -> int:
                            noise=noise, dynamic_band=args.dynamic_band, overrides=tuple(args.overrides),
                            allow_partial=args.allow_partial)
     try:
+        check_outputs(args.out, args.plot)
         result = estimate_bag(args.bag, args.scenario, opts)
     except FieldError as exc:     # bad input (BagError is one); anything else: exit 1 (cli.app.exit_code)
         log(f'error: {exc}')

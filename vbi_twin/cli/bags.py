@@ -17,6 +17,7 @@ import numpy as np
 
 from vbi_twin.bags.errors import BagCorruptError, BagError
 from vbi_twin.bags.topics import STORAGES, VEHICLE_POSITION_TOPIC, resolve_topic
+from vbi_twin.cli.app import check_outputs
 from vbi_twin.errors import FieldError
 
 if TYPE_CHECKING:
@@ -327,6 +328,7 @@ def _compare(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format='warning: %(message)s')
     try:
         opts.validate()
+        check_outputs(args.plot)
         info = bag_info(args.bag, verify=True)  # a missing / damaged bag fails before simulating
         if info.damaged and not args.allow_partial:
             raise BagCorruptError(args.bag, f'truncated or corrupted: {"; ".join(info.warnings)}')
@@ -402,6 +404,7 @@ def _events(args: argparse.Namespace) -> int:
     from vbi_twin.bags.reader import bag_info
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format='warning: %(message)s')
     try:
+        check_outputs(args.csv, args.plot)
         info = bag_info(args.bag, verify=True)   # a missing / damaged bag fails before building
         if info.warnings and not args.allow_partial:
             raise BagCorruptError(args.bag, f'truncated or corrupted: {"; ".join(info.warnings)}')
@@ -572,6 +575,7 @@ def _calibrate(args: argparse.Namespace) -> int:
     from vbi_twin.bags.reader import bag_info
     from vbi_twin.scenario import apply_overrides, read_mapping
     try:
+        check_outputs(args.out)
         path = Path(args.scenario)
         original = read_mapping(path)
         mapping = apply_overrides(original, args.overrides)
