@@ -394,8 +394,10 @@ def test_quality_checks_refuse_or_exclude_and_flag_the_event_they_touch(tmp_path
     mid, quarter = out['quality']['midspan'], out['quality']['quarter_span']
     assert quarter['intact'] and quarter['excluded_s'] == 0
     assert (mid['non_finite'], mid['duplicate_stamps'], mid['backward_stamps']) == (1, 1, 1)
-    # every sample left out leaves a gap of two periods; the lost 0.5 s leaves 0.5 s + one period
-    assert mid['gap_count'] == 4 and mid['missing_s'] == pytest.approx(0.5 + 7 / 128, abs=0.5 / 128)
+    # a single sample left out is a dropped sample (filled on the grid, counted); the lost 0.5 s is a gap
+    # of 0.5 s + one period
+    assert mid['gap_count'] == 1 and mid['dropped'] == 3
+    assert mid['missing_s'] == pytest.approx(0.5 + 1 / 128, abs=0.5 / 128)
     assert mid['excluded_s'] >= mid['missing_s']
     reference = events_report(clean, built)
     assert len(out['events']) == len(reference.events) == 2

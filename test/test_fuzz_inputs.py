@@ -256,7 +256,7 @@ def test_nan_positions_are_reported_not_dropped_silently(tmp_path, sample):
         xs.append(x)
     xs = np.array(xs)
     xs[[3, 40]] = np.nan
-    with pytest.raises(BagQualityError, match=r'/vehicle/position: 2 samples with a non-finite value'):
+    with pytest.raises(BagQualityError, match=r'/vehicle/position: 2 non-finite values'):
         check_positions('/vehicle/position', np.array(stamps), xs, 0, allow_partial=False)
     notes: list[str] = []
     usable, report = check_positions('/vehicle/position', np.array(stamps), xs, 0, True, notes)

@@ -142,10 +142,9 @@ class TopicQuality:
                          f'({self.missing_s:.3f} s in all; longest {longest.duration_s:.3f} s at bag time '
                          f'{longest.start_s:.3f}–{longest.end_s:.3f} s)')
         if self.non_finite:
-            parts.append(f'{self.non_finite} sample{"s" if self.non_finite > 1 else ""} with a non-finite value '
-                         '(NaN/inf)')
+            parts.append(f'{self.non_finite} non-finite value{"s" if self.non_finite > 1 else ""} (NaN/inf)')
         if self.out_of_range:
-            parts.append(f'{self.out_of_range} sample{"s" if self.out_of_range > 1 else ""} beyond '
+            parts.append(f'{self.out_of_range} value{"s" if self.out_of_range > 1 else ""} beyond '
                          f'±{self.max_abs:g} {self.unit} (not a physical reading)')
         if self.duplicate_stamps:
             parts.append(f'{self.duplicate_stamps} duplicate header stamp{"s" if self.duplicate_stamps > 1 else ""}')
