@@ -36,6 +36,8 @@ from vbi_twin.errors import FieldError
 LOG = logging.getLogger(__name__)
 
 PARAMS = ('k_rot', 'e_scale', 'added_mass')
+PINNED_SCAN = 12            # k_rot values scanned (log-spaced over its bounds) to start a fit from pinned supports
+MIN_SENSITIVITY = 1e-6      # |∂(relative frequency error)/∂parameter| below this: the parameter is not identifiable
 MATCH_MODES = ('mac', 'order')
 LOG10_K_BOUNDS = (-2.0, 9.0)
 E_SCALE_BOUNDS = (0.5, 2.0)
@@ -252,7 +254,8 @@ def calibrate(mapping: dict[str, Any], base_dir: str | Path, targets_hz: Sequenc
                                         f'got {numbers} for {len(targets)} frequencies')
     count = n_modes or min(60, 3 * (max(numbers) + 1) + 8)
     initial = current_values(mapping, base_dir)
-    if 'k_rot' in names and initial['k_rot'] <= 0:
+    pinned = 'k_rot' in names and initial['k_rot'] <= 0     # pinned/roller supports: no stiffness to start from
+    if pinned:
         initial['k_rot'] = 1.0
     spec_rho_a = _rho_a(mapping, base_dir)
     lower, upper, x0 = [], [], []
@@ -303,8 +306,29 @@ def calibrate(mapping: dict[str, Any], base_dir: str | Path, targets_hz: Sequenc
         idx, _ = _match(modes, numbers, match, reference)
         return weight * (modes.frequencies_hz[idx] - target_arr) / target_arr
 
+    if pinned:     # k_rot ≈ 0 is the pinned limit, where the frequencies do not move with it: start from a scan
+        k = names.index('k_rot')
+        grid = np.linspace(lower[k] + 0.5, upper[k] - 0.5, PINNED_SCAN)
+        costs = []
+        for g in grid:
+            trial = x0_arr.copy()
+            trial[k] = g
+            costs.append(float(np.sum(residuals(trial) ** 2)))
+        x0_arr[k] = grid[int(np.argmin(costs))]
+        warnings.append(f'the supports are pinned (no k_rot to start from; "initial" and "before" are the pinned '
+                        f'beam): the fit starts at k_rot = {10.0 ** x0_arr[k]:.4g} N·m/rad, the best of a scan of '
+                        f'{PINNED_SCAN} values over its bounds')
     fit = least_squares(residuals, x0_arr, bounds=(lower, upper), method='trf', diff_step=1e-6,
                         xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=200)
+    sensitivity = np.abs(np.asarray(fit.jac)).max(axis=0)
+    flat = [p for p, s in zip(names, sensitivity, strict=True) if not s > MIN_SENSITIVITY]
+    success, message = bool(fit.success), str(fit.message)
+    if flat:
+        success = False
+        message = (f'{", ".join(flat)} not identifiable: the frequencies do not change with '
+                   f'{"it" if len(flat) == 1 else "them"} at the fitted value (relative sensitivity below '
+                   f'{MIN_SENSITIVITY:g}); the fit says nothing about {"it" if len(flat) == 1 else "them"}')
+        warnings.append(message)
     fitted = values_of(fit.x)
     final_mapping = apply_params(mapping, fitted)
     modes1 = model_modes(final_mapping, base_dir, count)
@@ -330,7 +354,7 @@ def calibrate(mapping: dict[str, Any], base_dir: str | Path, targets_hz: Sequenc
         params=names, initial=start, fitted=fitted, targets_hz=targets,
         before_hz=[float(f) for f in before], after_hz=[float(f) for f in modes1.frequencies_hz[idx1]],
         matched_modes_before=[int(i) for i in ref_idx], matched_modes_after=[int(i) for i in idx1],
-        mac_after=[float(v) for v in mac1], success=bool(fit.success), message=str(fit.message),
+        mac_after=[float(v) for v in mac1], success=success, message=message,
         nfev=int(fit.nfev), bending_modes=numbers, warnings=warnings, mapping=final_mapping, std=std, chi2=chi2)
 
 
@@ -391,7 +415,7 @@ def bag_frequencies(bag: str | Path, model_hz: Sequence[float], tolerance: float
     from vbi_twin.bags.reader import bag_info, iter_imu_blocks, read_positions
     from vbi_twin.bags.topics import VEHICLE_POSITION_TOPIC, bridge_imu_sensors, resolve_topic
     from vbi_twin.signals.dsp import StreamingWelch, dominant_frequencies, side_lobe_separation_hz
-    from vbi_twin.signals.quality import QualityChecker
+    from vbi_twin.signals.quality import GridStream, QualityChecker, check_positions, nominal_rate_hz
     info = bag_info(bag, verify=True)
     if info.damaged and not allow_partial:
         raise BagCorruptError(str(bag), f'truncated or corrupted: {"; ".join(info.warnings)} (rerun with '
@@ -402,53 +426,57 @@ def bag_frequencies(bag: str | Path, model_hz: Sequence[float], tolerance: float
                                  f'{", ".join(sorted(info.topics)) or "(no topics)"}')
     damage: list[BagCorruptError] = []
     start_stamp: int | None = None
+    position_warnings: list[str] = []
     if after_position_m is not None:
-        stamps, xs = read_positions(bag, resolve_topic(VEHICLE_POSITION_TOPIC, info.topics), salvage=allow_partial,
-                                    damage=damage)
+        position = resolve_topic(VEHICLE_POSITION_TOPIC, info.topics)
+        stamps, xs = read_positions(bag, position, salvage=allow_partial, damage=damage)
+        usable, _ = check_positions(position, stamps, xs, info.start_ns, allow_partial, position_warnings)
         from vbi_twin.model.kinematics import past_position
-        beyond = past_position(xs, after_position_m)           # either way: a reverse vehicle's x decreases
+        beyond = np.intersect1d(np.flatnonzero(usable), past_position(xs, after_position_m))   # either way
         if beyond.size == 0:
             top = np.nanmax(xs) if np.isfinite(xs).any() else float('nan')
             raise BagError(VEHICLE_POSITION_TOPIC, f'never reaches x = {after_position_m:.4g} m (the vehicle does '
                                                    f'not leave the deck in this bag; max x = {top:.4g} m)')
         start_stamp = int(stamps[beyond[0]])
     welch: dict[str, StreamingWelch] = {}
-    checkers: dict[str, QualityChecker] = {}
+    streams: dict[str, GridStream] = {}
+    last_k: dict[str, int] = {}
+    start_s = None if start_stamp is None else (start_stamp - info.start_ns) * 1e-9
     for topic, block in iter_imu_blocks(bag, sensors.values(), salvage=allow_partial, damage=damage):
         stamps = np.where(block.stamp_ns != 0, block.stamp_ns, block.log_ns)
-        z = block.linear_acceleration[:, 2]
-        checker = checkers.get(topic)
-        if checker is None:
-            steps = np.diff(np.sort(stamps))
-            steps = steps[steps > 0]
-            if steps.size == 0:
+        stream = streams.get(topic)
+        if stream is None:             # the rate from the stamps (jitter, drops), the samples on its grid
+            rate = nominal_rate_hz(stamps)
+            if not np.isfinite(rate):
                 raise BagQualityError(topic, 'need at least two distinct stamps to find its rate')
-            checker = checkers[topic] = QualityChecker(topic, 1e9 / float(np.median(steps)), info.start_ns)
-        usable = checker.push(stamps, z)
-        breaks = checker.breaks
-        if start_stamp is not None:
-            after = stamps[usable] >= start_stamp
-            breaks = breaks[after[breaks]] - np.count_nonzero(~after)
-            usable[usable] = after
-        values = z[usable]
+            stream = streams[topic] = GridStream(QualityChecker(topic, rate, info.start_ns))
+        ks, values = stream.push(stamps, block.linear_acceleration, block.linear_acceleration[:, 2])
+        if start_s is not None:
+            after = ks / stream.rate_hz >= start_s
+            ks, values = ks[after], values[after]
         if values.size == 0:
             continue
         est = welch.get(topic)
         if est is None:
-            fs = checker.report.rate_hz
-            used = info.duration_s - (0.0 if start_stamp is None else (start_stamp - info.start_ns) * 1e-9)
+            fs = stream.rate_hz
+            used = info.duration_s - (start_s or 0.0)
             nperseg = int(max(8, min(used * fs, segment_s * fs)))
             est = welch[topic] = StreamingWelch(fs, nperseg, max(8192, nperseg))
-        for i, run in enumerate(np.split(values, breaks)):
+        prev = last_k.get(topic)
+        jumps = np.flatnonzero(np.diff(np.concatenate([[ks[0] - 1 if prev is None else prev], ks])) > 1)
+        for i, run in enumerate(np.split(values, jumps)):
             if i > 0:
-                est.break_run()                      # no Welch segment spans a gap
+                est.break_run()                      # no Welch segment spans a gap (the grid jumps over it)
             est.update(run)
+        last_k[topic] = int(ks[-1])
     result = BagPeaks([], [], partial=bool(damage or info.damaged))
     result.warnings.extend(dict.fromkeys(str(err) for err in damage))
+    result.warnings.extend(position_warnings)
+    result.partial = result.partial or bool(position_warnings)
     for topic in sensors.values():
-        if topic not in checkers:
+        if topic not in streams:
             raise BagQualityError(topic, 'no readable samples; every bridge IMU is used or none')
-        report = result.quality[topic] = checkers[topic].finish()
+        report = result.quality[topic] = streams[topic].checker.finish()
         report.refuse(allow_partial, 'rerun with --allow-partial to use the intact stretches only')
         if topic not in welch:
             raise BagQualityError(topic, 'no usable samples after the vehicle left the deck' if start_stamp
@@ -460,7 +488,7 @@ def bag_frequencies(bag: str | Path, model_hz: Sequence[float], tolerance: float
     peaks: list[tuple[float, float]] = []        # (frequency, normalised power)
     for topic, est in welch.items():
         f, psd = est.result()
-        fs = checkers[topic].report.rate_hz
+        fs = streams[topic].rate_hz
         fmax = lowpass_hz or fs / 2
         found = dominant_frequencies(f, psd, 0.5, fmax, max_peaks=12, rel_height=1e-3,
                                      min_separation_hz=side_lobe_separation_hz(fs, est.nperseg))

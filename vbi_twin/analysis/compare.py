@@ -36,7 +36,6 @@ from typing import Any
 
 import numpy as np
 
-from vbi_twin.analysis.imu_streams import GridResampler
 from vbi_twin.analysis.imu_streams import ImuProbe as _Probe
 from vbi_twin.analysis.imu_streams import gravity_convention as _gravity
 from vbi_twin.analysis.imu_streams import imu_stamps as _stamps
@@ -44,7 +43,7 @@ from vbi_twin.analysis.imu_streams import probe_imus as _probe
 from vbi_twin.analysis.twin import TwinSignals
 from vbi_twin.bags.cdr import SensorBlock, decode_point_stamped
 from vbi_twin.bags.errors import BagCorruptError, BagError, BagQualityError
-from vbi_twin.bags.reader import BagInfo, bag_info, iter_raw, iter_sensor_blocks
+from vbi_twin.bags.reader import BagInfo, bag_info, iter_raw, iter_sensor_blocks, read_positions
 from vbi_twin.bags.topics import (
     SENSOR_KINDS,
     VEHICLE_IMU_TOPIC,
@@ -59,6 +58,7 @@ from vbi_twin.errors import FieldError
 from vbi_twin.numbers import finite_or_none as _num
 from vbi_twin.signals.dsp import (
     PAPER_LOWPASS_HZ,
+    GridResampler,
     PairStatistics,
     StreamFilter,
     StreamingWelch,
@@ -74,6 +74,7 @@ from vbi_twin.signals.quality import (
     Exclusions,
     QualityChecker,
     TopicQuality,
+    check_positions,
     settling_time_s,
 )
 
@@ -342,7 +343,7 @@ class _SensorStream:
         ch = self.channel
         stamps = _stamps(block)
         z = block.value
-        usable = self.checker.push(stamps, z)
+        usable = self.checker.push(stamps, block.checked)        # an IMU: x, y, z (gravity reads all three)
         ks, values = self.grid((stamps[usable] - self.t0_ns) * 1e-9, z[usable])
         if ks.size == 0:
             return
@@ -450,7 +451,7 @@ def _check_content(source: _Source, channels: list[_Channel], opts: CompareOptio
     by_topic = {ch.topic: ch for ch in channels}
     checkers = {ch.topic: ch.checker(source.t0_ns) for ch in channels}
     for topic, block in source.blocks(by_topic, opts.block_size):
-        checkers[topic].push(_stamps(block), block.value)
+        checkers[topic].push(_stamps(block), block.checked)     # x, y, z of an IMU: gravity reads all three
     settle = settling_time_s(opts.lowpass_hz, opts.highpass_hz, opts.filter_order)
     for topic, checker in checkers.items():
         ch = by_topic[topic]
@@ -474,8 +475,8 @@ def _design_filter(ch: _Channel, opts: CompareOptions) -> None:
     """Step 4 (filtering): the band filter for the channel's rate, applied alike to bag and twin."""
     try:
         ch.sos = design_band(ch.fs, opts.lowpass_hz, opts.highpass_hz, opts.filter_order)
-    except ValueError as err:
-        raise FieldError('lowpass', f'{err} (sensor {ch.name!r} is sampled at {ch.fs:g} Hz)') from None
+    except FieldError as err:
+        raise FieldError(err.field, f'{err.message} (sensor {ch.name!r} is sampled at {ch.fs:g} Hz)') from None
 
 
 def _align(source: _Source, channels: list[_Channel], twin: TwinSignals, opts: CompareOptions) -> dict[str, Any]:
@@ -487,7 +488,7 @@ def _align(source: _Source, channels: list[_Channel], twin: TwinSignals, opts: C
         method = 'position' if find_topic(VEHICLE_POSITION_TOPIC, info.topics) is not None else 'event'
     if method == 'position':
         topic = resolve_topic(VEHICLE_POSITION_TOPIC, info.topics)     # raises, listing topics
-        lag = _position_lag(source.path, topic, source.t0_ns, twin, source.salvage, source.damage)
+        lag = _position_lag(source.path, topic, source.t0_ns, twin, source.salvage, source.damage, source.warnings)
         if lag is not None:
             for ch in channels:
                 ch.lag_s, ch.lag_method = lag, 'vehicle_position'
@@ -560,9 +561,14 @@ def first_crossing_positions(bag: Path, topic: str, salvage: bool = False,
 
 
 def _position_lag(bag: Path, topic: str, t0_ns: int, twin: TwinSignals, salvage: bool,
-                  damage: list[BagCorruptError]) -> float | None:
+                  damage: list[BagCorruptError], warnings: list[str]) -> float | None:
     """Median of t_bag − t_twin(x) over the first crossing in the bag (None if none usable); the crossing
-    runs the twin vehicle's way (x increasing forward, decreasing reverse)."""
+    runs the twin vehicle's way (x increasing forward, decreasing reverse). The positions pass the quality
+    gate first (``signals.quality.check_positions``): non-finite or implausible positions and stamps that
+    repeat or go backwards are refused (BagQualityError naming the topic), or, with ``salvage``
+    (--allow-partial), left out and reported in ``warnings``."""
+    all_stamps, all_xs = read_positions(bag, topic, salvage=salvage, damage=damage)
+    check_positions(topic, all_stamps, all_xs, t0_ns, salvage, warnings)
     stamps, xs = first_crossing_positions(bag, topic, salvage, damage, twin.direction_sign)
     t_twin = twin.time_at_position(xs)
     ok = np.isfinite(t_twin)
@@ -606,7 +612,7 @@ def _xcorr_lag(source: _Source, ch: _Channel, opts: CompareOptions) -> tuple[flo
     first_k: int | None = None
     for _, block in source.blocks([ch.topic], opts.block_size):
         stamps, z = _stamps(block), block.value
-        usable = checker.push(stamps, z)
+        usable = checker.push(stamps, block.checked)
         ks, values = grid((stamps[usable] - source.t0_ns) * 1e-9, z[usable])
         if ks.size:
             if first_k is None:

@@ -1,5 +1,5 @@
 """A bag's IMU streams as the analyses read them: the first second of each topic (rate, rest level, log-time
-offset), the gravity convention of its z axis, the header stamps, and a stream resampled onto a uniform grid.
+offset), the gravity convention of its z axis and the header stamps (the uniform grid is signals.dsp.GridResampler).
 
 Shared by ``bag compare`` (:mod:`vbi_twin.analysis.compare`) and ``bag events`` (:mod:`vbi_twin.analysis.events`).
 """
@@ -16,39 +16,9 @@ from vbi_twin.bags.cdr import ImuBlock, SensorBlock, decode_imu_batch, decode_se
 from vbi_twin.bags.errors import BagCorruptError, BagError
 from vbi_twin.bags.reader import iter_raw
 from vbi_twin.bags.topics import SENSOR_KINDS, imu_topic, normalise_msgtype
-from vbi_twin.signals.quality import MAX_ABS_ACCELERATION_M_S2
+from vbi_twin.signals.quality import MAX_ABS_ACCELERATION_M_S2, clock_start_ns, nominal_rate_hz
 
-__all__ = ['PROBE_SECONDS', 'GridResampler', 'ImuProbe', 'gravity_convention', 'imu_stamps', 'probe_imus']
-
-
-class GridResampler:
-    """Linear interpolation of a stream of (t, value) onto the uniform grid t_k = k/fs (s)."""
-
-    def __init__(self, fs: float) -> None:
-        self.fs = fs
-        self._last: tuple[float, float] | None = None
-        self._next_k: int | None = None
-
-    def __call__(self, t: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(grid indices k, values) covered by the samples so far."""
-        if t.size == 0:
-            return np.zeros(0, np.int64), np.zeros(0)
-        order = np.argsort(t, kind='stable')
-        t, v = t[order], v[order]
-        if self._last is not None:
-            t = np.concatenate([[self._last[0]], t])
-            v = np.concatenate([[self._last[1]], v])
-        keep = np.concatenate([[True], np.diff(t) > 0])
-        t, v = t[keep], v[keep]
-        if self._next_k is None:
-            self._next_k = int(math.ceil(t[0] * self.fs - 1e-6))
-        k_end = int(math.floor(t[-1] * self.fs + 1e-6))
-        ks = np.arange(self._next_k, k_end + 1, dtype=np.int64)
-        self._last = (float(t[-1]), float(v[-1]))
-        if ks.size == 0:
-            return ks, np.zeros(0)
-        self._next_k = int(ks[-1]) + 1
-        return ks, np.interp(ks / self.fs, t, v)
+__all__ = ['PROBE_SECONDS', 'RATE_PROBE_S', 'ImuProbe', 'gravity_convention', 'imu_stamps', 'probe_imus']
 
 
 @dataclass
@@ -64,7 +34,8 @@ class ImuProbe:
     head_z: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)   # z over the first second
 
 
-PROBE_SECONDS = 1.0
+PROBE_SECONDS = 1.0      # the head whose medians decide the gravity convention, s
+RATE_PROBE_S = 10.0      # the head whose stamps give the rate (quality.nominal_rate_hz), s
 
 
 def imu_stamps(block: ImuBlock | SensorBlock) -> np.ndarray:
@@ -102,7 +73,7 @@ def probe_imus(bag: Path, topics: dict[str, str], salvage: bool,
         logs[msg.topic].append(msg.timestamp_ns)
         n = len(logs[msg.topic])
         if n >= PROBE_MAX_MESSAGES or (n > 2 and logs[msg.topic][-1] - logs[msg.topic][0]
-                                        >= PROBE_SECONDS * 1e9):
+                                        >= RATE_PROBE_S * 1e9):
             done.add(msg.topic)
             if len(done) == len(wanted):
                 break
@@ -120,17 +91,15 @@ def probe_imus(bag: Path, topics: dict[str, str], salvage: bool,
         stamps = imu_stamps(block)
         order = np.argsort(stamps, kind='stable')
         stamps, acc = stamps[order], vectors[order]
+        rate = nominal_rate_hz(stamps)      # sorted: stamps out of order are the content checks' to refuse
         plausible = np.isfinite(acc).all(axis=1) & (np.abs(np.nan_to_num(acc)) <= MAX_ABS_ACCELERATION_M_S2).all(axis=1)
-        steps = np.diff(stamps)
-        steps = steps[steps > 0]
-        if steps.size == 0 or np.count_nonzero(plausible) < 2:
+        if not math.isfinite(rate) or np.count_nonzero(plausible) < 2:
             raise BagError(topic, 'need at least two distinct stamps with finite values to find its rate')
         stamps, acc = stamps[plausible], acc[plausible]
         z = acc[:, 2]
-        rate = _nice_rate(1e9 / float(np.median(steps)))
         head = stamps < stamps[0] + int(PROBE_SECONDS * 1e9)
         offset = int(np.median(block.log_ns - imu_stamps(block)))
-        out[name] = ImuProbe(int(stamps[0]), rate, float(np.median(z[head])), offset,
+        out[name] = ImuProbe(clock_start_ns(stamps, rate), rate, float(np.median(z[head])), offset,
                              rest_norm=float(np.median(np.linalg.norm(acc[head], axis=1))),
                              head_stamps=stamps[head].copy(), head_z=z[head].copy())
     return out

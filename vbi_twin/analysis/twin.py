@@ -17,6 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from vbi_twin.errors import FieldError
+
 
 @dataclass(frozen=True)
 class TwinSignals:
@@ -116,7 +118,6 @@ def crossing_signals(built: Any, tail_s: float = 0.0, free_until_s: float | None
     ``max_free_s`` (default ``MAX_FREE_S``) beyond the crossing (:func:`continue_free`)."""
     import dataclasses
 
-    from vbi_twin.errors import FieldError
     if tail_s < 0 or not np.isfinite(tail_s):
         raise FieldError('tail', f'must be ≥ 0 s, got {tail_s}')
     extra = tail_s + (2 * float(built.dt) if free_until_s is not None else 0.0)   # + 2 steps: off the deck

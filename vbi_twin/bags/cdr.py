@@ -120,11 +120,14 @@ def decode_xyz_batch(datas: list[bytes], log_ns: Iterable[int], msgtype: str, to
 
 class SensorBlock(NamedTuple):
     """Decoded messages of one deck sensor: header stamps (ns), log times (ns), the reading (n,) in the unit of
-    its kind (Imu linear_acceleration.z m/s² with g; Vector3Stamped vector.x m/m; PointStamped point.z m)."""
+    its kind (Imu linear_acceleration.z m/s² with g; Vector3Stamped vector.x m/m; PointStamped point.z m),
+    and what the quality gate checks: every axis a command reads (an Imu's linear_acceleration (n, 3):
+    gravity detection reads x and y too; a gauge's reading)."""
 
     stamp_ns: np.ndarray
     log_ns: np.ndarray
     value: np.ndarray
+    checked: np.ndarray
 
 
 def decode_sensor_batch(datas: list[bytes] | np.ndarray, log_ns: Iterable[int], kind: str, topic: str = ''
@@ -137,7 +140,8 @@ def decode_sensor_batch(datas: list[bytes] | np.ndarray, log_ns: Iterable[int], 
         if isinstance(datas, np.ndarray):
             datas = [row.tobytes() for row in datas]
         block = decode_xyz_batch(datas, log_ns, spec.msgtype, topic)
-    return SensorBlock(block.stamp_ns, block.log_ns, block.linear_acceleration[:, spec.axis].copy())
+    value = block.linear_acceleration[:, spec.axis].copy()
+    return SensorBlock(block.stamp_ns, block.log_ns, value, block.linear_acceleration if kind == 'imu' else value)
 
 
 def encode_imu_batch(stamps_ns: np.ndarray, linear_acceleration: np.ndarray, frame_id: str,

@@ -24,6 +24,8 @@ from typing import NamedTuple
 import numpy as np
 from rosbags.rosbag2 import Reader
 
+from vbi_twin.errors import FieldError
+
 from ..bounded import checked_file
 from .batchread import iter_payload_batches
 from .cdr import ImuBlock, SensorBlock, decode_imu_batch, decode_point_stamped, decode_sensor_batch
@@ -339,7 +341,7 @@ def iter_replay(path: str | os.PathLike[str], topics: Iterable[str] | None = Non
     ``/clock``. Raises ValueError unless 0 < rate_factor ≤ 1000.
     """
     if not (math.isfinite(rate_factor) and 0 < rate_factor <= 1000):
-        raise ValueError(f'rate_factor: must be in (0, 1000], got {rate_factor}')
+        raise FieldError('rate_factor', f'must be in (0, 1000], got {rate_factor}')
     first: int | None = None
     for msg in iter_raw(path, topics, salvage=salvage):
         if first is None:
@@ -547,7 +549,7 @@ def read_sensor(path: str | os.PathLike[str], topic: str, kind: str, salvage: bo
     """Whole series of one deck sensor topic of ``kind`` (imu, strain, displacement)."""
     blocks = [b for _, b in iter_sensor_blocks(path, {topic: kind}, salvage=salvage)]
     if not blocks:
-        return SensorBlock(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
+        return SensorBlock(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
     return SensorBlock(*(np.concatenate(parts) for parts in zip(*blocks, strict=True)))
 
 

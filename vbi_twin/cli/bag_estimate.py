@@ -11,6 +11,7 @@ import math
 import sys
 from typing import Any
 
+from vbi_twin.cli.app import check_outputs
 from vbi_twin.cli.arguments import speed_or_auto
 
 
@@ -74,6 +75,10 @@ def add_estimate_parser(bag_sub: Any) -> None:
     p.add_argument('--dynamic-band', type=_number('--dynamic-band', 0.0, True), default=DEFAULT_DYNAMIC_BAND,
                    metavar='F', help='modes below F·rate are filter states, the others quasi-static (default '
                                      f'{DEFAULT_DYNAMIC_BAND:g})')
+    p.add_argument('--allow-partial', action='store_true',
+                   help='use the readable part of a damaged bag, and IMUs without their gaps and bad samples (left '
+                        'out: predict-only filter steps; reported); without it such a bag is refused, as in every '
+                        'bag command')
     p.add_argument('--set', dest='overrides', action='append', default=[], metavar='KEY=VALUE',
                    help='override a scenario field (repeatable)')
     p.add_argument('--json', action='store_true', help='print one JSON object on stdout')
@@ -83,7 +88,6 @@ def add_estimate_parser(bag_sub: Any) -> None:
 def handle_estimate(args: argparse.Namespace) -> int:
     """Run ``bag estimate``; exit 0, 2 on bad input (one line), 1 on a runtime failure."""
     from vbi_twin.analysis.estimate import EstimateOptions, estimate_bag, plot_estimate, write_csv
-    from vbi_twin.bags.errors import BagError
     from vbi_twin.errors import FieldError
     from vbi_twin.model.kalman import NoiseSettings
 
@@ -96,10 +100,12 @@ def handle_estimate(args: argparse.Namespace) -> int:
     opts = EstimateOptions(speed=args.speed, entry_time_s=args.entry_time,
                            sensors=tuple(args.sensors) if args.sensors else None, noise_std=args.noise_std,
                            strain_noise_std=args.strain_noise_std, displacement_noise_std=args.displacement_noise_std,
-                           noise=noise, dynamic_band=args.dynamic_band, overrides=tuple(args.overrides))
+                           noise=noise, dynamic_band=args.dynamic_band, overrides=tuple(args.overrides),
+                           allow_partial=args.allow_partial)
     try:
+        check_outputs(args.out, args.plot)
         result = estimate_bag(args.bag, args.scenario, opts)
-    except (FieldError, BagError, ValueError) as exc:
+    except FieldError as exc:     # bad input (BagError is one); anything else: exit 1 (cli.app.exit_code)
         log(f'error: {exc}')
         return 2
     for w in result.warnings:

@@ -17,8 +17,10 @@ import numpy as np
 
 from vbi_twin.bags.errors import BagCorruptError, BagError
 from vbi_twin.bags.topics import STORAGES, VEHICLE_POSITION_TOPIC, resolve_topic
+from vbi_twin.cli.app import check_outputs
 from vbi_twin.cli.arguments import bounded_float as _bounded_float
 from vbi_twin.cli.arguments import speed_or_auto
+from vbi_twin.errors import FieldError
 
 if TYPE_CHECKING:
     from vbi_twin.bags.reader import BagInfo
@@ -109,7 +111,7 @@ def _range(name: str):
 
 def _optional_hz(name: str):
     def parse(text: str) -> float | None:
-        if text.lower() in ('none', 'off', '0'):
+        if text.strip().lower() in ('none', 'off'):      # 0 is refused: a 0 Hz edge is no filter edge
             return None
         return _positive_float(name)(text)
     return parse
@@ -362,11 +364,11 @@ def _synth_traffic(args: argparse.Namespace, opts: Any, out: Path) -> int:
     )
     from vbi_twin.analysis.twin import load_built
     if args.traffic is not None and args.arrival_rate is not None:
-        raise ValueError('--traffic: give a traffic list or --arrival-rate, not both')
+        raise FieldError('--traffic', 'give a traffic list or --arrival-rate, not both')
     if args.duration is None and args.traffic is None:
-        raise ValueError('--duration: a generated traffic record needs its length, s')
+        raise FieldError('--duration', 'a generated traffic record needs its length, s')
     if args.events:
-        raise ValueError('--event: not used with --traffic / --arrival-rate (the traffic gives the vehicles)')
+        raise FieldError('--event', 'not used with --traffic / --arrival-rate (the traffic gives the vehicles)')
     built = load_built(args.scenario, None, args.overrides)
     road_class = 'smooth' if args.road_class.lower() == 'smooth' else args.road_class.upper()
     lanes = ([Lane.parse(text, i, road_class) for i, text in enumerate(args.lanes)] if args.lanes
@@ -403,7 +405,6 @@ def _synth_traffic(args: argparse.Namespace, opts: Any, out: Path) -> int:
 def _synth(args: argparse.Namespace) -> int:
     from vbi_twin.analysis.synth import SensorBias, SynthOptions, VehicleEvent, epoch_from_text, synth_bag, synth_record
     from vbi_twin.analysis.twin import load_built, twin_signals
-    from vbi_twin.errors import FieldError
     if args.traffic is not None or args.arrival_rate is not None:
         try:
             opts = SynthOptions(rate_hz=args.rate, noise_std=args.noise, seed=args.seed, storage=args.storage,
@@ -411,12 +412,13 @@ def _synth(args: argparse.Namespace) -> int:
                                 ambient_rms=args.ambient_rms or 0.0,
                                 bias=tuple(SensorBias.parse(text, i) for i, text in enumerate(args.biases)))
             if args.band is not None or args.delay or args.speed is not None or args.temperature is not None:
-                raise ValueError('--band, --delay, --speed and --temperature are not used by a traffic record')
+                raise FieldError('--traffic', '--band, --delay, --speed and --temperature are not used by a '
+                                              'traffic record')
             out = Path(args.out)
             if out.exists() and not args.overwrite:
                 raise BagError(f'--out {out}', 'exists; choose another directory or pass --overwrite')
             return _synth_traffic(args, opts, out)
-        except (ValueError, BagError, FieldError) as exc:
+        except FieldError as exc:     # bad input (BagError is one); anything else: exit 1 (cli.app.exit_code)
             return _bad_input(exc)
     record = (args.events is not None or args.ambient_rms is not None or args.duration is not None
               or args.temperature is not None)
@@ -435,14 +437,14 @@ def _synth(args: argparse.Namespace) -> int:
         _log(f'simulating {args.scenario} ...')
         if record:
             if args.delay:
-                raise ValueError('--delay: a record places its vehicles with --event T_ENTER,SPEED[,MASS_SCALE]')
+                raise FieldError('--delay', 'a record places its vehicles with --event T_ENTER,SPEED[,MASS_SCALE]')
             built = load_built(args.scenario, args.speed, args.overrides)
             speed = float(built.traffic.paths[0].speed)
             events = [VehicleEvent.parse(text, speed, i) for i, text in enumerate(args.events or [])]
             duration = args.duration
             if duration is None:
                 if not events:
-                    raise ValueError('--duration: needed for a record without --event (ambient vibration only)')
+                    raise FieldError('--duration', 'needed for a record without --event (ambient vibration only)')
                 vehicle = built.traffic.vehicles[0]
                 length = built.deck_length + float(np.ptp(vehicle.contact_x))
                 duration = max(e.t_enter_s + length / e.speed_m_s for e in events) + args.tail
@@ -455,7 +457,7 @@ def _synth(args: argparse.Namespace) -> int:
         else:
             signals = twin_signals(args.scenario, args.speed, args.overrides, tail_s=args.tail)
             report = synth_bag(signals, out, opts, overwrite=args.overwrite)
-    except (ValueError, BagError, FieldError) as exc:
+    except FieldError as exc:
         return _bad_input(exc)
     _log(f'wrote SYNTHETIC bag {report.path} ({report.storage}, {report.rate_hz:g} Hz, '
          f'{report.duration_s:.3f} s, {len(report.events)} vehicle events, topics: {", ".join(sorted(report.topics))})'
@@ -475,7 +477,6 @@ def _compare(args: argparse.Namespace) -> int:
     from vbi_twin.analysis.compare import CompareOptions, compare_bag
     from vbi_twin.analysis.twin import at_speed, crossing_signals, load_built
     from vbi_twin.bags.reader import bag_info  # rosbags only when a bag is read (start-up of the other commands)
-    from vbi_twin.errors import FieldError
     opts = CompareOptions(lowpass_hz=args.lowpass, highpass_hz=args.highpass, gravity=args.gravity,
                           window=args.window, align=args.align, psd_segment_s=args.psd_segment,
                           sensors=tuple(args.sensors) if args.sensors else None, allow_partial=args.allow_partial,
@@ -483,6 +484,7 @@ def _compare(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format='warning: %(message)s')
     try:
         opts.validate()
+        check_outputs(args.plot)
         info = bag_info(args.bag, verify=True)  # a missing / damaged bag fails before simulating
         if info.damaged and not args.allow_partial:
             raise BagCorruptError(args.bag, f'truncated or corrupted: {"; ".join(info.warnings)}')
@@ -503,7 +505,7 @@ def _compare(args: argparse.Namespace) -> int:
     except BagCorruptError as exc:
         hint = '' if args.allow_partial else ' (rerun with --allow-partial to compare the readable part)'
         return _bad_input(f'{exc}{hint}')
-    except FieldError as exc:               # bad input (BagError is one); anything else exits 1 (cli.main)
+    except FieldError as exc:     # bad input (BagError is one); anything else: exit 1 (cli.app.exit_code)
         return _bad_input(exc)
     for w in result.warnings:
         _log(f'warning: {w}')
@@ -571,9 +573,9 @@ def _events(args: argparse.Namespace) -> int:
     from vbi_twin.analysis.events import events_csv, events_report
     from vbi_twin.analysis.twin import load_built
     from vbi_twin.bags.reader import bag_info
-    from vbi_twin.errors import FieldError
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format='warning: %(message)s')
     try:
+        check_outputs(args.csv, args.plot)
         info = bag_info(args.bag, verify=True)   # a missing / damaged bag fails before building
         if info.warnings and not args.allow_partial:
             raise BagCorruptError(args.bag, f'truncated or corrupted: {"; ".join(info.warnings)}')
@@ -588,7 +590,7 @@ def _events(args: argparse.Namespace) -> int:
     except BagCorruptError as exc:
         hint = '' if args.allow_partial else ' (rerun with --allow-partial to use the readable part)'
         return _bad_input(f'{exc}{hint}')
-    except FieldError as exc:               # bad input (BagError is one); anything else exits 1 (cli.main)
+    except FieldError as exc:     # bad input (BagError is one); anything else: exit 1 (cli.app.exit_code)
         return _bad_input(exc)
     for w in report.warnings:
         _log(f'warning: {w}')
@@ -665,7 +667,7 @@ def _parse_frequencies(text: str) -> list[float]:
     try:
         return [float(x) for x in text.replace(' ', '').split(',') if x]
     except ValueError:
-        raise ValueError(f'--frequencies: must be numbers separated by commas (Hz), got {text!r}') from None
+        raise FieldError('--frequencies', f'must be numbers separated by commas (Hz), got {text!r}') from None
 
 
 def _off_deck_position(mapping: dict[str, Any], base_dir: Path) -> float:
@@ -681,8 +683,10 @@ def _free_vibration_s(bag: str, info: BagInfo, x_off: float, salvage: bool) -> t
     from vbi_twin.bags.reader import read_positions
     from vbi_twin.model.kinematics import past_position
     topic = resolve_topic(VEHICLE_POSITION_TOPIC, info.topics)
+    from vbi_twin.signals.quality import check_positions
     stamps, xs = read_positions(bag, topic, salvage=salvage, damage=[])
-    beyond = past_position(xs, x_off)
+    usable, _ = check_positions(topic, stamps, xs, info.start_ns, salvage)     # refused, or left out
+    beyond = np.intersect1d(np.flatnonzero(usable), past_position(xs, x_off))   # either way
     if beyond.size == 0:
         return None, topic
     return max(0.0, (info.end_ns - int(stamps[beyond[0]])) * 1e-9), topic
@@ -749,7 +753,7 @@ def _calibrated_yaml(mapping: dict[str, Any], source: Path, result: Any, origin:
 def _wants_oma(args: argparse.Namespace) -> bool:
     """calibrate --bag: OMA unless --method psd, or --free-vibration / --whole-record (PSD choices)."""
     if args.method == 'oma' and (args.free_vibration or args.whole_record):
-        raise ValueError('--method oma: --free-vibration and --whole-record choose the PSD\'s record; drop them')
+        raise FieldError('--method', 'oma: --free-vibration and --whole-record choose the PSD\'s record; drop them')
     return args.method == 'oma' or (args.method == 'auto' and not (args.free_vibration or args.whole_record))
 
 
@@ -795,9 +799,9 @@ def _oma_targets(args: argparse.Namespace, mapping: dict[str, Any], base_dir: Pa
 def _calibrate(args: argparse.Namespace) -> int:
     from vbi_twin.analysis.calibrate import CalibrationError, apply_params, bag_frequencies, calibrate, model_modes
     from vbi_twin.bags.reader import bag_info
-    from vbi_twin.errors import FieldError
     from vbi_twin.scenario import apply_overrides, read_mapping
     try:
+        check_outputs(args.out)
         path = Path(args.scenario)
         original = read_mapping(path)
         mapping = apply_overrides(original, args.overrides)
@@ -842,7 +846,7 @@ def _calibrate(args: argparse.Namespace) -> int:
         params = [p for p in args.params.split(',') if p.strip()]
         result = calibrate(mapping, base_dir, targets, params, match=args.match, mode_numbers=numbers,
                            sigmas_hz=sigmas)
-    except (ValueError, BagError, FieldError, CalibrationError) as exc:
+    except FieldError as exc:     # CalibrationError and BagError are FieldErrors
         return _bad_input(exc)
     for w in result.warnings:
         _log(f'warning: {w}')

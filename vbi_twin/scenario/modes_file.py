@@ -39,6 +39,7 @@ import scipy.sparse as sp
 import yaml
 from scipy.interpolate import CubicSpline
 
+from vbi_twin.atomic import atomic_write, atomic_write_text
 from vbi_twin.bounded import checked_file, checked_npz, read_text
 from vbi_twin.errors import FieldError
 from vbi_twin.model.beam import snap_to_nodes
@@ -57,6 +58,7 @@ FORMAT = 'vbi_twin.modes/1'
 LENGTH_UNITS = {'m': 1.0, 'mm': 1e-3}
 MASS_UNITS = {'kg': 1.0, 't': 1e3}
 FREQUENCY_UNITS = ('Hz',)
+MAX_FREQUENCY_HZ = 1e4     # no structural mode of a bridge is higher; the step would underflow
 
 
 def _file_error(key: str, message: str, path: str | Path | None = None) -> FieldError:
@@ -246,7 +248,9 @@ def modes_from_mapping(data: Mapping, path: str | Path | None = None,
     if freq.size == 0:
         raise _file_error('frequencies_hz', 'needs at least one mode', path)
     if np.any(freq <= 0):
-        raise _file_error('frequencies_hz', f'must all be > 0 Hz, got min {freq.min()!r}', path)
+        raise _file_error('frequencies_hz', f'must all be > 0 Hz, got min {freq.min():g}', path)
+    if np.any(freq > MAX_FREQUENCY_HZ):
+        raise _file_error('frequencies_hz', f'must all be ≤ {MAX_FREQUENCY_HZ:g} Hz, got max {freq.max():g}', path)
     n_modes, n_nodes = freq.size, x.size
     phi = _array(data, 'mode_shapes', path, 2)
     if phi.shape != (n_modes, n_nodes):
@@ -413,16 +417,14 @@ def export_modes(basis: ModalBasis, path: str | Path, y_lines: Sequence[float] |
     if suffix == '.npz':
         flat = {k: np.asarray(v) for k, v in arrays.items() if k != 'units'}
         flat.update({f'units_{k}': np.asarray(v) for k, v in arrays['units'].items()})
-        np.savez_compressed(path, **flat)
-        return path
+        return atomic_write(path, lambda out: np.savez_compressed(out, **flat))
     data = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in arrays.items()}
     if suffix == '.json':
-        path.write_text(json.dumps(data), encoding='utf-8')
+        atomic_write_text(path, json.dumps(data))
     elif suffix in ('.yaml', '.yml'):
         header = (f'# vbi_twin imported-modes file ({FORMAT}); format: docs/modes_file.md\n'
                   '# mode_shapes: (n_modes, n_nodes) mass-normalised vertical ordinates, 1/sqrt(kg), + up\n')
-        path.write_text(header + yaml.safe_dump(data, sort_keys=False, default_flow_style=None, width=100),
-                        encoding='utf-8')
+        atomic_write_text(path, header + yaml.safe_dump(data, sort_keys=False, default_flow_style=None, width=100))
     else:
         raise FieldError('path', f'unknown extension {suffix!r}: use .yaml, .yml, .json or .npz')
     return path
