@@ -34,6 +34,7 @@ import numpy as np
 from vbi_twin.analysis.detect import EventDetector
 from vbi_twin.analysis.oma import Mode, OmaSettings, identify_modes
 from vbi_twin.errors import FieldError
+from vbi_twin.signals.dsp import GridResampler
 
 LEVELS = ('OK', 'WARN', 'ERROR')
 
@@ -55,14 +56,14 @@ class ModesUpdate:
 
 class AlignedStreams:
     """Samples of several sensors, each at its own pace and stamps, onto one uniform grid k/rate (linear
-    interpolation, as ``bag events`` reads a bag): ``push(sensor, t_s, value)`` returns the grid block that
-    every sensor now covers (or None)."""
+    interpolation between the stamps, taken as the sampling instants: ``GridResampler(dejitter=False)``;
+    one live sample at a time gives the sample-clock lock of ``bag events`` no chunk to follow):
+    ``push(sensor, t_s, value)`` returns the grid block that every sensor now covers (or None)."""
 
     def __init__(self, rate_hz: float, sensors: Sequence[str]) -> None:
-        from vbi_twin.analysis.compare import GridResampler
         self.rate_hz = float(rate_hz)
         self.sensors = tuple(sensors)
-        self._grids = {s: GridResampler(self.rate_hz) for s in self.sensors}
+        self._grids = {s: GridResampler(self.rate_hz, dejitter=False) for s in self.sensors}
         self._queues: dict[str, tuple[int, np.ndarray]] = {}
 
     def push(self, sensor: str, t_s: float | np.ndarray, value: float | np.ndarray

@@ -735,7 +735,6 @@ def _calibrated_yaml(mapping: dict[str, Any], source: Path, result: Any, origin:
     """The calibrated scenario as YAML: name suffixed ``_calibrated``, a header saying what was fitted."""
     import datetime
 
-    import yaml
     data = {'name': _calibrated_name(mapping, source), **{k: v for k, v in mapping.items() if k != 'name'}}
     units = {'k_rot': ' N·m/rad', 'e_scale': '', 'added_mass': ' kg/m'}
     fitted = ', '.join(f'{k} = {v:.6g}{units[k]} (was {result.initial[k]:.6g})' for k, v in result.fitted.items())
@@ -747,7 +746,8 @@ def _calibrated_yaml(mapping: dict[str, Any], source: Path, result: Any, origin:
               f'# Fitted by bounded least squares: {fitted}.\n'
               f'# Targets ({origin}): {hz} Hz, bending modes {modes}; errors after the fit: {after} %.\n'
               '# Only the fitted fields and the name differ from the source; its comments are not kept.\n')
-    return header + yaml.safe_dump(data, sort_keys=False, default_flow_style=None, allow_unicode=True)
+    from vbi_twin.scenario.loader import scenario_yaml
+    return header + scenario_yaml(data)
 
 
 def _wants_oma(args: argparse.Namespace) -> bool:

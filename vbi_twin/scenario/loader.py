@@ -13,7 +13,7 @@ import yaml
 from ..atomic import atomic_write, atomic_write_text
 from ..bounded import read_text
 from ..errors import FieldError
-from .overrides import apply_overrides
+from .overrides import OverrideFloat, OverrideInt, apply_overrides
 from .schema import Scenario, validate
 from .yaml_input import MAX_BYTES, load_yaml
 
@@ -48,7 +48,20 @@ def scenario_from_mapping(data: dict[str, Any], base_dir: str | Path = '.',
     return validate(apply_overrides(data, overrides), base_dir=Path(base_dir))
 
 
+class _ScenarioDumper(yaml.SafeDumper):
+    """Safe YAML, where a number given with ``--set`` (OverrideFloat / OverrideInt) is the number it is."""
+
+
+_ScenarioDumper.add_representer(OverrideFloat, yaml.representer.SafeRepresenter.represent_float)
+_ScenarioDumper.add_representer(OverrideInt, yaml.representer.SafeRepresenter.represent_int)
+
+
+def scenario_yaml(data: dict[str, Any]) -> str:
+    """A scenario mapping as YAML text (block style for mappings, flow style for short lists)."""
+    return yaml.dump(data, Dumper=_ScenarioDumper, sort_keys=False, default_flow_style=None, allow_unicode=True)
+
+
 def write_scenario(data: dict[str, Any], path: str | Path) -> Path:
     """Write a scenario mapping to ``path`` as YAML, atomically (temp file then os.replace)."""
-    text = yaml.safe_dump(data, sort_keys=False, default_flow_style=None, allow_unicode=True)
+    text = scenario_yaml(data)
     return atomic_write_text(path, text)

@@ -81,7 +81,8 @@ def antialias(x: np.ndarray, fs_in: float, fs_out: float, cutoff_hz: float | Non
     return signal.sosfiltfilt(sos, x, axis=0, padlen=padlen)
 
 
-_GRID_TOLERANCE = 0.01    # a sample within 1 % of a period of a grid point is on it (the clock phase)
+_GRID_TOLERANCE = 0.01    # on the sample clock, a sample within 1 % of a period of a grid point is on it
+_EXACT_GRID_TOLERANCE = 1e-6   # stamps taken as exact (no clock lock): only round-off puts one on a grid point
 CLOCK_CHUNK = 256         # samples per update of the sample-clock phase (GridResampler)
 CLOCK_PHASE_GAIN = 0.2    # share of a chunk's median residual taken into the phase ...
 CLOCK_DRIFT_GAIN = 0.02   # ... and into its drift (a stable second-order loop: poles at |z| = 0.89)
@@ -204,9 +205,10 @@ class GridResampler:
             v = np.concatenate([[self._last[1]], v])
         keep = np.concatenate([[True], np.diff(t) > 0])
         t, v = t[keep], v[keep]
+        tolerance = _GRID_TOLERANCE if self.dejitter else _EXACT_GRID_TOLERANCE
         if self._next_k is None:
-            self._next_k = int(math.ceil(t[0] * self.fs - _GRID_TOLERANCE))
-        k_end = int(math.floor(t[-1] * self.fs + _GRID_TOLERANCE))
+            self._next_k = int(math.ceil(t[0] * self.fs - tolerance))
+        k_end = int(math.floor(t[-1] * self.fs + tolerance))
         ks = np.arange(self._next_k, k_end + 1, dtype=np.int64)
         self._last = (float(t[-1]), float(v[-1]))
         if ks.size == 0:
