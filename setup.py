@@ -31,7 +31,7 @@ setup(
     extras_require={
         'ros': ['ros-jazzy-rclpy[fastrtps]', 'ros-jazzy-common-interfaces'],
         'scale': ['dask[distributed]>=2024.1', 'pyarrow>=14'],
-        'test': ['pytest>=8', 'pytest-timeout>=2.2', 'ruff>=0.5', 'colcon-common-extensions'],
+        'test': ['pytest>=8', 'pytest-timeout>=2.2', 'ruff>=0.5', 'colcon-common-extensions', 'threadpoolctl>=3'],
         'bench': ['openseespy'],  # benchmark-only (bench/bench_opensees.py); see docs/sweeps.md
     },
     zip_safe=True,

@@ -62,7 +62,8 @@ def _json(capsys, *argv):
 def test_events_process_the_logger_record(records, capsys):
     """The record is read as intact (no --allow-partial): rate 100 Hz, about 5 % of the samples dropped
     and filled, no gap, the one crossing detected and fitted."""
-    clean, rough = (_json(capsys, 'bag', 'events', bag, '--scenario', LAB, '--json') for bag in records)
+    clean, rough = (_json(capsys, 'bag', 'events', bag, '--scenario', LAB, '--model', 'twin', '--json')
+                    for bag in records)          # the scenario's vehicle: the lab crossing it was made with
     assert rough['rate_hz'] == clean['rate_hz'] == 100.0
     assert len(rough['events']) == len(clean['events']) == 1 and rough['events'][0]['fitted']
     for name, q in rough['quality'].items():

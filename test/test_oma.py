@@ -137,7 +137,8 @@ def test_bag_modes_with_traffic_meet_the_goals(tmp_path):
 @pytest.mark.slow
 def test_bag_modes_cli_without_traffic_and_with_gaps(tmp_path, capsys):
     """5 min of ambient vibration; the same record with 5 % of every IMU's samples dropped and a 10 s gap:
-    refused without --allow-partial, within the goals with it (the gaps are counted, not interpolated)."""
+    refused without --allow-partial, within the goals with it (gaps are counted, not interpolated;
+    runs of a few dropped samples are filled)."""
     from bagtools import rewrite_bag
 
     from vbi_twin.cli import main
@@ -165,8 +166,16 @@ def test_bag_modes_cli_without_traffic_and_with_gaps(tmp_path, capsys):
         assert [m['twin_mode'] for m in data['modes']] == [1, 2, 3]
         assert data['events'] == []
         assert data['partial'] is partial
-        if partial:     # every dropped sample of any IMU is left out, at most one grid point more per gap
-            union_s = np.count_nonzero(np.any(dropped, axis=0)) / 100.0
+        if partial:     # every gap of any IMU (a run of more than MAX_FILLED_SAMPLES dropped samples; shorter
+            # runs are filled, signals.dsp.GridResampler) is left out, at most one grid point more per gap
+            from vbi_twin.signals.dsp import MAX_FILLED_SAMPLES
+            in_gap = np.zeros_like(dropped[0])
+            for missing in dropped:
+                edges = np.flatnonzero(np.diff(np.concatenate([[0], missing.astype(int), [0]])))
+                for lo, hi in zip(edges[::2], edges[1::2], strict=True):
+                    if hi - lo > MAX_FILLED_SAMPLES:
+                        in_gap[lo:hi] = True
+            union_s = np.count_nonzero(in_gap) / 100.0
             n_gaps = sum(q['gap_count'] for q in data['quality'].values())
             assert union_s <= data['gaps_excluded_s'] <= union_s + n_gaps / 100.0
         for m, f in zip(data['modes'], truth_hz, strict=False):

@@ -106,7 +106,9 @@ def test_archive_on_dask_gives_the_serial_rows_and_resumes_after_a_kill(tmp_path
     from vbi_twin.sweep.store import read_table
     bags = synth_day(tmp_path / 'bags', n_records=6, duration_s=60.0, damage_from=None)
     tasks = [TrackTask(i, str(b), str(SCENARIO), (THREE_IMUS,)) for i, b in enumerate(bags)]
-    serial = run_archive(tasks, Backend('serial', 1)).rows
+    from threadpoolctl import threadpool_limits
+    with threadpool_limits(limits=1):          # one BLAS thread, as each worker runs (sweep.backends)
+        serial = run_archive(tasks, Backend('serial', 1)).rows
     assert len(serial) == 6
     out = tmp_path / 'archive.csv'
     cmd = [sys.executable, '-m', 'vbi_twin.cli', 'track', str(tmp_path / 'bags'), '--scenario', str(SCENARIO),
