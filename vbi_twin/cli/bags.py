@@ -249,11 +249,11 @@ def register(subparsers: Any) -> None:
     _add_common(p)
     p.set_defaults(func=_compare)
 
-    p = bag_sub.add_parser('events', help='find every vehicle crossing in a bag and identify it by fitting the twin',
+    p = bag_sub.add_parser('events', help='find every vehicle crossing in a bag and identify each vehicle',
                            description='Stream the deck IMUs bridge/imu/<sensor> of BAG (any length, no '
-                                       'vehicle/position needed) through the event detector, then fit the twin of '
-                                       'SCENARIO to each event: entry time, speed and gross mass of vehicle 0, with '
-                                       'their uncertainties; see docs/bags.md.')
+                                       'vehicle/position needed) through the event detector, then identify the '
+                                       'vehicles of each event (--model): direction, entry time, speed, axle groups '
+                                       'and gross mass, with their uncertainties; see docs/bags.md.')
     p.add_argument('bag', metavar='BAG', help='rosbag2 directory (or .mcap / .db3 file)')
     p.add_argument('--scenario', required=True, metavar='SCENARIO', help='scenario YAML file')
     p.add_argument('--plot', metavar='PNG', help='write the record with the events marked and each event\'s fit')
