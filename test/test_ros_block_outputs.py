@@ -240,8 +240,10 @@ def test_a_dashboard_in_another_process_gets_every_output_of_a_whole_crossing(tm
                **{topics.virtual_imu_topic(s): (Imu, every(defaults['imu_decimation'])) for s in built.sensors}}
     ns = topics.twin_namespace(built.scenario.name)
     params = tmp_path / 'dashboard.params.yaml'
-    params.write_text('/**/bridge_node:\n  ros__parameters:\n    await_subscribers: ['
-                      + ', '.join(outputs) + ']\n')
+    awaited = '  ros__parameters:\n    await_subscribers: [' + ', '.join(outputs) + ']\n'
+    # both nodes hold the start: the bridge until every topic has a subscriber in the graph, the vehicle until
+    # its own publishers have matched them (a publisher matches later than the graph shows the subscriber)
+    params.write_text('/**/bridge_node:\n' + awaited + '/**/vehicle_node:\n' + awaited)
     context = Context()
     rclpy.init(context=context)
     dashboard = Node('dashboard', context=context)

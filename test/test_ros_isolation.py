@@ -63,8 +63,11 @@ def test_two_twins_on_one_domain_each_equal_simulate(tmp_path):
     twins = []
     try:
         for i in range(2):
-            twins.append(subprocess.Popen([sys.executable, '-m', 'vbi_twin.cli', 'twin', LAB, '--json', '--out',
-                                           str(tmp_path / f'twin{i}')], env=_env(), stdout=subprocess.PIPE,
+            # the first paced on the wall clock (the 4.3 s crossing), so that it still holds its namespace when
+            # the second has started: unpaced, a quiet machine finishes it before the second's start-up is over
+            paced = ['--realtime'] if i == 0 else []
+            twins.append(subprocess.Popen([sys.executable, '-m', 'vbi_twin.cli', 'twin', LAB, *paced, '--json',
+                                           '--out', str(tmp_path / f'twin{i}')], env=_env(), stdout=subprocess.PIPE,
                                           stderr=subprocess.PIPE, text=True))
             if i == 0:      # the second starts once the first holds /lab_beam (its launcher's namespace lock)
                 _wait_until_locked(_namespace_lock('/lab_beam'), twins[0])
